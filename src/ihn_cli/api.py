@@ -1,0 +1,370 @@
+"""The Python API: align two images of any size, answers in their own pixels.
+
+>>> from ihn_cli import Aligner
+>>> aligner = Aligner.from_pretrained("ihn-1s")
+>>> result = aligner.align("src.jpg", "tgt.jpg")
+>>> result.tgt_H_src        # (3, 3): source pixel (x, y, 1) -> target pixel, H[2, 2] = 1
+
+Each image is converted to RGB float in [0, 1] and resized on its own to the model's
+``S x S`` frame (S = 128); the network's ``tgt_H_src`` in that frame is then re-expressed in the
+images' own pixels with :func:`ihn_cli.geometry.model_to_image_H` (pixel centres at integer
+coordinates, as OpenCV).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from . import geometry as geo
+from .errors import EstimateError, IHNError, InputError, ModelError
+
+__all__ = ["AlignResult", "Aligner"]
+
+log = logging.getLogger("ihn_cli")
+
+PRECISIONS = ("fp32", "bf16")
+
+
+@dataclass
+class AlignResult:
+    """One pair's answer.
+
+    Attributes:
+        tgt_H_src: ``(3, 3)`` float64, ``H[2, 2] = 1``; maps a source pixel to the target pixel.
+        src_wh, tgt_wh: the images' sizes ``(w, h)``.
+        model: the model's name; iters, scales: what the network ran.
+        elapsed_ms: wall time of preprocessing + network + conversion for this pair (in a batch,
+            the chunk's time shared evenly among its pairs; reading files not included).
+        mask: ``(h, w)`` float32 inlier mask in [0, 1] at the source image's size (-mov models), else None.
+        device, precision: where and how the network ran.
+    """
+
+    tgt_H_src: np.ndarray
+    src_wh: tuple[int, int]
+    tgt_wh: tuple[int, int]
+    model: str
+    iters: int
+    scales: int
+    elapsed_ms: float
+    mask: np.ndarray | None = field(default=None, repr=False)
+    device: str = "cpu"
+    precision: str = "fp32"
+
+    @property
+    def inverse(self) -> np.ndarray:
+        """``src_H_tgt``, ``(3, 3)`` float64, normalised."""
+        return geo.invert(self.tgt_H_src)
+
+    @property
+    def corners(self) -> np.ndarray:
+        """``(4, 2)``: the source's TL, TR, BR, BL corner pixel centres, in target pixels."""
+        w, h = self.src_wh
+        return geo.project(self.tgt_H_src, geo.image_corners(h, w))
+
+    def to_dict(self) -> dict:
+        """JSON-able summary (no mask): homography, inverse, corners, sizes as ``[w, h]``, ..."""
+        return {
+            "homography": self.tgt_H_src.tolist(),
+            "inverse": self.inverse.tolist(),
+            "corners": self.corners.tolist(),
+            "model": self.model,
+            "iters": int(self.iters),
+            "scales": int(self.scales),
+            "elapsed_ms": float(self.elapsed_ms),
+            "source_size": [int(self.src_wh[0]), int(self.src_wh[1])],
+            "target_size": [int(self.tgt_wh[0]), int(self.tgt_wh[1])],
+            "device": self.device,
+            "precision": self.precision,
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def _resolve_device(device) -> torch.device:
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ModelError(f"unknown device '{device}'", hint="use auto, cpu or cuda") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ModelError("CUDA was requested but is not available", hint="use --device cpu or auto")
+    if dev.type not in ("cpu", "cuda"):
+        raise ModelError(f"unsupported device '{device}'", hint="use auto, cpu or cuda")
+    return dev
+
+
+def _bf16_supported(dev: torch.device) -> bool:
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:  # private, but the only direct probe; without it assume the CPU can do it
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except Exception:
+        return True
+
+
+def _check_iters(iters) -> int:
+    if isinstance(iters, bool) or not isinstance(iters, (int, np.integer)):
+        raise InputError(f"iters must be an integer, not {iters!r}")
+    if iters < 1:
+        raise InputError("iters must be >= 1")
+    return int(iters)
+
+
+def _read(img, what: str):
+    """A path -> the raw image array (read by ``ihn_cli.imageio``); an array is passed through."""
+    if isinstance(img, (str, Path)):
+        from . import imageio
+
+        return imageio.read_image(img)
+    if not isinstance(img, np.ndarray):
+        raise InputError(f"the {what} image must be a path or a numpy array, not {type(img).__name__}")
+    return img
+
+
+def _rgb(img: np.ndarray, what: str) -> np.ndarray:
+    """An image array -> ``(h, w, 3)`` float32 RGB in [0, 1]; bad arrays -> InputError naming ``what``."""
+    from .imageio import MIN_SIZE, to_rgb_float
+
+    try:
+        rgb = to_rgb_float(img)
+    except InputError as e:
+        raise InputError(f"{what}: {e.message}", hint=e.hint) from None
+    h, w = rgb.shape[:2]
+    if h < MIN_SIZE or w < MIN_SIZE:
+        raise InputError(f"{what}: image is too small ({w}x{h}); it must be at least {MIN_SIZE}x{MIN_SIZE}")
+    return rgb
+
+
+def _resize(rgb: np.ndarray, size: int) -> np.ndarray:
+    """Resize ``(h, w, 3)`` to ``(size, size, 3)``: area averaging when shrinking, bilinear otherwise."""
+    h, w = rgb.shape[:2]
+    interp = cv2.INTER_AREA if (w > size or h > size) else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (size, size), interpolation=interp)
+
+
+def _degenerate(corners: np.ndarray, w_h: np.ndarray, frame_area: float) -> str | None:
+    """Why the projected corner quadrilateral is unusable, or None.
+
+    ``corners`` ``(4, 2)`` TL, TR, BR, BL in the model frame; ``w_h`` their homogeneous w.
+    """
+    if not np.all(np.isfinite(corners)) or not np.all(np.isfinite(w_h)):
+        return "the network's estimate is not finite"
+    if np.any(w_h <= 0):  # a corner went through the horizon: the image would be split
+        return "the network's estimate is degenerate (it sends part of the source beyond the horizon)"
+    # Cross products at each vertex; the source's TL, TR, BR, BL is clockwise in y-down
+    # coordinates, i.e. every cross product is positive. Same sign everywhere = convex and not flipped.
+    edges = np.roll(corners, -1, axis=0) - corners
+    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+    if np.any(cross <= 0):
+        return "the network's estimate is degenerate (the source's corners do not form a convex, unflipped quadrilateral)"
+    x, y = corners[:, 0], corners[:, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    if area < 1e-4 * frame_area:
+        return "the network's estimate is degenerate (the source collapses to a point)"
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# the predictor
+
+
+class Aligner:
+    """Aligns image pairs with an IHN model.
+
+    Args:
+        model: a network with the ``ihn_cli.model`` interface.
+        config: its ``build_model`` config (``image_size``, ``iters``, ``scales``, ``mov``, ...).
+        name: the model's name, reported in results.
+        device: ``"auto"`` (CUDA if available, else CPU), ``"cpu"`` or ``"cuda"``.
+        precision: ``"fp32"`` or ``"bf16"`` (autocast; falls back to fp32 with a logged warning
+            where the device cannot do bf16).
+        iters: default iterations per scale (else the config's ``iters``).
+        info: the weights file's info (``ihn_cli.weights.load_weights``), kept as ``self.info``.
+    """
+
+    def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "fp32",
+                 iters: int | None = None, info: dict | None = None):
+        if precision not in PRECISIONS:
+            raise ModelError(f"unknown precision '{precision}'", hint="use fp32 or bf16")
+        self.device = _resolve_device(device)
+        if precision == "bf16" and not _bf16_supported(self.device):
+            log.warning("bf16 is not supported on this %s; using fp32", self.device.type)
+            precision = "fp32"
+        self.precision = precision
+        self.config = dict(config)
+        self.name = name
+        self.info = info or {}
+        self.image_size = int(self.config.get("image_size", 128))
+        self.max_scales = int(self.config.get("scales", 1))
+        self.iters = _check_iters(iters if iters is not None else self.config.get("iters", 6))
+        self.model = model.to(self.device).eval()
+
+    @classmethod
+    def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "fp32",
+                        iters: int | None = None) -> "Aligner":
+        """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
+
+        Raises ModelError for an unknown or untrained name, WeightsError for a bad file.
+        """
+        from .weights import load_named
+
+        dev = _resolve_device(device)
+        model, info = load_named(name, device=dev)
+        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info)
+
+    @classmethod
+    def from_file(cls, path, *, device="auto", precision: str = "fp32", iters: int | None = None) -> "Aligner":
+        """A weights file (e.g. the output of ``ihn train``). Raises WeightsError for a bad file."""
+        from .weights import load_weights
+
+        dev = _resolve_device(device)
+        model, info = load_weights(path, device=dev)
+        name = info.get("name") or Path(path).stem
+        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info)
+
+    # ------------------------------------------------------------------------------------------
+
+    def _settings(self, iters, scales) -> tuple[int, int]:
+        iters = self.iters if iters is None else _check_iters(iters)
+        if scales is None:
+            scales = self.max_scales
+        elif isinstance(scales, bool) or not isinstance(scales, (int, np.integer)) or not 1 <= scales <= self.max_scales:
+            raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
+        return iters, int(scales)
+
+    def _prepare(self, src, tgt):
+        """Two image arrays -> (src tensor (3, S, S) float32 RGB in [0, 1], tgt tensor, src_wh, tgt_wh)."""
+        a = _rgb(src, "source")
+        b = _rgb(tgt, "target")
+        S = self.image_size
+        ta = torch.from_numpy(np.ascontiguousarray(_resize(a, S).transpose(2, 0, 1)))
+        tb = torch.from_numpy(np.ascontiguousarray(_resize(b, S).transpose(2, 0, 1)))
+        return ta, tb, (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
+
+    def _forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int, scales: int):
+        """``(B, 3, S, S)`` x 2 -> (model-frame H ``(B, 3, 3)`` float64 numpy, mask ``(B, h, w)`` or None)."""
+        src = src.to(self.device, torch.float32)
+        tgt = tgt.to(self.device, torch.float32)
+        with torch.inference_mode(), torch.autocast(
+            device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
+        ):
+            out = self.model(src, tgt, iters=iters, scales=scales)
+        H = out["H"].float().cpu().numpy().astype(np.float64)
+        mask = out.get("mask")
+        if mask is not None:
+            mask = mask.float().cpu().numpy()[:, 0]
+        return H, mask
+
+    def _result(self, H_model, mask, src_wh, tgt_wh, iters, scales, elapsed_ms) -> AlignResult:
+        S = self.image_size
+        H_model = np.asarray(H_model, np.float64)
+        why = "the network's estimate is not finite" if not np.all(np.isfinite(H_model)) else None
+        if why is None:
+            c = geo.image_corners(S, S)
+            ph = np.c_[c, np.ones(4)] @ H_model.T
+            with np.errstate(all="ignore"):
+                why = _degenerate(ph[:, :2] / ph[:, 2:3], ph[:, 2], float(S * S))
+        if why is not None:
+            raise EstimateError(why, hint=f"model '{self.name}'")
+        H = geo.model_to_image_H(H_model, src_wh, tgt_wh, (S, S))
+        if not np.all(np.isfinite(H)):
+            raise EstimateError("the network's estimate is not finite", hint=f"model '{self.name}'")
+        if mask is not None:
+            m = cv2.resize(np.ascontiguousarray(mask, np.float32), tuple(src_wh), interpolation=cv2.INTER_LINEAR)
+            mask = np.clip(m, 0.0, 1.0).astype(np.float32)
+        return AlignResult(
+            tgt_H_src=H, src_wh=tuple(src_wh), tgt_wh=tuple(tgt_wh), model=self.name, iters=iters, scales=scales,
+            elapsed_ms=elapsed_ms, mask=mask, device=self.device.type, precision=self.precision,
+        )
+
+    def align(self, src, tgt, *, iters: int | None = None, scales: int | None = None) -> AlignResult:
+        """Estimate ``tgt_H_src`` between two images.
+
+        Args:
+            src, tgt: paths, or numpy arrays of any size and dtype (uint8, uint16, float in [0, 1]),
+                gray ``(h, w)``, RGB ``(h, w, 3)`` or RGBA ``(h, w, 4)``.
+            iters: iterations per scale (default: the aligner's).
+            scales: how many of the model's scales to run (default: all).
+        Raises:
+            InputError for bad images or settings, EstimateError for a non-finite or degenerate estimate.
+        """
+        iters, scales = self._settings(iters, scales)
+        a, b = _read(src, "source"), _read(tgt, "target")
+        t0 = time.perf_counter()
+        ta, tb, src_wh, tgt_wh = self._prepare(a, b)
+        H, mask = self._forward(ta[None], tb[None], iters, scales)
+        res = self._result(H[0], None if mask is None else mask[0], src_wh, tgt_wh, iters, scales, 0.0)
+        res.elapsed_ms = (time.perf_counter() - t0) * 1000.0
+        return res
+
+    def align_batch(self, pairs, *, iters: int | None = None, scales: int | None = None, batch_size: int = 16,
+                    on_error: str = "raise") -> list:
+        """Align many pairs, one network forward per chunk of ``batch_size`` pairs.
+
+        Args:
+            pairs: iterable of ``(src, tgt)``, each a path or an array as in :meth:`align`.
+            on_error: ``"raise"`` (the first bad pair raises its IHNError, its index in the hint) or
+                ``"return"`` (a bad pair's slot in the answer holds its IHNError instead).
+        Returns:
+            one :class:`AlignResult` (or IHNError) per pair, in order; the same answers as
+            :meth:`align` one pair at a time.
+        """
+        if on_error not in ("raise", "return"):
+            raise ValueError("on_error must be 'raise' or 'return'")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise InputError("batch_size must be >= 1")
+        iters, scales = self._settings(iters, scales)
+        pairs = list(pairs)
+        results: list = [None] * len(pairs)
+
+        def fail(i, err: IHNError):
+            if on_error == "raise":
+                err.hint = f"pair {i}" + (f"; {err.hint}" if err.hint else "")
+                raise err
+            results[i] = err
+
+        for start in range(0, len(pairs), batch_size):
+            idx = range(start, min(start + batch_size, len(pairs)))
+            loaded = []
+            for i in idx:
+                try:
+                    s, t = pairs[i]
+                    loaded.append((i, _read(s, "source"), _read(t, "target")))
+                except IHNError as e:
+                    fail(i, e)
+            t0 = time.perf_counter()
+            prepared = []
+            for i, s, t in loaded:
+                try:
+                    prepared.append((i, *self._prepare(s, t)))
+                except IHNError as e:
+                    fail(i, e)
+            if not prepared:
+                continue
+            H, mask = self._forward(torch.stack([p[1] for p in prepared]), torch.stack([p[2] for p in prepared]),
+                                    iters, scales)
+            done = []
+            for k, (i, _, _, src_wh, tgt_wh) in enumerate(prepared):
+                try:
+                    results[i] = self._result(H[k], None if mask is None else mask[k], src_wh, tgt_wh, iters,
+                                              scales, 0.0)
+                    done.append(i)
+                except IHNError as e:
+                    fail(i, e)
+            per_pair = (time.perf_counter() - t0) * 1000.0 / len(prepared)
+            for i in done:
+                results[i].elapsed_ms = per_pair
+        return results
+
+    def __repr__(self) -> str:
+        return f"Aligner(model={self.name!r}, device='{self.device.type}', precision='{self.precision}', iters={self.iters})"

@@ -1,0 +1,77 @@
+"""The ``ihn`` command line: a thin layer over the library.
+
+Start-up stays cheap: this module imports only click and the package's version, and each
+command's module (which may import torch, cv2 or the api) is imported only when that command
+runs. ``ihn --help`` lists every command from :data:`COMMANDS` without importing any of them.
+
+Adding a command is one line in :data:`COMMANDS` plus its module ``ihn_cli/cli/<name>.py``.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+
+from .. import __version__
+from ._errors import error_edge
+
+__all__ = ["main", "COMMANDS"]
+
+# name -> ("module:function", short help shown by `ihn --help`). The function is a click.Command.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "align": ("ihn_cli.cli.align:align", "Estimate the homography that aligns SRC to TGT."),
+    "warp": ("ihn_cli.cli.warp:warp", "Warp an image with a homography (e.g. align's JSON)."),
+    "models": ("ihn_cli.cli.models:models", "List the known models and whether they are trained."),
+    "train": ("ihn_cli.cli.train:train", "Train IHN on a folder of images (synthetic homographies)."),
+}
+
+
+class LazyGroup(click.Group):
+    """A group whose commands are imported by name from :data:`COMMANDS` only when invoked.
+
+    Every command invocation runs inside :func:`error_edge`, so library errors become one line
+    ``Error: ...`` and their exit code, whatever the command.
+    """
+
+    def list_commands(self, ctx):
+        return sorted(set(COMMANDS) | set(super().list_commands(ctx)))
+
+    def get_command(self, ctx, name):
+        if name not in COMMANDS:
+            return super().get_command(ctx, name)
+        target, _ = COMMANDS[name]
+        module_name, attr = target.split(":")
+        return getattr(importlib.import_module(module_name), attr)
+
+    def format_commands(self, ctx, formatter):
+        # Short help from the registry, so that `ihn --help` imports no command module.
+        rows = []
+        for name in self.list_commands(ctx):
+            if name in COMMANDS:
+                rows.append((name, COMMANDS[name][1]))
+            else:
+                cmd = super().get_command(ctx, name)
+                rows.append((name, cmd.get_short_help_str(formatter.width)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+    def invoke(self, ctx):
+        with error_edge():
+            return super().invoke(ctx)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "-V", "--version", prog_name="ihn", message="%(prog)s %(version)s")
+def main():
+    """Align two images by estimating the homography between them with IHN,
+    the Iterative Homography Network (Cao et al., CVPR 2022).
+
+    \b
+      ihn align src.jpg tgt.jpg -o warped.png      homography as JSON on stdout
+      ihn warp src.jpg --matrix result.json -o w.png
+      ihn models                                   the models and their status
+
+    Set IHN_DEBUG=1 to see a traceback for unexpected errors.
+    """

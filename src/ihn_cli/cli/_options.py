@@ -1,0 +1,150 @@
+"""Options and helpers shared by the commands.
+
+Heavy modules (the api, torch) are imported inside the helpers, never at import time, so a
+command's ``--help`` stays cheap too.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from ..errors import OutputError
+
+__all__ = [
+    "DEFAULT_MODEL",
+    "model_options",
+    "iters_option",
+    "scales_option",
+    "device_option",
+    "precision_option",
+    "aligner_options",
+    "load_aligner",
+    "check_image_output",
+    "echo_json",
+    "log",
+]
+
+# The model `ihn align` uses when neither --model nor --weights is given.
+DEFAULT_MODEL = "ihn-2s"
+
+
+def model_options(f):
+    """``--model NAME | --weights FILE`` (exclusive). Passes ``model`` and ``weights`` (str or None)."""
+    f = click.option(
+        "--weights",
+        metavar="FILE",
+        default=None,
+        help="A weights file (e.g. the output of `ihn train`) instead of a named model.",
+    )(f)
+    f = click.option(
+        "--model",
+        "-m",
+        metavar="NAME",
+        default=None,
+        help=f"A registered model (see `ihn models`). Default: {DEFAULT_MODEL}.",
+    )(f)
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        if kwargs.get("model") is not None and kwargs.get("weights") is not None:
+            raise click.UsageError("--model and --weights are mutually exclusive")
+        return f(*args, **kwargs)
+
+    return wrapper
+
+
+def iters_option(f):
+    """``--iters K``: refinement iterations per scale; None = the model's default."""
+    return click.option(
+        "--iters",
+        "-k",
+        type=click.IntRange(1, 64),
+        default=None,
+        metavar="K",
+        help="Iterations per scale (default: the model's, usually 6).",
+    )(f)
+
+
+def scales_option(f):
+    """``--scales 1|2``: run the first scale only, or both (2-scale models); None = all."""
+    return click.option(
+        "--scales",
+        type=click.Choice(["1", "2"]),
+        default=None,
+        callback=lambda ctx, param, value: None if value is None else int(value),
+        help="Scales to run: 1 = the coarse scale only (default: all the model has).",
+    )(f)
+
+
+def device_option(f):
+    return click.option(
+        "--device",
+        type=click.Choice(["auto", "cpu", "cuda"]),
+        default="auto",
+        show_default=True,
+        help="Where to run the network; auto = cuda when available.",
+    )(f)
+
+
+def precision_option(f):
+    return click.option(
+        "--precision",
+        type=click.Choice(["fp32", "bf16"]),
+        default="fp32",
+        show_default=True,
+        help="Numeric precision of the network (bf16 is for GPUs).",
+    )(f)
+
+
+def aligner_options(f):
+    """All the options that choose and configure the network: model, iters, scales, device, precision."""
+    for deco in (precision_option, device_option, scales_option, iters_option, model_options):
+        f = deco(f)
+    return f
+
+
+def load_aligner(model: str | None, weights: str | None, device: str, precision: str, iters: int | None):
+    """An :class:`ihn_cli.api.Aligner` for ``--weights FILE`` or ``--model NAME`` (default model otherwise).
+
+    Raises ModelError (unknown or untrained name) or WeightsError (a bad file).
+    """
+    from ..api import Aligner
+
+    if weights is not None:
+        return Aligner.from_file(weights, device=device, precision=precision, iters=iters)
+    return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters)
+
+
+def check_image_output(path: str | None) -> None:
+    """Fail fast, before any work, on an output path that :func:`ihn_cli.imageio.write_image`
+    would refuse: an unknown extension or a missing directory. None = no output, fine.
+
+    Raises OutputError (the same wording as ``write_image``).
+    """
+    if path is None:
+        return
+    from ..imageio import WRITE_EXTENSIONS
+
+    p = Path(path)
+    if p.suffix.lower() not in WRITE_EXTENSIONS:
+        what = f"extension '{p.suffix}'" if p.suffix else "no extension"
+        supported = ", ".join(WRITE_EXTENSIONS)
+        raise OutputError(f"cannot write '{p}': unknown image format ({what}); supported: {supported}")
+    if not p.parent.is_dir():
+        raise OutputError(f"cannot write '{p}': directory '{p.parent}' does not exist")
+
+
+def echo_json(obj, *, indent: int | None = None) -> None:
+    """Write one JSON value on stdout, one line unless ``indent``; flushed, so pipes see it at once."""
+    click.echo(json.dumps(obj, indent=indent, allow_nan=False))
+    sys.stdout.flush()
+
+
+def log(message: str) -> None:
+    """A log line: always stderr, never stdout (stdout carries the result)."""
+    click.echo(message, err=True)

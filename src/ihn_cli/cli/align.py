@@ -1,0 +1,256 @@
+"""``ihn align``: estimate the homography between two images (or a batch of pairs)."""
+
+from __future__ import annotations
+
+import click
+
+from ..errors import IHNError, InputError, ModelError
+from ._options import aligner_options, check_image_output, echo_json, load_aligner
+
+__all__ = ["align", "result_record"]
+
+# One line of a batch file: SOURCE<TAB>TARGET[<TAB>OUTPUT].
+_BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
+
+
+@click.command(short_help="Estimate the homography that aligns SRC to TGT.")
+@click.argument("src", required=False, metavar="SRC")
+@click.argument("tgt", required=False, metavar="TGT")
+@click.option("-o", "--output", "warped", metavar="FILE", help="Write SRC warped into TGT's frame, at TGT's size.")
+@click.option("--overlay", metavar="FILE", help="Write an overlay of the warped SRC on TGT.")
+@click.option("--mask", metavar="FILE", help="Write the inlier mask, in SRC's frame (-mov models only).")
+@aligner_options
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["json", "text"]),
+    default="json",
+    show_default=True,
+    help="json: one JSON object on stdout; text: a summary for people.",
+)
+@click.option(
+    "--batch",
+    metavar="FILE",
+    default=None,
+    help=f"Align many pairs: each line {_BATCH_LINE} ('-' = stdin); NDJSON on stdout.",
+)
+@click.option(
+    "--batch-size",
+    type=click.IntRange(1, 1024),
+    default=16,
+    show_default=True,
+    help="Pairs sent through the network at once with --batch.",
+)
+def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device, precision, fmt, batch, batch_size):
+    """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
+
+    Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
+    row-major, H[2][2] = 1), where SRC's corners (TL, TR, BR, BL) land in TGT, and the
+    outputs written. Pixel centres are at integer coordinates. SRC or TGT may be '-'
+    (an image on stdin), not both.
+
+    With --batch FILE, each line of FILE is SOURCE<TAB>TARGET[<TAB>OUTPUT] (blank lines and
+    '#' comments skipped). The model is loaded once; stdout gets one JSON line per pair, in
+    order, with its 1-based "line"; a pair that fails gets an "error" field instead and the
+    batch goes on. The exit status is 1 if any pair failed.
+
+    \b
+      ihn align a.jpg b.jpg -o a_in_b.png
+      ihn align a.jpg b.jpg | ihn warp a.jpg --matrix - -o a_in_b.png
+      ihn align --batch pairs.tsv > results.ndjson
+    """
+    if batch is not None:
+        if src is not None or tgt is not None:
+            raise click.UsageError("give either SRC TGT or --batch FILE, not both")
+        for opt, value in (("-o", warped), ("--overlay", overlay), ("--mask", mask)):
+            if value is not None:
+                raise click.UsageError(f"{opt} cannot be used with --batch (put OUTPUT in the batch file's third column)")
+        if fmt != "json":
+            raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
+        _align_batch(batch, batch_size, model, weights, iters, scales, device, precision)
+        return
+
+    if src is None or tgt is None:
+        raise click.UsageError("give SRC and TGT (or --batch FILE)")
+    if src == "-" and tgt == "-":
+        raise click.UsageError("SRC and TGT cannot both be '-' (stdin)")
+    # Bad output paths fail before any work is done.
+    check_image_output(warped)
+    check_image_output(overlay)
+    check_image_output(mask)
+
+    from ..imageio import read_image
+
+    src_img = read_image(src)
+    tgt_img = read_image(tgt)
+    aligner = load_aligner(model, weights, device, precision, iters)
+    if mask is not None and not aligner.config.get("mov"):
+        raise ModelError(
+            f"--mask needs a model with an inlier mask; '{aligner.name}' has none",
+            hint="use a -mov model, e.g. --model ihn-mov-2s",
+        )
+    result = aligner.align(src_img, tgt_img, iters=iters, scales=scales)
+    outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask)
+    record = result_record(src, tgt, result, outputs)
+    if fmt == "json":
+        echo_json(record)
+    else:
+        click.echo(_text_summary(record))
+
+
+def result_record(source: str, target: str, result, outputs: dict) -> dict:
+    """The JSON object ``ihn align`` prints for one pair (see the README's schema)."""
+    d = result.to_dict()
+    return {
+        "source": source,
+        "target": target,
+        **{k: d[k] for k in ("source_size", "target_size", "homography", "inverse", "corners", "model", "iters", "scales")},
+        "elapsed_ms": round(d["elapsed_ms"], 3),
+        "device": d["device"],
+        "precision": d["precision"],
+        "outputs": outputs,
+    }
+
+
+def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=None) -> dict:
+    """Write the requested images; ``{"warped": path|None, "overlay": ..., "mask": ...}``."""
+    from ..imageio import image_size, write_image
+    from ..render import render_mask, render_overlay, warp_image
+
+    if warped is not None:
+        write_image(warped, warp_image(src_img, result.tgt_H_src, image_size(tgt_img)))
+    if overlay is not None:
+        write_image(overlay, render_overlay(src_img, tgt_img, result.tgt_H_src))
+    if mask is not None:
+        write_image(mask, render_mask(result.mask, image_size(src_img)))
+    return {"warped": warped, "overlay": overlay, "mask": mask}
+
+
+def _text_summary(r: dict) -> str:
+    """A human summary of one record."""
+    sw, sh = r["source_size"]
+    tw, th = r["target_size"]
+    lines = [
+        f"source      {r['source']}  ({sw}x{sh})",
+        f"target      {r['target']}  ({tw}x{th})",
+        f"model       {r['model']}, {r['iters']} iterations, {r['scales']} scale(s), "
+        f"{r['device']} {r['precision']}, {r['elapsed_ms']:.1f} ms",
+        "homography  (maps a source pixel to a target pixel)",
+    ]
+    lines += ["  " + "  ".join(f"{v:12.6g}" for v in row) for row in r["homography"]]
+    lines.append("corners     source corner -> target pixel")
+    src_corners = [(0, 0), (sw - 1, 0), (sw - 1, sh - 1), (0, sh - 1)]
+    for label, (cx, cy), (x, y) in zip(("TL", "TR", "BR", "BL"), src_corners, r["corners"]):
+        lines.append(f"  {label} ({cx:4d}, {cy:4d}) -> ({x:9.2f}, {y:9.2f})")
+    for kind, path in r["outputs"].items():
+        if path is not None:
+            lines.append(f"wrote {kind:<7s} {path}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# batch
+
+
+def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision) -> None:
+    """Run ``ihn align --batch``: stream the file, align in chunks, one NDJSON line per pair."""
+    stream = _open_batch(batch)
+    aligner = load_aligner(model, weights, device, precision, iters)
+    total = failed = 0
+    chunk = []  # parsed entries, in file order; flushed once it holds batch_size alignable pairs
+    alignable = 0
+    try:
+        for lineno, raw in enumerate(stream, 1):
+            entry = _parse_line(lineno, raw)
+            if entry is None:
+                continue
+            chunk.append(entry)
+            alignable += "error" not in entry
+            if alignable == batch_size:
+                failed += _run_chunk(aligner, chunk, iters, scales)
+                total += len(chunk)
+                chunk, alignable = [], 0
+        if chunk:
+            failed += _run_chunk(aligner, chunk, iters, scales)
+            total += len(chunk)
+    finally:
+        if stream is not click.get_text_stream("stdin"):
+            stream.close()
+    if failed:
+        raise IHNError(f"{failed} of {total} pairs failed (see their \"error\" fields)")
+
+
+def _open_batch(batch: str):
+    if batch == "-":
+        return click.get_text_stream("stdin")
+    try:
+        return open(batch, encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"cannot read batch file '{batch}': no such file") from None
+    except OSError as e:
+        raise InputError(f"cannot read batch file '{batch}': {e.strerror or e}") from None
+
+
+def _parse_line(lineno: int, raw: str) -> dict | None:
+    """One batch line as ``{"line", "source", "target", "output"}`` (plus ``"error"`` when bad),
+    or None for a blank or comment line."""
+    line = raw.rstrip("\r\n")
+    if not line.strip() or line.lstrip().startswith("#"):
+        return None
+    cols = line.split("\t")
+    entry = {
+        "line": lineno,
+        "source": cols[0],
+        "target": cols[1] if len(cols) > 1 else None,
+        "output": (cols[2] or None) if len(cols) > 2 else None,
+    }
+    if len(cols) not in (2, 3):
+        entry["error"] = f"expected {_BATCH_LINE}, got {len(cols)} column(s)"
+    elif not entry["source"] or not entry["target"]:
+        entry["error"] = "empty SOURCE or TARGET"
+    elif "-" in (entry["source"], entry["target"], entry["output"]):
+        entry["error"] = "'-' (stdin or stdout) cannot be used inside a batch file"
+    else:
+        try:
+            check_image_output(entry["output"])
+        except IHNError as e:
+            entry["error"] = str(e)
+    return entry
+
+
+def _run_chunk(aligner, chunk: list, iters, scales) -> int:
+    """Read, align and write one chunk of entries, print their records in order; return the failures."""
+    from ..imageio import read_image
+
+    todo = []
+    for e in chunk:
+        if "error" in e:
+            continue
+        try:
+            e["images"] = (read_image(e["source"]), read_image(e["target"]))
+        except IHNError as err:
+            e["error"] = str(err)
+        else:
+            todo.append(e)
+
+    pairs = [e["images"] for e in todo]
+    results = aligner.align_batch(pairs, iters=iters, scales=scales, batch_size=len(pairs), on_error="return") if pairs else []
+    for e, result in zip(todo, results):
+        if isinstance(result, IHNError):
+            e["error"] = str(result)
+            continue
+        try:
+            outputs = _write_outputs(result, *e["images"], warped=e["output"])
+        except IHNError as err:
+            e["error"] = str(err)
+            continue
+        e["record"] = {"line": e["line"], **result_record(e["source"], e["target"], result, outputs)}
+
+    failed = 0
+    for e in chunk:
+        if "record" in e:
+            echo_json(e["record"])
+        else:
+            failed += 1
+            echo_json({"line": e["line"], "source": e["source"], "target": e["target"], "error": e["error"]})
+    return failed

@@ -1,0 +1,125 @@
+"""``ihn train``: train IHN on a folder of photos (synthetic homographies, the paper's protocol)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+import click
+
+
+@click.command("train")
+@click.argument("data", required=False, type=click.Path(file_okay=False))
+@click.option("--pairs", nargs=2, type=click.Path(file_okay=False), default=None, metavar="DIR_A DIR_B",
+              help="Pixel-aligned pairs of two modalities with the same file names (source from A, target from B).")
+@click.option("--val", type=click.Path(file_okay=False), default=None, help="Held-out folder for validation MACE.")
+@click.option("--model", "-m", default="ihn-1s", show_default=True, help="Architecture preset to train.")
+@click.option("--steps", type=click.IntRange(1), default=120_000, show_default=True, help="Optimiser steps.")
+@click.option("--batch-size", "batch", type=click.IntRange(1), default=16, show_default=True)
+@click.option("--lr", type=float, default=2.5e-4, show_default=True, help="Maximum learning rate (one-cycle).")
+@click.option("--weight-decay", type=float, default=1e-5, show_default=True)
+@click.option("--alpha", type=float, default=0.85, show_default=True, help="Loss weight decay over iterations.")
+@click.option("--iters", type=click.IntRange(1), default=6, show_default=True, help="Iterations K per scale.")
+@click.option("--rho", type=click.FloatRange(1, 64), default=32.0, show_default=True, help="Max corner shift, px.")
+@click.option("--photometric/--no-photometric", default=False, help="Independent illumination changes per side.")
+@click.option("--blur", type=click.FloatRange(0, 1), default=0.0, help="Probability of blurring each side.")
+@click.option("--noise", type=click.FloatRange(0, 1), default=0.0, help="Probability of adding noise to each side.")
+@click.option("--moving-objects", is_flag=True, help="Paste foreign patches onto the source (for ihn-mov).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--precision", type=click.Choice(["bf16", "fp32"]), default="bf16", show_default=True)
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
+@click.option("--threads", type=click.IntRange(0), default=0, help="Torch CPU threads (0 = default).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Run folder for checkpoint, log and history [default: runs/MODEL].")
+@click.option("--ckpt-every", type=click.IntRange(1), default=200, show_default=True)
+@click.option("--val-every", type=click.IntRange(1), default=500, show_default=True)
+@click.option("--log-every", type=click.IntRange(1), default=20, show_default=True)
+@click.option("--val-per-image", type=click.IntRange(1), default=10, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@click.option("--init", type=click.Path(dir_okay=False), default=None, help="Start from these weights.")
+@click.option("--export", type=click.Path(dir_okay=False), default=None,
+              help="Write registry-format weights here at the end [default: OUT/MODEL.pt].")
+@click.option("--export-only", is_flag=True, help="Export the checkpoint in --out without training.")
+def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters, rho, photometric, blur, noise,
+          moving_objects, seed, precision, device, threads, out_dir, ckpt_every, val_every, log_every, val_per_image, resume,
+          init, export, export_only):
+    """Train IHN on the images in DATA (any size, any format) with synthetic homographies.
+
+    Checkpoints are written atomically every --ckpt-every steps and on Ctrl-C / SIGTERM;
+    --resume continues exactly where the run stopped.
+    """
+    from ..errors import InputError
+    from ..train import TrainConfig, Trainer
+
+    if pairs:
+        if data:
+            raise click.UsageError("give either DATA or --pairs DIR_A DIR_B, not both")
+        data, pairs_b = pairs
+    else:
+        if not data:
+            raise click.UsageError("missing DATA (a folder of images) or --pairs DIR_A DIR_B")
+        pairs_b = None
+    for d in filter(None, (data, pairs_b, val)):
+        if not os.path.isdir(d):
+            raise InputError(f"not a directory: '{d}'")
+    out_dir = out_dir or os.path.join("runs", model)
+    os.makedirs(out_dir, exist_ok=True)
+    _setup_logging(os.path.join(out_dir, "train.log"))
+    cfg = TrainConfig(
+        data=data, pairs_b=pairs_b, model=model, val=val, steps=steps, batch=batch, lr=lr,
+        weight_decay=weight_decay, alpha=alpha, iters=iters, rho=rho, photometric=photometric, blur=blur,
+        noise=noise, moving_objects=moving_objects, seed=seed, precision=precision, device=device,
+        threads=threads, out_dir=out_dir, ckpt_every=ckpt_every, val_every=val_every, log_every=log_every,
+        val_per_image=val_per_image, init=init, export=export,
+    )
+    trainer = Trainer(cfg, resume=resume or export_only)
+    export = export or os.path.join(out_dir, f"{model}.pt")
+    if not export_only:
+        with _progress(trainer) as update:
+            result = trainer.run(progress=update)
+        if result["stopped"]:
+            click.echo(f"stopped at step {trainer.step}; checkpoint in {trainer.ckpt_path} (resume with --resume)",
+                       err=True)
+            sys.exit(130)
+    sha = trainer.export(export)
+    click.echo(f"wrote {export} (sha256 {sha}) after {trainer.step} steps", err=True)
+
+
+def _setup_logging(path: str):
+    log = logging.getLogger("ihn_cli")
+    log.setLevel(logging.INFO)
+    fh = logging.FileHandler(path)
+    fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.addHandler(fh)
+
+
+class _progress:
+    """A rich progress bar on stderr: loss, running MACE, last validation MACE, pairs/s and ETA."""
+
+    def __init__(self, trainer):
+        self.trainer = trainer
+
+    def __enter__(self):
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.p = Progress(
+            TextColumn("[bold]train[/] {task.completed}/{task.total}"), BarColumn(),
+            TextColumn("loss {task.fields[loss]}  mace {task.fields[mace]}  val {task.fields[val]}  "
+                       "{task.fields[rate]} pairs/s"),
+            TimeRemainingColumn(), console=Console(stderr=True), transient=False,
+        )
+        self.p.__enter__()
+        t = self.trainer
+        self.task = self.p.add_task("train", total=t.cfg.steps, completed=t.step, loss="-", mace="-", val="-", rate="-")
+        return self.update
+
+    def update(self, step, loss, mace, history):
+        vals = [h["val_mace"] for h in history if "val_mace" in h]
+        rates = [h["pairs_per_s"] for h in history if "pairs_per_s" in h]
+        self.p.update(self.task, completed=step, loss=f"{loss:.3f}", mace=f"{mace:.2f}",
+                      val=f"{vals[-1]:.3f}" if vals else "-", rate=f"{rates[-1]:.1f}" if rates else "-")
+
+    def __exit__(self, *exc):
+        self.p.__exit__(*exc)

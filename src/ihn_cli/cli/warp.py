@@ -1,0 +1,143 @@
+"""``ihn warp``: warp an image with a homography, e.g. the one ``ihn align`` printed."""
+
+from __future__ import annotations
+
+import json
+
+import click
+import numpy as np
+
+from ..errors import InputError, MatrixError
+from ._options import check_image_output
+
+__all__ = ["warp", "parse_matrix"]
+
+@click.command(short_help="Warp an image with a homography (e.g. align's JSON).")
+@click.argument("src", metavar="SRC")
+@click.option(
+    "--matrix",
+    required=True,
+    metavar="FILE|-",
+    help="ihn align's JSON (or NDJSON: its first line) or a bare 3x3 JSON list; '-' = stdin.",
+)
+@click.option("-o", "--output", required=True, metavar="FILE", help="Where to write the warped image.")
+@click.option("--size", metavar="WxH", help="Output size (default: the JSON's target_size, else SRC's size).")
+@click.option("--like", metavar="IMAGE", help="Output size = this image's size.")
+@click.option("--inverse", is_flag=True, help="Warp with the inverse matrix (the target back into the source frame).")
+def warp(src, matrix, output, size, like, inverse):
+    """Warp SRC with a homography H (tgt_H_src: a SRC pixel to an output pixel).
+
+    The matrix is ihn align's JSON (its "homography", and "target_size" as the output size),
+    or a bare 3x3 JSON list. With --inverse the inverse is used and the default size is the
+    JSON's "source_size". --size or --like override the size; without any size, SRC's own.
+
+    \b
+      ihn align a.jpg b.jpg | ihn warp a.jpg --matrix - -o a_in_b.png
+      ihn warp b.jpg --matrix result.json --inverse -o b_in_a.png
+    """
+    if size is not None and like is not None:
+        raise click.UsageError("--size and --like are mutually exclusive")
+    if src == "-" and matrix == "-":
+        raise click.UsageError("SRC and --matrix cannot both be '-' (stdin)")
+    check_image_output(output)
+    out_wh = _parse_size(size) if size is not None else None
+
+    from ..imageio import image_size, read_image, write_image
+    from ..render import warp_image
+
+    H, sizes = parse_matrix(_read_text(matrix), "<stdin>" if matrix == "-" else matrix)
+    if inverse:
+        H = np.linalg.inv(H)  # the warp does not depend on H's scale: no need to normalise
+    src_img = read_image(src)
+    if out_wh is None and like is not None:
+        out_wh = image_size(read_image(like))
+    if out_wh is None:
+        out_wh = sizes.get("source_size" if inverse else "target_size") or image_size(src_img)
+    write_image(output, warp_image(src_img, H, tuple(out_wh)))
+
+
+def _parse_size(text: str):
+    from ..render import parse_size
+
+    try:
+        return parse_size(text)
+    except InputError as e:  # a bad option value is a usage error (exit 2)
+        raise click.BadParameter(e.message, param_hint="--size") from None
+
+
+def _read_text(matrix: str) -> str:
+    if matrix == "-":
+        return click.get_text_stream("stdin").read()
+    try:
+        with open(matrix, encoding="utf-8") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise InputError(f"cannot read matrix '{matrix}': no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read matrix '{matrix}': {getattr(e, 'strerror', None) or e}") from None
+
+
+def parse_matrix(text: str, name: str = "<stdin>"):
+    """Parse a homography from ``ihn align``'s JSON (or NDJSON: its first line) or a bare 3x3 list.
+
+    Args:
+        text: the file's contents.
+        name: how to name the matrix in messages (its path, or '<stdin>').
+    Returns:
+        ``(H, sizes)``: ``H`` a ``(3, 3)`` float64 array (finite, not singular), and ``sizes``
+        ``{"source_size": (w, h), "target_size": (w, h)}`` with the entries the JSON had.
+    Raises:
+        MatrixError: not JSON, no "homography", not 3x3 numbers, non-finite, or singular.
+    """
+    from ..render import check_homography
+
+    where = f"matrix '{name}'"
+    text = text.strip()
+    if not text:
+        raise MatrixError(f"{where} is empty")
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        # NDJSON (ihn align --batch): use its first line.
+        first = text.splitlines()[0]
+        try:
+            obj = json.loads(first)
+        except ValueError as e:
+            raise MatrixError(f"{where} is not JSON: {e}") from None
+
+    sizes = {}
+    if isinstance(obj, dict):
+        if "homography" not in obj:
+            if "error" in obj:
+                raise MatrixError(f"{where} is a failed alignment: {obj['error']}")
+            raise MatrixError(f"{where} has no \"homography\" field")
+        for key in ("source_size", "target_size"):
+            if key in obj:
+                sizes[key] = _size(obj[key], f"{where}: {key}")
+        obj = obj["homography"]
+
+    # Numbers only: np.asarray would also take strings such as "1".
+    if not (isinstance(obj, list) and all(isinstance(row, list) for row in obj)) or not all(
+        _is_number(v) for row in obj for v in row
+    ):
+        raise MatrixError(f"{where} is not a 3x3 list of numbers")
+    try:
+        return check_homography(obj), sizes
+    except OverflowError:  # an integer too large for a float
+        raise MatrixError(f"{where}: homography has non-finite entries") from None
+    except MatrixError as e:
+        raise MatrixError(f"{where}: {e.message}") from None
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _size(value, where: str):
+    if (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
+    ):
+        return tuple(value)
+    raise MatrixError(f"{where} must be [width, height] in pixels")

@@ -1,0 +1,62 @@
+"""Typed library errors. The CLI turns each into one line ``Error: ...`` and its exit code.
+
+Exit codes (documented in the README):
+
+====  =======================  ==============================================================
+code  class                    when
+====  =======================  ==============================================================
+1     IHNError                 anything else the library reports (also: a batch with failures)
+2     (click usage error)      bad options or arguments
+3     InputError               a missing, unreadable, truncated, empty, tiny or oversized image
+4     OutputError              an output path that cannot be written
+5     MatrixError              a malformed, non-finite or singular matrix
+6     ModelError               an unknown model name, or no trained weights for it
+7     WeightsError             a missing, corrupt, tampered or mismatched weights file
+8     EstimateError            the network produced a non-finite or degenerate estimate
+9     LowConfidenceError       the estimate's confidence is below --min-confidence
+====  =======================  ==============================================================
+"""
+
+from __future__ import annotations
+
+
+class IHNError(Exception):
+    """Base of every error the library raises on purpose."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, hint: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return self.message if not self.hint else f"{self.message} ({self.hint})"
+
+
+class InputError(IHNError):
+    exit_code = 3
+
+
+class OutputError(IHNError):
+    exit_code = 4
+
+
+class MatrixError(IHNError):
+    exit_code = 5
+
+
+class ModelError(IHNError):
+    exit_code = 6
+
+
+class WeightsError(IHNError):
+    exit_code = 7
+
+
+class EstimateError(IHNError):
+    exit_code = 8
+
+
+class LowConfidenceError(IHNError):
+    exit_code = 9

@@ -1,0 +1,231 @@
+"""Homography geometry: corner displacements, DLT, frames, composition, errors.
+
+Convention
+----------
+* A homography ``tgt_H_src`` maps a *source* pixel ``(x, y, 1)`` to the *target* pixel
+  it shows, ``tgt ~ tgt_H_src @ src``; it is normalised so that ``H[2, 2] == 1``.
+* Pixel centres sit at integer coordinates (OpenCV's frame): the top-left pixel's centre is
+  ``(0, 0)`` and an image of width ``w`` spans ``x`` in ``[-0.5, w - 0.5]``.
+* The four corners of an ``h x w`` image are the centres of its corner pixels, in the order
+  top-left, top-right, bottom-right, bottom-left (clockwise): ``(0, 0), (w-1, 0), (w-1, h-1), (0, h-1)``.
+* A corner displacement ``disp`` of shape ``(B, 4, 2)`` says where each source corner lands in
+  the target, relative to where it was: ``tgt_corner = src_corner + disp``. This is the
+  paper's 4-point parameterisation.
+
+Every function takes torch tensors or numpy arrays and answers in the same kind. Batched
+functions accept a leading batch dimension ``B`` (or none, for a single matrix).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "image_corners",
+    "dlt",
+    "disp_to_H",
+    "H_to_disp",
+    "project",
+    "compose",
+    "invert",
+    "normalize",
+    "resize_H",
+    "frame_scale",
+    "model_to_image_H",
+    "image_to_model_H",
+    "corner_error",
+]
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+def _is_np(x) -> bool:
+    return isinstance(x, np.ndarray) or np.isscalar(x) or isinstance(x, (list, tuple))
+
+
+def _as_torch(x, dtype=None):
+    torch = _torch()
+    if isinstance(x, torch.Tensor):
+        return x if dtype is None else x.to(dtype)
+    return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype or torch.float64)
+
+
+def _back(x, like_np: bool):
+    return x.detach().cpu().numpy() if like_np else x
+
+
+def image_corners(h: int, w: int, like=None):
+    """The four corner pixel centres of an ``h x w`` image, TL, TR, BR, BL: ``(4, 2)`` as (x, y).
+
+    Returns a float64 numpy array, or a tensor with ``like``'s dtype and device when ``like`` is one.
+    """
+    pts = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
+    if like is None or isinstance(like, np.ndarray):
+        return pts
+    torch = _torch()
+    return torch.as_tensor(pts, dtype=like.dtype if like.is_floating_point() else torch.float32, device=like.device)
+
+
+def dlt(src_pts, dst_pts):
+    """The homography that maps 4 source points exactly onto 4 target points (the DLT).
+
+    Args:
+        src_pts: ``(B, 4, 2)`` or ``(4, 2)`` points (x, y) in the source frame.
+        dst_pts: same shape, the matching points in the target frame.
+    Returns:
+        ``tgt_H_src`` of shape ``(B, 3, 3)`` (or ``(3, 3)``), ``H[2, 2] = 1``; the same result as
+        ``cv2.getPerspectiveTransform(src, dst)``. Solved in float32 at least (float64 kept),
+        whatever the input dtype, since bf16 cannot solve an 8x8 system.
+    """
+    like_np = _is_np(src_pts)
+    torch = _torch()
+    src = _as_torch(src_pts)
+    dst = _as_torch(dst_pts)
+    single = src.dim() == 2
+    if single:
+        src, dst = src[None], dst[None]
+    out_dtype = src.dtype
+    work = torch.float64 if src.dtype == torch.float64 else torch.float32
+    src, dst = src.to(work), dst.to(work)
+    x, y = src[..., 0], src[..., 1]
+    u, v = dst[..., 0], dst[..., 1]
+    one, zero = torch.ones_like(x), torch.zeros_like(x)
+    # Two rows per correspondence of the standard 8-unknown system with h33 = 1.
+    rows_u = torch.stack([x, y, one, zero, zero, zero, -u * x, -u * y], dim=-1)
+    rows_v = torch.stack([zero, zero, zero, x, y, one, -v * x, -v * y], dim=-1)
+    A = torch.cat([rows_u, rows_v], dim=1)  # (B, 8, 8)
+    b = torch.cat([u, v], dim=1)  # (B, 8)
+    h = torch.linalg.solve(A, b[..., None])[..., 0]
+    H = torch.cat([h, torch.ones_like(h[:, :1])], dim=1).view(-1, 3, 3)
+    if out_dtype.is_floating_point and out_dtype in (torch.float32, torch.float64):
+        H = H.to(out_dtype)
+    H = H[0] if single else H
+    return _back(H, like_np)
+
+
+def disp_to_H(disp, h: int, w: int):
+    """``tgt_H_src`` from the corner displacement of an ``h x w`` source frame.
+
+    Args:
+        disp: ``(B, 4, 2)`` (or ``(4, 2)``) displacement of the TL, TR, BR, BL corners.
+    Returns:
+        ``(B, 3, 3)`` (or ``(3, 3)``) homography.
+    """
+    like_np = _is_np(disp)
+    d = _as_torch(disp)
+    c = image_corners(h, w, like=d)
+    c = c.expand_as(d) if d.dim() == 3 else c
+    return _back(dlt(c, c + d), like_np)
+
+
+def project(H, pts):
+    """Apply a homography to points.
+
+    Args:
+        H: ``(B, 3, 3)`` or ``(3, 3)``.
+        pts: ``(B, N, 2)`` or ``(N, 2)`` points (x, y).
+    Returns:
+        the projected points, same shape as ``pts``.
+    """
+    like_np = _is_np(pts)
+    torch = _torch()
+    H = _as_torch(H)
+    p = _as_torch(pts).to(H.dtype)
+    ones = torch.ones_like(p[..., :1])
+    ph = torch.cat([p, ones], dim=-1) @ H.transpose(-1, -2)
+    out = ph[..., :2] / ph[..., 2:3]
+    return _back(out, like_np)
+
+
+def H_to_disp(H, h: int, w: int):
+    """The corner displacement ``(B, 4, 2)`` of an ``h x w`` source frame under ``tgt_H_src``."""
+    like_np = _is_np(H)
+    Ht = _as_torch(H)
+    c = image_corners(h, w, like=Ht)
+    c = c.expand(Ht.shape[0], 4, 2) if Ht.dim() == 3 else c
+    return _back(project(Ht, c) - c, like_np)
+
+
+def normalize(H):
+    """Scale ``(..., 3, 3)`` homographies so that ``H[2, 2] == 1``."""
+    if _is_np(H):
+        H = np.asarray(H, dtype=np.float64)
+        return H / H[..., 2:3, 2:3]
+    return H / H[..., 2:3, 2:3]
+
+
+def compose(a_H_b, b_H_c):
+    """``a_H_c = a_H_b @ b_H_c``, normalised. Shapes ``(B, 3, 3)`` or ``(3, 3)``."""
+    if _is_np(a_H_b) and _is_np(b_H_c):
+        return normalize(np.asarray(a_H_b, np.float64) @ np.asarray(b_H_c, np.float64))
+    return normalize(_as_torch(a_H_b) @ _as_torch(b_H_c))
+
+
+def invert(H):
+    """``src_H_tgt`` from ``tgt_H_src``, normalised. Shapes ``(B, 3, 3)`` or ``(3, 3)``."""
+    if _is_np(H):
+        return normalize(np.linalg.inv(np.asarray(H, np.float64)))
+    return normalize(_torch().linalg.inv(H))
+
+
+def frame_scale(from_wh, to_wh, like=None):
+    """The matrix that maps a pixel of an image of size ``from_wh`` to the same scene point
+    after resizing it to ``to_wh`` (pixel-centre convention: ``x' = (x + 0.5) * w'/w - 0.5``).
+
+    Returns ``(3, 3)`` float64 numpy, or a tensor like ``like``.
+    """
+    (fw, fh), (tw, th) = from_wh, to_wh
+    sx, sy = tw / fw, th / fh
+    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]], dtype=np.float64)
+    if like is None or isinstance(like, np.ndarray):
+        return S
+    return _torch().as_tensor(S, dtype=like.dtype, device=like.device)
+
+
+def resize_H(H, src_from, src_to, tgt_from, tgt_to):
+    """Re-express ``tgt_H_src`` after resizing the source from ``src_from`` to ``src_to`` (w, h)
+    and the target from ``tgt_from`` to ``tgt_to``: ``S_tgt @ H @ S_src^-1``.
+
+    Shapes ``(B, 3, 3)`` or ``(3, 3)``.
+    """
+    like = None if _is_np(H) else H
+    S_src_inv = np.linalg.inv(frame_scale(src_from, src_to))
+    S_tgt = frame_scale(tgt_from, tgt_to)
+    if like is None:
+        return normalize(S_tgt @ np.asarray(H, np.float64) @ S_src_inv)
+    torch = _torch()
+    a = torch.as_tensor(S_tgt, dtype=H.dtype, device=H.device)
+    b = torch.as_tensor(S_src_inv, dtype=H.dtype, device=H.device)
+    return normalize(a @ H @ b)
+
+
+def model_to_image_H(model_H, src_wh, tgt_wh, model_wh=(128, 128)):
+    """From ``tgt_H_src`` in the model's ``model_wh`` frame (both images resized to it)
+    to ``tgt_H_src`` in the images' own pixels (sizes ``src_wh`` and ``tgt_wh``, (w, h))."""
+    return resize_H(model_H, model_wh, src_wh, model_wh, tgt_wh)
+
+
+def image_to_model_H(H, src_wh, tgt_wh, model_wh=(128, 128)):
+    """Inverse of :func:`model_to_image_H`."""
+    return resize_H(H, src_wh, model_wh, tgt_wh, model_wh)
+
+
+def corner_error(H_est, H_gt, h: int, w: int):
+    """Average corner error (ACE): the mean distance in target pixels between where the
+    estimate and the truth send the four corners of the ``h x w`` source.
+
+    Shapes ``(B, 3, 3)`` -> ``(B,)`` (or ``(3, 3)`` -> scalar). The mean of it over a set is the MACE.
+    """
+    like_np = _is_np(H_est) and _is_np(H_gt)
+    torch = _torch()
+    a, b = _as_torch(H_est), _as_torch(H_gt)
+    a, b = a.to(torch.float64), b.to(torch.float64)
+    c = image_corners(h, w, like=a)
+    if a.dim() == 3:
+        c = c.expand(a.shape[0], 4, 2)
+    err = (project(a, c) - project(b, c)).norm(dim=-1).mean(dim=-1)
+    return _back(err, like_np)

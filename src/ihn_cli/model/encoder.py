@@ -1,0 +1,60 @@
+"""Siamese feature encoder (paper Sec. 3.1).
+
+A 7x7 convolutional block, then ``q = 2`` basic units (a stride-2 max-pool and two residual
+blocks each), then a linear 1x1 projection to ``D`` channels: 1/4-resolution features. The
+2-scale model also projects the output of the first (shared) unit: 1/2-resolution features.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ResidualBlock(nn.Module):
+    """Two 3x3 conv + instance norm + ReLU, with a 1x1 shortcut when the width changes."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, padding=1)
+        self.conv2 = nn.Conv2d(cout, cout, 3, padding=1)
+        # Instance norm: the two images of a pair are normalised alike whatever the batch size.
+        self.norm1 = nn.InstanceNorm2d(cout)
+        self.norm2 = nn.InstanceNorm2d(cout)
+        self.skip = None if cin == cout else nn.Conv2d(cin, cout, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.relu(self.norm1(self.conv1(x)))
+        y = self.norm2(self.conv2(y))
+        return torch.relu(y + (x if self.skip is None else self.skip(x)))
+
+
+class BasicUnit(nn.Sequential):
+    """Stride-2 max-pool followed by two residual blocks."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__(nn.MaxPool2d(2), ResidualBlock(cin, cout), ResidualBlock(cout, cout))
+
+
+class Encoder(nn.Module):
+    """Features of one image.
+
+    Input ``(B, 3, H, W)`` RGB in [0, 1]. ``forward`` returns ``(feat_q, feat_h)``:
+    ``feat_q`` of shape ``(B, dim, H/4, W/4)`` and, when ``half=True``, ``feat_h`` of shape
+    ``(B, dim, H/2, W/2)`` (else None).
+    """
+
+    def __init__(self, dim: int = 256, widths=(64, 64, 128), half: bool = False):
+        super().__init__()
+        c0, c1, c2 = widths
+        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), nn.InstanceNorm2d(c0), nn.ReLU(inplace=True))
+        self.unit1 = BasicUnit(c0, c1)  # shared by both scales
+        self.unit2 = BasicUnit(c1, c2)
+        self.proj_q = nn.Conv2d(c2, dim, 1)
+        self.proj_h = nn.Conv2d(c1, dim, 1) if half else None
+
+    def forward(self, img: torch.Tensor, quarter: bool = True, half: bool = False):
+        x = self.unit1(self.stem(img * 2.0 - 1.0))
+        feat_h = self.proj_h(x) if half and self.proj_h is not None else None
+        feat_q = self.proj_q(self.unit2(x)) if quarter else None
+        return feat_q, feat_h

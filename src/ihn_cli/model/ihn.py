@@ -1,0 +1,120 @@
+"""IHN: the iterative homography estimator and the 1-/2-scale wiring (paper Sec. 3.3, 3.4).
+
+Each iteration k: project the source feature grid ``X`` with ``H^k`` to ``X'^k`` (coordinate
+projector), take the homography flow ``F^k = X'^k - X``, sample the correlation windows around
+``X'^k`` (correlation updater), and let the GMA predict ``dD^k``; ``D^{k+1} = D^k + dD^k`` and
+``H^{k+1}`` follows by DLT. ``D^0 = 0`` (identity).
+
+The 2-scale model warps the target image by the first scale's ``H_1``, estimates the residual
+``H_2`` on 1/2-resolution features, and answers ``H = H_1 @ H_2``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .. import geometry as geo
+from .corr import CorrVolume
+from .encoder import Encoder
+from .gma import GMA, GMAMov
+
+
+def _no_autocast(device_type: str):
+    # Coordinates and DLT need fp32: bf16 has ~3 significant digits, i.e. ~0.5 px at x = 127.
+    return torch.autocast(device_type=device_type, enabled=False)
+
+
+def feature_grid(h: int, w: int, device) -> torch.Tensor:
+    """``(1, h*w, 2)`` feature-pixel coordinates (x, y), row-major."""
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    return torch.stack([xs, ys], dim=-1).view(1, h * w, 2).float()
+
+
+class Estimator(nn.Module):
+    """The iterative homography estimator at one feature resolution (``stride`` image px per feature px)."""
+
+    def __init__(self, width: int, radius: int, mov: bool, size: int, stride: int):
+        super().__init__()
+        self.radius, self.size, self.stride = radius, size, stride
+        cin = 2 * (2 * radius + 1) ** 2 + 2  # two correlation windows + homography flow
+        self.gma = (GMAMov if mov else GMA)(cin, width, size)
+
+    def forward(self, feat_s, feat_t, iters: int, image_size: int):
+        """Returns (list of ``(B, 4, 2)`` displacements in image pixels, one per iteration; last mask or None)."""
+        B, _, h, w = feat_s.shape
+        dev = feat_s.device
+        corr = CorrVolume(feat_s, feat_t, self.radius)
+        grid = feature_grid(h, w, dev).expand(B, -1, -1)  # X, feature px
+        s = float(self.stride)
+        grid_img = grid * s + (s - 1) / 2  # the same points in image px (pixel-centre frame)
+        disp = torch.zeros(B, 4, 2, device=dev)
+        disps, mask = [], None
+        for _ in range(iters):
+            disp = disp.detach()  # as in RAFT: each iteration learns its own step
+            with _no_autocast(dev.type):
+                H = geo.disp_to_H(disp, image_size, image_size)
+                proj = (geo.project(H, grid_img) - (s - 1) / 2) / s  # X', feature px
+                flow = (proj - grid).transpose(1, 2).reshape(B, 2, h, w)
+                coords = proj.transpose(1, 2).reshape(B, 2, h, w)
+                window = corr.lookup(coords)
+            delta, mask = self.gma(torch.cat([window, flow], dim=1))
+            disp = disp + delta.float()
+            disps.append(disp)
+        return disps, mask
+
+
+def warp_by_H(img: torch.Tensor, tgt_H_src: torch.Tensor) -> torch.Tensor:
+    """Resample ``img`` (B, C, S, S) so that pixel x of the result shows ``img`` at ``H x``."""
+    B, _, h, w = img.shape
+    grid = feature_grid(h, w, img.device).expand(B, -1, -1)
+    pts = geo.project(tgt_H_src.float(), grid)
+    gx = 2 * pts[..., 0] / (w - 1) - 1
+    gy = 2 * pts[..., 1] / (h - 1) - 1
+    g = torch.stack([gx, gy], dim=-1).view(B, h, w, 2)
+    return F.grid_sample(img, g, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+class IHN(nn.Module):
+    """The iterative homography network.
+
+    ``forward(src, tgt)`` with ``(B, 3, S, S)`` RGB in [0, 1] (S = ``image_size``, 128) returns a dict:
+    ``H`` ``(B, 3, 3)`` tgt_H_src in the S x S frame, ``disp`` ``(B, 4, 2)``, ``disps`` the list of every
+    iteration's displacement (scale 1, then scale 2 composed with H_1), ``scale_iters`` how many of
+    ``disps`` each scale produced, and ``mask`` (the last run scale's inlier mask, -mov only, else None).
+    """
+
+    def __init__(self, scales: int = 1, mov: bool = False, dim: int = 256, n1: int = 128, n2: int = 80,
+                 radius: int = 4, iters: int = 6, image_size: int = 128):
+        super().__init__()
+        if scales not in (1, 2):
+            raise ValueError("scales must be 1 or 2")
+        self.scales, self.iters, self.image_size = scales, iters, image_size
+        self.encoder = Encoder(dim, half=scales == 2)
+        self.est1 = Estimator(n1, radius, mov, image_size // 4, stride=4)
+        self.est2 = Estimator(n2, radius, mov, image_size // 2, stride=2) if scales == 2 else None
+
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int | None = None, scales: int | None = None):
+        iters = iters or self.iters
+        scales = min(scales or self.scales, self.scales)
+        S = self.image_size
+        two = scales == 2
+        fq_s, fh_s = self.encoder(src, half=two)
+        fq_t, _ = self.encoder(tgt)
+        disps, mask = self.est1(fq_s, fq_t, iters, S)
+        scale_iters = [len(disps)]
+        with _no_autocast(src.device.type):
+            H = geo.disp_to_H(disps[-1], S, S)
+        if two:
+            H1 = H.detach()
+            with _no_autocast(src.device.type):
+                tgt_w = warp_by_H(tgt.float(), H1)
+            _, fh_t = self.encoder(tgt_w, quarter=False, half=True)
+            res, mask = self.est2(fh_s, fh_t, iters, S)
+            with _no_autocast(src.device.type):
+                composed = [geo.H_to_disp(geo.compose(H1, geo.disp_to_H(d, S, S)), S, S) for d in res]
+                H = geo.compose(H1, geo.disp_to_H(res[-1], S, S))
+            disps = disps + composed
+            scale_iters.append(len(composed))
+        return {"H": H, "disp": disps[-1], "disps": disps, "scale_iters": scale_iters, "mask": mask}

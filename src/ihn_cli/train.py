@@ -1,0 +1,275 @@
+"""Training loop: the paper's loss and optimiser, atomic checkpoints, exact resume, export.
+
+The loss is ``sum_k alpha^(K-k-1) |D^{k+1} - D_gt|_1`` per scale, summed over scales (paper Eq. 6);
+AdamW with a one-cycle schedule. A batch is a pure function of ``(seed, step)`` (see ``data``), so a
+run that resumes from a checkpoint (model, optimiser, scheduler, step, RNG) continues exactly as an
+uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from . import data as D
+from .model import PRESETS, build_model
+
+log = logging.getLogger("ihn_cli")
+
+CKPT_FORMAT = "ihn-cli-checkpoint"
+
+
+@dataclass
+class TrainConfig:
+    data: str
+    model: str = "ihn-1s"
+    val: str | None = None
+    pairs_b: str | None = None  # second modality folder for --pairs DIR_A DIR_B
+    steps: int = 120_000
+    batch: int = 16
+    lr: float = 2.5e-4
+    weight_decay: float = 1e-5
+    pct_start: float = 0.05
+    alpha: float = 0.85
+    iters: int = 6
+    rho: float = 32.0
+    photometric: bool = False
+    blur: float = 0.0
+    noise: float = 0.0
+    moving_objects: bool = False
+    seed: int = 0
+    precision: str = "bf16"  # bf16 | fp32
+    device: str = "cpu"
+    threads: int = 0  # 0: torch's default
+    out_dir: str = "runs/ihn-1s"
+    ckpt_every: int = 200
+    val_every: int = 500
+    val_per_image: int = 10
+    log_every: int = 20
+    init: str | None = None  # weights file to start from (e.g. ihn-1s for ihn-2s)
+    export: str | None = None  # weights file written at the end
+    extra: dict = field(default_factory=dict)
+
+
+def sequence_loss(disps, gt, scale_iters, alpha: float) -> torch.Tensor:
+    """Paper Eq. 6: ``disps`` every iteration's ``(B, 4, 2)``; ``scale_iters`` how many per scale."""
+    loss, start = 0.0, 0
+    for k_total in scale_iters:
+        for k in range(k_total):
+            w = alpha ** (k_total - k - 1)
+            loss = loss + w * (disps[start + k] - gt).abs().mean()
+        start += k_total
+    return loss
+
+
+def mace(disp: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of the average corner error: ``(B, 4, 2)`` x2 -> scalar."""
+    return (disp.float() - gt.float()).norm(dim=-1).mean()
+
+
+def _autocast(cfg: TrainConfig):
+    dev = "cuda" if cfg.device.startswith("cuda") else "cpu"
+    return torch.autocast(device_type=dev, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+
+
+def evaluate(model, src, tgt, gt, *, iters: int, batch: int = 32, precision: str = "fp32", device="cpu") -> np.ndarray:
+    """Average corner error of each pair (numpy ``(N,)``), in the model's frame."""
+    model.eval()
+    errs = []
+    dev = torch.device(device)
+    with torch.inference_mode(), torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        for i in range(0, len(src), batch):
+            s = torch.from_numpy(src[i : i + batch]).to(dev)
+            t = torch.from_numpy(tgt[i : i + batch]).to(dev)
+            d = model(s, t, iters=iters)["disp"].float().cpu()
+            errs.append((d - torch.from_numpy(gt[i : i + batch])).norm(dim=-1).mean(dim=-1).numpy())
+    return np.concatenate(errs)
+
+
+def _atomic_save(obj, path: str):
+    tmp = f"{path}.{os.getpid()}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str) -> dict:
+    ck = torch.load(path, map_location="cpu", weights_only=True)  # never executes code from the file
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
+        from .errors import WeightsError
+
+        raise WeightsError(f"'{path}' is not an ihn-cli training checkpoint")
+    return ck
+
+
+def hardware() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+class Trainer:
+    """Owns the model, optimiser, schedule and data of one run. ``run()`` trains to ``cfg.steps``."""
+
+    def __init__(self, cfg: TrainConfig, resume: bool = False):
+        self.cfg = cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.device = torch.device(cfg.device)
+        os.makedirs(cfg.out_dir, exist_ok=True)
+        self.ckpt_path = os.path.join(cfg.out_dir, "checkpoint.pt")
+        self.arch = dict(PRESETS[cfg.model]) if cfg.model in PRESETS else None
+        if self.arch is None:
+            from .errors import ModelError
+
+            raise ModelError(f"unknown model '{cfg.model}'", hint="known: " + ", ".join(PRESETS))
+        self.arch["iters"] = cfg.iters
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(self.arch).to(self.device)
+        if cfg.init and not resume:
+            self._init_from(cfg.init)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
+        self.sched = torch.optim.lr_scheduler.OneCycleLR(
+            self.opt, max_lr=cfg.lr, total_steps=cfg.steps + 100, pct_start=cfg.pct_start,
+            cycle_momentum=False, anneal_strategy="linear",
+        )
+        self.step = 0
+        self.history: list[dict] = []
+        self.elapsed = 0.0
+        if resume and os.path.exists(self.ckpt_path):
+            self._resume()
+        opts = D.PairOptions(rho=cfg.rho, photometric=cfg.photometric, blur=cfg.blur, noise=cfg.noise,
+                             moving_objects=cfg.moving_objects, size=self.arch["image_size"])
+        if cfg.pairs_b:
+            a, b, _ = D.load_paired_folders(cfg.data, cfg.pairs_b)
+            self.source = D.PairSource(a, opts, images_b=b)
+        else:
+            imgs, _ = D.load_folder(cfg.data)
+            self.source = D.PairSource(imgs, opts)
+        self.val = None
+        if cfg.val:
+            vimgs, _ = D.load_folder(cfg.val)
+            self.val = D.eval_pairs(vimgs, cfg.val_per_image, seed=1234, opts=D.PairOptions(rho=cfg.rho))
+        self._stop = False
+
+    def _init_from(self, path: str):
+        from .weights import load_weights
+
+        src_model, _ = load_weights(path)
+        own = self.model.state_dict()
+        shared = {k: v for k, v in src_model.state_dict().items() if k in own and own[k].shape == v.shape}
+        own.update(shared)
+        self.model.load_state_dict(own)
+        log.info("initialised %d tensors from %s", len(shared), path)
+
+    def _resume(self):
+        ck = load_checkpoint(self.ckpt_path)
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["opt"])
+        self.sched.load_state_dict(ck["sched"])
+        self.step = int(ck["step"])
+        self.history = list(ck.get("history", []))
+        self.elapsed = float(ck.get("elapsed", 0.0))
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resumed from %s at step %d", self.ckpt_path, self.step)
+
+    def save_checkpoint(self):
+        _atomic_save({
+            "format": CKPT_FORMAT, "model": self.model.state_dict(), "opt": self.opt.state_dict(),
+            "sched": self.sched.state_dict(), "step": self.step, "config": self.arch,
+            "train_config": json.loads(json.dumps(asdict(self.cfg))), "history": self.history,
+            "elapsed": self.elapsed, "torch_rng": torch.get_rng_state(),
+        }, self.ckpt_path)
+        with open(os.path.join(self.cfg.out_dir, "history.json.tmp"), "w") as f:
+            json.dump(self.history, f, indent=1)
+        os.replace(os.path.join(self.cfg.out_dir, "history.json.tmp"), os.path.join(self.cfg.out_dir, "history.json"))
+
+    def train_step(self) -> tuple[float, float]:
+        cfg = self.cfg
+        self.model.train()
+        src, tgt, gt = self.source.batch(cfg.seed, self.step * cfg.batch, cfg.batch)
+        src, tgt = torch.from_numpy(src).to(self.device), torch.from_numpy(tgt).to(self.device)
+        gt = torch.from_numpy(gt).to(self.device)
+        with _autocast(cfg):
+            out = self.model(src, tgt, iters=cfg.iters)
+        loss = sequence_loss(out["disps"], gt, out["scale_iters"], cfg.alpha)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        return float(loss.detach()), float(mace(out["disp"].detach(), gt))
+
+    def validate(self) -> float:
+        src, tgt, gt = self.val
+        errs = evaluate(self.model, src, tgt, gt, iters=self.cfg.iters, device=self.cfg.device)
+        return float(errs.mean())
+
+    def request_stop(self, *_):
+        self._stop = True
+
+    def run(self, progress=None) -> dict:
+        cfg = self.cfg
+        old = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        t_last, pairs_last = time.time(), 0
+        run_loss, run_mace = None, None
+        try:
+            while self.step < cfg.steps and not self._stop:
+                t0 = time.time()
+                loss, m = self.train_step()
+                self.elapsed += time.time() - t0
+                run_loss = loss if run_loss is None else 0.95 * run_loss + 0.05 * loss
+                run_mace = m if run_mace is None else 0.95 * run_mace + 0.05 * m
+                pairs_last += cfg.batch
+                rec = None
+                if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    now = time.time()
+                    rate = pairs_last / max(now - t_last, 1e-9)
+                    t_last, pairs_last = now, 0
+                    rec = {"step": self.step, "pairs": self.step * cfg.batch, "loss": round(run_loss, 4),
+                           "train_mace": round(run_mace, 3), "lr": self.sched.get_last_lr()[0],
+                           "pairs_per_s": round(rate, 2), "elapsed_s": round(self.elapsed, 1)}
+                if self.val is not None and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
+                    rec = rec or {"step": self.step, "pairs": self.step * cfg.batch}
+                    rec["val_mace"] = round(self.validate(), 4)
+                if rec is not None:
+                    self.history.append(rec)
+                    log.info(json.dumps(rec))
+                if progress is not None:
+                    progress(self.step, run_loss, run_mace, self.history)
+                if self.step % cfg.ckpt_every == 0:
+                    self.save_checkpoint()
+        finally:
+            self.save_checkpoint()
+            for s, h in old.items():
+                signal.signal(s, h)
+        return {"step": self.step, "stopped": self._stop, "history": self.history}
+
+    def provenance(self) -> dict:
+        cfg = self.cfg
+        vals = [h["val_mace"] for h in self.history if "val_mace" in h]
+        return {
+            "trained_with": "ihn train", "data": cfg.data, "val": cfg.val, "steps": self.step, "batch": cfg.batch,
+            "pairs_seen": self.step * cfg.batch, "lr": cfg.lr, "schedule": f"one-cycle, {cfg.steps} steps",
+            "rho": cfg.rho, "photometric": cfg.photometric, "moving_objects": cfg.moving_objects,
+            "precision": cfg.precision, "hardware": hardware(), "train_seconds": round(self.elapsed),
+            "val_mace": vals[-1] if vals else None, "init": cfg.init,
+            "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+
+    def export(self, path: str) -> str:
+        from .weights import save_weights
+
+        return save_weights(path, self.model, self.arch, self.cfg.model, self.provenance())

@@ -1,0 +1,395 @@
+"""Weights files and the model registry.
+
+Weights file
+------------
+A weights file is ``torch.save`` of one plain dict (no classes, so it loads with
+``weights_only=True``)::
+
+    {"format": "ihn-cli-weights", "version": 1,
+     "name": "ihn-1s",                      # the model's name
+     "config": {...},                       # the build_model config (JSON-able)
+     "state_dict": {key: Tensor},           # float tensors stored as float32, on the CPU
+     "meta": {...}}                         # provenance: data, steps, pairs seen, batch, hardware, ...
+
+It is self-describing, so the output of ``ihn train`` works as ``--weights FILE``. Files are
+only ever read with ``torch.load(..., weights_only=True)``: loading never runs code from the file.
+
+Registry
+--------
+``registry.json`` in the weights folder lists the known models::
+
+    {"models": {"ihn-1s": {"file": "ihn-1s.pt" | null, "sha256": "<hex>" | null,
+                           "config": {...}, "provenance": {...}, "accuracy": {...},
+                           "description": "..."}, ...}}
+
+``file`` is relative to the weights folder, and null until the model is trained.
+The weights folder is ``$IHN_WEIGHTS_DIR`` when that is set, else the repository's top-level
+``weights/`` folder, found relative to this file (``src/ihn_cli/../../weights``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pickle
+import warnings
+from pathlib import Path
+
+from .errors import ModelError, OutputError, WeightsError
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "weights_dir",
+    "registry_path",
+    "read_registry",
+    "list_models",
+    "resolve",
+    "register",
+    "save_weights",
+    "load_weights",
+    "load_named",
+    "sha256_file",
+]
+
+FORMAT = "ihn-cli-weights"
+VERSION = 1
+REGISTRY_NAME = "registry.json"
+
+# How many offending keys an architecture-mismatch message names before "(+N more)".
+_MAX_KEYS_SHOWN = 4
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+
+
+def sha256_file(path) -> str:
+    """The sha256 of a file's bytes, as lowercase hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (``imageio.atomic_write``: temp file + os.replace),
+    creating its folder first. Raises OutputError."""
+    from .imageio import atomic_write
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot write '{path}': {e.strerror or e}") from None
+    with atomic_write(path, "wb") as f:
+        f.write(data)
+
+
+def _plain(value, what: str):
+    """``value`` as plain JSON values (dicts, lists, str, numbers, bool, None)."""
+    try:
+        return json.loads(json.dumps(value))
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{what} must be JSON-able: {e}") from None
+
+
+def _few(keys) -> str:
+    keys = sorted(keys)
+    shown = ", ".join(keys[:_MAX_KEYS_SHOWN])
+    more = len(keys) - _MAX_KEYS_SHOWN
+    return shown + (f" (+{more} more)" if more > 0 else "")
+
+
+# ----------------------------------------------------------------------------------------------
+# registry
+
+
+def weights_dir() -> Path:
+    """The weights folder: ``$IHN_WEIGHTS_DIR`` if set, else ``<repo root>/weights``."""
+    env = os.environ.get("IHN_WEIGHTS_DIR")
+    if env:
+        return Path(env).expanduser()
+    return Path(__file__).resolve().parent.parent.parent / "weights"
+
+
+def registry_path() -> Path:
+    """``<weights folder>/registry.json``."""
+    return weights_dir() / REGISTRY_NAME
+
+
+def read_registry() -> dict:
+    """The whole registry dict ``{"models": {name: entry}}``.
+
+    Raises WeightsError when the registry is missing or is not valid JSON of that shape.
+    """
+    path = registry_path()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise WeightsError(
+            f"model registry '{path}' not found", hint="set IHN_WEIGHTS_DIR to a folder with registry.json"
+        ) from None
+    except OSError as e:
+        raise WeightsError(f"cannot read model registry '{path}': {e.strerror or e}") from None
+    try:
+        reg = json.loads(text)
+    except ValueError as e:
+        raise WeightsError(f"model registry '{path}' is not valid JSON: {e}") from None
+    if not isinstance(reg, dict) or not isinstance(reg.get("models"), dict):
+        raise WeightsError(f"model registry '{path}' has no \"models\" object")
+    for name, entry in reg["models"].items():
+        if not isinstance(entry, dict):
+            raise WeightsError(f"model registry '{path}': entry '{name}' is not an object")
+    return reg
+
+
+def list_models() -> dict:
+    """``{name: entry}`` for every model in the registry, in registry order."""
+    return dict(read_registry()["models"])
+
+
+def resolve(name: str):
+    """The weights file of a registered model.
+
+    Returns:
+        ``(path, entry)``: the absolute ``Path`` of its weights file and its registry entry.
+    Raises:
+        ModelError: the name is unknown, or the model has no trained weights yet.
+    """
+    models = list_models()
+    if name not in models:
+        raise ModelError(f"unknown model '{name}'", hint="known: " + ", ".join(models))
+    entry = models[name]
+    if not entry.get("file"):
+        trained = [n for n, e in models.items() if e.get("file")]
+        hint = "train it with `ihn train`, or pass --weights FILE"
+        if trained:
+            hint += "; trained: " + ", ".join(trained)
+        raise ModelError(f"no trained weights for '{name}' yet", hint=hint)
+    path = Path(entry["file"])
+    if not path.is_absolute():
+        path = weights_dir() / path
+    return path, entry
+
+
+def register(
+    name: str,
+    *,
+    file: str | None,
+    sha256: str | None,
+    config: dict,
+    provenance: dict | None = None,
+    accuracy: dict | None = None,
+    description: str | None = None,
+) -> dict:
+    """Add or update one registry entry (the registry file is rewritten atomically).
+
+    ``file`` is relative to the weights folder. Fields left ``None`` keep their old value
+    (``file`` and ``sha256`` are always set as given). Returns the new entry.
+    """
+    path = registry_path()
+    try:
+        reg = read_registry()
+    except WeightsError:
+        if path.exists():
+            raise
+        reg = {"models": {}}
+    entry = dict(reg["models"].get(name, {}))
+    entry["file"] = file
+    entry["sha256"] = sha256
+    entry["config"] = _plain(config, "config")
+    for key, value in (("provenance", provenance), ("accuracy", accuracy), ("description", description)):
+        if value is not None:
+            entry[key] = _plain(value, key)
+        entry.setdefault(key, {} if key != "description" else "")
+    reg["models"][name] = entry
+    _atomic_write_bytes(path, (json.dumps(reg, indent=2) + "\n").encode("utf-8"))
+    return entry
+
+
+# ----------------------------------------------------------------------------------------------
+# weights files
+
+
+def save_weights(path, model, config: dict, name: str, meta: dict | None = None) -> str:
+    """Save a model as a weights file, atomically.
+
+    Args:
+        path: the file to write (its folder is created).
+        model: the ``torch.nn.Module`` (its ``state_dict`` is saved; float tensors as float32).
+        config: the ``build_model`` config it was built from (JSON-able).
+        name: the model's name, e.g. ``"ihn-1s"``.
+        meta: provenance, JSON-able (data, steps, pairs seen, batch, hardware, time, val MACE...).
+    Returns:
+        the sha256 hex of the written file.
+    Raises:
+        OutputError: the file cannot be written.
+    """
+    import torch
+
+    state = {}
+    for key, t in model.state_dict().items():
+        t = t.detach().to("cpu")
+        if t.is_floating_point():
+            t = t.to(torch.float32)
+        # contiguous + clone: each tensor owns exactly its bytes (no shared or oversized storage).
+        state[str(key)] = t.contiguous().clone()
+    blob = {
+        "format": FORMAT,
+        "version": VERSION,
+        "name": str(name),
+        "config": _plain(config, "config"),
+        "state_dict": state,
+        "meta": _plain(meta or {}, "meta"),
+    }
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    data = buf.getvalue()
+    _atomic_write_bytes(Path(path), data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _read_blob(path: Path, expected_sha256: str | None):
+    """Read, verify and unpickle (weights_only) a weights file. Returns ``(blob, sha256)``."""
+    import torch
+
+    if not path.exists():
+        raise WeightsError(f"weights file '{path}' not found")
+    if path.is_dir():
+        raise WeightsError(f"weights file '{path}' is a directory")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise WeightsError(f"cannot read weights file '{path}': {e.strerror or e}") from None
+    digest = hashlib.sha256(data).hexdigest()
+    # Check the bytes before unpickling anything, and unpickle the very bytes that were checked.
+    if expected_sha256 is not None and digest != expected_sha256.strip().lower():
+        raise WeightsError(
+            f"checksum mismatch for weights file '{path}'",
+            hint=f"expected sha256 {expected_sha256[:12]}..., got {digest[:12]}...; the file is corrupt or was replaced",
+        )
+    try:
+        with warnings.catch_warnings():
+            # torch warns about unusual pickle protocols before refusing; the error says enough.
+            warnings.simplefilter("ignore")
+            blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "weights only" in str(e).lower():
+            raise WeightsError(
+                f"refused to load weights file '{path}': it holds pickled objects other than tensors",
+                hint="only ihn-cli weights files are accepted",
+            ) from None
+        raise WeightsError(f"weights file '{path}' is corrupt or not a torch file") from None
+    except Exception:  # torch raises RuntimeError, EOFError, ValueError, ... on bad bytes
+        raise WeightsError(f"weights file '{path}' is corrupt or not a torch file") from None
+    return blob, digest
+
+
+def _check_blob(blob, path: Path) -> None:
+    """Check the top-level structure of a loaded weights dict."""
+    import torch
+
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise WeightsError(f"'{path}' is not an ihn-cli weights file", hint=f"expected format '{FORMAT}'")
+    version = blob.get("version")
+    if version != VERSION:
+        raise WeightsError(f"weights file '{path}' has format version {version!r}; this ihn-cli reads version {VERSION}")
+    if not isinstance(blob.get("config"), dict):
+        raise WeightsError(f"weights file '{path}' has no config")
+    sd = blob.get("state_dict")
+    if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in sd.items()):
+        raise WeightsError(f"weights file '{path}' has no valid state_dict")
+    if not isinstance(blob.get("meta", {}), dict) or not isinstance(blob.get("name", ""), str):
+        raise WeightsError(f"weights file '{path}' has a malformed name or meta")
+
+
+def _build(config: dict, path: Path):
+    """``build_model(config)``, with a config that is not one of ours turned into WeightsError."""
+    from .model import PRESETS, build_model
+
+    known = set().union(*(set(c) for c in PRESETS.values()))
+    unknown = set(config) - known
+    if unknown:
+        raise WeightsError(f"weights file '{path}' has a config with unknown keys: {_few(unknown)}")
+    try:
+        return build_model(dict(config))
+    except Exception as e:  # a bad value in a file's config is the file's fault, not a crash
+        raise WeightsError(f"weights file '{path}' has an invalid config: {e}") from None
+
+
+def _check_state_dict(model, sd: dict, path: Path) -> None:
+    """Compare keys and shapes first, so that a mismatch gives one clear message."""
+    want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    have = {k: tuple(v.shape) for k, v in sd.items()}
+    problems = []
+    missing = set(want) - set(have)
+    unexpected = set(have) - set(want)
+    shapes = [k for k in set(want) & set(have) if want[k] != have[k]]
+    if missing:
+        problems.append(f"missing keys {_few(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys {_few(unexpected)}")
+    if shapes:
+        shapes.sort()
+        shown = ", ".join(f"{k} {list(have[k])} vs {list(want[k])}" for k in shapes[:_MAX_KEYS_SHOWN])
+        more = len(shapes) - _MAX_KEYS_SHOWN
+        problems.append(f"wrong shapes (file vs model) {shown}" + (f" (+{more} more)" if more > 0 else ""))
+    if problems:
+        raise WeightsError(f"weights do not match the architecture: {'; '.join(problems)}", hint=f"file '{path}'")
+
+
+def load_weights(path, *, expected_sha256: str | None = None, device="cpu"):
+    """Load a weights file into a freshly built model.
+
+    Args:
+        path: the weights file.
+        expected_sha256: if given, the file's sha256 must equal it (checked before unpickling).
+        device: where to put the model.
+    Returns:
+        ``(model, info)``: the model in eval mode on ``device``, and the file's dict without
+        ``state_dict`` (``format, version, name, config, meta``) plus ``path`` (str) and ``sha256``.
+    Raises:
+        WeightsError: missing file, checksum mismatch, corrupt or foreign file, or weights that
+        do not match the architecture their config describes.
+    """
+    path = Path(path)
+    blob, digest = _read_blob(path, expected_sha256)
+    _check_blob(blob, path)
+    config = blob["config"]
+    model = _build(config, path)
+    sd = blob["state_dict"]
+    _check_state_dict(model, sd, path)
+    try:
+        model.load_state_dict(sd, strict=True)
+    except RuntimeError as e:  # e.g. a dtype the parameter cannot take
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise WeightsError(f"weights do not match the architecture: {first}", hint=f"file '{path}'") from None
+    model.to(device).eval()
+    info = {k: v for k, v in blob.items() if k != "state_dict"}
+    info.setdefault("name", path.stem)
+    info.setdefault("meta", {})
+    info["path"] = str(path)
+    info["sha256"] = digest
+    return model, info
+
+
+def load_named(name: str, device="cpu"):
+    """Load a registered model's weights, verified against the registry's sha256.
+
+    Returns ``(model, info)`` as :func:`load_weights`. Raises ModelError for an unknown or
+    untrained name, WeightsError for a bad file (or a file whose config is not the registry's).
+    """
+    path, entry = resolve(name)
+    model, info = load_weights(path, expected_sha256=entry.get("sha256"), device=device)
+    reg_config = entry.get("config")
+    if reg_config and reg_config != info["config"]:
+        diff = sorted(k for k in set(reg_config) | set(info["config"]) if reg_config.get(k) != info["config"].get(k))
+        raise WeightsError(
+            f"weights file '{path}' does not have the registry's config for '{name}'",
+            hint="differs in " + _few(diff),
+        )
+    return model, info
