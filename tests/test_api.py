@@ -220,19 +220,27 @@ def test_two_scale_iters_and_scales():
 def test_non_finite_and_degenerate_estimates():
     img = _img(64, 64, 1)
     cfg = dict(PRESETS["ihn-1s"])
-    with pytest.raises(EstimateError, match="^the network's estimate is not finite$") as e:
-        Aligner(FixedH(nan_items=[0]), cfg, device="cpu").align(img, img)
+    with pytest.raises(EstimateError) as e:
+        Aligner(FixedH(nan_items=[0]), cfg, name="m", device="cpu").align(img, img)
+    assert e.value.message == "the network's estimate is not finite" and e.value.hint == "model 'm'"
     assert e.value.exit_code == 8
     flipped = np.array([[-1, 0, 127], [0, 1, 0], [0, 0, 1]], np.float32)  # a mirror image
-    with pytest.raises(EstimateError, match="degenerate"):
+    with pytest.raises(EstimateError, match=r"^the network's estimate is degenerate \(it flips the source over\)"):
         Aligner(FixedH(H=flipped), cfg, device="cpu").align(img, img)
-    # A corner pushed across the others: a bow-tie, not a convex quadrilateral.
+    # A corner pushed across the others (a bow-tie): only a homography whose horizon crosses the
+    # image can do that, and so can a plain perspective that is too strong.
     bowtie = geo.disp_to_H(np.array([[0, 0], [0, 0], [-140.0, 0], [0, 0]]), S, S)
-    with pytest.raises(EstimateError, match="convex"):
-        Aligner(FixedH(H=bowtie), cfg, device="cpu").align(img, img)
-    beyond = np.array([[1, 0, 0], [0, 1, 0], [-0.01, 0, 1]], np.float32)  # the horizon crosses the image
-    with pytest.raises(EstimateError, match="horizon"):
-        Aligner(FixedH(H=beyond), cfg, device="cpu").align(img, img)
+    beyond = np.array([[1, 0, 0], [0, 1, 0], [-0.01, 0, 1]], np.float32)
+    for H in (bowtie, beyond):
+        with pytest.raises(EstimateError, match="the horizon crosses the source image"):
+            Aligner(FixedH(H=H), cfg, device="cpu").align(img, img)
+    # H is defined up to scale: -H is the same estimate.
+    res = Aligner(FixedH(H=-H_MODEL), cfg, device="cpu").align(img, img)
+    np.testing.assert_allclose(res.tgt_H_src, Aligner(FixedH(), cfg, device="cpu").align(img, img).tgt_H_src,
+                               atol=1e-12)
+    collapsed = np.array([[1e-4, 0, 60], [0, 1e-4, 60], [0, 0, 1]], np.float32)
+    with pytest.raises(EstimateError, match="collapses to a point"):
+        Aligner(FixedH(H=collapsed), cfg, device="cpu").align(img, img)
 
     # In a batch: raise names the pair; "return" keeps the good ones.
     al = Aligner(FixedH(nan_items=[1]), cfg, device="cpu")
@@ -276,10 +284,12 @@ def test_from_file_and_from_pretrained(tmp_path, monkeypatch):
     (d / "registry.json").write_text(json.dumps({"models": {n: {"file": None, "sha256": None, "config": c}
                                                             for n, c in PRESETS.items()}}))
     monkeypatch.setenv("IHN_WEIGHTS_DIR", str(d))
-    with pytest.raises(ModelError, match="^no trained weights for 'ihn-1s' yet$"):
+    with pytest.raises(ModelError) as e:
         Aligner.from_pretrained("ihn-1s", device="cpu")
-    with pytest.raises(ModelError, match="^unknown model 'nope'$"):
+    assert e.value.message == "no trained weights for 'ihn-1s' yet"
+    with pytest.raises(ModelError) as e:
         Aligner.from_pretrained("nope", device="cpu")
+    assert e.value.message == "unknown model 'nope'"
 
     model = _real()
     sha = W.save_weights(d / "ihn-1s.pt", model, PRESETS["ihn-1s"], "ihn-1s", {"steps": 3})
@@ -287,7 +297,7 @@ def test_from_file_and_from_pretrained(tmp_path, monkeypatch):
     img, img2 = _img(80, 120, 1), _img(90, 110, 2)
     ref = Aligner(model, dict(PRESETS["ihn-1s"]), device="cpu").align(img, img2, iters=2).tgt_H_src
     a = Aligner.from_pretrained("ihn-1s", device="cpu", iters=2)
-    b = Aligner.from_file(d / "ihn-1s.pt", device="auto" if not torch.cuda.is_available() else "cpu")
+    b = Aligner.from_file(d / "ihn-1s.pt", device="cpu")
     assert a.name == "ihn-1s" and a.info["sha256"] == sha and b.name == "ihn-1s" and b.info["meta"] == {"steps": 3}
     np.testing.assert_allclose(a.align(img, img2).tgt_H_src, ref, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(b.align(img, img2, iters=2).tgt_H_src, ref, rtol=1e-6, atol=1e-6)

@@ -159,14 +159,17 @@ def _degenerate(corners: np.ndarray, w_h: np.ndarray, frame_area: float) -> str 
     """
     if not np.all(np.isfinite(corners)) or not np.all(np.isfinite(w_h)):
         return "the network's estimate is not finite"
-    if np.any(w_h <= 0):  # a corner went through the horizon: the image would be split
-        return "the network's estimate is degenerate (it sends part of the source beyond the horizon)"
-    # Cross products at each vertex; the source's TL, TR, BR, BL is clockwise in y-down
-    # coordinates, i.e. every cross product is positive. Same sign everywhere = convex and not flipped.
+    # w is affine in (x, y): one sign at the four corners means one sign on the whole image.
+    # (H is only defined up to scale, so that sign may be negative.)
+    if w_h[0] == 0 or np.any(w_h * np.sign(w_h[0]) <= 0):
+        return "the network's estimate is degenerate (the horizon crosses the source image)"
+    # With w > 0 the quadrilateral is convex; the source's TL, TR, BR, BL runs clockwise in y-down
+    # coordinates (every cross product positive), so a non-positive one means a mirror or a collapse.
     edges = np.roll(corners, -1, axis=0) - corners
-    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+    nxt = np.roll(edges, -1, axis=0)
+    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
     if np.any(cross <= 0):
-        return "the network's estimate is degenerate (the source's corners do not form a convex, unflipped quadrilateral)"
+        return "the network's estimate is degenerate (it flips the source over)"
     x, y = corners[:, 0], corners[:, 1]
     area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
     if area < 1e-4 * frame_area:
@@ -238,7 +241,8 @@ class Aligner:
         iters = self.iters if iters is None else _check_iters(iters)
         if scales is None:
             scales = self.max_scales
-        elif isinstance(scales, bool) or not isinstance(scales, (int, np.integer)) or not 1 <= scales <= self.max_scales:
+        elif (isinstance(scales, bool) or not isinstance(scales, (int, np.integer))
+              or not 1 <= scales <= self.max_scales):
             raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
         return iters, int(scales)
 
@@ -367,4 +371,5 @@ class Aligner:
         return results
 
     def __repr__(self) -> str:
-        return f"Aligner(model={self.name!r}, device='{self.device.type}', precision='{self.precision}', iters={self.iters})"
+        return (f"Aligner(model={self.name!r}, device='{self.device.type}', precision='{self.precision}', "
+                f"iters={self.iters})")

@@ -443,23 +443,39 @@ def write_image(path, img, *, quality: int = 95) -> None:
             raise OutputError(f"cannot write '{p}': {e.message}") from None
     if a.ndim == 3 and a.shape[2] == 4 and enc not in _ALPHA_EXTS:
         a = a[:, :, :3]
-    if a.ndim == 3:  # OpenCV wants BGR(A)
-        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2BGR if a.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    a = np.ascontiguousarray(a)
 
-    params: list[int] = []
-    if enc == ".jpg":
-        params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
-    elif enc == ".webp":
-        params = [cv2.IMWRITE_WEBP_QUALITY, 101]  # above 100 means lossless
+    if enc == ".webp":
+        data = _encode_webp(p, a)
+    else:
+        data = _encode_cv2(p, enc, a, quality)
+    with atomic_write(p, "wb") as f:
+        f.write(data)
+
+
+def _encode_webp(p: Path, a: np.ndarray) -> bytes:
+    """Lossless WebP via Pillow, which (unlike OpenCV) keeps the colour of fully transparent pixels."""
+    buf = io.BytesIO()
+    try:
+        Image.fromarray(a).save(buf, "WEBP", lossless=True, exact=True)
+    except (OSError, ValueError) as e:
+        raise OutputError(f"cannot write '{p}': encoding failed ({_one_line(e)})") from None
+    return buf.getvalue()
+
+
+def _encode_cv2(p: Path, enc: str, a: np.ndarray, quality: int) -> bytes:
+    """Encode with OpenCV (which keeps uint16 for PNG / TIFF); ``a`` is RGB(A) and goes in as BGR(A)."""
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR if a.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if enc == ".jpg" else []
     try:
         with _quiet_cv2():
-            ok, buf = cv2.imencode(enc, np.ascontiguousarray(a), params)
+            ok, buf = cv2.imencode(enc, a, params)
     except cv2.error as e:
         raise OutputError(f"cannot write '{p}': encoding failed ({_one_line(e).split(' error: ')[-1]})") from None
     if not ok:
         raise OutputError(f"cannot write '{p}': encoding failed")
-    with atomic_write(p, "wb") as f:
-        f.write(buf.tobytes())
+    return buf.tobytes()
 
 
 def _default_file_mode() -> int:

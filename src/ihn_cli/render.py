@@ -149,7 +149,7 @@ def render_overlay(src_img, tgt_img, tgt_H_src, *, alpha: float = 0.5, mode: str
     corners = np.array([[0, 0], [sw - 1, 0], [sw - 1, sh - 1], [0, sh - 1]], np.float64)
     proj, w = _project(H, corners)
     if (w > 0).all():
-        thickness = max(1, int(round(max(tw, th) / 250)))
+        thickness = max(2, int(round(max(tw, th) / 250)))
         shift = 4  # sub-pixel vertices (1/16 px)
         # Keep the fixed-point coordinates inside int32; only far-off corners get clipped.
         pts = np.round(np.clip(proj, -1e6, 1e6) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)

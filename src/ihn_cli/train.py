@@ -56,7 +56,7 @@ class TrainConfig:
     log_every: int = 20
     init: str | None = None  # weights file to start from (e.g. ihn-1s for ihn-2s)
     export: str | None = None  # weights file written at the end
-    extra: dict = field(default_factory=dict)
+    arch: dict = field(default_factory=dict)  # overrides of the preset (e.g. a tiny model for tests)
 
 
 def sequence_loss(disps, gt, scale_iters, alpha: float) -> torch.Tensor:
@@ -134,6 +134,7 @@ class Trainer:
             from .errors import ModelError
 
             raise ModelError(f"unknown model '{cfg.model}'", hint="known: " + ", ".join(PRESETS))
+        self.arch.update(cfg.arch)
         self.arch["iters"] = cfg.iters
         torch.manual_seed(cfg.seed)
         self.model = build_model(self.arch).to(self.device)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import json
-import sys
 from pathlib import Path
 
 import click
@@ -26,11 +25,10 @@ __all__ = [
     "load_aligner",
     "check_image_output",
     "echo_json",
-    "log",
 ]
 
 # The model `ihn align` uses when neither --model nor --weights is given.
-DEFAULT_MODEL = "ihn-2s"
+DEFAULT_MODEL = "ihn-1s"
 
 
 def model_options(f):
@@ -139,12 +137,7 @@ def check_image_output(path: str | None) -> None:
         raise OutputError(f"cannot write '{p}': directory '{p.parent}' does not exist")
 
 
-def echo_json(obj, *, indent: int | None = None) -> None:
-    """Write one JSON value on stdout, one line unless ``indent``; flushed, so pipes see it at once."""
-    click.echo(json.dumps(obj, indent=indent, allow_nan=False))
-    sys.stdout.flush()
+def echo_json(obj) -> None:
+    """Write one JSON value as one line on stdout (click.echo flushes, so a pipe sees each line at once)."""
+    click.echo(json.dumps(obj, allow_nan=False))
 
-
-def log(message: str) -> None:
-    """A log line: always stderr, never stdout (stdout carries the result)."""
-    click.echo(message, err=True)

@@ -13,7 +13,7 @@ __all__ = ["align", "result_record"]
 _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 
 
-@click.command(short_help="Estimate the homography that aligns SRC to TGT.")
+@click.command()
 @click.argument("src", required=False, metavar="SRC")
 @click.argument("tgt", required=False, metavar="TGT")
 @click.option("-o", "--output", "warped", metavar="FILE", help="Write SRC warped into TGT's frame, at TGT's size.")
@@ -186,7 +186,7 @@ def _open_batch(batch: str):
     try:
         return open(batch, encoding="utf-8")
     except FileNotFoundError:
-        raise InputError(f"cannot read batch file '{batch}': no such file") from None
+        raise InputError(f"batch file not found: '{batch}'") from None
     except OSError as e:
         raise InputError(f"cannot read batch file '{batch}': {e.strerror or e}") from None
 

@@ -9,7 +9,7 @@ from ._options import echo_json
 __all__ = ["models"]
 
 
-@click.command(short_help="List the known models and whether they are trained.")
+@click.command()
 @click.option("--json", "as_json", is_flag=True, help="One JSON list on stdout instead of a table.")
 def models(as_json):
     """List the registered models: name, whether trained weights exist, their accuracy.

@@ -12,7 +12,7 @@ from ._options import check_image_output
 
 __all__ = ["warp", "parse_matrix"]
 
-@click.command(short_help="Warp an image with a homography (e.g. align's JSON).")
+@click.command()
 @click.argument("src", metavar="SRC")
 @click.option(
     "--matrix",
@@ -72,7 +72,7 @@ def _read_text(matrix: str) -> str:
         with open(matrix, encoding="utf-8") as f:
             return f.read()
     except FileNotFoundError:
-        raise InputError(f"cannot read matrix '{matrix}': no such file") from None
+        raise InputError(f"matrix file not found: '{matrix}'") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read matrix '{matrix}': {getattr(e, 'strerror', None) or e}") from None
 

@@ -1,0 +1,243 @@
+"""``ihn align``: the JSON record, the images it writes, stdin, batches and its error lines."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb
+
+FIELDS = [
+    "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
+    "model", "iters", "scales", "elapsed_ms", "device", "precision", "outputs",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """Random-init tiny weights: {"1s": path, "2s": path, "mov": path}."""
+    d = tmp_path_factory.mktemp("weights")
+    out = {}
+    for key, preset in (("1s", "ihn-1s"), ("2s", "ihn-2s"), ("mov", "ihn-mov-1s")):
+        out[key] = str(d / f"tiny-{key}.pt")
+        make_weights(out[key], preset, name=f"tiny-{key}")
+    return out
+
+
+@pytest.fixture()
+def pair(tmp_path, monkeypatch):
+    """Work in tmp_path, with a.png / b.png there; returns the relative names."""
+    monkeypatch.chdir(tmp_path)
+    make_pair(tmp_path)
+    return "a.png", "b.png"
+
+
+def _align(args, weights, key="1s", **kw):
+    return ihn(["align", *args, "--weights", weights[key], "--iters", 2], **kw)
+
+
+def test_json_record_fields_types_and_geometry(pair, weights):
+    r = _align(pair, weights)
+    assert r.exit_code == 0, r.stderr
+    assert r.stderr == ""
+    assert r.stdout.count("\n") == 1  # exactly one JSON object, one line
+    rec = json.loads(r.stdout)
+    assert list(rec) == FIELDS
+    assert rec["source"] == "a.png" and rec["target"] == "b.png"
+    assert rec["source_size"] == [W, H] and rec["target_size"] == [W, H]
+    assert rec["model"] == "tiny-1s" and rec["iters"] == 2 and rec["scales"] == 1
+    assert rec["device"] == "cpu" and rec["precision"] == "fp32"
+    assert isinstance(rec["elapsed_ms"], float) and rec["elapsed_ms"] > 0
+    assert rec["outputs"] == {"warped": None, "overlay": None, "mask": None}
+
+    Hm = np.array(rec["homography"])
+    inv = np.array(rec["inverse"])
+    assert Hm.shape == inv.shape == (3, 3)
+    assert all(isinstance(v, float) for row in rec["homography"] + rec["inverse"] for v in row)
+    assert Hm[2, 2] == 1.0 and inv[2, 2] == 1.0
+    prod = Hm @ inv
+    np.testing.assert_allclose(prod / prod[2, 2], np.eye(3), atol=1e-12)
+    # corners: the source's TL, TR, BR, BL pixel centres through H, as OpenCV computes it.
+    np.testing.assert_allclose(rec["corners"], cv2.perspectiveTransform(CORNERS, Hm)[0], rtol=0, atol=1e-9)
+
+
+def test_outputs_warped_overlay_and_mask(pair, weights):
+    r = _align([*pair, "-o", "w.png", "--overlay", "o.jpg"], weights)
+    assert r.exit_code == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["outputs"] == {"warped": "w.png", "overlay": "o.jpg", "mask": None}
+    warped = read_rgb("w.png")
+    # The source seen in the target's frame, at the target's size, as OpenCV warps it.
+    expected = cv2.warpPerspective(read_rgb("a.png"), np.array(rec["homography"]), (W, H), flags=cv2.INTER_LINEAR)
+    assert warped.shape == (H, W, 3)
+    assert np.abs(warped.astype(int) - expected).max() <= 1
+    assert read_rgb("o.jpg").shape == (H, W, 3)
+
+    r = _align([*pair, "--mask", "m.png"], weights, key="mov")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["outputs"]["mask"] == "m.png"
+    mask = read_rgb("m.png")
+    assert mask.shape == (H, W) and mask.dtype == np.uint8  # gray, in the source's frame
+
+
+def test_mask_needs_a_mov_model(pair, weights):
+    r = _align([*pair, "--mask", "m.png"], weights)
+    assert r.exit_code == 6
+    assert r.stderr == (
+        "Error: --mask needs a model with an inlier mask; 'tiny-1s' has none (use a -mov model, e.g. --model ihn-mov-2s)\n"
+    )
+    assert r.stdout == ""
+
+
+def test_bad_output_extension_fails_before_any_work(pair):
+    # The weights file does not exist: had the model been loaded first, this would be exit 7.
+    r = ihn(["align", *pair, "-o", "x.xyz", "--weights", "missing.pt"])
+    assert r.exit_code == 4
+    assert r.stderr == (
+        "Error: cannot write 'x.xyz': unknown image format (extension '.xyz'); "
+        "supported: .png, .jpg, .jpeg, .tif, .tiff, .webp, .bmp\n"
+    )
+    r = ihn(["align", *pair, "--overlay", "nodir/o.png", "--weights", "missing.pt"])
+    assert r.exit_code == 4
+    assert r.stderr == "Error: cannot write 'nodir/o.png': directory 'nodir' does not exist\n"
+
+
+@pytest.mark.parametrize(
+    "args, code, line",
+    [
+        (["a.png", "nope.png"], 3, "image not found: 'nope.png'"),
+        (["a.png", "b.png", "--weights", "missing.pt"], 7, "weights file 'missing.pt' not found"),
+        (["a.png", "b.png", "--weights", "junk.pt"], 7, "weights file 'junk.pt' is corrupt or not a torch file"),
+    ],
+)
+def test_error_lines_and_exit_codes(pair, weights, args, code, line):
+    with open(weights["1s"], "rb") as f, open("junk.pt", "wb") as g:
+        g.write(f.read()[:1000])  # a truncated weights file
+    if "--weights" not in args:
+        args = [*args, "--weights", weights["1s"]]
+    r = ihn(["align", *args])
+    assert r.exit_code == code
+    assert r.stderr == f"Error: {line}\n"
+    assert r.stdout == ""
+
+
+def test_scales_and_iters(pair, weights):
+    r = _align([*pair, "--scales", "1"], weights, key="2s")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["scales"] == 1
+    r = _align(pair, weights, key="2s")
+    assert json.loads(r.stdout)["scales"] == 2
+    r = _align([*pair, "--scales", "2"], weights)  # a 1-scale model
+    assert r.exit_code == 3
+    assert r.stderr == "Error: scales must be between 1 and 1 for model 'tiny-1s'\n"
+    r = ihn(["align", *pair, "--iters", "0"])
+    assert r.exit_code == 2  # click's own usage error
+
+
+def test_stdin_source_gives_the_same_answer(pair, weights):
+    by_path = json.loads(_align(pair, weights).stdout)
+    with open("a.png", "rb") as f:
+        r = _align(["-", "b.png"], weights, input=f.read())
+    assert r.exit_code == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["source"] == "-"
+    assert rec["homography"] == by_path["homography"]
+
+    r = ihn(["align", "-", "-"])
+    assert r.exit_code == 2
+    assert "SRC and TGT cannot both be '-' (stdin)" in r.stderr
+
+
+def test_text_format(pair, weights):
+    r = _align([*pair, "--format", "text", "-o", "w.png"], weights)
+    assert r.exit_code == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == f"source      a.png  ({W}x{H})"
+    assert lines[1] == f"target      b.png  ({W}x{H})"
+    assert lines[-1] == "wrote warped  w.png"
+    assert any(line.startswith("  TL (   0,    0) -> (") for line in lines)
+
+
+def test_usage_errors(pair):
+    for args in (["a.png"], ["a.png", "b.png", "--batch", "x.tsv"], ["--batch", "x.tsv", "-o", "w.png"]):
+        r = ihn(["align", *args])
+        assert r.exit_code == 2, args
+    r = ihn(["align", *pair, "--model", "ihn-1s", "--weights", "w.pt"])
+    assert r.exit_code == 2
+    assert "--model and --weights are mutually exclusive" in r.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# batch
+
+
+def test_batch_bad_line_in_the_middle(pair, weights):
+    with open("pairs.tsv", "w") as f:
+        f.write("a.png\tb.png\tw1.png\n# a comment\n\nb.png\tnope.png\nb.png\ta.png\n")
+    r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights["1s"], "--iters", 2])
+    assert r.exit_code == 1
+    assert r.stderr == 'Error: 1 of 3 pairs failed (see their "error" fields)\n'
+    recs = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [rec["line"] for rec in recs] == [1, 4, 5]  # the file's own line numbers
+    assert recs[1] == {"line": 4, "source": "b.png", "target": "nope.png", "error": "image not found: 'nope.png'"}
+    assert list(recs[0]) == ["line", *FIELDS] and list(recs[2]) == ["line", *FIELDS]
+    assert recs[0]["outputs"] == {"warped": "w1.png", "overlay": None, "mask": None}
+    assert read_rgb("w1.png").shape == (H, W, 3)
+    assert (recs[2]["source"], recs[2]["target"]) == ("b.png", "a.png")
+    # The same answers as one pair at a time.
+    for rec, args in ((recs[0], pair), (recs[2], pair[::-1])):
+        single = json.loads(_align(args, weights).stdout)
+        np.testing.assert_allclose(rec["homography"], single["homography"], atol=1e-6)
+
+
+def test_batch_from_stdin_chunks_and_line_errors(pair, weights):
+    text = "".join(
+        [
+            "a.png\tb.png\n",
+            "just-one-column\n",
+            "a.png\tb.png\tw.xyz\n",
+            "a.png\t-\n",
+            "b.png\ta.png\tnodir/w.png\n",
+            "b.png\ta.png\n",
+        ]
+    )
+    runs = [
+        ihn(["align", "--batch", "-", "--weights", weights["1s"], "--iters", 2, "--batch-size", n], input=text)
+        for n in (1, 16)
+    ]
+    for r in runs:
+        assert r.exit_code == 1
+        assert r.stderr == 'Error: 4 of 6 pairs failed (see their "error" fields)\n'
+    recs = [[json.loads(line) for line in r.stdout.splitlines()] for r in runs]
+    assert [rec["line"] for rec in recs[0]] == [1, 2, 3, 4, 5, 6]
+    errors = [rec.get("error") for rec in recs[0]]
+    assert errors == [
+        None,
+        "expected SOURCE<TAB>TARGET[<TAB>OUTPUT], got 1 column(s)",
+        "cannot write 'w.xyz': unknown image format (extension '.xyz'); supported: .png, .jpg, .jpeg, .tif, .tiff, .webp, .bmp",
+        "'-' (stdin or stdout) cannot be used inside a batch file",
+        "cannot write 'nodir/w.png': directory 'nodir' does not exist",
+        None,
+    ]
+    assert recs[0][1]["target"] is None
+    # Chunk size does not change the answers.
+    for a, b in zip(*recs):
+        if "error" in a:
+            assert a == b
+        else:
+            np.testing.assert_allclose(a["homography"], b["homography"], atol=1e-6)
+
+
+def test_batch_all_good_exits_0_and_missing_batch_file(pair, weights):
+    with open("pairs.tsv", "w") as f:
+        f.write("a.png\tb.png\n")
+    r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights["1s"], "--iters", 2])
+    assert r.exit_code == 0, r.stderr
+    assert r.stderr == ""
+    assert json.loads(r.stdout)["line"] == 1
+
+    r = ihn(["align", "--batch", "nope.tsv", "--weights", weights["1s"]])
+    assert r.exit_code == 3
+    assert r.stderr == "Error: batch file not found: 'nope.tsv'\n"

@@ -1,0 +1,146 @@
+"""The ``ihn`` group: cheap start-up, the command registry, --version, ``ihn models``, the error edge."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from cli_support import ihn, make_pair, make_weights, tiny_config
+
+from ihn_cli import __version__
+from ihn_cli.cli import COMMANDS
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+
+
+def test_help_imports_no_torch_no_cv2_no_api():
+    code = (
+        "import sys\n"
+        "from ihn_cli.cli import main\n"
+        "for args in (['--help'], ['--version'], ['align', '--help'], ['warp', '--help'], ['models', '--help']):\n"
+        "    try:\n"
+        "        main(args)\n"
+        "    except SystemExit as e:\n"
+        "        assert e.code == 0, (args, e.code)\n"
+        "heavy = sorted(m for m in ('torch', 'cv2', 'ihn_cli.api', 'ihn_cli.model') if m in sys.modules)\n"
+        "print('HEAVY', heavy)\n"
+    )
+    p = _python(code)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.splitlines()[-1] == "HEAVY []"
+
+
+def test_help_lists_every_registered_command_with_its_short_help():
+    r = ihn(["--help"])
+    assert r.exit_code == 0
+    listed = r.stdout.split("Commands:\n", 1)[1].splitlines()
+    assert [line.split()[0] for line in listed] == sorted(COMMANDS)
+    for name, (_, short) in COMMANDS.items():
+        assert any(line.split(None, 1) == [name, short] for line in listed), name
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_every_registered_command_loads_and_has_help(name):
+    r = ihn([name, "--help"])
+    assert r.exit_code == 0, r.stderr
+    assert r.stdout.startswith(f"Usage: main {name} ") or r.stdout.startswith(f"Usage: ihn {name} ")
+
+
+def test_version_and_python_m():
+    r = ihn(["--version"])
+    assert (r.exit_code, r.stdout) == (0, f"ihn {__version__}\n")
+    p = subprocess.run([sys.executable, "-m", "ihn_cli", "--version"], capture_output=True, text=True, timeout=60)
+    assert (p.returncode, p.stdout) == (0, f"ihn {__version__}\n")
+
+
+def test_unknown_command_is_a_usage_error():
+    r = ihn(["nope"])
+    assert r.exit_code == 2
+    assert "No such command 'nope'" in r.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# models, and --model against a private registry
+
+
+@pytest.fixture()
+def registry(tmp_path, monkeypatch):
+    """IHN_WEIGHTS_DIR = a registry with a trained 'tiny-1s' (its real sha256) and an untrained 'ihn-2s'."""
+    from ihn_cli.weights import register
+
+    monkeypatch.setenv("IHN_WEIGHTS_DIR", str(tmp_path / "weights"))
+    monkeypatch.chdir(tmp_path)
+    sha = make_weights(tmp_path / "weights" / "tiny-1s.pt")
+    register(
+        "tiny-1s", file="tiny-1s.pt", sha256=sha, config=tiny_config("ihn-1s"),
+        accuracy={"val_mace": 12.3456, "pairs": 240}, description="a tiny random model",
+    )  # fmt: skip
+    register("ihn-2s", file=None, sha256=None, config=tiny_config("ihn-2s"))
+    return tmp_path
+
+
+def test_models_table_and_json(registry):
+    r = ihn(["models"])
+    assert r.exit_code == 0, r.stderr
+    assert r.stdout == (
+        "NAME     TRAINED  ACCURACY                  DESCRIPTION\n"
+        "tiny-1s  yes      val_mace=12.3, pairs=240  a tiny random model\n"
+        "ihn-2s   no       -\n"
+    )
+    r = ihn(["models", "--json"])
+    assert json.loads(r.stdout) == [
+        {"name": "tiny-1s", "trained": True, "accuracy": {"val_mace": 12.3456, "pairs": 240},
+         "description": "a tiny random model"},
+        {"name": "ihn-2s", "trained": False, "accuracy": {}, "description": ""},
+    ]  # fmt: skip
+
+
+def test_model_by_name_unknown_and_untrained(registry):
+    a, b = make_pair(registry)
+    r = ihn(["align", a, b, "--model", "tiny-1s", "--iters", 1])
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["model"] == "tiny-1s"
+
+    r = ihn(["align", a, b, "--model", "foo"])
+    assert r.exit_code == 6
+    assert r.stderr == "Error: unknown model 'foo' (known: tiny-1s, ihn-2s)\n"
+
+    r = ihn(["align", a, b, "--model", "ihn-2s"])
+    assert r.exit_code == 6
+    assert r.stderr == (
+        "Error: no trained weights for 'ihn-2s' yet (train it with `ihn train`, or pass --weights FILE; trained: tiny-1s)\n"
+    )
+
+
+def test_missing_registry_is_a_weights_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("IHN_WEIGHTS_DIR", str(tmp_path))
+    r = ihn(["models"])
+    assert r.exit_code == 7
+    assert r.stderr == (
+        f"Error: model registry '{tmp_path / 'registry.json'}' not found (set IHN_WEIGHTS_DIR to a folder with registry.json)\n"
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# the error edge
+
+
+def test_unexpected_exception_is_one_line_exit_1(monkeypatch):
+    import ihn_cli.weights
+
+    def boom():
+        raise RuntimeError("something broke\n  on two lines")
+
+    monkeypatch.setattr(ihn_cli.weights, "list_models", boom)
+    monkeypatch.delenv("IHN_DEBUG", raising=False)
+    r = ihn(["models"])
+    assert r.exit_code == 1
+    assert r.stderr == "Error: unexpected RuntimeError: something broke on two lines (set IHN_DEBUG=1 for a traceback)\n"
+
+    r = ihn(["models"], env={"IHN_DEBUG": "1"})  # re-raised: Python would print the traceback
+    assert r.exit_code == 1
+    assert isinstance(r.exception, RuntimeError)

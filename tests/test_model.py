@@ -1,0 +1,119 @@
+"""The network: shapes, parameter counts (paper Table 3), correlation lookup, iteration wiring."""
+
+import numpy as np
+import pytest
+import torch
+
+from ihn_cli import geometry as geo
+from ihn_cli.model import PRESETS, build_model
+from ihn_cli.model.corr import CorrVolume
+from ihn_cli.model.ihn import warp_by_H
+
+
+def n_params(m):
+    return sum(p.numel() for p in m.parameters())
+
+
+@pytest.mark.parametrize("name,lo,hi", [("ihn-1s", 1.25e6, 1.40e6), ("ihn-2s", 1.65e6, 1.80e6)])
+def test_parameter_counts_agree_with_paper(name, lo, hi):
+    # Paper, Table 3: 1.3 M (1 scale) and 1.7 M (2 scales), feature extractor included.
+    assert lo <= n_params(build_model(PRESETS[name])) <= hi
+
+
+def test_unknown_config_key_refused():
+    with pytest.raises(ValueError, match="unknown config keys"):
+        build_model({**PRESETS["ihn-1s"], "depth": 3})
+
+
+def test_encoder_resolutions():
+    m = build_model(PRESETS["ihn-2s"])
+    fq, fh = m.encoder(torch.rand(1, 3, 128, 128), half=True)
+    assert fq.shape == (1, 256, 32, 32) and fh.shape == (1, 256, 64, 64)
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_forward_outputs(name):
+    torch.manual_seed(0)
+    m = build_model(PRESETS[name]).eval()
+    s, t = torch.rand(2, 3, 128, 128), torch.rand(2, 3, 128, 128)
+    with torch.inference_mode():
+        out = m(s, t, iters=3)
+    scales = PRESETS[name]["scales"]
+    assert out["H"].shape == (2, 3, 3) and out["disp"].shape == (2, 4, 2)
+    assert len(out["disps"]) == 3 * scales and out["scale_iters"] == [3] * scales
+    np.testing.assert_allclose(geo.H_to_disp(out["H"], 128, 128).numpy(), out["disp"].numpy(), atol=1e-3)
+    if PRESETS[name]["mov"]:
+        size = 32 if scales == 1 else 64
+        assert out["mask"].shape == (2, 1, size, size)
+        assert float(out["mask"].min()) >= 0 and float(out["mask"].max()) <= 1
+    else:
+        assert out["mask"] is None
+
+
+def test_two_scale_model_can_run_one_scale():
+    m = build_model(PRESETS["ihn-2s"]).eval()
+    with torch.inference_mode():
+        out = m(torch.rand(1, 3, 128, 128), torch.rand(1, 3, 128, 128), iters=2, scales=1)
+    assert len(out["disps"]) == 2
+
+
+def test_corr_lookup_against_direct_indexing():
+    torch.manual_seed(0)
+    fs, ft = torch.randn(1, 8, 8, 8), torch.randn(1, 8, 8, 8)
+    corr = CorrVolume(fs, ft, radius=1)
+    full = torch.relu(torch.einsum("dij,dkl->ijkl", fs[0], ft[0]) / 8**0.5)
+    coords = torch.zeros(1, 2, 8, 8)
+    coords[0, 0], coords[0, 1] = 3.0, 4.0  # every source pixel looks at target (x=3, y=4)
+    win = corr.lookup(coords)  # (1, 2*9, 8, 8)
+    # Level 0, offset (dx, dy) = (1, -1) is window index (dy+1)*3 + (dx+1) = 2.
+    assert torch.allclose(win[0, 2, 5, 6], full[5, 6, 3, 4])  # target row y=3, col x=4
+    # Fractional position: bilinear between neighbours.
+    coords[0, 0] = 3.25
+    win = corr.lookup(coords)
+    want = 0.75 * full[2, 2, 4, 3] + 0.25 * full[2, 2, 4, 4]
+    assert torch.allclose(win[0, 4, 2, 2], want, atol=1e-6)
+    # Level 1 (pooled by 2): target (3, 4) at level 0 is (1.25, 1.75) there.
+    pooled = torch.nn.functional.avg_pool2d(full[2, 2][None, None], 2)[0, 0]
+    coords[0, 0] = 3.0
+    win = corr.lookup(coords)
+    fx, fy = 0.25, 0.75
+    want = ((1 - fx) * (1 - fy) * pooled[1, 1] + fx * (1 - fy) * pooled[1, 2]
+            + (1 - fx) * fy * pooled[2, 1] + fx * fy * pooled[2, 2])
+    assert torch.allclose(win[0, 9 + 4, 2, 2], want, atol=1e-6)
+    # Out of the target: zero.
+    coords[0, 0] = -5.0
+    assert float(corr.lookup(coords)[0, :9].abs().max()) == 0.0
+
+
+def test_warp_by_H_direction():
+    img = torch.zeros(1, 1, 32, 32)
+    img[0, 0, 10, 20] = 1.0  # target pixel (x=20, y=10)
+    H = torch.tensor([[[1.0, 0, 4], [0, 1, -2], [0, 0, 1]]])  # source (16, 12) -> target (20, 10)
+    out = warp_by_H(img, H)
+    assert float(out[0, 0, 12, 16]) == pytest.approx(1.0)
+
+
+def test_iterations_accumulate_displacements():
+    """D^{k+1} = D^k + dD^k with D^0 = 0: a GMA that always answers dD = 1 gives D^k = k."""
+    m = build_model(PRESETS["ihn-1s"]).eval()
+
+    def fake_gma(x):
+        return torch.ones(x.shape[0], 4, 2), None
+
+    m.est1.gma.forward = fake_gma
+    with torch.inference_mode():
+        out = m(torch.rand(1, 3, 128, 128), torch.rand(1, 3, 128, 128), iters=4)
+    for k, d in enumerate(out["disps"], start=1):
+        assert torch.allclose(d, torch.full((1, 4, 2), float(k)))
+
+
+def test_bf16_autocast_runs_and_stays_close():
+    torch.manual_seed(0)
+    m = build_model(PRESETS["ihn-1s"]).eval()
+    s, t = torch.rand(1, 3, 128, 128), torch.rand(1, 3, 128, 128)
+    with torch.inference_mode():
+        ref = m(s, t, iters=2)["disp"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = m(s, t, iters=2)["disp"]
+    assert low.dtype == torch.float32
+    assert float((low - ref).abs().max()) < 0.5
