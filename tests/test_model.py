@@ -117,3 +117,13 @@ def test_bf16_autocast_runs_and_stays_close():
             low = m(s, t, iters=2)["disp"]
     assert low.dtype == torch.float32
     assert float((low - ref).abs().max()) < 0.5
+
+
+def test_fast_lookup_equals_grid_sample_reference():
+    torch.manual_seed(1)
+    fs, ft = torch.randn(2, 16, 16, 16), torch.randn(2, 16, 16, 16)
+    corr = CorrVolume(fs, ft, radius=4)
+    coords = torch.rand(2, 2, 16, 16) * 30 - 7  # partly outside the target
+    fast, ref = corr.lookup(coords), corr.lookup_reference(coords)
+    assert fast.shape == ref.shape == (2, 162, 16, 16)
+    assert torch.allclose(fast, ref, atol=1e-5)

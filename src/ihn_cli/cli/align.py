@@ -64,7 +64,7 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
             raise click.UsageError("give either SRC TGT or --batch FILE, not both")
         for opt, value in (("-o", warped), ("--overlay", overlay), ("--mask", mask)):
             if value is not None:
-                raise click.UsageError(f"{opt} cannot be used with --batch (put OUTPUT in the batch file's third column)")
+                raise click.UsageError(f"{opt} cannot be used with --batch (the OUTPUT column says where to write)")
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
         _align_batch(batch, batch_size, model, weights, iters, scales, device, precision)
@@ -104,7 +104,8 @@ def result_record(source: str, target: str, result, outputs: dict) -> dict:
     return {
         "source": source,
         "target": target,
-        **{k: d[k] for k in ("source_size", "target_size", "homography", "inverse", "corners", "model", "iters", "scales")},
+        **{k: d[k] for k in ("source_size", "target_size", "homography", "inverse", "corners")},
+        **{k: d[k] for k in ("model", "iters", "scales")},
         "elapsed_ms": round(d["elapsed_ms"], 3),
         "device": d["device"],
         "precision": d["precision"],
@@ -174,7 +175,7 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
             failed += _run_chunk(aligner, chunk, iters, scales)
             total += len(chunk)
     finally:
-        if stream is not click.get_text_stream("stdin"):
+        if batch != "-":
             stream.close()
     if failed:
         raise IHNError(f"{failed} of {total} pairs failed (see their \"error\" fields)")
@@ -234,7 +235,9 @@ def _run_chunk(aligner, chunk: list, iters, scales) -> int:
             todo.append(e)
 
     pairs = [e["images"] for e in todo]
-    results = aligner.align_batch(pairs, iters=iters, scales=scales, batch_size=len(pairs), on_error="return") if pairs else []
+    results = []
+    if pairs:  # one forward pass for the chunk; a pair that fails gets its IHNError in its slot
+        results = aligner.align_batch(pairs, iters=iters, scales=scales, batch_size=len(pairs), on_error="return")
     for e, result in zip(todo, results):
         if isinstance(result, IHNError):
             e["error"] = str(result)
