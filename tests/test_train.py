@@ -136,3 +136,49 @@ def test_export_loads_through_registry_and_aligns(folder, tmp_path, monkeypatch)
     assert res.tgt_H_src.shape == (3, 3) and np.isfinite(res.tgt_H_src).all()
     hist = json.loads((tmp_path / "run" / "history.json").read_text())
     assert hist[-1]["step"] == 2 and "val_mace" in hist[-1]
+
+
+TINY_ARGS = ["--iters", "2", "--rho", "8", "--precision", "fp32", "--arch", "dim=32", "--arch", "n1=32",
+             "--arch", "image_size=64", "--threads", "1", "--log-every", "1"]
+
+
+def test_ddp_two_processes_end_identical_and_match_one_process(folder, tmp_path):
+    """torchrun with 2 CPU processes (gloo) x batch 2 == 1 process x batch 4 on the same pairs."""
+    import subprocess
+    import sys
+
+    from ihn_cli.weights import load_weights
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    ddp = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "ihn_cli",
+           "train", str(folder), "--steps", "3", "--batch-size", "2", "--out", str(ddp), *TINY_ARGS]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    shas = {(ddp / f"weights_rank{i}.sha256").read_text() for i in range(2)}
+    assert len(shas) == 1
+    one = tmp_path / "one"
+    r = subprocess.run([sys.executable, "-m", "ihn_cli", "train", str(folder), "--steps", "3", "--batch-size", "4",
+                        "--out", str(one), *TINY_ARGS], env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, info_a = load_weights(str(ddp / "ihn-1s.pt"))
+    b, _ = load_weights(str(one / "ihn-1s.pt"))
+    assert info_a["meta"]["processes"] == 2 and info_a["meta"]["pairs_seen"] == 12
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.allclose(x, y, atol=1e-4), k
+
+
+def test_cli_train_skips_corrupt_file_and_exports(folder, tmp_path):
+    from click.testing import CliRunner
+
+    from ihn_cli.cli import main
+
+    (folder / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    out = tmp_path / "run"
+    res = CliRunner().invoke(main, ["train", str(folder), "--steps", "2", "--batch-size", "2", "--out", str(out),
+                                    *TINY_ARGS])
+    assert res.exit_code == 0, res.output
+    assert "wrote" in res.stderr and (out / "ihn-1s.pt").exists() and (out / "checkpoint.pt").exists()
+    assert "corrupt.png" in (out / "train.log").read_text()
+    res = CliRunner().invoke(main, ["train", str(folder), "--arch", "depth=3"])
+    assert res.exit_code == 2 and "expected KEY=VALUE" in res.stderr

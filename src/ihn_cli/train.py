@@ -126,7 +126,14 @@ class Trainer:
         self.cfg = cfg
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        if self.world > 1 and cfg.device.startswith("cuda"):
+            cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
         self.device = torch.device(cfg.device)
+        if self.world > 1 and not torch.distributed.is_initialized():
+            # Launched by torchrun: gloo on CPU, nccl on GPU.
+            torch.distributed.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         os.makedirs(cfg.out_dir, exist_ok=True)
         self.ckpt_path = os.path.join(cfg.out_dir, "checkpoint.pt")
         self.arch = dict(PRESETS[cfg.model]) if cfg.model in PRESETS else None
@@ -140,6 +147,10 @@ class Trainer:
         self.model = build_model(self.arch).to(self.device)
         if cfg.init and not resume:
             self._init_from(cfg.init)
+        # Gradients are averaged across processes; every rank starts from rank 0's weights.
+        self.net = self.model
+        if self.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
         self.sched = torch.optim.lr_scheduler.OneCycleLR(
             self.opt, max_lr=cfg.lr, total_steps=cfg.steps + 100, pct_start=cfg.pct_start,
@@ -185,7 +196,13 @@ class Trainer:
         torch.set_rng_state(ck["torch_rng"])
         log.info("resumed from %s at step %d", self.ckpt_path, self.step)
 
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
     def save_checkpoint(self):
+        if not self.is_main:
+            return
         _atomic_save({
             "format": CKPT_FORMAT, "model": self.model.state_dict(), "opt": self.opt.state_dict(),
             "sched": self.sched.state_dict(), "step": self.step, "config": self.arch,
@@ -199,11 +216,13 @@ class Trainer:
     def train_step(self) -> tuple[float, float]:
         cfg = self.cfg
         self.model.train()
-        src, tgt, gt = self.source.batch(cfg.seed, self.step * cfg.batch, cfg.batch)
+        # Each rank takes its own slice of the global batch, so N processes see N x batch pairs per step.
+        first = (self.step * self.world + self.rank) * cfg.batch
+        src, tgt, gt = self.source.batch(cfg.seed, first, cfg.batch)
         src, tgt = torch.from_numpy(src).to(self.device), torch.from_numpy(tgt).to(self.device)
         gt = torch.from_numpy(gt).to(self.device)
         with _autocast(cfg):
-            out = self.model(src, tgt, iters=cfg.iters)
+            out = self.net(src, tgt, iters=cfg.iters)
         loss = sequence_loss(out["disps"], gt, out["scale_iters"], cfg.alpha)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -233,44 +252,65 @@ class Trainer:
                 self.elapsed += time.time() - t0
                 run_loss = loss if run_loss is None else 0.95 * run_loss + 0.05 * loss
                 run_mace = m if run_mace is None else 0.95 * run_mace + 0.05 * m
-                pairs_last += cfg.batch
+                pairs_last += cfg.batch * self.world
                 rec = None
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     now = time.time()
                     rate = pairs_last / max(now - t_last, 1e-9)
                     t_last, pairs_last = now, 0
-                    rec = {"step": self.step, "pairs": self.step * cfg.batch, "loss": round(run_loss, 4),
+                    rec = {"step": self.step, "pairs": self.step * cfg.batch * self.world, "loss": round(run_loss, 4),
                            "train_mace": round(run_mace, 3), "lr": self.sched.get_last_lr()[0],
                            "pairs_per_s": round(rate, 2), "elapsed_s": round(self.elapsed, 1)}
-                if self.val is not None and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
-                    rec = rec or {"step": self.step, "pairs": self.step * cfg.batch}
+                if self.is_main and self.val is not None and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
+                    rec = rec or {"step": self.step, "pairs": self.step * cfg.batch * self.world}
                     rec["val_mace"] = round(self.validate(), 4)
-                if rec is not None:
+                if rec is not None and self.is_main:
                     self.history.append(rec)
                     log.info(json.dumps(rec))
-                if progress is not None:
+                if progress is not None and self.is_main:
                     progress(self.step, run_loss, run_mace, self.history)
                 if self.step % cfg.ckpt_every == 0:
                     self.save_checkpoint()
+                if self.world > 1:
+                    # A signal may reach the ranks a step apart: stop together or not at all.
+                    flag = torch.tensor([float(self._stop)])
+                    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+                    self._stop = bool(flag.item())
         finally:
             self.save_checkpoint()
             for s, h in old.items():
                 signal.signal(s, h)
+        if self.world > 1:
+            self._check_ranks_in_sync()
         return {"step": self.step, "stopped": self._stop, "history": self.history}
+
+    def _check_ranks_in_sync(self):
+        """Every rank writes the sha256 of its weights; DDP must have kept them identical."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for k, v in self.model.state_dict().items():
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+        with open(os.path.join(self.cfg.out_dir, f"weights_rank{self.rank}.sha256"), "w") as f:
+            f.write(h.hexdigest() + "\n")
+        torch.distributed.barrier()
 
     def provenance(self) -> dict:
         cfg = self.cfg
         vals = [h["val_mace"] for h in self.history if "val_mace" in h]
         return {
             "trained_with": "ihn train", "data": cfg.data, "val": cfg.val, "steps": self.step, "batch": cfg.batch,
-            "pairs_seen": self.step * cfg.batch, "lr": cfg.lr, "schedule": f"one-cycle, {cfg.steps} steps",
+            "pairs_seen": self.step * cfg.batch * self.world, "processes": self.world, "lr": cfg.lr, "schedule": f"one-cycle, {cfg.steps} steps",
             "rho": cfg.rho, "photometric": cfg.photometric, "moving_objects": cfg.moving_objects,
             "precision": cfg.precision, "hardware": hardware(), "train_seconds": round(self.elapsed),
             "val_mace": vals[-1] if vals else None, "init": cfg.init,
             "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
 
-    def export(self, path: str) -> str:
+    def export(self, path: str) -> str | None:
         from .weights import save_weights
 
+        if not self.is_main:
+            return None
         return save_weights(path, self.model, self.arch, self.cfg.model, self.provenance())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import click
 
 from ..errors import IHNError, InputError, ModelError
@@ -183,7 +185,7 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
 
 def _open_batch(batch: str):
     if batch == "-":
-        return click.get_text_stream("stdin")
+        return sys.stdin
     try:
         return open(batch, encoding="utf-8")
     except FileNotFoundError:

@@ -40,10 +40,12 @@ import click
 @click.option("--init", type=click.Path(dir_okay=False), default=None, help="Start from these weights.")
 @click.option("--export", type=click.Path(dir_okay=False), default=None,
               help="Write registry-format weights here at the end [default: OUT/MODEL.pt].")
+@click.option("--arch", multiple=True, metavar="KEY=VALUE",
+              help="Override an architecture value of the preset, e.g. --arch n1=64 (repeatable).")
 @click.option("--export-only", is_flag=True, help="Export the checkpoint in --out without training.")
 def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters, rho, photometric, blur, noise,
           moving_objects, seed, precision, device, threads, out_dir, ckpt_every, val_every, log_every, val_per_image, resume,
-          init, export, export_only):
+          init, export, arch, export_only):
     """Train IHN on the images in DATA (any size, any format) with synthetic homographies.
 
     Checkpoints are written atomically every --ckpt-every steps and on Ctrl-C / SIGTERM;
@@ -65,25 +67,47 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
             raise InputError(f"not a directory: '{d}'")
     out_dir = out_dir or os.path.join("runs", model)
     os.makedirs(out_dir, exist_ok=True)
-    _setup_logging(os.path.join(out_dir, "train.log"))
+    main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 logs and writes
+    if main_rank:
+        _setup_logging(os.path.join(out_dir, "train.log"))
     cfg = TrainConfig(
         data=data, pairs_b=pairs_b, model=model, val=val, steps=steps, batch=batch, lr=lr,
         weight_decay=weight_decay, alpha=alpha, iters=iters, rho=rho, photometric=photometric, blur=blur,
         noise=noise, moving_objects=moving_objects, seed=seed, precision=precision, device=device,
         threads=threads, out_dir=out_dir, ckpt_every=ckpt_every, val_every=val_every, log_every=log_every,
-        val_per_image=val_per_image, init=init, export=export,
+        val_per_image=val_per_image, init=init, export=export, arch=_parse_arch(arch),
     )
     trainer = Trainer(cfg, resume=resume or export_only)
     export = export or os.path.join(out_dir, f"{model}.pt")
     if not export_only:
-        with _progress(trainer) as update:
-            result = trainer.run(progress=update)
+        if main_rank:
+            with _progress(trainer) as update:
+                result = trainer.run(progress=update)
+        else:
+            result = trainer.run()
         if result["stopped"]:
             click.echo(f"stopped at step {trainer.step}; checkpoint in {trainer.ckpt_path} (resume with --resume)",
                        err=True)
             sys.exit(130)
     sha = trainer.export(export)
-    click.echo(f"wrote {export} (sha256 {sha}) after {trainer.step} steps", err=True)
+    if sha:
+        click.echo(f"wrote {export} (sha256 {sha}) after {trainer.step} steps", err=True)
+
+
+def _parse_arch(items) -> dict:
+    from ..model import CONFIG_KEYS
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in CONFIG_KEYS - {"scales", "mov", "iters"}:
+            raise click.BadParameter(f"'{item}': expected KEY=VALUE with KEY one of dim, n1, n2, radius, image_size",
+                                     param_hint="--arch")
+        try:
+            out[key] = int(value)
+        except ValueError:
+            raise click.BadParameter(f"'{item}': {key} must be an integer", param_hint="--arch") from None
+    return out
 
 
 def _setup_logging(path: str):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import click
 import numpy as np
@@ -67,7 +68,7 @@ def _parse_size(text: str):
 
 def _read_text(matrix: str) -> str:
     if matrix == "-":
-        return click.get_text_stream("stdin").read()
+        return sys.stdin.read()
     try:
         with open(matrix, encoding="utf-8") as f:
             return f.read()
