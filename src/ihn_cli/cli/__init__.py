@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "warp": ("ihn_cli.cli.warp:warp", "Warp an image with a homography (e.g. align's JSON)."),
     "models": ("ihn_cli.cli.models:models", "List the known models and whether they are trained."),
     "train": ("ihn_cli.cli.train:train", "Train IHN on a folder of images (synthetic homographies)."),
+    "bench": ("ihn_cli.cli.bench:bench", "Measure IHN's speed here, next to SIFT+RANSAC on the same pairs."),
+    "compare": ("ihn_cli.cli.compare:compare", "Compare IHN and SIFT/ORB/MAGSAC baselines: corner errors, plot."),
 }
 
 

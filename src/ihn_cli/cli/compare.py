@@ -1,0 +1,120 @@
+"""``ihn compare``: accuracy of IHN models and classical baselines on the same pairs."""
+
+from __future__ import annotations
+
+import click
+
+from ._options import check_image_output, device_option, echo_json, iters_option, precision_option
+
+__all__ = ["compare"]
+
+DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
+
+
+@click.command()
+@click.argument("data", required=False, type=click.Path(file_okay=False), metavar="DIR")
+@click.option("--methods", default=DEFAULT_METHODS, show_default=True,
+              help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac.")
+@click.option("--pairs-per-image", type=click.IntRange(1, 100_000), default=10, show_default=True,
+              help="Synthetic pairs cut from each image of DIR.")
+@click.option("--seed", type=int, default=1234, show_default=True,
+              help="Seed of the synthetic pairs (1234 = ihn train's validation set).")
+@click.option("--rho", type=click.FloatRange(1, 56), default=32.0, show_default=True,
+              help="Maximum corner shift of the synthetic pairs, px.")
+@click.option("--gt", "gt_list", metavar="LIST", default=None,
+              help="Real pairs instead: each line SRC<TAB>TGT<TAB>H_FILE (paths relative to LIST's folder).")
+@click.option("--plot", metavar="FILE.png", default=None,
+              help="Write the cumulative distribution of the corner error (the paper's Fig. 4).")
+@iters_option
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True,
+              help="Pairs per network forward (ms per pair is then the batch's time shared).")
+@device_option
+@precision_option
+@click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
+def compare(data, methods, pairs_per_image, seed, rho, gt_list, plot, iters, batch_size, device, precision, as_json):
+    """Compare methods on the same pairs: MACE, median, p90, < 1 px, < 3 px, failures, ms per pair.
+
+    The pairs are synthetic, made from the images in DIR with the paper's protocol (each
+    image resized to 320x240, a 128x128 crop, corners moved by up to --rho px, a fixed --seed),
+    or real pairs with ground truth (--gt LIST), scored at the images' full resolution.
+    H_FILE is OpenCV FileStorage XML/YAML, plain text (9 numbers, e.g. Oxford's H1to2p) or
+    JSON (a "homography" field), and maps SRC pixels to TGT pixels. A failed estimate counts
+    as the identity and as a failure. Errors are the average corner error (ACE) in target pixels.
+
+    \b
+      ihn compare ../shared/photos/val --plot ace.png
+      ihn compare --gt pairs.tsv --methods ihn-2s,sift --json
+    """
+    from .. import evaluate as E
+
+    if (data is None) == (gt_list is None):
+        raise click.UsageError("give DIR (synthetic pairs) or --gt LIST (real pairs), not both" if data
+                               else "give DIR (synthetic pairs) or --gt LIST (real pairs)")
+    check_image_output(plot)
+    # Methods first: a bad name fails before any pairs are made.
+    chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters)
+    if gt_list is not None:
+        pairs = E.read_gt_list(gt_list)
+        subtitle = f"{len(pairs)} real pairs from {gt_list}, full resolution"
+    else:
+        from ..data import load_folder
+
+        images, _ = load_folder(data)
+        pairs = E.synthetic_pairs(images, pairs_per_image, seed, rho=rho)
+        subtitle = (f"{len(pairs)} synthetic pairs from {data}: 128x128, rho {rho:g} px, "
+                    f"{pairs_per_image} per image, seed {seed}")
+
+    with _Progress(len(pairs)) as factory:
+        results = E.evaluate_methods(chosen, pairs, iters=iters, batch_size=batch_size, progress_factory=factory)
+    if plot is not None:
+        E.write_cdf_plot(plot, results, subtitle=subtitle)
+    _table(results, subtitle)
+    if as_json:
+        ihn = next((m.aligner for m in chosen if m.aligner is not None), None)
+        echo_json({
+            "pairs": len(pairs),
+            "data": data,
+            "gt": gt_list,
+            **pairs.info,
+            "device": ihn.device.type if ihn is not None else None,
+            "precision": ihn.precision if ihn is not None else None,
+            "methods": results,
+            "plot": plot,
+        })
+
+
+class _Progress:
+    """A rich progress bar on stderr, one task per method; gives ``evaluate_methods`` its callbacks."""
+
+    def __init__(self, total: int):
+        self.total = total
+
+    def __enter__(self):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.p = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
+                          TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+        self.p.__enter__()
+        return self.factory
+
+    def factory(self, method):
+        task = self.p.add_task(method.label, total=self.total)
+        return lambda n: self.p.advance(task, n)
+
+    def __exit__(self, *exc):
+        self.p.__exit__(*exc)
+
+
+def _table(results: list, subtitle: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=subtitle, title_justify="left")
+    for col in ("method", "MACE", "median", "p90", "< 1 px", "< 3 px", "failures", "ms/pair"):
+        t.add_column(col, justify="left" if col == "method" else "right")
+    for r in results:
+        t.add_row(r["label"], f"{r['mace']:.3f}", f"{r['median']:.3f}", f"{r['p90']:.3f}",
+                  f"{100 * r['under_1px']:.1f}%", f"{100 * r['under_3px']:.1f}%", f"{r['failures']}/{r['n']}",
+                  f"{r['ms_per_pair']:.2f}")
+    Console(stderr=True).print(t)
