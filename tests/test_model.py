@@ -127,3 +127,14 @@ def test_fast_lookup_equals_grid_sample_reference():
     fast, ref = corr.lookup(coords), corr.lookup_reference(coords)
     assert fast.shape == ref.shape == (2, 162, 16, 16)
     assert torch.allclose(fast, ref, atol=1e-5)
+
+
+def test_instance_norm_kernels_agree():
+    from ihn_cli.model.encoder import InstanceNorm
+
+    x = torch.randn(2, 8, 16, 16).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        inference = InstanceNorm()(x)
+    training = InstanceNorm()(x.clone().requires_grad_())
+    ref = torch.nn.functional.instance_norm(x, eps=1e-5)
+    assert torch.allclose(inference, ref, atol=1e-5) and torch.allclose(training, ref, atol=1e-5)

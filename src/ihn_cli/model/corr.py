@@ -63,7 +63,8 @@ class CorrVolume:
             gx = g[:, :, :-1] * (1 - fx) + g[:, :, 1:] * fx  # (n, k, k-1)
             win = gx[:, :-1] * (1 - fy) + gx[:, 1:] * fy  # (n, k-1, k-1)
             out.append(win.reshape(B, H, W, (k - 1) ** 2))
-        return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous()
+        # A (B, H, W, C) tensor seen as (B, C, H, W): channels-last, what the GMA's convolutions want.
+        return torch.cat(out, dim=-1).permute(0, 3, 1, 2)
 
     def lookup_reference(self, coords: torch.Tensor) -> torch.Tensor:
         """The same as :meth:`lookup` through ``grid_sample`` (slower; kept as the test oracle).

@@ -8,7 +8,26 @@ blocks each), then a linear 1x1 projection to ``D`` channels: 1/4-resolution fea
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+class InstanceNorm(nn.Module):
+    """Instance normalisation without parameters (per image, per channel).
+
+    Computed by one of two kernels with the same maths: on channels-last CPU tensors
+    ``group_norm`` (one group per channel) is ~10x faster forward, ``instance_norm`` several
+    times faster backward. So inference takes the first, training the second.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.requires_grad and torch.is_grad_enabled():
+            return F.instance_norm(x, eps=1e-5)
+        return F.group_norm(x, x.shape[1], eps=1e-5)
+
+
+def instance_norm(c: int) -> nn.Module:
+    return InstanceNorm()
 
 
 class ResidualBlock(nn.Module):
@@ -19,8 +38,8 @@ class ResidualBlock(nn.Module):
         self.conv1 = nn.Conv2d(cin, cout, 3, padding=1)
         self.conv2 = nn.Conv2d(cout, cout, 3, padding=1)
         # Instance norm: the two images of a pair are normalised alike whatever the batch size.
-        self.norm1 = nn.InstanceNorm2d(cout)
-        self.norm2 = nn.InstanceNorm2d(cout)
+        self.norm1 = instance_norm(cout)
+        self.norm2 = instance_norm(cout)
         self.skip = None if cin == cout else nn.Conv2d(cin, cout, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -47,7 +66,7 @@ class Encoder(nn.Module):
     def __init__(self, dim: int = 256, widths=(64, 64, 128), half: bool = False):
         super().__init__()
         c0, c1, c2 = widths
-        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), nn.InstanceNorm2d(c0), nn.ReLU(inplace=True))
+        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), instance_norm(c0), nn.ReLU(inplace=True))
         self.unit1 = BasicUnit(c0, c1)  # shared by both scales
         self.unit2 = BasicUnit(c1, c2)
         self.proj_q = nn.Conv2d(c2, dim, 1)

@@ -56,7 +56,7 @@ class Estimator(nn.Module):
             with _no_autocast(dev.type):
                 H = geo.disp_to_H(disp, image_size, image_size)
                 proj = (geo.project(H, grid_img) - (s - 1) / 2) / s  # X', feature px
-                flow = (proj - grid).transpose(1, 2).reshape(B, 2, h, w)
+                flow = (proj - grid).view(B, h, w, 2).permute(0, 3, 1, 2)  # channels-last, like the window
                 coords = proj.transpose(1, 2).reshape(B, 2, h, w)
                 window = corr.lookup(coords)
             delta, mask = self.gma(torch.cat([window, flow], dim=1))
@@ -94,14 +94,20 @@ class IHN(nn.Module):
         self.encoder = Encoder(dim, half=scales == 2)
         self.est1 = Estimator(n1, radius, mov, image_size // 4, stride=4)
         self.est2 = Estimator(n2, radius, mov, image_size // 2, stride=2) if scales == 2 else None
+        # Channels-last convolutions and pools are several times faster on CPUs (oneDNN).
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int | None = None, scales: int | None = None):
         iters = iters or self.iters
         scales = min(scales or self.scales, self.scales)
         S = self.image_size
         two = scales == 2
-        fq_s, fh_s = self.encoder(src, half=two)
-        fq_t, _ = self.encoder(tgt)
+        B = src.shape[0]
+        # One encoder pass over both images (normalisation is per image, so this equals two passes).
+        pair = torch.cat([src, tgt]).contiguous(memory_format=torch.channels_last)
+        fq, fh = self.encoder(pair, half=two)
+        fq_s, fq_t = fq[:B], fq[B:]
+        fh_s = fh[:B] if two else None
         disps, mask = self.est1(fq_s, fq_t, iters, S)
         scale_iters = [len(disps)]
         with _no_autocast(src.device.type):
@@ -110,7 +116,7 @@ class IHN(nn.Module):
             H1 = H.detach()
             with _no_autocast(src.device.type):
                 tgt_w = warp_by_H(tgt.float(), H1)
-            _, fh_t = self.encoder(tgt_w, quarter=False, half=True)
+            _, fh_t = self.encoder(tgt_w.contiguous(memory_format=torch.channels_last), quarter=False, half=True)
             res, mask = self.est2(fh_s, fh_t, iters, S)
             with _no_autocast(src.device.type):
                 composed = [geo.H_to_disp(geo.compose(H1, geo.disp_to_H(d, S, S)), S, S) for d in res]
