@@ -33,7 +33,8 @@ the images are converted to 8-bit gray first.
 * ``magsac``: SIFT+MAGSAC++. The SIFT matches above, ``cv2.findHomography(method=
   cv2.USAC_MAGSAC, ransacReprojThreshold=3.0, maxIters=2000, confidence=0.995)``.
 
-Fewer than 4 matches after the ratio test, or no (finite, invertible) model, returns None.
+Fewer than 4 matches after the ratio test, or no usable model (finite, invertible, the whole
+source image in front of the horizon), returns None.
 
 Timing
 ------
@@ -95,6 +96,7 @@ __all__ = [
     "peak_memory",
     "reset_peak_memory",
     "run_bench",
+    "PALETTE",
     "render_cdf",
     "write_cdf_plot",
 ]
@@ -198,31 +200,38 @@ def _matches(kind: str, src_img, tgt_img):
     return src_pts, tgt_pts
 
 
-def _fit(matches, method: int) -> np.ndarray | None:
+def _fit(matches, method: int, src_shape) -> np.ndarray | None:
+    """The homography of the matches, or None when there is none or it is unusable: not finite,
+    singular, or sending part of the source image through the horizon (w <= 0 at a corner)."""
     if matches is None:
         return None
     H, _ = cv2.findHomography(matches[0], matches[1], method, RANSAC_REPROJ_PX,
                               maxIters=RANSAC_MAX_ITERS, confidence=RANSAC_CONFIDENCE)
     if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
         return None
+    H = geo.normalize(H)
     if abs(np.linalg.det(H)) < 1e-12:
         return None
-    return geo.normalize(H)
+    h, w = src_shape[:2]
+    corners_w = np.c_[geo.image_corners(h, w), np.ones(4)] @ H[2]
+    if np.any(corners_w <= 1e-9):  # w is affine in (x, y): positive at the corners = on the whole image
+        return None
+    return H
 
 
 def sift_ransac(src_img, tgt_img) -> np.ndarray | None:
     """SIFT + ratio 0.75 + RANSAC (3 px, 2000 iterations, confidence 0.995): ``tgt_H_src`` or None."""
-    return _fit(_matches("sift", src_img, tgt_img), cv2.RANSAC)
+    return _fit(_matches("sift", src_img, tgt_img), cv2.RANSAC, np.shape(src_img))
 
 
 def orb_ransac(src_img, tgt_img) -> np.ndarray | None:
     """ORB (2000 features) + Hamming ratio 0.75 + RANSAC as :func:`sift_ransac`: ``tgt_H_src`` or None."""
-    return _fit(_matches("orb", src_img, tgt_img), cv2.RANSAC)
+    return _fit(_matches("orb", src_img, tgt_img), cv2.RANSAC, np.shape(src_img))
 
 
 def sift_magsac(src_img, tgt_img) -> np.ndarray | None:
     """SIFT + ratio 0.75 + MAGSAC++ (``cv2.USAC_MAGSAC``, 3 px, 2000 iterations, 0.995): ``tgt_H_src`` or None."""
-    return _fit(_matches("sift", src_img, tgt_img), cv2.USAC_MAGSAC)
+    return _fit(_matches("sift", src_img, tgt_img), cv2.USAC_MAGSAC, np.shape(src_img))
 
 
 #: Baseline name -> function ``(src_img, tgt_img) -> tgt_H_src or None``.
@@ -537,7 +546,12 @@ def resolve_method(spec: str, *, device="auto", precision: str = "fp32", iters: 
 
     if spec not in list_models():
         raise ModelError(f"unknown method '{spec}'", hint=_methods_hint())
-    aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters)
+    try:
+        aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters)
+    except ModelError as e:
+        if "no trained weights" not in e.message:
+            raise
+        raise ModelError(e.message, hint="train it with `ihn train`, or name a weights file: ihn:PATH") from None
     return Method(spec, spec, aligner=aligner)
 
 
@@ -567,14 +581,25 @@ def resolve_methods(text: str, **kw) -> list[Method]:
     return [resolve_method(s, **kw) for s in specs]
 
 
+def _estimate_once(method: Method, src, tgt, iters) -> None:
+    try:
+        if method.aligner is not None:
+            method.aligner.align_batch([(src, tgt)], iters=iters, on_error="return")
+        else:
+            method.estimate(src, tgt)
+    except cv2.error:
+        pass
+
+
 def run_method(method: Method, pairs: PairSet, *, iters: int | None = None, batch_size: int = 1,
-               progress: Callable[[int], None] | None = None):
+               progress: Callable[[int], None] | None = None, warmup: bool = True):
     """Estimate every pair of ``pairs`` with ``method``.
 
     Args:
         iters: network iterations (IHN only; default the aligner's).
         batch_size: pairs per network forward (IHN only).
         progress: called with the number of pairs just finished.
+        warmup: estimate the first pair once, untimed, before the timed run.
     Returns:
         ``(H (N, 3, 3) float64 with failures as the identity, failed (N,) bool, seconds)``:
         ``seconds`` is the wall time of the estimates alone (IHN: preprocessing, network and
@@ -586,6 +611,9 @@ def run_method(method: Method, pairs: PairSet, *, iters: int | None = None, batc
     H = np.tile(np.eye(3), (n, 1, 1))
     failed = np.zeros(n, bool)
     seconds = 0.0
+    if warmup and n:
+        # One untimed estimate first, so that one-time costs (allocator, oneDNN kernels) stay out of ms/pair.
+        _estimate_once(method, pairs.src[0], pairs.tgt[0], iters)
     if method.aligner is not None:
         for start in range(0, n, batch_size):
             idx = list(range(start, min(start + batch_size, n)))
@@ -946,8 +974,8 @@ def render_cdf(curves: Sequence[tuple[str, Sequence[float]]], *, size=(1200, 800
         arr = np.round(p * 16).astype(np.int32)
         cv2.polylines(img, [arr], False, color, 3 * ss, cv2.LINE_AA, shift=4)
 
-    # Legend inside the plot: lower right (empty for accurate methods), or upper left when fewer
-    # curve points fall there.
+    # Legend inside the plot, where the fewest curve points fall: lower right first (empty for
+    # accurate methods), then the other corners and middles; translucent, in case none is empty.
     if curves:
         scale = 0.6
         row = 30 * ss
@@ -955,12 +983,14 @@ def render_cdf(curves: Sequence[tuple[str, Sequence[float]]], *, size=(1200, 800
         bw = max(widths) + 70 * ss
         bh = row * len(curves) + 14 * ss
         pad = 14 * ss
-        boxes = [(x1 - pad - bw, y1 - pad - bh), (x0 + pad, y0 + pad)]
+        xs = [x1 - pad - bw, (x0 + x1 - bw) // 2, x0 + pad]
+        boxes = [(x, y1 - pad - bh) for x in xs] + [(x, y0 + pad) for x in xs[::-1]]
         counts = [sum(int(np.sum((p[:, 0] >= bx) & (p[:, 0] <= bx + bw) & (p[:, 1] >= by) & (p[:, 1] <= by + bh)))
                       for p in drawn) for bx, by in boxes]
         bx0, by0 = boxes[int(np.argmin(counts))]
         bx1, by1 = bx0 + bw, by0 + bh
-        cv2.rectangle(img, (bx0, by0), (bx1, by1), (255, 255, 255), -1)
+        region = img[by0:by1, bx0:bx1]
+        region[:] = (0.2 * region + 0.8 * 255).astype(np.uint8)
         cv2.rectangle(img, (bx0, by0), (bx1, by1), (190, 190, 190), ss, cv2.LINE_AA)
         for k, ((lbl, _), color) in enumerate(zip(curves, colors)):
             cy = by0 + 7 * ss + row * k + row // 2

@@ -14,11 +14,11 @@ __all__ = ["bench"]
 @click.option("--random-init", is_flag=True,
               help="Time an untrained network of the --model preset (speed does not depend on the weights).")
 @iters_option
-@click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=50, show_default=True,
+@click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=50, show_default=True, metavar="N",
               help="Timed pairs, one at a time.")
-@click.option("--warmup", type=click.IntRange(0, 10_000), default=5, show_default=True,
+@click.option("--warmup", type=click.IntRange(0, 10_000), default=5, show_default=True, metavar="W",
               help="Untimed pairs first.")
-@click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True,
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True, metavar="B",
               help="Also measure batched throughput with this many pairs per forward (when > 1).")
 @click.option("--images", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Cut the pairs from these images [default: the bundled example photo, or a random texture].")
@@ -120,18 +120,18 @@ def _rounded(obj, nd: int = 4):
 
 
 def _table(r: dict) -> None:
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
     console = Console(stderr=True)
     th = r["threads"]
-    console.print(
-        f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']})  {r['device']} {r['precision']}  "
-        f"threads torch {th['torch']} / opencv {th['opencv']}  {r['iters']} iterations  "
-        f"{r['pairs']} pairs 128x128 from {r['pairs_from']} after {r['warmup']} warm-up")
-    t = Table(title="one pair at a time", title_justify="left")
+    console.print(f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']}), {r['iters']} iterations")
+    console.print(f"{r['device']} {r['precision']}, threads torch {th['torch']} / opencv {th['opencv']}; "
+                  f"{r['pairs']} pairs 128x128 from {r['pairs_from']} after {r['warmup']} warm-up")
+    t = Table(title="one pair at a time", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for col in ("method", "fps", "median ms", "p90 ms", "min ms"):
-        t.add_column(col, justify="left" if col == "method" else "right")
+        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
     lat = r["latency_ms"]
     t.add_row(f"IHN {r['model']}", f"{r['fps']:.1f}", f"{lat['median']:.2f}", f"{lat['p90']:.2f}", f"{lat['min']:.2f}")
     b = r["baseline"]
@@ -141,7 +141,8 @@ def _table(r: dict) -> None:
     console.print(t)
     s = r["split_ms"]
     if s is not None:
-        t = Table(title="IHN time per pair (median ms, separate pass)", title_justify="left")
+        t = Table(title="IHN time per pair (median ms, separate pass)", title_justify="left", box=box.SIMPLE_HEAD,
+                  pad_edge=False)
         for col in ("encoder", "corr volume", "iterations", "other", "total"):
             t.add_column(col, justify="right")
         t.add_row(*(f"{s[k]:.2f}" for k in ("encoder", "corr", "iters", "other", "total")))
@@ -153,7 +154,7 @@ def _table(r: dict) -> None:
     mem = r["peak_memory"]
     lines.append(f"peak memory: {mem['mib']:.0f} MiB ({mem['what']})")
     if r["ratio"] is not None:
-        lines.append(f"IHN fps / SIFT+RANSAC fps: {r['ratio']:.2f}"
+        lines.append(f"IHN fps / SIFT+RANSAC fps: {r['ratio']:.3g}"
                      + (f" (SIFT failures: {b['failures']})" if b["failures"] else ""))
     for line in lines:
         console.print(line)

@@ -12,21 +12,21 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
 
 
 @click.command()
-@click.argument("data", required=False, type=click.Path(file_okay=False), metavar="DIR")
+@click.argument("data", required=False, type=click.Path(file_okay=False), metavar="[DIR]")
 @click.option("--methods", default=DEFAULT_METHODS, show_default=True,
               help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac.")
-@click.option("--pairs-per-image", type=click.IntRange(1, 100_000), default=10, show_default=True,
+@click.option("--pairs-per-image", type=click.IntRange(1, 100_000), default=10, show_default=True, metavar="N",
               help="Synthetic pairs cut from each image of DIR.")
-@click.option("--seed", type=int, default=1234, show_default=True,
+@click.option("--seed", type=int, default=1234, show_default=True, metavar="S",
               help="Seed of the synthetic pairs (1234 = ihn train's validation set).")
-@click.option("--rho", type=click.FloatRange(1, 56), default=32.0, show_default=True,
+@click.option("--rho", type=click.FloatRange(1, 56), default=32.0, show_default=True, metavar="PX",
               help="Maximum corner shift of the synthetic pairs, px.")
 @click.option("--gt", "gt_list", metavar="LIST", default=None,
               help="Real pairs instead: each line SRC<TAB>TGT<TAB>H_FILE (paths relative to LIST's folder).")
 @click.option("--plot", metavar="FILE.png", default=None,
               help="Write the cumulative distribution of the corner error (the paper's Fig. 4).")
 @iters_option
-@click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True,
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True, metavar="B",
               help="Pairs per network forward (ms per pair is then the batch's time shared).")
 @device_option
 @precision_option
@@ -55,13 +55,13 @@ def compare(data, methods, pairs_per_image, seed, rho, gt_list, plot, iters, bat
     chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters)
     if gt_list is not None:
         pairs = E.read_gt_list(gt_list)
-        subtitle = f"{len(pairs)} real pairs from {gt_list}, full resolution"
+        subtitle = f"{_n_pairs(len(pairs), 'real')} from {gt_list}, full resolution"
     else:
         from ..data import load_folder
 
         images, _ = load_folder(data)
         pairs = E.synthetic_pairs(images, pairs_per_image, seed, rho=rho)
-        subtitle = (f"{len(pairs)} synthetic pairs from {data}: 128x128, rho {rho:g} px, "
+        subtitle = (f"{_n_pairs(len(pairs), 'synthetic')} from {data}: 128x128, rho {rho:g} px, "
                     f"{pairs_per_image} per image, seed {seed}")
 
     with _Progress(len(pairs)) as factory:
@@ -83,6 +83,10 @@ def compare(data, methods, pairs_per_image, seed, rho, gt_list, plot, iters, bat
         })
 
 
+def _n_pairs(n: int, kind: str) -> str:
+    return f"{n} {kind} pair" + ("" if n == 1 else "s")
+
+
 class _Progress:
     """A rich progress bar on stderr, one task per method; gives ``evaluate_methods`` its callbacks."""
 
@@ -93,28 +97,37 @@ class _Progress:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        self.p = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
-                          TimeElapsedColumn(), console=Console(stderr=True), transient=True)
-        self.p.__enter__()
+        console = Console(stderr=True)
+        self.p = None
+        if console.is_terminal:  # a bar in a log file or a pipe is only noise
+            self.p = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
+                              TimeElapsedColumn(), console=console, transient=True)
+            self.p.__enter__()
         return self.factory
 
     def factory(self, method):
+        if self.p is None:
+            return None
         task = self.p.add_task(method.label, total=self.total)
         return lambda n: self.p.advance(task, n)
 
     def __exit__(self, *exc):
-        self.p.__exit__(*exc)
+        if self.p is not None:
+            self.p.__exit__(*exc)
 
 
 def _table(results: list, subtitle: str) -> None:
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=subtitle, title_justify="left")
-    for col in ("method", "MACE", "median", "p90", "< 1 px", "< 3 px", "failures", "ms/pair"):
-        t.add_column(col, justify="left" if col == "method" else "right")
+    console = Console(stderr=True)
+    console.print(subtitle)
+    t = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+    for col in ("method", "MACE", "median", "p90", "<1px", "<3px", "failures", "ms/pair"):
+        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
     for r in results:
-        t.add_row(r["label"], f"{r['mace']:.3f}", f"{r['median']:.3f}", f"{r['p90']:.3f}",
+        t.add_row(r["label"], f"{r['mace']:.2f}", f"{r['median']:.2f}", f"{r['p90']:.2f}",
                   f"{100 * r['under_1px']:.1f}%", f"{100 * r['under_3px']:.1f}%", f"{r['failures']}/{r['n']}",
                   f"{r['ms_per_pair']:.2f}")
-    Console(stderr=True).print(t)
+    console.print(t)
