@@ -109,7 +109,11 @@ def test_bad_output_extension_fails_before_any_work(pair):
     [
         (["a.png", "nope.png"], 3, "image not found: 'nope.png'"),
         (["a.png", "b.png", "--weights", "missing.pt"], 7, "weights file 'missing.pt' not found"),
-        (["a.png", "b.png", "--weights", "junk.pt"], 7, "weights file 'junk.pt' is corrupt or not a torch file"),
+        (
+            ["a.png", "b.png", "--weights", "junk.pt"],
+            7,
+            "weights file 'junk.pt' is corrupt or not an ihn-cli weights file",
+        ),
     ],
 )
 def test_error_lines_and_exit_codes(pair, weights, args, code, line):

@@ -144,3 +144,57 @@ def test_unexpected_exception_is_one_line_exit_1(monkeypatch):
     r = ihn(["models"], env={"IHN_DEBUG": "1"})  # re-raised: Python would print the traceback
     assert r.exit_code == 1
     assert isinstance(r.exception, RuntimeError)
+
+
+# ----------------------------------------------------------------------------------------------
+# a reader that goes away: `ihn ... | head -1`
+
+# A command with far more output than a pipe buffers (64 KiB), run through the real group.
+_CHATTY = """
+import click
+from ihn_cli.cli import main
+
+@main.command("chatty")
+@click.option("--how", type=click.Choice(["echo", "print"]))
+def chatty(how):
+    for i in range(200_000):
+        if how == "echo":
+            click.echo(f"line {i}")  # flushes each line
+        else:
+            print(f"line {i}")  # block-buffered: some is still unwritten when the command returns
+
+main()
+"""
+
+
+@pytest.mark.parametrize("how", ["echo", "print"])
+def test_closed_pipe_ends_quietly_with_141(how):
+    p = subprocess.Popen(
+        [sys.executable, "-c", _CHATTY, "chatty", "--how", how],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    first = p.stdout.readline()
+    p.stdout.close()  # like `head -1` exiting
+    _, err = p.communicate(timeout=60)
+    assert first == "line 0\n"
+    assert (p.returncode, err) == (141, "")
+
+
+def test_models_json_into_a_closed_pipe():
+    # `ihn models --json | head -c 0`: the reader is gone before the command writes.
+    p = subprocess.Popen([sys.executable, "-m", "ihn_cli", "models", "--json"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)  # fmt: skip
+    p.stdout.close()
+    _, err = p.communicate(timeout=60)
+    assert (p.returncode, err) == (141, "")
+
+
+def test_broken_pipe_in_process_is_quiet(monkeypatch):
+    import ihn_cli.weights
+
+    def gone():
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(ihn_cli.weights, "list_models", gone)
+    r = ihn(["models"])
+    assert (r.exit_code, r.stdout, r.stderr) == (141, "", "")

@@ -17,6 +17,7 @@ from ihn_cli import imageio
 from ihn_cli.errors import InputError, OutputError
 from ihn_cli.imageio import (
     atomic_write,
+    check_output_path,
     image_size,
     read_image,
     to_rgb_float,
@@ -418,6 +419,34 @@ def test_write_bad_paths(tmp_path):
         write_image(tmp_path / "d.png", rgb8())
     with pytest.raises(OutputError, match="shape"):
         write_image(tmp_path / "o.png", np.zeros((4, 4, 7), np.uint8))
+
+
+def test_check_output_path_says_what_write_image_says(tmp_path):
+    (tmp_path / "afile").write_bytes(b"x")
+    (tmp_path / "d.png").mkdir()
+    cases = {
+        "o.xyz": "unknown image format (extension '.xyz'); supported: .png, .jpg, .jpeg, .tif, .tiff, .webp, .bmp",
+        "o": "unknown image format (no extension); supported: .png, .jpg, .jpeg, .tif, .tiff, .webp, .bmp",
+        "missing/o.png": f"directory '{tmp_path / 'missing'}' does not exist",
+        "afile/o.png": f"'{tmp_path / 'afile'}' is not a directory",
+        "d.png": "it is a directory",
+    }
+    for name, why in cases.items():
+        target = tmp_path / name
+        with pytest.raises(OutputError) as checked:
+            check_output_path(str(target))
+        assert str(checked.value) == f"cannot write '{target}': {why}"
+        with pytest.raises(OutputError) as written:
+            write_image(target, rgb8())
+        assert str(written.value) == str(checked.value)
+    assert sorted(os.listdir(tmp_path)) == ["afile", "d.png"]  # nothing was written
+    # Fine paths pass (the file need not exist; an existing one may be replaced), and write.
+    for name in ["new.PNG", "o.jpeg", "afile.tif"]:
+        assert check_output_path(tmp_path / name) is None
+    (tmp_path / "old.png").write_bytes(b"x")
+    check_output_path(tmp_path / "old.png")
+    write_image(tmp_path / "old.png", rgb8())
+    assert read_image(tmp_path / "old.png").shape == (20, 30, 3)
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root ignores permissions")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import zipfile
 
 import pytest
 import torch
@@ -85,18 +86,57 @@ def test_flipped_byte_is_a_checksum_mismatch(saved, tmp_path):
         W.load_weights(bad, expected_sha256=sha)
 
 
-@pytest.mark.parametrize("how", ["truncated", "garbage", "empty", "header"])
+def _junk(n: int, seed: int = 0) -> bytes:
+    """``n`` random bytes that start like neither a zip nor a pickle."""
+    g = torch.Generator().manual_seed(seed)
+    data = bytearray(torch.randint(0, 256, (n,), generator=g, dtype=torch.uint8).numpy().tobytes())
+    data[0] = 0x17
+    return bytes(data)
+
+
+@pytest.mark.parametrize(
+    "how", ["truncated", "garbage", "text", "empty", "one byte", "pickle magic", "damaged pickle", "zip"]
+)
 def test_corrupt_bytes_are_a_weights_error(saved, tmp_path, how):
     path, _, _ = saved
     data = path.read_bytes()
     bad = tmp_path / "bad.pt"
-    bad.write_bytes(
-        {"truncated": data[: len(data) // 3], "garbage": os.urandom(4096), "empty": b"",
-         "header": data[:100] + b"\x00" * 64 + data[164:]}[how]
-    )
+    if how == "zip":  # a zip archive, but not a torch one
+        with zipfile.ZipFile(bad, "w") as z:
+            z.writestr("hello.txt", "hello")
+    else:
+        bad.write_bytes(
+            {"truncated": data[: len(data) // 3], "garbage": _junk(4096), "text": b"hello world\n" * 100,
+             "empty": b"", "one byte": b"\x80", "pickle magic": b"\x80\x02" + _junk(4096)[2:],
+             # zeros in the middle of the zip's data.pkl: torch reads it (no CRC check) and chokes
+             "damaged pickle": data[:100] + b"\x00" * 64 + data[164:]}[how]
+        )
     with pytest.raises(WeightsError) as e:
         W.load_weights(bad)
-    assert str(bad) in str(e.value) and "\n" not in str(e.value)
+    assert str(e.value) == f"weights file '{bad}' is corrupt or not an ihn-cli weights file"
+
+
+def test_junk_is_never_called_a_foreign_pickle(tmp_path):
+    # Fed to the weights-only unpickler, most random bytes fail as "unsupported global"; the
+    # magic check must call them corrupt instead (this loop hit "refused" ~half the time before).
+    bad = tmp_path / "junk.pt"
+    for seed in range(20):
+        bad.write_bytes(_junk(512, seed))
+        with pytest.raises(WeightsError, match="is corrupt or not an ihn-cli weights file"):
+            W.load_weights(bad)
+
+
+def test_legacy_torch_format_still_loads(saved, tmp_path):
+    # torch.save's pre-zip format is a plain pickle stream (protocol 2): the magic check lets it through.
+    path, _, H_ref = saved
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    legacy = tmp_path / "legacy.pt"
+    torch.save(blob, legacy, _use_new_zipfile_serialization=False)
+    assert legacy.read_bytes()[:2] == b"\x80\x02"
+    model, info = W.load_weights(legacy)
+    with torch.inference_mode():
+        H = model(*_inputs(), iters=3)["H"]
+    assert torch.equal(H, H_ref) and info["name"] == "ihn-1s"
 
 
 def test_missing_file_and_directory(tmp_path):
@@ -129,8 +169,12 @@ def test_malicious_pickle_is_refused_without_running(tmp_path, kind):
     pickle.loads(pickle.dumps(_Evil(tmp_path / "sanity")))
     assert (tmp_path / "sanity").exists()
     # ... but load_weights refuses it and nothing runs.
-    with pytest.raises(WeightsError, match="refused to load"):
+    with pytest.raises(WeightsError) as e:
         W.load_weights(bad)
+    assert str(e.value) == (
+        f"refused to load weights file '{bad}': it holds pickled objects other than tensors"
+        " (only ihn-cli weights files are accepted)"
+    )
     assert not marker.exists()
 
 

@@ -35,6 +35,7 @@ __all__ = [
     "WRITE_EXTENSIONS",
     "read_image",
     "write_image",
+    "check_output_path",
     "atomic_write",
     "to_rgb_float",
     "to_uint8_rgb",
@@ -404,6 +405,35 @@ def _supported() -> str:
     return ", ".join(WRITE_EXTENSIONS)
 
 
+def check_output_path(path) -> None:
+    """Refuse, before any work, an image output path that :func:`write_image` would refuse.
+
+    Checks the extension (one of :data:`WRITE_EXTENSIONS`, case-insensitive) and the place:
+    the parent folder must exist and be a folder, and ``path`` must not be a folder. Writing
+    can still fail later (permissions, a full disk); this only catches the mistakes that can
+    be seen up front.
+
+    Raises:
+        OutputError: with the same one-line message :func:`write_image` would give.
+    """
+    p = Path(os.fspath(path))
+    if p.suffix.lower() not in WRITE_EXTENSIONS:
+        what = f"extension '{p.suffix}'" if p.suffix else "no extension"
+        raise OutputError(f"cannot write '{p}': unknown image format ({what}); supported: {_supported()}")
+    _check_destination(p)
+
+
+def _check_destination(p: Path) -> None:
+    """The checks :func:`atomic_write` makes before creating its temporary file."""
+    parent = p.parent
+    if not parent.exists():
+        raise OutputError(f"cannot write '{p}': directory '{parent}' does not exist")
+    if not parent.is_dir():
+        raise OutputError(f"cannot write '{p}': '{parent}' is not a directory")
+    if p.is_dir():
+        raise OutputError(f"cannot write '{p}': it is a directory")
+
+
 def write_image(path, img, *, quality: int = 95) -> None:
     """Write an image atomically; the format comes from the extension.
 
@@ -422,11 +452,8 @@ def write_image(path, img, *, quality: int = 95) -> None:
             a missing or unwritable directory, or an encoder failure.
     """
     p = Path(os.fspath(path))
-    ext = p.suffix.lower()
-    if ext not in WRITE_EXTENSIONS:
-        what = f"extension '{p.suffix}'" if p.suffix else "no extension"
-        raise OutputError(f"cannot write '{p}': unknown image format ({what}); supported: {_supported()}")
-    enc = WRITE_EXTENSIONS[ext]
+    check_output_path(p)
+    enc = WRITE_EXTENSIONS[p.suffix.lower()]
     try:
         a = _check_array(img)
     except InputError as e:
@@ -505,12 +532,7 @@ def atomic_write(path, mode: str = "wb", *, encoding: str | None = "utf-8") -> I
         raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")
     p = Path(os.fspath(path))
     parent = p.parent
-    if not parent.exists():
-        raise OutputError(f"cannot write '{p}': directory '{parent}' does not exist")
-    if not parent.is_dir():
-        raise OutputError(f"cannot write '{p}': '{parent}' is not a directory")
-    if p.is_dir():
-        raise OutputError(f"cannot write '{p}': it is a directory")
+    _check_destination(p)
     try:
         file_mode = p.stat().st_mode & 0o7777 if p.exists() else _default_file_mode()
     except OSError:

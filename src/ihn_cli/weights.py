@@ -24,7 +24,9 @@ Registry
 
 ``file`` is relative to the weights folder, and null until the model is trained.
 The weights folder is ``$IHN_WEIGHTS_DIR`` when that is set, else the repository's top-level
-``weights/`` folder, found relative to this file (``src/ihn_cli/../../weights``).
+``weights/`` folder, found relative to this file (``src/ihn_cli/../../weights``). A wheel carries
+a copy of that folder as package data, ``ihn_cli/_weights/`` (pyproject.toml maps it onto
+``weights/``), which is used when it exists.
 """
 
 from __future__ import annotations
@@ -34,7 +36,9 @@ import io
 import json
 import os
 import pickle
+import pickletools
 import warnings
+import zipfile
 from pathlib import Path
 
 from .errors import ModelError, OutputError, WeightsError
@@ -57,6 +61,10 @@ __all__ = [
 FORMAT = "ihn-cli-weights"
 VERSION = 1
 REGISTRY_NAME = "registry.json"
+
+# Leading bytes of torch.save files: a zip local-file header, or pickle's PROTO opcode.
+_ZIP_MAGIC = b"PK\x03\x04"
+_PICKLE_PROTO = 0x80
 
 # How many offending keys an architecture-mismatch message names before "(+N more)".
 _MAX_KEYS_SHOWN = 4
@@ -109,10 +117,17 @@ def _few(keys) -> str:
 
 
 def weights_dir() -> Path:
-    """The weights folder: ``$IHN_WEIGHTS_DIR`` if set, else ``<repo root>/weights``."""
+    """The weights folder: ``$IHN_WEIGHTS_DIR`` if set; else the copy a wheel installs as
+    package data (``ihn_cli/_weights``); else the repository's ``weights/`` (a source checkout
+    or an editable install: ``src/ihn_cli/../../weights``)."""
     env = os.environ.get("IHN_WEIGHTS_DIR")
     if env:
         return Path(env).expanduser()
+    # The packaged copy first: from an installed wheel, the folder two levels up from this file
+    # is no repository, and may hold an unrelated "weights" folder.
+    packaged = Path(__file__).resolve().parent / "_weights"
+    if packaged.is_dir():
+        return packaged
     return Path(__file__).resolve().parent.parent.parent / "weights"
 
 
@@ -272,21 +287,55 @@ def _read_blob(path: Path, expected_sha256: str | None):
             f"checksum mismatch for weights file '{path}'",
             hint=f"expected sha256 {expected_sha256[:12]}..., got {digest[:12]}...; the file is corrupt or was replaced",
         )
+    corrupt = f"weights file '{path}' is corrupt or not an ihn-cli weights file"
+    # Junk bytes fed to the weights-only unpickler mostly fail as "unsupported global", which
+    # would read as a malicious pickle; only bytes that look like torch data get that far.
+    if not _looks_like_torch(data):
+        raise WeightsError(corrupt)
     try:
         with warnings.catch_warnings():
             # torch warns about unusual pickle protocols before refusing; the error says enough.
             warnings.simplefilter("ignore")
             blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        if "weights only" in str(e).lower():
+    except pickle.UnpicklingError:
+        # The weights-only unpickler fails alike on foreign objects and on damaged bytes; a
+        # pickle that parses cleanly was refused for what it holds, anything else is corrupt.
+        if _parses_as_pickle(data):
             raise WeightsError(
                 f"refused to load weights file '{path}': it holds pickled objects other than tensors",
                 hint="only ihn-cli weights files are accepted",
             ) from None
-        raise WeightsError(f"weights file '{path}' is corrupt or not a torch file") from None
+        raise WeightsError(corrupt) from None
     except Exception:  # torch raises RuntimeError, EOFError, ValueError, ... on bad bytes
-        raise WeightsError(f"weights file '{path}' is corrupt or not a torch file") from None
+        raise WeightsError(corrupt) from None
     return blob, digest
+
+
+def _looks_like_torch(data: bytes) -> bool:
+    """Whether ``data`` starts like a ``torch.save`` file: a zip archive (the current format)
+    or a pickle of protocol 2..5 (the legacy format, and plain pickles)."""
+    return data[:4] == _ZIP_MAGIC or (len(data) >= 2 and data[0] == _PICKLE_PROTO and 2 <= data[1] <= 5)
+
+
+def _parses_as_pickle(data: bytes) -> bool:
+    """Whether the pickle in ``data`` (the whole stream, or a torch zip's ``data.pkl``) is
+    well-formed. ``pickletools.genops`` only parses opcodes: nothing in the file is run."""
+    if data[:4] == _ZIP_MAGIC:
+        try:
+            with zipfile.ZipFile(io.BytesIO(data)) as z:
+                infos = [i for i in z.infolist() if i.filename.rsplit("/", 1)[-1] == "data.pkl"]
+                # torch stores members uncompressed: a bigger member is not ours (nor a zip bomb).
+                if len(infos) != 1 or infos[0].file_size > len(data):
+                    return False
+                data = z.read(infos[0])  # checks the member's CRC
+        except Exception:  # zipfile raises BadZipFile, zlib.error, EOFError, ... on bad bytes
+            return False
+    try:
+        for _ in pickletools.genops(data):
+            pass
+    except Exception:  # ValueError for an unknown opcode or a stream without STOP, ...
+        return False
+    return True
 
 
 def _check_blob(blob, path: Path) -> None:

@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 
 import click
 
 from ..errors import IHNError
 
-__all__ = ["CLIError", "error_edge"]
+__all__ = ["CLIError", "error_edge", "BROKEN_PIPE_EXIT"]
+
+#: Exit code after the reader of stdout went away: 128 + SIGPIPE (13), what a shell shows
+#: for a process that the signal killed.
+BROKEN_PIPE_EXIT = 141
 
 
 class CLIError(click.ClickException):
@@ -27,10 +32,18 @@ def error_edge():
 
     click's own exceptions (usage errors exit 2, ``--help``, ``ctx.exit``, Abort) pass through.
     With ``IHN_DEBUG=1`` unexpected exceptions are re-raised, so Python prints the traceback.
+    A reader that closed stdout early (``ihn align --batch ... | head -1``) ends the command
+    quietly with exit code 141, as a shell reports a process killed by SIGPIPE.
     """
     try:
         yield
-    except (click.ClickException, click.exceptions.Exit, click.Abort):
+        _flush_stdout()
+    except BrokenPipeError:
+        _quiet_broken_pipe()
+    except click.exceptions.Exit:  # ctx.exit(): a clean end, so flush as above
+        _flush_stdout()
+        raise
+    except (click.ClickException, click.Abort):
         raise
     except IHNError as e:
         raise CLIError(str(e), e.exit_code) from e
@@ -41,3 +54,32 @@ def error_edge():
         text = " ".join(str(e).split())
         message = f"unexpected {type(e).__name__}" + (f": {text}" if text else "")
         raise CLIError(message + " (set IHN_DEBUG=1 for a traceback)", 1) from e
+
+
+def _flush_stdout():
+    """Push out buffered output while a closed pipe can still be handled quietly (the
+    interpreter's own flush at exit would print "Exception ignored ... BrokenPipeError")."""
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_broken_pipe()
+    except ValueError:  # stdout was closed: nothing left to flush
+        pass
+
+
+def _quiet_broken_pipe():
+    """Exit with :data:`BROKEN_PIPE_EXIT` and no message after stdout's reader went away.
+
+    The Python docs' recipe (signal module, "Note on SIGPIPE"): point stdout's file descriptor
+    at devnull, so that the interpreter's final flush of what is still buffered succeeds
+    instead of raising BrokenPipeError a second time (and printing "Exception ignored ...").
+    """
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # replaced (e.g. a test runner's) or closed stdout
+        fd = None
+    if fd is not None:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    raise click.exceptions.Exit(BROKEN_PIPE_EXIT)
