@@ -256,7 +256,13 @@ def test_to_dict_is_json():
     res = al.align(_img(200, 300, 1), _img(400, 150, 2))
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
-                      "target_size", "device", "precision"}
+                      "target_size", "device", "precision", "init", "refined", "refine_status", "confidence"}
+    assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
+    assert d["refined"] is False and d["refine_status"] == "off"
+    assert d["confidence"] is None  # the library's default: the network alone
+    d = al.align(_img(200, 300, 1), _img(400, 150, 2), confidence="full").to_dict()
+    assert set(d["confidence"]) == {"mode", "score", "ncc", "ncc_highpass", "overlap", "fb_error_px"}
+    assert d["confidence"]["mode"] == "full" and isinstance(d["confidence"]["fb_error_px"], float)
     assert d["source_size"] == [300, 200] and d["target_size"] == [150, 400]
     assert d["model"] == "fake" and d["device"] == "cpu" and d["precision"] == "fp32" and d["iters"] == 6
     np.testing.assert_allclose(d["homography"], res.tgt_H_src)

@@ -11,7 +11,8 @@ from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
-    "model", "iters", "scales", "elapsed_ms", "device", "precision", "outputs",
+    "model", "iters", "scales", "elapsed_ms", "device", "precision", "init", "refined", "refine_status",
+    "confidence", "outputs",
 ]  # fmt: skip
 
 
@@ -245,3 +246,11 @@ def test_batch_all_good_exits_0_and_missing_batch_file(pair, weights):
     r = ihn(["align", "--batch", "nope.tsv", "--weights", weights["1s"]])
     assert r.exit_code == 3
     assert r.stderr == "Error: batch file not found: 'nope.tsv'\n"
+
+
+
+def test_estimate_defaults(pair, weights):
+    rec = json.loads(_align(pair, weights).stdout)
+    assert rec["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
+    assert rec["refine_status"] in ("ok", "failed", "diverged", "worse")  # ECC ran (random network: any verdict)
+    assert rec["confidence"]["mode"] == "fast" and rec["confidence"]["fb_error_px"] is None

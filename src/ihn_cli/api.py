@@ -9,6 +9,18 @@ Each image is converted to RGB float in [0, 1] and resized on its own to the mod
 ``S x S`` frame (S = 128); the network's ``tgt_H_src`` in that frame is then re-expressed in the
 images' own pixels with :func:`ihn_cli.geometry.model_to_image_H` (pixel centres at integer
 coordinates, as OpenCV).
+
+Around the network (see :mod:`ihn_cli.refine` and :mod:`ihn_cli.confidence`):
+
+* ``init``: ``identity`` (the network alone), ``features`` (a SIFT + RANSAC estimate pre-warps
+  the source, the network aligns the pre-warped pair, the two are composed) or ``auto``
+  (features only when they are confident and move a corner by more than 24 px of the 128 frame,
+  i.e. beyond most of the training range).
+* ``refine``: ``none`` or ``ecc`` (OpenCV's ECC from the network's estimate, at the images' own
+  resolution capped at 1024 px, with a guard that keeps the network's answer when ECC fails,
+  diverges or lowers the photometric agreement).
+* ``confidence``: ``none``, ``fast`` (photometric agreement, ncc) or ``full`` (ncc and the
+  forward-backward error; both directions go through the network in one batch).
 """
 
 from __future__ import annotations
@@ -22,14 +34,19 @@ import cv2
 import numpy as np
 import torch
 
+from . import confidence as conf
 from . import geometry as geo
+from . import refine as rf
 from .errors import EstimateError, IHNError, InputError, ModelError
 
-__all__ = ["AlignResult", "Aligner"]
+__all__ = ["AlignResult", "Aligner", "INITS", "REFINES", "CONFIDENCES"]
 
 log = logging.getLogger("ihn_cli")
 
 PRECISIONS = ("fp32", "bf16")
+INITS = ("identity", "features", "auto")
+REFINES = ("none", "ecc")
+CONFIDENCES = conf.MODES
 
 
 @dataclass
@@ -40,10 +57,18 @@ class AlignResult:
         tgt_H_src: ``(3, 3)`` float64, ``H[2, 2] = 1``; maps a source pixel to the target pixel.
         src_wh, tgt_wh: the images' sizes ``(w, h)``.
         model: the model's name; iters, scales: what the network ran.
-        elapsed_ms: wall time of preprocessing + network + conversion for this pair (in a batch,
-            the chunk's time shared evenly among its pairs; reading files not included).
+        elapsed_ms: wall time of preprocessing + init + network + conversion + refinement +
+            confidence for this pair (in a batch, the chunk's time shared evenly among its pairs;
+            reading files not included).
         mask: ``(h, w)`` float32 inlier mask in [0, 1] at the source image's size (-mov models), else None.
         device, precision: where and how the network ran.
+        init: ``{"mode", "used", "inliers", "motion_px"}``: the init asked for, the one used
+            (``identity`` or ``features``), the feature estimate's RANSAC inliers and its corner
+            motion in px of the 128 frame (None where the features were not run or found nothing).
+        refined: whether an ECC refinement was kept; refine_status: ``off`` (not asked), ``ok``,
+            ``failed``, ``diverged`` or ``worse`` (see :class:`ihn_cli.refine.RefineResult`);
+            refine_detail: one line on why.
+        confidence: a :class:`ihn_cli.confidence.Confidence`, or None (``confidence="none"``).
     """
 
     tgt_H_src: np.ndarray
@@ -56,6 +81,11 @@ class AlignResult:
     mask: np.ndarray | None = field(default=None, repr=False)
     device: str = "cpu"
     precision: str = "fp32"
+    init: dict = field(default_factory=lambda: _init_info("identity"))
+    refined: bool = False
+    refine_status: str = "off"
+    refine_detail: str = field(default="", repr=False)
+    confidence: conf.Confidence | None = None
 
     @property
     def inverse(self) -> np.ndarray:
@@ -82,11 +112,25 @@ class AlignResult:
             "target_size": [int(self.tgt_wh[0]), int(self.tgt_wh[1])],
             "device": self.device,
             "precision": self.precision,
+            "init": dict(self.init),
+            "refined": bool(self.refined),
+            "refine_status": self.refine_status,
+            "confidence": None if self.confidence is None else self.confidence.to_dict(),
         }
 
 
 # ----------------------------------------------------------------------------------------------
 # helpers
+
+
+def _init_info(mode: str) -> dict:
+    return rf.choose_init(None, mode, (1, 1), (1, 1))[1]
+
+
+def _check_choice(value, choices, what: str) -> str:
+    if value not in choices:
+        raise InputError(f"unknown {what} {value!r}", hint="use " + ", ".join(choices))
+    return value
 
 
 def _resolve_device(device) -> torch.device:
@@ -246,14 +290,19 @@ class Aligner:
             raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
         return iters, int(scales)
 
+    def _options(self, init, refine, confidence) -> tuple[str, str, str]:
+        return (_check_choice(init, INITS, "init"), _check_choice(refine, REFINES, "refine"),
+                _check_choice(confidence, CONFIDENCES, "confidence"))
+
     def _prepare(self, src, tgt):
-        """Two image arrays -> (src tensor (3, S, S) float32 RGB in [0, 1], tgt tensor, src_wh, tgt_wh)."""
+        """Two image arrays -> (src ``(h, w, 3)`` float32 RGB in [0, 1], tgt, src_wh, tgt_wh)."""
         a = _rgb(src, "source")
         b = _rgb(tgt, "target")
-        S = self.image_size
-        ta = torch.from_numpy(np.ascontiguousarray(_resize(a, S).transpose(2, 0, 1)))
-        tb = torch.from_numpy(np.ascontiguousarray(_resize(b, S).transpose(2, 0, 1)))
-        return ta, tb, (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
+        return a, b, (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
+
+    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
+        """``(h, w, 3)`` float32 RGB -> ``(3, S, S)`` tensor, the network's input."""
+        return torch.from_numpy(np.ascontiguousarray(_resize(rgb, self.image_size).transpose(2, 0, 1)))
 
     def _forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int, scales: int):
         """``(B, 3, S, S)`` x 2 -> (model-frame H ``(B, 3, 3)`` float64 numpy, mask ``(B, h, w)`` or None)."""
@@ -291,7 +340,77 @@ class Aligner:
             elapsed_ms=elapsed_ms, mask=mask, device=self.device.type, precision=self.precision,
         )
 
-    def align(self, src, tgt, *, iters: int | None = None, scales: int | None = None) -> AlignResult:
+    def _initial(self, a_gray: np.ndarray, b_gray: np.ndarray, mode: str):
+        """The pre-warp for ``init=mode`` (``features`` or ``auto``): (``tgt_H_src`` from features or None,
+        the result's ``init`` dict)."""
+        est = rf.feature_init(a_gray, b_gray)
+        src_wh, tgt_wh = (a_gray.shape[1], a_gray.shape[0]), (b_gray.shape[1], b_gray.shape[0])
+        # Motion in px of a 128 x 128 frame whatever the model's size (the training range is 32 of 128).
+        return rf.choose_init(est, mode, src_wh, tgt_wh, 128)
+
+    def _coarse(self, H_model, mask, pre, src_wh, tgt_wh, iters, scales) -> AlignResult:
+        """The network's answer for one direction, composed with the pre-warp ``pre`` (or None)."""
+        if pre is None:
+            return self._result(H_model, mask, src_wh, tgt_wh, iters, scales, 0.0)
+        # The network aligned the pre-warped source, which lives in the target's frame.
+        res = self._result(H_model, mask, tgt_wh, tgt_wh, iters, scales, 0.0)
+        H = geo.compose(res.tgt_H_src, pre)
+        if not rf.is_proper(H, *src_wh):
+            raise EstimateError("the estimate is degenerate after composing with the feature-based start",
+                                hint=f"model '{self.name}'")
+        if res.mask is not None:  # back from the pre-warped frame to the source's: m(p) = m'(pre p)
+            res.mask = cv2.warpPerspective(res.mask, pre, tuple(src_wh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                           borderMode=cv2.BORDER_REPLICATE)
+        res.tgt_H_src, res.src_wh = H, tuple(src_wh)
+        return res
+
+    def _run(self, items, iters, scales, init, refine, confidence, fail) -> dict:
+        """Align prepared pairs with one network forward; ``items`` is ``[(i, a_rgb, b_rgb, a_wh, b_wh)]``.
+
+        Returns ``{i: AlignResult}`` for the pairs done; a pair's IHNError goes to ``fail(i, e)`` instead.
+        """
+        # Grayscale copies at full size, for the steps around the network (features, ECC, confidence).
+        need_gray = init != "identity" or refine != "none" or confidence != "none"
+        grays = [(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY)) if need_gray
+                 else (None, None) for _, a, b, _, _ in items]
+        plans, srcs, tgts = [], [], []
+        for (i, a, b, a_wh, b_wh), (ga, gb) in zip(items, grays):
+            pre, info = self._initial(ga, gb, init) if init != "identity" else (None, _init_info(init))
+            plans.append((pre, info))
+            srcs.append(self._tensor(a if pre is None else rf.prewarp(a, pre, b_wh)))
+            tgts.append(self._tensor(b))
+            if confidence == "full":  # the backward direction, in the same forward
+                srcs.append(self._tensor(b if pre is None else rf.prewarp(b, geo.invert(pre), a_wh)))
+                tgts.append(self._tensor(a))
+        H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
+        step = 2 if confidence == "full" else 1
+        done = {}
+        for k, ((i, a, b, a_wh, b_wh), (ga, gb), (pre, info)) in enumerate(zip(items, grays, plans)):
+            j = k * step
+            try:
+                res = self._coarse(H[j], None if mask is None else mask[j], pre, a_wh, b_wh, iters, scales)
+            except IHNError as e:
+                fail(i, e)
+                continue
+            res.init = info
+            if refine == "ecc":
+                r = rf.refine_ecc(ga, gb, res.tgt_H_src)
+                res.tgt_H_src, res.refined, res.refine_status, res.refine_detail = (
+                    r.tgt_H_src, r.refined, r.status, r.detail)
+            back = None
+            if confidence == "full":
+                try:
+                    back = self._coarse(H[j + 1], None, None if pre is None else geo.invert(pre), b_wh, a_wh,
+                                        iters, scales).tgt_H_src
+                except IHNError:
+                    back = None  # an unusable backward estimate: the forward one is not trusted (score 0)
+            if confidence != "none":
+                res.confidence = conf.assess(ga, gb, res.tgt_H_src, confidence, src_H_tgt=back)
+            done[i] = res
+        return done
+
+    def align(self, src, tgt, *, iters: int | None = None, scales: int | None = None, init: str = "identity",
+              refine: str = "none", confidence: str = "none") -> AlignResult:
         """Estimate ``tgt_H_src`` between two images.
 
         Args:
@@ -299,26 +418,37 @@ class Aligner:
                 gray ``(h, w)``, RGB ``(h, w, 3)`` or RGBA ``(h, w, 4)``.
             iters: iterations per scale (default: the aligner's).
             scales: how many of the model's scales to run (default: all).
+            init: ``identity`` (default), ``features`` or ``auto``.
+            refine: ``none`` (default) or ``ecc``.
+            confidence: ``none`` (default), ``fast`` or ``full``.
+            The defaults are the network alone (what ``ihn compare`` and ``ihn bench`` measure);
+            ``ihn align`` defaults to ``refine="ecc"`` and ``confidence="fast"``.
         Raises:
             InputError for bad images or settings, EstimateError for a non-finite or degenerate estimate.
         """
         iters, scales = self._settings(iters, scales)
+        init, refine, confidence = self._options(init, refine, confidence)
         a, b = _read(src, "source"), _read(tgt, "target")
         t0 = time.perf_counter()
-        ta, tb, src_wh, tgt_wh = self._prepare(a, b)
-        H, mask = self._forward(ta[None], tb[None], iters, scales)
-        res = self._result(H[0], None if mask is None else mask[0], src_wh, tgt_wh, iters, scales, 0.0)
+        errors = []
+        done = self._run([(0, *self._prepare(a, b))], iters, scales, init, refine, confidence,
+                         lambda i, e: errors.append(e))
+        if errors:
+            raise errors[0]
+        res = done[0]
         res.elapsed_ms = (time.perf_counter() - t0) * 1000.0
         return res
 
     def align_batch(self, pairs, *, iters: int | None = None, scales: int | None = None, batch_size: int = 16,
-                    on_error: str = "raise") -> list:
+                    on_error: str = "raise", init: str = "identity", refine: str = "none",
+                    confidence: str = "none") -> list:
         """Align many pairs, one network forward per chunk of ``batch_size`` pairs.
 
         Args:
             pairs: iterable of ``(src, tgt)``, each a path or an array as in :meth:`align`.
             on_error: ``"raise"`` (the first bad pair raises its IHNError, its index in the hint) or
                 ``"return"`` (a bad pair's slot in the answer holds its IHNError instead).
+            init, refine, confidence: as in :meth:`align`.
         Returns:
             one :class:`AlignResult` (or IHNError) per pair, in order; the same answers as
             :meth:`align` one pair at a time.
@@ -328,6 +458,7 @@ class Aligner:
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise InputError("batch_size must be >= 1")
         iters, scales = self._settings(iters, scales)
+        init, refine, confidence = self._options(init, refine, confidence)
         pairs = list(pairs)
         results: list = [None] * len(pairs)
 
@@ -355,16 +486,9 @@ class Aligner:
                     fail(i, e)
             if not prepared:
                 continue
-            H, mask = self._forward(torch.stack([p[1] for p in prepared]), torch.stack([p[2] for p in prepared]),
-                                    iters, scales)
-            done = []
-            for k, (i, _, _, src_wh, tgt_wh) in enumerate(prepared):
-                try:
-                    results[i] = self._result(H[k], None if mask is None else mask[k], src_wh, tgt_wh, iters,
-                                              scales, 0.0)
-                    done.append(i)
-                except IHNError as e:
-                    fail(i, e)
+            done = self._run(prepared, iters, scales, init, refine, confidence, fail)
+            for i, res in done.items():
+                results[i] = res
             per_pair = (time.perf_counter() - t0) * 1000.0 / len(prepared)
             for i in done:
                 results[i].elapsed_ms = per_pair

@@ -22,6 +22,7 @@ __all__ = [
     "device_option",
     "precision_option",
     "aligner_options",
+    "estimate_options",
     "load_aligner",
     "check_image_output",
     "echo_json",
@@ -29,6 +30,11 @@ __all__ = [
 
 # The model `ihn align` uses when neither --model nor --weights is given.
 DEFAULT_MODEL = "ihn-1s"
+# `ihn align`'s defaults around the network (the library's Aligner defaults to the network alone).
+# ECC refinement improved the corner error on every set measured in docs/refine.md.
+DEFAULT_INIT = "identity"
+DEFAULT_REFINE = "ecc"
+DEFAULT_CONFIDENCE = "fast"
 
 
 def model_options(f):
@@ -103,6 +109,43 @@ def aligner_options(f):
     """All the options that choose and configure the network: model, iters, scales, device, precision."""
     for deco in (precision_option, device_option, scales_option, iters_option, model_options):
         f = deco(f)
+    return f
+
+
+def estimate_options(f):
+    """``--init``, ``--refine``, ``--confidence`` and ``--min-confidence`` (None = no minimum)."""
+    f = click.option(
+        "--min-confidence",
+        type=click.FloatRange(0.0, 1.0),
+        default=None,
+        metavar="S",
+        help="Fail with exit code 9, writing no output image, when the confidence score is below S.",
+    )(f)
+    f = click.option(
+        "--confidence",
+        "confidence",
+        type=click.Choice(["none", "fast", "full"]),
+        default=DEFAULT_CONFIDENCE,
+        show_default=True,
+        help="Confidence of the answer: fast = photometric agreement (ncc); full = also the "
+        "forward-backward error (aligns both ways in one batch: twice the network's work).",
+    )(f)
+    f = click.option(
+        "--refine",
+        type=click.Choice(["none", "ecc"]),
+        default=DEFAULT_REFINE,
+        show_default=True,
+        help="ecc: refine the network's estimate with OpenCV's ECC at the images' own resolution "
+        "(capped at 1024 px), kept only when it converges and improves the agreement.",
+    )(f)
+    f = click.option(
+        "--init",
+        type=click.Choice(["auto", "identity", "features"]),
+        default=DEFAULT_INIT,
+        show_default=True,
+        help="Start for large motion: features = pre-warp with a SIFT+RANSAC estimate; auto = only "
+        "when that estimate is confident and beyond the network's training range.",
+    )(f)
     return f
 
 

@@ -6,8 +6,8 @@ import sys
 
 import click
 
-from ..errors import IHNError, InputError, ModelError
-from ._options import aligner_options, check_image_output, echo_json, load_aligner
+from ..errors import IHNError, InputError, LowConfidenceError, ModelError
+from ._options import aligner_options, check_image_output, echo_json, estimate_options, load_aligner
 
 __all__ = ["align", "result_record"]
 
@@ -22,6 +22,7 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.option("--overlay", metavar="FILE", help="Write an overlay of the warped SRC on TGT.")
 @click.option("--mask", metavar="FILE", help="Write the inlier mask, in SRC's frame (-mov models only).")
 @aligner_options
+@estimate_options
 @click.option(
     "--format",
     "fmt",
@@ -41,9 +42,28 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
     type=click.IntRange(1, 1024),
     default=16,
     show_default=True,
-    help="Pairs sent through the network at once with --batch.",
+    help="Pairs sent through the network at once with --batch (and --sequence).",
 )
-def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device, precision, fmt, batch, batch_size):
+@click.option(
+    "--sequence",
+    metavar="DIR|VIDEO",
+    default=None,
+    help="Align a sequence (a folder of images sorted by name, or a video) frame to frame and to a "
+    "reference frame; NDJSON on stdout, one line per frame.",
+)
+@click.option(
+    "--reference",
+    type=click.Choice(["first", "middle"]),
+    default="first",
+    show_default=True,
+    help="With --sequence: the frame the others are aligned to.",
+)
+@click.option("--stabilized", metavar="DIR", default=None,
+              help="With --sequence: write every frame warped into the reference frame, as DIR/NNNNNN.png.")
+@click.option("--every", type=click.IntRange(1), default=1, show_default=True, metavar="N",
+              help="With --sequence: use every N-th frame only.")
+def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device, precision, init, refine, confidence,
+          min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -56,11 +76,40 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
     order, with its 1-based "line"; a pair that fails gets an "error" field instead and the
     batch goes on. The exit status is 1 if any pair failed.
 
+    Every answer carries a "confidence" (unless --confidence none); with --min-confidence S a
+    pair whose score is below S fails with exit code 9 before any image is written (in a
+    batch: that pair's "error").
+
+    With --sequence DIR|VIDEO, consecutive frames are aligned and chained to the reference
+    frame; each frame's line has "H_to_reference" and "H_to_previous" (see the README), and the
+    speed is reported on stderr at the end.
+
     \b
       ihn align a.jpg b.jpg -o a_in_b.png
       ihn align a.jpg b.jpg | ihn warp a.jpg --matrix - -o a_in_b.png
       ihn align --batch pairs.tsv > results.ndjson
+      ihn align --sequence frames/ --stabilized stable/ > track.ndjson
     """
+    if min_confidence is not None and confidence == "none":
+        raise click.UsageError("--min-confidence needs a confidence: use --confidence fast or full")
+    estimate = {"init": init, "refine": refine, "confidence": confidence}
+    if sequence is not None:
+        if src is not None or tgt is not None or batch is not None:
+            raise click.UsageError("give either SRC TGT, --batch FILE or --sequence DIR|VIDEO")
+        for opt, value in (("-o", warped), ("--overlay", overlay), ("--mask", mask),
+                           ("--min-confidence", min_confidence)):
+            if value is not None:
+                raise click.UsageError(f"{opt} cannot be used with --sequence")
+        if fmt != "json":
+            raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
+        _align_sequence(sequence, reference, stabilized, every, batch_size, model, weights, iters, scales, device,
+                        precision, estimate)
+        return
+    for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
+                                ("--every", every, 1)):
+        if value != default:
+            raise click.UsageError(f"{opt} needs --sequence")
+
     if batch is not None:
         if src is not None or tgt is not None:
             raise click.UsageError("give either SRC TGT or --batch FILE, not both")
@@ -69,7 +118,7 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
                 raise click.UsageError(f"{opt} cannot be used with --batch (the OUTPUT column says where to write)")
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
-        _align_batch(batch, batch_size, model, weights, iters, scales, device, precision)
+        _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, estimate, min_confidence)
         return
 
     if src is None or tgt is None:
@@ -91,7 +140,8 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
             f"--mask needs a model with an inlier mask; '{aligner.name}' has none",
             hint="use a -mov model, e.g. --model ihn-mov-2s",
         )
-    result = aligner.align(src_img, tgt_img, iters=iters, scales=scales)
+    result = aligner.align(src_img, tgt_img, iters=iters, scales=scales, **estimate)
+    _check_confidence(result, min_confidence)
     outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask)
     record = result_record(src, tgt, result, outputs)
     if fmt == "json":
@@ -111,8 +161,19 @@ def result_record(source: str, target: str, result, outputs: dict) -> dict:
         "elapsed_ms": round(d["elapsed_ms"], 3),
         "device": d["device"],
         "precision": d["precision"],
+        **{k: d[k] for k in ("init", "refined", "refine_status", "confidence")},
         "outputs": outputs,
     }
+
+
+def _check_confidence(result, min_confidence) -> None:
+    """LowConfidenceError when the result's score is below ``min_confidence`` (None = no minimum)."""
+    if min_confidence is None or result.confidence is None:
+        return
+    score = result.confidence.score
+    if score < min_confidence:
+        raise LowConfidenceError(f"confidence {score:.3f} is below --min-confidence {min_confidence:g}",
+                                 hint="no output written")
 
 
 def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=None) -> dict:
@@ -138,8 +199,19 @@ def _text_summary(r: dict) -> str:
         f"target      {r['target']}  ({tw}x{th})",
         f"model       {r['model']}, {r['iters']} iterations, {r['scales']} scale(s), "
         f"{r['device']} {r['precision']}, {r['elapsed_ms']:.1f} ms",
-        "homography  (maps a source pixel to a target pixel)",
     ]
+    init = r["init"]
+    if init["mode"] != "identity":
+        motion = "-" if init["motion_px"] is None else f"{init['motion_px']:.1f} px"
+        lines.append(f"init        {init['mode']}: used {init['used']} "
+                     f"(feature inliers {init['inliers'] if init['inliers'] is not None else '-'}, motion {motion})")
+    lines.append(f"refine      {r['refine_status']}" + (" (refined)" if r["refined"] else ""))
+    c = r["confidence"]
+    if c is not None:
+        fb = "" if c["fb_error_px"] is None else f", forward-backward {c['fb_error_px']:.2f} px"
+        lines.append(f"confidence  {c['score']:.3f} (ncc {c['ncc']:.3f}, high-pass {c['ncc_highpass']:.3f}, "
+                     f"overlap {100 * c['overlap']:.0f} %{fb})")
+    lines.append("homography  (maps a source pixel to a target pixel)")
     lines += ["  " + "  ".join(f"{v:12.6g}" for v in row) for row in r["homography"]]
     lines.append("corners     source corner -> target pixel")
     src_corners = [(0, 0), (sw - 1, 0), (sw - 1, sh - 1), (0, sh - 1)]
@@ -155,7 +227,8 @@ def _text_summary(r: dict) -> str:
 # batch
 
 
-def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision) -> None:
+def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, estimate,
+                 min_confidence) -> None:
     """Run ``ihn align --batch``: stream the file, align in chunks, one NDJSON line per pair."""
     stream = _open_batch(batch)
     aligner = load_aligner(model, weights, device, precision, iters)
@@ -170,11 +243,11 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
             chunk.append(entry)
             alignable += "error" not in entry
             if alignable == batch_size:
-                failed += _run_chunk(aligner, chunk, iters, scales)
+                failed += _run_chunk(aligner, chunk, iters, scales, estimate, min_confidence)
                 total += len(chunk)
                 chunk, alignable = [], 0
         if chunk:
-            failed += _run_chunk(aligner, chunk, iters, scales)
+            failed += _run_chunk(aligner, chunk, iters, scales, estimate, min_confidence)
             total += len(chunk)
     finally:
         if batch != "-":
@@ -221,7 +294,7 @@ def _parse_line(lineno: int, raw: str) -> dict | None:
     return entry
 
 
-def _run_chunk(aligner, chunk: list, iters, scales) -> int:
+def _run_chunk(aligner, chunk: list, iters, scales, estimate, min_confidence) -> int:
     """Read, align and write one chunk of entries, print their records in order; return the failures."""
     from ..imageio import read_image
 
@@ -239,12 +312,14 @@ def _run_chunk(aligner, chunk: list, iters, scales) -> int:
     pairs = [e["images"] for e in todo]
     results = []
     if pairs:  # one forward pass for the chunk; a pair that fails gets its IHNError in its slot
-        results = aligner.align_batch(pairs, iters=iters, scales=scales, batch_size=len(pairs), on_error="return")
+        results = aligner.align_batch(pairs, iters=iters, scales=scales, batch_size=len(pairs), on_error="return",
+                                      **estimate)
     for e, result in zip(todo, results):
         if isinstance(result, IHNError):
             e["error"] = str(result)
             continue
         try:
+            _check_confidence(result, min_confidence)
             outputs = _write_outputs(result, *e["images"], warped=e["output"])
         except IHNError as err:
             e["error"] = str(err)
@@ -259,3 +334,32 @@ def _run_chunk(aligner, chunk: list, iters, scales) -> int:
             failed += 1
             echo_json({"line": e["line"], "source": e["source"], "target": e["target"], "error": e["error"]})
     return failed
+
+
+# ----------------------------------------------------------------------------------------------
+# sequence
+
+
+def _align_sequence(path, reference, stabilized, every, batch_size, model, weights, iters, scales, device,
+                    precision, estimate) -> None:
+    """Run ``ihn align --sequence``: one NDJSON line per processed frame, the speed on stderr."""
+    import time
+
+    from ..sequence import check_sequence, prepare_output_dir, run_sequence
+
+    check_sequence(path)  # bad paths fail before the model is loaded
+    if stabilized is not None:
+        prepare_output_dir(stabilized)
+    aligner = load_aligner(model, weights, device, precision, iters)
+    t0 = time.perf_counter()
+    frames = failed = 0
+    for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,
+                            batch_size=batch_size, iters=iters, scales=scales, **estimate):
+        echo_json(rec)
+        frames += 1
+        failed += "error" in rec
+    seconds = time.perf_counter() - t0
+    fps = frames / seconds if seconds > 0 else float("inf")
+    click.echo(f"{frames} frames in {seconds:.2f} s ({fps:.2f} fps)", err=True)
+    if failed:
+        raise IHNError(f"{failed} of {frames - 1} frame links failed (see their \"error\" fields; taken as identity)")

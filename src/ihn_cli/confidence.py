@@ -1,0 +1,202 @@
+"""How far to trust an estimate: photometric agreement and forward-backward consistency.
+
+The measurements, and a score that combines them:
+
+* ``ncc``: the zero-mean normalised cross-correlation between the source warped into the
+  target's frame and the target, over their overlap (target pixels whose source position is
+  inside the source), on grayscale copies shrunk to a long side of at most
+  :data:`NCC_MAX_SIDE` px. 1 = identical up to brightness and contrast, ~0 = unrelated.
+* ``ncc_highpass``: the same on high-passed copies (each minus its Gaussian blur, sigma
+  :data:`HIGHPASS_SIGMA_MODEL_PX` px of the network's 128 frame, scaled to the working size).
+  Photographs are dominated by low frequencies, so the plain ncc stays high for estimates that
+  are several pixels off (median 0.6 at 8 px of 128 in docs/refine.md); without them it drops
+  to ~0 as soon as the images are misaligned, which is what separates right from wrong.
+* ``overlap``: the overlap's share of the target's area.
+* ``fb_error_px`` (mode ``full`` only): the forward-backward error. The pair is aligned both
+  ways, ``tgt_H_src`` and ``src_H_tgt`` (the two directions go through the network in one
+  batch), and ``tgt_H_src @ src_H_tgt``, which maps the target onto itself, should be the
+  identity: the mean distance by which it moves the target's four corners, in target pixels.
+  (In :class:`ihn_cli.api.Aligner`, ``tgt_H_src`` is the answer, after ECC when it was refined,
+  and ``src_H_tgt`` the network's backward estimate, not refined: ECC's cost is not doubled.)
+
+``score`` in [0, 1] (:func:`combine`): ``1 - exp(-max(ncc_highpass, 0) / NCC_SCALE)`` (0 when
+the overlap is below :data:`MIN_OVERLAP`), times, in ``full`` mode,
+``1 / (1 + (fb / FB_SCALE_MODEL_PX)^2)`` with ``fb`` the forward-backward error re-expressed in
+the network's 128 px frame. A score of 0.5 is a high-pass ncc of about 0.14 (and no
+forward-backward error). How well the score separates right from wrong answers, and what a
+threshold keeps, is measured in ``docs/refine.md``.
+
+A network that answers the identity for everything is perfectly forward-backward consistent;
+the ncc is what catches it, which is why the score multiplies the two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+
+__all__ = [
+    "MODES",
+    "NCC_MAX_SIDE",
+    "HIGHPASS_SIGMA_MODEL_PX",
+    "NCC_SCALE",
+    "MIN_OVERLAP",
+    "FB_SCALE_MODEL_PX",
+    "Confidence",
+    "ncc",
+    "fb_error",
+    "highpass",
+    "combine",
+    "assess",
+]
+
+#: ``none``: no confidence; ``fast``: ncc only; ``full``: ncc and the forward-backward error.
+MODES = ("none", "fast", "full")
+#: Long side cap, px, of the grayscale copies ncc is computed on.
+NCC_MAX_SIDE = 512
+#: The high-pass filter's sigma, px of the 128 px frame.
+HIGHPASS_SIGMA_MODEL_PX = 4.0
+#: The high-pass ncc at which the photometric part of the score is 1 - 1/e (0.63).
+NCC_SCALE = 0.2
+#: Below this share of the target's area in the overlap, ncc is not trusted (score 0).
+MIN_OVERLAP = 0.05
+#: The forward-backward error, px of the 128 px frame, at which the score is halved.
+FB_SCALE_MODEL_PX = 5.0
+# Fewer valid pixels than this, or a flat image, and ncc is undefined: reported as 0.
+_MIN_PIXELS = 16
+
+
+@dataclass
+class Confidence:
+    """One estimate's confidence (see the module's docstring for each field)."""
+
+    mode: str
+    score: float
+    ncc: float
+    ncc_highpass: float
+    overlap: float
+    fb_error_px: float | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "mode": self.mode,
+            "score": float(self.score),
+            "ncc": float(self.ncc),
+            "ncc_highpass": float(self.ncc_highpass),
+            "overlap": float(self.overlap),
+            "fb_error_px": None if self.fb_error_px is None else float(self.fb_error_px),
+        }
+
+
+def ncc(src_img, tgt_img, tgt_H_src, *, max_side: int | None = None) -> tuple[float, float]:
+    """Photometric agreement of an estimate.
+
+    Args:
+        src_img, tgt_img: the images (any layout ``to_rgb_float`` takes, or ``(h, w)`` float32 gray).
+        tgt_H_src: ``(3, 3)`` in the images' own pixels.
+        max_side: shrink the gray copies to this long side first (None = as they are).
+    Returns:
+        ``(ncc, overlap)``: the zero-mean normalised cross-correlation on the overlap, in [-1, 1]
+        (0.0 when undefined: fewer than 16 overlapping pixels, or no contrast), and the overlap's
+        share of the target's area, in [0, 1].
+    """
+    from .refine import gray_float
+
+    src_wh = (int(np.shape(src_img)[1]), int(np.shape(src_img)[0]))
+    tgt_wh = (int(np.shape(tgt_img)[1]), int(np.shape(tgt_img)[0]))
+    s, _ = gray_float(src_img, max_side)
+    t, _ = gray_float(tgt_img, max_side)
+    H = geo.resize_H(np.asarray(tgt_H_src, np.float64), src_wh, (s.shape[1], s.shape[0]), tgt_wh,
+                     (t.shape[1], t.shape[0]))
+    if not np.all(np.isfinite(H)):
+        return 0.0, 0.0
+    size = (t.shape[1], t.shape[0])
+    warped = cv2.warpPerspective(s, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    # A target pixel is in the overlap when all its interpolation taps come from inside the source.
+    inside = cv2.warpPerspective(np.ones_like(s), H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                 borderValue=0)
+    valid = inside > 0.999
+    n = int(valid.sum())
+    overlap = n / float(t.size)
+    if n < _MIN_PIXELS:
+        return 0.0, overlap
+    a = warped[valid].astype(np.float64)
+    b = t[valid].astype(np.float64)
+    a -= a.mean()
+    b -= b.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    if not np.isfinite(den) or den < 1e-12 * n:
+        return 0.0, overlap
+    value = float((a * b).sum() / den)
+    return (value if np.isfinite(value) else 0.0), overlap
+
+
+def fb_error(tgt_H_src, src_H_tgt, tgt_wh) -> float:
+    """Forward-backward error: the mean distance, target pixels, by which ``tgt_H_src @ src_H_tgt``
+    (target -> source -> target) moves the four corners of the ``tgt_wh = (w, h)`` target.
+    0 for an exact inverse pair; ``inf`` when the product is not finite."""
+    P = np.asarray(tgt_H_src, np.float64) @ np.asarray(src_H_tgt, np.float64)
+    w, h = int(tgt_wh[0]), int(tgt_wh[1])
+    c = geo.image_corners(h, w)
+    with np.errstate(all="ignore"):
+        moved = geo.project(P, c)
+        err = float(np.mean(np.linalg.norm(moved - c, axis=1)))
+    return err if np.isfinite(err) else float("inf")
+
+
+def highpass(gray: np.ndarray, sigma: float) -> np.ndarray:
+    """``gray`` minus its Gaussian blur of ``sigma`` px (reflected border): ``(h, w)`` float32."""
+    g = np.asarray(gray, np.float32)
+    return g - cv2.GaussianBlur(g, (0, 0), float(sigma), borderType=cv2.BORDER_REFLECT)
+
+
+def combine(ncc_highpass: float, overlap: float, fb_error_px: float | None = None, tgt_wh=None) -> float:
+    """The score in [0, 1] from the measurements (see the module's docstring)."""
+    if overlap < MIN_OVERLAP:
+        return 0.0
+    score = 1.0 - float(np.exp(-max(float(ncc_highpass), 0.0) / NCC_SCALE))
+    if fb_error_px is not None:
+        if not np.isfinite(fb_error_px):
+            return 0.0
+        fb_model = fb_error_px * 128.0 / max(int(tgt_wh[0]), int(tgt_wh[1]))
+        score /= 1.0 + (fb_model / FB_SCALE_MODEL_PX) ** 2
+    return float(min(max(score, 0.0), 1.0))
+
+
+def assess(src_img, tgt_img, tgt_H_src, mode: str = "fast", src_H_tgt=None) -> Confidence | None:
+    """The :class:`Confidence` of ``tgt_H_src`` (None for mode ``none``).
+
+    Args:
+        src_img, tgt_img: the images (any layout ``to_rgb_float`` takes, or ``(h, w)`` float32 gray).
+        tgt_H_src: ``(3, 3)`` in the images' own pixels.
+        mode: ``fast`` (the two ncc) or ``full`` (and the forward-backward error; needs ``src_H_tgt``,
+            the pair's estimate in the other direction, or None when that one failed: score 0).
+    """
+    from .refine import gray_float
+
+    if mode not in MODES:
+        raise ValueError(f"unknown confidence mode {mode!r}")
+    if mode == "none":
+        return None
+    src_wh = (int(np.shape(src_img)[1]), int(np.shape(src_img)[0]))
+    tgt_wh = (int(np.shape(tgt_img)[1]), int(np.shape(tgt_img)[0]))
+    s, _ = gray_float(src_img, NCC_MAX_SIDE)
+    t, _ = gray_float(tgt_img, NCC_MAX_SIDE)
+    # The small copies stand in for the images: H re-expressed between their frames.
+    H = geo.resize_H(np.asarray(tgt_H_src, np.float64), src_wh, (s.shape[1], s.shape[0]), tgt_wh,
+                     (t.shape[1], t.shape[0]))
+    value, overlap = ncc(s, t, H)
+    sigma_s = HIGHPASS_SIGMA_MODEL_PX * max(s.shape) / 128.0
+    sigma_t = HIGHPASS_SIGMA_MODEL_PX * max(t.shape) / 128.0
+    value_hp, _ = ncc(highpass(s, sigma_s), highpass(t, sigma_t), H)
+    fb = None
+    if mode == "full":
+        fb = float("inf") if src_H_tgt is None else fb_error(tgt_H_src, src_H_tgt, tgt_wh)
+    score = combine(value_hp, overlap, fb, tgt_wh)
+    if fb is not None and not np.isfinite(fb):
+        fb = None  # JSON has no infinity; the score (0) says it
+    return Confidence(mode, score, value, value_hp, overlap, fb)

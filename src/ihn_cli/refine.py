@@ -1,0 +1,369 @@
+"""Around the network: a feature-based start for large motion, and ECC refinement at full resolution.
+
+IHN sees both images at 128 x 128, so its answer is only as precise as that frame (an error of
+1 px there is 8 px on a 1024 px photo), and it was trained on corner motions of at most
++-32 px of 128 (a quarter of the image). This module adds the two classical steps that fix
+each limit:
+
+* :func:`feature_init` (before the network): SIFT (or ORB) + RANSAC on the images themselves.
+  For motion beyond the training range the source is pre-warped with this estimate, the network
+  aligns the pre-warped pair, and the two are composed (see :mod:`ihn_cli.api`).
+* :func:`refine_ecc` (after the network): OpenCV's ``findTransformECC`` with
+  ``MOTION_HOMOGRAPHY``, started from the network's estimate, on grayscale float32 copies of
+  the images at their own resolution (capped, see below), coarse to fine. A guard keeps the
+  coarse estimate when ECC fails, diverges, or lowers the photometric agreement.
+
+Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
+target pixel it shows; pixel centres at integer coordinates; sizes ``(w, h)``.
+
+ECC's direction
+---------------
+``findTransformECC(template, input, W)`` finds the warp ``W`` that maps a *template* pixel to
+the *input* pixel it corresponds to (``input(W x) ~ template(x)``). With the **source as the
+template and the target as the input**, ``W`` is exactly ``tgt_H_src``, so the network's estimate
+goes in as the start and the answer comes out as the result, with no inversion. (Target pixels
+outside the overlap are ignored by OpenCV: it warps a validity mask of the input along.)
+
+Working size and pyramid
+------------------------
+Each image is shrunk (area averaging) so that its long side is at most ``max_side``
+(:data:`MAX_SIDE` = 1024 px); the answer is converted back to the images' own pixels with
+:func:`ihn_cli.geometry.resize_H`. ECC then runs coarse to fine on a pyramid of halvings of the
+working size, as long as the coarsest long side stays >= ``min_level_side``
+(:data:`MIN_LEVEL_SIDE` = 160 px): 1024 -> 512 -> 256 for a 1024 px photo, one level for 128 px.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+
+__all__ = [
+    "MAX_SIDE",
+    "MIN_LEVEL_SIDE",
+    "ECC_ITERS",
+    "ECC_EPS",
+    "GAUSS_FILT_SIZE",
+    "MAX_SHIFT_MODEL_PX",
+    "FEATURE_MIN_INLIERS",
+    "AUTO_MOTION_PX",
+    "RefineResult",
+    "FeatureEstimate",
+    "gray_float",
+    "pyramid_factors",
+    "refine_ecc",
+    "feature_init",
+    "model_frame_motion",
+    "choose_init",
+    "prewarp",
+    "is_proper",
+]
+
+log = logging.getLogger("ihn_cli")
+
+#: Largest long side, px, at which ECC (and the feature detector) works; bigger images are shrunk.
+MAX_SIDE = 1024
+#: The coarsest pyramid level keeps a long side of at least this many px.
+MIN_LEVEL_SIDE = 160
+#: ECC's termination: at most this many iterations per level, or a correlation gain below ECC_EPS.
+ECC_ITERS = 50
+ECC_EPS = 1e-6
+#: ECC's Gaussian pre-filter (kernel size, odd; 1 = none). OpenCV's default is 5; 1 measured better
+#: on every set of docs/refine.md (5 leaves a bias of about 0.1 px on 128 px pairs).
+GAUSS_FILT_SIZE = 1
+#: Divergence guard: ECC may move a corner at most this far from the start, in px of the
+#: network's 128 px frame (scaled to the target's long side: 64 px on a 1024 px target).
+MAX_SHIFT_MODEL_PX = 8.0
+#: A feature estimate is trusted with at least this many RANSAC inliers (and 25 % of the matches).
+FEATURE_MIN_INLIERS = 12
+FEATURE_MIN_INLIER_RATIO = 0.25
+#: ``init="auto"`` uses the features when they move a corner by more than this, px of the 128 frame.
+AUTO_MOTION_PX = 24.0
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def gray_float(img, max_side: int | None = None) -> tuple[np.ndarray, float]:
+    """An image (any layout :func:`ihn_cli.imageio.to_rgb_float` takes) as ``(h', w')`` float32 gray
+    in [0, 1], shrunk by area averaging so that its long side is at most ``max_side``.
+
+    Returns ``(gray, factor)`` with ``factor = w' / w`` (1.0 when not shrunk).
+    """
+    from .imageio import to_rgb_float
+
+    a = np.asarray(img)
+    if a.ndim == 2 and a.dtype == np.float32:
+        gray = a
+    else:
+        gray = cv2.cvtColor(to_rgb_float(a), cv2.COLOR_RGB2GRAY)
+    h, w = gray.shape
+    if max_side is None or max(h, w) <= max_side:
+        return np.ascontiguousarray(gray), 1.0
+    f = max_side / max(h, w)
+    size = (max(1, round(w * f)), max(1, round(h * f)))
+    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA), size[0] / w
+
+
+def _resized(gray: np.ndarray, factor: float) -> np.ndarray:
+    if factor == 1.0:
+        return gray
+    h, w = gray.shape
+    return cv2.resize(gray, (max(1, round(w * factor)), max(1, round(h * factor))), interpolation=cv2.INTER_AREA)
+
+
+def _wh(a: np.ndarray) -> tuple[int, int]:
+    return int(a.shape[1]), int(a.shape[0])
+
+
+def pyramid_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE) -> list[float]:
+    """The pyramid's scale factors, coarse to fine, for a working image of ``long_side`` px:
+    halvings while the level's long side stays >= ``min_level_side``; always ends with 1.0."""
+    factors = [1.0]
+    while long_side * factors[0] / 2 >= min_level_side:
+        factors.insert(0, factors[0] / 2)
+    return factors
+
+
+def is_proper(H, w: int, h: int) -> bool:
+    """Whether ``H`` is finite and keeps the ``w x h`` source's corners a convex, clockwise
+    (not mirrored) quadrilateral in front of the camera (``w > 0`` at every corner)."""
+    H = np.asarray(H, np.float64)
+    if H.shape != (3, 3) or not np.all(np.isfinite(H)):
+        return False
+    ph = np.c_[geo.image_corners(h, w), np.ones(4)] @ H.T
+    z = ph[:, 2] * np.sign(ph[0, 2])
+    if ph[0, 2] == 0 or np.any(z <= 0):
+        return False
+    c = ph[:, :2] / ph[:, 2:3]
+    e = np.roll(c, -1, axis=0) - c
+    n = np.roll(e, -1, axis=0)
+    return bool(np.all(e[:, 0] * n[:, 1] - e[:, 1] * n[:, 0] > 0))
+
+
+def _corner_shift(H_a, H_b, w: int, h: int) -> float:
+    """The largest distance between where ``H_a`` and ``H_b`` send the ``w x h`` source's corners."""
+    c = geo.image_corners(h, w)
+    return float(np.max(np.linalg.norm(geo.project(H_a, c) - geo.project(H_b, c), axis=1)))
+
+
+# ----------------------------------------------------------------------------------------------
+# ECC
+
+
+@dataclass
+class RefineResult:
+    """What :func:`refine_ecc` did.
+
+    Attributes:
+        tgt_H_src: ``(3, 3)`` float64, the refined estimate, or the start when it was not kept.
+        refined: whether the ECC result was kept.
+        status: ``"ok"`` (kept); ``"failed"`` (ECC raised, or gave a non-finite or degenerate
+            warp); ``"diverged"`` (a corner moved more than the limit from the start);
+            ``"worse"`` (the photometric agreement went down).
+        detail: one line that says why, for logs.
+        ncc_before, ncc_after: zero-mean normalised cross-correlation on the overlap at the
+            working size (Gaussian pre-filtered as ECC sees it), at the start and at the ECC
+            result (None where not computed).
+        shift_px: the largest corner move from the start, target pixels (None when ECC failed).
+        levels: pyramid levels run; elapsed_ms: wall time.
+    """
+
+    tgt_H_src: np.ndarray
+    refined: bool
+    status: str
+    detail: str
+    ncc_before: float | None = None
+    ncc_after: float | None = None
+    shift_px: float | None = None
+    levels: int = 0
+    elapsed_ms: float = 0.0
+
+
+def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_level_side: int = MIN_LEVEL_SIDE,
+               iters: int = ECC_ITERS, eps: float = ECC_EPS, gauss_filt_size: int = GAUSS_FILT_SIZE,
+               max_shift_px: float | None = None) -> RefineResult:
+    """Refine ``tgt_H_src`` with ECC (``MOTION_HOMOGRAPHY``), coarse to fine, with a guard.
+
+    Args:
+        src_img, tgt_img: the images at their own size (any layout ``to_rgb_float`` takes, or
+            ``(h, w)`` float32 gray in [0, 1]).
+        tgt_H_src: ``(3, 3)`` the start (the network's estimate), in the images' own pixels.
+        max_side: long-side cap of the working copies; min_level_side: see :func:`pyramid_factors`.
+        iters, eps: ECC's termination per level (``TERM_CRITERIA_COUNT | EPS``).
+        gauss_filt_size: ECC's Gaussian pre-filter size (odd; 1 = none).
+        max_shift_px: the divergence limit in target pixels; None = :data:`MAX_SHIFT_MODEL_PX`
+            scaled from 128 to the target's long side.
+    Returns:
+        a :class:`RefineResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
+    """
+    t0 = time.perf_counter()
+    H0 = geo.normalize(np.asarray(tgt_H_src, np.float64))
+    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
+    src_g, _ = gray_float(src_img, max_side)
+    tgt_g, _ = gray_float(tgt_img, max_side)
+    if max_shift_px is None:
+        max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
+
+    def done(H, refined, status, detail, **kw):
+        if not refined:
+            log.debug("ECC refinement not kept: %s", detail)
+        return RefineResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0, **kw)
+
+    factors = pyramid_factors(max(src_g.shape + tgt_g.shape), min_level_side)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iters), float(eps))
+    H = H0  # in the images' own pixels between levels
+    try:
+        for f in factors:
+            s, t = _resized(src_g, f), _resized(tgt_g, f)
+            W0 = geo.resize_H(H, src_wh, _wh(s), tgt_wh, _wh(t)).astype(np.float32)
+            _, W = cv2.findTransformECC(s, t, W0, cv2.MOTION_HOMOGRAPHY, criteria, None, int(gauss_filt_size))
+            H = geo.resize_H(W.astype(np.float64), _wh(s), src_wh, _wh(t), tgt_wh)
+    except cv2.error as e:
+        why = " ".join(str(e).split()).split(" error: ")[-1]
+        return done(H0, False, "failed", f"ECC raised: {why}", levels=len(factors))
+    if not is_proper(H, *src_wh):
+        return done(H0, False, "failed", "ECC gave a non-finite or degenerate warp", levels=len(factors))
+    shift = _corner_shift(H0, H, *src_wh)
+    if shift > max_shift_px:
+        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
+                    shift_px=shift, levels=len(factors))
+
+    # The guard's photometric check, on the finest level as ECC saw it (same pre-filter).
+    from .confidence import ncc
+
+    k = int(gauss_filt_size)
+    blur = (lambda a: cv2.GaussianBlur(a, (k, k), 0)) if k > 1 else (lambda a: a)  # noqa: E731
+    s, t = blur(src_g), blur(tgt_g)
+    before = ncc(s, t, geo.resize_H(H0, src_wh, _wh(s), tgt_wh, _wh(t)))[0]
+    after = ncc(s, t, geo.resize_H(H, src_wh, _wh(s), tgt_wh, _wh(t)))[0]
+    if after < before:
+        return done(H0, False, "worse", f"agreement went down (ncc {before:.4f} -> {after:.4f})",
+                    ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
+    return done(H, True, "ok", f"ncc {before:.4f} -> {after:.4f}, corners moved up to {shift:.2f} px",
+                ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
+
+
+# ----------------------------------------------------------------------------------------------
+# feature-based initial estimate
+
+
+@dataclass
+class FeatureEstimate:
+    """A feature-based ``tgt_H_src`` (images' own pixels), or why there is none.
+
+    Attributes:
+        tgt_H_src: ``(3, 3)`` float64, or None when no usable model was found.
+        matches: ratio-test matches; inliers: RANSAC inliers among them.
+        confident: enough inliers (>= :data:`FEATURE_MIN_INLIERS` and >= 25 % of the matches) and
+            a proper (finite, not mirrored, not degenerate) homography.
+        elapsed_ms: wall time.
+    """
+
+    tgt_H_src: np.ndarray | None
+    matches: int
+    inliers: int
+    confident: bool
+    elapsed_ms: float = 0.0
+
+
+_RATIO = 0.75
+_RANSAC_PX = 3.0  # at the working size
+
+
+def _detector(kind: str):
+    if kind == "sift":
+        return cv2.SIFT_create(), cv2.NORM_L2
+    if kind == "orb":
+        return cv2.ORB_create(nfeatures=2000), cv2.NORM_HAMMING
+    raise ValueError(f"unknown feature kind {kind!r} (sift or orb)")
+
+
+def feature_init(src_img, tgt_img, *, kind: str = "sift", max_side: int = MAX_SIDE) -> FeatureEstimate:
+    """SIFT (or ORB) + Lowe's ratio test (0.75) + RANSAC (3 px at the working size, 2000
+    iterations, confidence 0.995) on 8-bit gray copies shrunk to ``max_side``.
+
+    SIFT and ORB are rotation invariant, so this finds rotations up to 180 degrees and motions far
+    beyond IHN's training range, where the images have enough texture.
+
+    Returns a :class:`FeatureEstimate` with ``tgt_H_src`` in the images' own pixels.
+    """
+    t0 = time.perf_counter()
+    detector, norm = _detector(kind)
+    src_g, _ = gray_float(src_img, max_side)
+    tgt_g, _ = gray_float(tgt_img, max_side)
+    to8 = lambda g: np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)  # noqa: E731
+    kp_s, des_s = detector.detectAndCompute(to8(src_g), None)
+    kp_t, des_t = detector.detectAndCompute(to8(tgt_g), None)
+
+    def none(matches=0, inliers=0):
+        return FeatureEstimate(None, matches, inliers, False, (time.perf_counter() - t0) * 1000.0)
+
+    if des_s is None or des_t is None or len(kp_s) < 4 or len(kp_t) < 2:
+        return none()
+    knn = cv2.BFMatcher(norm).knnMatch(des_s, des_t, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < _RATIO * m[1].distance]
+    if len(good) < 4:
+        return none(len(good))
+    ps = np.float32([kp_s[m.queryIdx].pt for m in good])
+    pt = np.float32([kp_t[m.trainIdx].pt for m in good])
+    W, inl = cv2.findHomography(ps, pt, cv2.RANSAC, _RANSAC_PX, maxIters=2000, confidence=0.995)
+    if W is None or W.shape != (3, 3) or not np.all(np.isfinite(W)) or abs(W[2, 2]) < 1e-12:
+        return none(len(good))
+    n_in = int(inl.sum()) if inl is not None else 0
+    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
+    H = geo.resize_H(geo.normalize(W), _wh(src_g), src_wh, _wh(tgt_g), tgt_wh)
+    confident = (n_in >= FEATURE_MIN_INLIERS and n_in >= FEATURE_MIN_INLIER_RATIO * len(good)
+                 and is_proper(H, *src_wh))
+    return FeatureEstimate(H, len(good), n_in, bool(confident), (time.perf_counter() - t0) * 1000.0)
+
+
+def model_frame_motion(tgt_H_src, src_wh, tgt_wh, size: int = 128) -> float:
+    """How far ``tgt_H_src`` moves the corners in the network's ``size x size`` frame: the largest
+    absolute corner displacement coordinate (the paper's ``rho`` measure), px."""
+    Hm = geo.image_to_model_H(np.asarray(tgt_H_src, np.float64), src_wh, tgt_wh, (size, size))
+    return float(np.max(np.abs(geo.H_to_disp(Hm, size, size))))
+
+
+def choose_init(est: FeatureEstimate | None, mode: str, src_wh, tgt_wh, size: int = 128,
+                motion_px: float = AUTO_MOTION_PX) -> tuple[np.ndarray | None, dict]:
+    """The pre-warp for ``init=mode`` from a feature estimate (None for ``identity``).
+
+    ``features``: the estimate whenever it is confident; ``auto``: only when it is confident and
+    :func:`model_frame_motion` exceeds ``motion_px`` (in the ``size`` frame); else no pre-warp.
+
+    Returns ``(tgt_H_src or None, info)`` with ``info = {"mode", "used", "inliers", "motion_px"}``
+    (``used`` is ``"features"`` or ``"identity"``; inliers / motion_px None where not measured).
+    """
+    info = {"mode": mode, "used": "identity", "inliers": None, "motion_px": None}
+    if mode == "identity" or est is None:
+        return None, info
+    if mode not in ("features", "auto"):
+        raise ValueError(f"unknown init mode {mode!r}")
+    info["inliers"] = int(est.inliers)
+    if not est.confident:
+        return None, info
+    info["motion_px"] = model_frame_motion(est.tgt_H_src, src_wh, tgt_wh, size)
+    if mode == "features" or info["motion_px"] > motion_px:
+        info["used"] = "features"
+        return est.tgt_H_src, info
+    return None, info
+
+
+def prewarp(src_rgb: np.ndarray, tgt_H_src, tgt_wh) -> np.ndarray:
+    """The source seen in the target's frame (``(h_t, w_t, C)``, the source's dtype): the input
+    the network gets after a feature-based start. Outside the source, the border is mirrored
+    (``BORDER_REFLECT``), as in the training pairs of :mod:`ihn_cli.data`."""
+    w, h = int(tgt_wh[0]), int(tgt_wh[1])
+    out = cv2.warpPerspective(np.ascontiguousarray(src_rgb), np.asarray(tgt_H_src, np.float64), (w, h),
+                              flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    if src_rgb.ndim == 3 and out.ndim == 2:
+        out = out[:, :, None]
+    return out

@@ -1,0 +1,281 @@
+"""Align a sequence of frames (a folder of images or a video) to one reference frame.
+
+Consecutive frames are aligned pairwise (frame ``k`` as the source, the previous processed frame
+as the target: ``prev_H_k`` maps a pixel of frame ``k`` to the previous frame's pixel), and the
+links are chained to the reference frame (:func:`chain_to_reference`):
+
+* reference ``first``: ``ref_H_k = ref_H_{k-1} @ prev_H_k``;
+* reference ``middle``: the same after the middle frame, and ``ref_H_k = ref_H_{k+1} @ inv(prev_H_{k+1})``
+  before it.
+
+Each processed frame gives one record (a JSON-able dict, see :func:`run_sequence`); with a
+stabilised-output folder, each frame is also warped into the reference frame's pixels
+(``ref_H_k``, at the reference frame's size) and written there as ``NNNNNN.png`` (the frame's index),
+atomically. With reference ``first`` the records stream out as the frames are aligned; with
+``middle`` they come once every link is known (the frames are then read a second time for the
+stabilised output).
+
+A link whose estimate fails (a non-finite or degenerate network answer) is reported in its
+frame's record (``error``) and taken as the identity, so that the chain goes on.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .errors import IHNError, InputError, OutputError
+
+__all__ = ["VIDEO_EXTS", "REFERENCES", "Frame", "check_sequence", "read_frames", "chain_to_reference", "prepare_output_dir",
+           "run_sequence"]
+
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".ogv")
+REFERENCES = ("first", "middle")
+
+
+@dataclass
+class Frame:
+    """One frame: its 0-based index in the whole sequence (every frame counted, processed or not),
+    the image (as read: RGB or gray, uint8 or uint16), its file name (folders) and its time in
+    seconds (videos: index / fps)."""
+
+    index: int
+    image: np.ndarray
+    file: str | None = None
+    time_s: float | None = None
+
+
+def _check_every(every) -> int:
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise InputError(f"every must be an integer >= 1, not {every!r}")
+    return int(every)
+
+
+def check_sequence(path) -> Path:
+    """``path`` as a Path when it is a folder or a file with a video extension, else InputError."""
+    p = Path(os.fspath(path))
+    if p.is_dir():
+        return p
+    if not p.exists():
+        raise InputError(f"sequence not found: '{p}'")
+    if p.suffix.lower() not in VIDEO_EXTS:
+        raise InputError(f"not a folder or a video: '{p}'", hint="video extensions: " + ", ".join(VIDEO_EXTS))
+    return p
+
+
+def read_frames(path, every: int = 1) -> Iterator[Frame]:
+    """The frames of ``path``: a folder (its images sorted by name) or a video file (read with
+    ``cv2.VideoCapture``, converted to RGB); only every ``every``-th frame (indices 0, N, 2N, ...).
+
+    Raises:
+        InputError: a missing path, a folder without images, a video that cannot be opened or
+            has no frames, or an unreadable image in the folder.
+    """
+    every = _check_every(every)
+    p = check_sequence(path)
+    if p.is_dir():
+        from .data import list_images
+        from .imageio import read_image
+
+        files = list_images(str(p))
+        if not files:
+            raise InputError(f"no images in folder '{p}'")
+        for k, f in enumerate(files):
+            if k % every == 0:
+                yield Frame(k, read_image(f), file=f, time_s=None)
+        return
+    cap = cv2.VideoCapture(str(p))
+    try:
+        if not cap.isOpened():
+            raise InputError(f"cannot open video '{p}'")
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        k = 0
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            if k % every == 0:
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr.ndim == 3 else bgr
+                yield Frame(k, rgb, file=None, time_s=(k / fps) if fps and fps > 0 else None)
+            k += 1
+        if k == 0:
+            raise InputError(f"no frames could be read from video '{p}'")
+    finally:
+        cap.release()
+
+
+def chain_to_reference(prev_H: list, ref: int) -> list[np.ndarray]:
+    """Compose consecutive links into homographies to the reference.
+
+    Args:
+        prev_H: ``n`` entries; ``prev_H[k]`` (``(3, 3)``, ``k >= 1``) maps processed frame ``k``'s
+            pixels to frame ``k - 1``'s; ``prev_H[0]`` is ignored.
+        ref: the reference's position in ``0 .. n-1``.
+    Returns:
+        ``ref_H_k`` for every ``k`` (``(3, 3)`` float64, normalised; the identity at ``ref``).
+    """
+    n = len(prev_H)
+    if not 0 <= ref < n:
+        raise ValueError(f"reference {ref} outside 0..{n - 1}")
+    out: list = [None] * n
+    out[ref] = np.eye(3)
+    for k in range(ref + 1, n):
+        out[k] = geo.compose(out[k - 1], prev_H[k])
+    for k in range(ref - 1, -1, -1):
+        out[k] = geo.compose(out[k + 1], geo.invert(prev_H[k + 1]))
+    return out
+
+
+def prepare_output_dir(folder) -> Path:
+    """Make sure the stabilised-output folder exists (created if missing; its parent must exist).
+
+    Raises OutputError when it cannot be used."""
+    d = Path(os.fspath(folder))
+    if d.exists() and not d.is_dir():
+        raise OutputError(f"cannot write to '{d}': it is not a directory")
+    if not d.exists():
+        if not d.parent.is_dir():
+            raise OutputError(f"cannot create '{d}': directory '{d.parent}' does not exist")
+        try:
+            d.mkdir()
+        except OSError as e:
+            raise OutputError(f"cannot create '{d}': {e.strerror or e}") from None
+    return d
+
+
+def _stabilize(frame: Frame, ref_H: np.ndarray, ref_wh, folder: Path) -> str:
+    from .imageio import write_image
+    from .render import warp_image
+
+    path = folder / f"{frame.index:06d}.png"
+    write_image(path, warp_image(frame.image, ref_H, ref_wh))
+    return str(path)
+
+
+def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, error) -> dict:
+    h, w = frame.image.shape[:2]
+    rec = {
+        "frame": frame.index,
+        "file": frame.file,
+        "time_s": frame.time_s,
+        "size": [int(w), int(h)],
+        "reference": ref_index,
+        "previous": prev_index,
+        "H_to_reference": np.asarray(ref_H, np.float64).tolist(),
+        "H_to_previous": None if prev_H is None else np.asarray(prev_H, np.float64).tolist(),
+        "confidence": None,
+        "refined": None,
+        "refine_status": None,
+        "elapsed_ms": None,
+        "stabilized": None,
+    }
+    if result is not None:
+        d = result.to_dict()
+        rec.update(confidence=d["confidence"], refined=d["refined"], refine_status=d["refine_status"],
+                   elapsed_ms=round(d["elapsed_ms"], 3))
+    if error is not None:
+        rec["error"] = error
+    return rec
+
+
+def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, stabilized=None,
+                 batch_size: int = 8, **align_kw) -> Iterator[dict]:
+    """Align the frames of ``path`` to the reference frame; yield one record per processed frame.
+
+    Args:
+        aligner: an :class:`ihn_cli.api.Aligner`.
+        path: a folder of images or a video file (see :func:`read_frames`).
+        reference: ``first`` or ``middle`` (the middle one of the processed frames).
+        every: process every N-th frame only.
+        stabilized: a folder for the stabilised frames (see :func:`prepare_output_dir`), or None.
+        batch_size: consecutive pairs sent through the network at once.
+        align_kw: ``iters``, ``scales``, ``init``, ``refine``, ``confidence`` for ``align_batch``.
+    Yields:
+        ``{"frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
+        "H_to_previous", "confidence", "refined", "refine_status", "elapsed_ms", "stabilized"}``
+        (plus ``"error"`` for a failed link), in frame order. The reference frame's
+        ``H_to_reference`` is the identity; the first frame has no previous one (null fields).
+    """
+    if reference not in REFERENCES:
+        raise InputError(f"unknown reference {reference!r}", hint="use first or middle")
+    every = _check_every(every)
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise InputError("batch_size must be >= 1")
+    out_dir = None if stabilized is None else prepare_output_dir(stabilized)
+
+    if reference == "first":
+        yield from _run_first(aligner, path, every, out_dir, batch_size, align_kw)
+        return
+
+    # middle: all the links first (no images kept), then the records, then the stabilised frames.
+    links = list(_links(aligner, path, every, batch_size, align_kw))
+    ref = len(links) // 2
+    chain = chain_to_reference([ln[2] if ln[2] is not None else np.eye(3) for ln in links], ref)
+    ref_frame = links[ref][0]
+    ref_wh = (ref_frame.image.shape[1], ref_frame.image.shape[0])
+    records = []
+    for k, (frame, prev_index, prev_H, result, error) in enumerate(links):
+        records.append(_record(frame, ref_frame.index, prev_index, chain[k], prev_H, result, error))
+    if out_dir is not None:
+        for k, frame in enumerate(read_frames(path, every)):
+            records[k]["stabilized"] = _stabilize(frame, chain[k], ref_wh, out_dir)
+    yield from records
+
+
+def _links(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
+    """``(frame, previous index, prev_H or None, AlignResult or None, error or None)`` per frame,
+    the frame's pixels replaced by a 0-stride array of its shape (to keep memory flat)."""
+    for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw):
+        shape = frame.image.shape
+        if result is not None:
+            result.mask = None  # a full-size array per frame otherwise (-mov models)
+        light = Frame(frame.index, np.broadcast_to(np.zeros((), frame.image.dtype), shape), frame.file,
+                      frame.time_s)
+        yield light, prev_index, prev_H, result, error
+
+
+def _aligned(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
+    """Frames with their link to the previous processed frame, aligned ``batch_size`` pairs at a time."""
+    frames = read_frames(path, every)
+    prev = next(frames, None)
+    if prev is None:
+        return
+    yield prev, None, None, None, None
+    while True:
+        chunk = []
+        for frame in frames:
+            chunk.append(frame)
+            if len(chunk) == batch_size:
+                break
+        if not chunk:
+            return
+        targets = [prev, *chunk[:-1]]
+        results = aligner.align_batch([(f.image, t.image) for f, t in zip(chunk, targets)],
+                                      batch_size=len(chunk), on_error="return", **align_kw)
+        for f, t, res in zip(chunk, targets, results):
+            if isinstance(res, IHNError):
+                yield f, t.index, None, None, str(res)
+            else:
+                yield f, t.index, res.tgt_H_src, res, None
+        prev = chunk[-1]
+
+
+def _run_first(aligner, path, every, out_dir, batch_size, align_kw) -> Iterator[dict]:
+    ref_H = None
+    ref_index = ref_wh = None
+    for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw):
+        if ref_H is None:  # the reference itself
+            ref_H, ref_index = np.eye(3), frame.index
+            ref_wh = (frame.image.shape[1], frame.image.shape[0])
+        else:
+            ref_H = geo.compose(ref_H, prev_H if prev_H is not None else np.eye(3))
+        rec = _record(frame, ref_index, prev_index, ref_H, prev_H, result, error)
+        if out_dir is not None:
+            rec["stabilized"] = _stabilize(frame, ref_H, ref_wh, out_dir)
+        yield rec

@@ -1,0 +1,176 @@
+"""Confidence: forward-backward error, ncc and overlap, the score, the Aligner's modes, --min-confidence."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+from cli_support import ihn, make_pair, make_weights
+from torch import nn
+
+from ihn_cli import confidence as conf
+from ihn_cli import geometry as geo
+from ihn_cli.api import Aligner
+from ihn_cli.model import PRESETS
+from test_refine import pair_with, texture
+
+W, H = 160, 120
+H_TRUE = geo.disp_to_H(np.array([[4.0, -3.0], [-5.0, 2.0], [3.0, 6.0], [-2.0, -4.0]]), H, W)
+
+
+def T(dx, dy=0.0):
+    return np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1.0]])
+
+
+def test_fb_error():
+    assert conf.fb_error(H_TRUE, geo.invert(H_TRUE), (W, H)) == pytest.approx(0.0, abs=1e-9)
+    # The backward estimate off by a 2 px translation: every target corner comes back 2 px away.
+    assert conf.fb_error(H_TRUE, geo.invert(H_TRUE) @ T(2.0), (W, H)) == pytest.approx(2.0, abs=1e-9)
+    # In target pixels: 1.5 px off in the source, seen through a scale of 2, is 3 px in the target.
+    S2 = np.diag([2.0, 2.0, 1.0])
+    assert conf.fb_error(S2, T(1.5) @ np.linalg.inv(S2), (2 * W, 2 * H)) == pytest.approx(3.0, abs=1e-9)
+    assert conf.fb_error(np.zeros((3, 3)), np.eye(3), (W, H)) == float("inf")
+
+
+def test_ncc_aligned_misaligned_unrelated_and_overlap():
+    src, tgt = pair_with(H_TRUE, H, W)
+    value, overlap = conf.ncc(src, tgt, H_TRUE)
+    assert value > 0.98 and 0.8 < overlap <= 1.0
+    off, _ = conf.ncc(src, tgt, H_TRUE @ T(6.0, -4.0))
+    assert off < 0.6
+    other = texture(H, W, seed=9)
+    assert abs(conf.ncc(src, other, H_TRUE)[0]) < 0.1
+    # Brightness and contrast do not matter.
+    dim = (tgt.astype(np.float32) * 0.5 + 20).astype(np.uint8)
+    assert conf.ncc(src, dim, H_TRUE)[0] > 0.97
+    # Overlap: the identity on equal sizes covers everything; half the width shifted out, half.
+    assert conf.ncc(tgt, tgt, np.eye(3)) == (pytest.approx(1.0), 1.0)
+    assert conf.ncc(tgt, tgt, T(W / 2))[1] == pytest.approx(0.5, abs=0.01)
+    assert conf.ncc(tgt, tgt, T(10 * W))[1] == 0.0 and conf.ncc(tgt, tgt, T(10 * W))[0] == 0.0
+    flat = np.full((H, W), 77, np.uint8)
+    assert conf.ncc(flat, tgt, np.eye(3))[0] == 0.0
+
+
+def test_assess_and_score():
+    src, tgt = pair_with(H_TRUE, H, W)
+    good = conf.assess(src, tgt, H_TRUE, "fast")
+    bad = conf.assess(src, tgt, H_TRUE @ T(6.0, -4.0), "fast")
+    assert good.mode == "fast" and good.fb_error_px is None
+    assert good.score > 0.95 and bad.score < 0.5 and good.ncc_highpass > 0.9 and bad.ncc_highpass < 0.2
+    assert good.score == pytest.approx(1 - np.exp(-good.ncc_highpass / conf.NCC_SCALE))
+    full = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE))
+    assert full.fb_error_px == pytest.approx(0.0, abs=1e-9) and full.score == pytest.approx(good.score)
+    # The forward-backward factor halves the score at FB_SCALE_MODEL_PX px of the 128 frame.
+    fb_px = conf.FB_SCALE_MODEL_PX * W / 128
+    half = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE) @ T(fb_px))
+    assert half.fb_error_px == pytest.approx(fb_px) and half.score == pytest.approx(good.score / 2)
+    failed = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=None)
+    assert failed.score == 0.0 and failed.fb_error_px is None
+    assert conf.assess(src, tgt, H_TRUE, "none") is None
+    assert conf.combine(0.9, conf.MIN_OVERLAP / 2) == 0.0
+    d = json.loads(json.dumps(good.to_dict()))
+    assert list(d) == ["mode", "score", "ncc", "ncc_highpass", "overlap", "fb_error_px"]
+
+
+class TwoWay(nn.Module):
+    """Answers ``H`` for even batch items and ``H^-1`` for odd ones (a perfectly consistent network)."""
+
+    def __init__(self, H):
+        super().__init__()
+        self.H = torch.as_tensor(np.asarray(H, np.float32))
+        self.Hi = torch.as_tensor(np.linalg.inv(H).astype(np.float32))
+        self.batches = []
+
+    def forward(self, src, tgt, iters=6, scales=None):
+        B = src.shape[0]
+        self.batches.append(B)
+        out = torch.stack([self.H if k % 2 == 0 else self.Hi for k in range(B)])
+        return {"H": out, "disp": torch.zeros(B, 4, 2), "disps": [], "mask": None}
+
+
+def test_full_confidence_runs_both_directions_in_one_forward():
+    Hm = geo.disp_to_H(np.array([[3.0, -2.0], [5.0, 4.0], [-6.0, 7.0], [2.0, -3.0]]), 128, 128)
+    net = TwoWay(Hm)
+    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu")
+    src, tgt = texture(H, W, 1), texture(H, W, 2)
+    res = al.align(src, tgt, confidence="full")
+    assert net.batches == [2]  # one forward, both directions
+    assert res.confidence.mode == "full" and res.confidence.fb_error_px == pytest.approx(0.0, abs=1e-3)
+    al.align_batch([(src, tgt)] * 3, confidence="full", batch_size=3)
+    assert net.batches[-1] == 6
+    res = al.align(src, tgt, confidence="fast")
+    assert net.batches[-1] == 1 and res.confidence.fb_error_px is None
+    assert al.align(src, tgt, confidence="none").confidence is None
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    path = tmp_path_factory.mktemp("w") / "tiny.pt"
+    make_weights(path, "ihn-1s", name="tiny-1s")
+    return str(path)
+
+
+@pytest.fixture()
+def pair(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    make_pair(tmp_path)
+    return "a.png", "b.png"
+
+
+def test_cli_min_confidence_exits_9_and_writes_nothing(pair, weights, tmp_path):
+    # The score never exceeds 1 - exp(-1 / NCC_SCALE) = 0.993, so a minimum of 0.999 always fails.
+    assert conf.combine(1.0, 1.0) < 0.999
+    r = ihn(["align", *pair, "--weights", weights, "--iters", 2, "-o", "w.png", "--overlay", "o.png",
+             "--min-confidence", "0.999"])
+    assert r.exit_code == 9
+    assert re.fullmatch(r"Error: confidence \d\.\d{3} is below --min-confidence 0\.999 \(no output written\)\n",
+                        r.stderr), r.stderr
+    assert r.stdout == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png"]  # no output, no temporary file
+    # A minimum of 0 always passes and the file is written.
+    r = ihn(["align", *pair, "--weights", weights, "--iters", 2, "-o", "w.png", "--min-confidence", "0"])
+    assert r.exit_code == 0, r.stderr
+    assert (tmp_path / "w.png").exists()
+    r = ihn(["align", *pair, "--weights", weights, "--confidence", "none", "--min-confidence", "0.5"])
+    assert r.exit_code == 2 and "--min-confidence needs a confidence" in r.stderr
+
+
+def test_cli_json_has_the_new_fields(pair, weights):
+    r = ihn(["align", *pair, "--weights", weights, "--iters", 2, "--refine", "ecc", "--confidence", "full",
+             "--init", "auto"])
+    assert r.exit_code == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["init"]["mode"] == "auto" and rec["init"]["used"] in ("identity", "features")
+    assert isinstance(rec["refined"], bool) and rec["refine_status"] in ("ok", "failed", "diverged", "worse")
+    c = rec["confidence"]
+    assert c["mode"] == "full" and 0.0 <= c["score"] <= 1.0 and isinstance(c["fb_error_px"], float)
+    assert -1.0 <= c["ncc"] <= 1.0 and 0.0 <= c["overlap"] <= 1.0
+    r = ihn(["align", *pair, "--weights", weights, "--iters", 2, "--confidence", "none", "--refine", "none"])
+    rec = json.loads(r.stdout)
+    assert rec["confidence"] is None and rec["refine_status"] == "off" and rec["refined"] is False
+    r = ihn(["align", *pair, "--weights", weights, "--iters", 2, "--format", "text", "--confidence", "full"])
+    assert r.exit_code == 0 and re.search(r"^confidence  \d\.\d{3} \(ncc ", r.stdout, re.M)
+
+
+def test_cli_batch_low_confidence_is_that_pair_error(pair, weights, tmp_path):
+    with open("pairs.tsv", "w") as f:
+        f.write("a.png\tb.png\tw1.png\nb.png\ta.png\tw2.png\n")
+    r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights, "--iters", 2, "--min-confidence", "0.999"])
+    assert r.exit_code == 1
+    assert r.stderr == 'Error: 2 of 2 pairs failed (see their "error" fields)\n'
+    recs = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [rec["line"] for rec in recs] == [1, 2]
+    for rec in recs:
+        assert re.fullmatch(r"confidence \d\.\d{3} is below --min-confidence 0\.999 \(no output written\)",
+                            rec["error"])
+    assert not (tmp_path / "w1.png").exists() and not (tmp_path / "w2.png").exists()
+    r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights, "--iters", 2, "--min-confidence", "0"])
+    assert r.exit_code == 0, r.stderr
+    assert (tmp_path / "w1.png").exists() and (tmp_path / "w2.png").exists()

@@ -1,0 +1,184 @@
+"""Sequences: reading frames, chaining links to the reference, stabilised output, ``ihn align --sequence``."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from cli_support import ihn, make_weights
+from torch import nn
+
+from ihn_cli import geometry as geo
+from ihn_cli import sequence as sq
+from ihn_cli.api import Aligner
+from ihn_cli.errors import InputError, OutputError
+from ihn_cli.model import PRESETS
+from test_refine import texture
+
+FW, FH = 96, 80  # frame size
+N = 6  # frames
+
+
+def pan(k: int) -> np.ndarray:
+    """``big_H_frame`` of frame k: where frame k's pixels sit in the big texture (a slow pan with a
+    slight rotation)."""
+    th = np.deg2rad(0.4 * k)
+    return np.array([[np.cos(th), -np.sin(th), 40 + 2.0 * k], [np.sin(th), np.cos(th), 30 + 1.0 * k], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory):
+    """N frames panned across a texture, as PNG files whose names sort in frame order."""
+    d = tmp_path_factory.mktemp("frames")
+    big = texture(200, 240, seed=6)
+    for k in range(N):
+        f = cv2.warpPerspective(big, pan(k), (FW, FH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        cv2.imwrite(str(d / f"f{k:03d}.png"), f[:, :, ::-1])
+    (d / "notes.txt").write_text("not an image")
+    return d
+
+
+def true_ref_H(k: int, ref: int) -> np.ndarray:
+    """``ref_H_k``: frame k's pixel -> the reference frame's pixel showing the same texture point."""
+    return geo.compose(np.linalg.inv(pan(ref)), pan(k))
+
+
+class Constant(nn.Module):
+    def __init__(self, H):
+        super().__init__()
+        self.H = torch.as_tensor(np.asarray(H, np.float32))
+
+    def forward(self, src, tgt, iters=6, scales=None):
+        B = src.shape[0]
+        return {"H": self.H.expand(B, 3, 3).clone(), "disp": torch.zeros(B, 4, 2), "disps": [], "mask": None}
+
+
+def test_chain_to_reference_is_the_product_of_the_links():
+    rng = np.random.default_rng(0)
+    links = [None] + [geo.disp_to_H(rng.uniform(-3, 3, (4, 2)), FH, FW) for _ in range(4)]
+    first = sq.chain_to_reference(links, 0)
+    np.testing.assert_array_equal(first[0], np.eye(3))
+    np.testing.assert_allclose(first[3], geo.normalize(links[1] @ links[2] @ links[3]), atol=1e-12)
+    mid = sq.chain_to_reference(links, 2)
+    np.testing.assert_allclose(mid[4], geo.normalize(links[3] @ links[4]), atol=1e-12)
+    np.testing.assert_allclose(mid[0], geo.normalize(np.linalg.inv(links[1] @ links[2])), atol=1e-12)
+    for k in range(5):  # one chain is the other seen from another frame
+        np.testing.assert_allclose(mid[k], geo.compose(mid[0], first[k]), atol=1e-9)
+
+
+def test_read_frames_folder_every_and_errors(frames_dir, tmp_path):
+    frames = list(sq.read_frames(frames_dir, every=2))
+    assert [f.index for f in frames] == [0, 2, 4]
+    assert [f.file.rsplit("/", 1)[-1] for f in frames] == ["f000.png", "f002.png", "f004.png"]
+    assert frames[0].image.shape == (FH, FW, 3) and frames[0].time_s is None
+    with pytest.raises(InputError, match="^sequence not found"):
+        list(sq.read_frames(tmp_path / "nope"))
+    with pytest.raises(InputError, match="^no images in folder"):
+        list(sq.read_frames(tmp_path))
+    (tmp_path / "x.txt").write_text("x")
+    with pytest.raises(InputError, match="^not a folder or a video"):
+        list(sq.read_frames(tmp_path / "x.txt"))
+    (tmp_path / "bad.avi").write_bytes(b"not a video")
+    with pytest.raises(InputError, match="bad.avi"):
+        list(sq.read_frames(tmp_path / "bad.avi"))
+
+
+def test_read_frames_video(frames_dir, tmp_path):
+    path = str(tmp_path / "v.avi")
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (FW, FH))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video")
+    for f in sq.read_frames(frames_dir):
+        vw.write(f.image[:, :, ::-1].copy())
+    vw.release()
+    frames = list(sq.read_frames(path, every=3))
+    assert [f.index for f in frames] == [0, 3]
+    assert frames[1].time_s == pytest.approx(0.3) and frames[0].file is None
+    ref = cv2.imread(str(frames_dir / "f003.png"))[:, :, ::-1].astype(int)
+    got = frames[1].image.astype(int)
+    # JPEG-compressed (this fine colour texture loses ~11 levels), but in RGB order and the right frame.
+    diff = np.abs(got - ref).mean()
+    assert diff < 0.5 * np.abs(got - ref[:, :, ::-1]).mean() and diff < 15
+    other = cv2.imread(str(frames_dir / "f004.png"))[:, :, ::-1].astype(int)
+    assert diff < 0.5 * np.abs(got - other).mean()
+
+
+def test_composition_exact_with_a_constant_network(frames_dir):
+    Hm = geo.disp_to_H(np.array([[1.0, -0.5], [0.5, 1.0], [-1.0, 0.5], [0.5, -1.0]]), 128, 128)
+    Hm = Hm.astype(np.float32).astype(np.float64)  # what the network answers, exactly
+    al = Aligner(Constant(Hm), dict(PRESETS["ihn-1s"]), device="cpu")
+    link = geo.model_to_image_H(Hm, (FW, FH), (FW, FH))
+    for reference, ref in (("first", 0), ("middle", N // 2)):
+        recs = list(sq.run_sequence(al, frames_dir, reference=reference, batch_size=4, confidence="none"))
+        assert [r["frame"] for r in recs] == list(range(N))
+        assert all(r["reference"] == ref for r in recs)
+        assert recs[0]["previous"] is None and recs[0]["H_to_previous"] is None
+        for k, r in enumerate(recs):
+            want = np.linalg.matrix_power(link, k - ref) if k >= ref else np.linalg.matrix_power(
+                np.linalg.inv(link), ref - k)
+            np.testing.assert_allclose(r["H_to_reference"], geo.normalize(want), atol=1e-9)
+            if k:
+                assert r["previous"] == k - 1
+                np.testing.assert_allclose(r["H_to_previous"], link, atol=1e-12)
+                # H_to_ref of k is H_to_ref of k-1 times the link, exactly as composed.
+                np.testing.assert_allclose(r["H_to_reference"],
+                                           geo.compose(recs[k - 1]["H_to_reference"], r["H_to_previous"]),
+                                           atol=1e-9)
+        json.dumps(recs, allow_nan=False)
+
+
+def test_pan_recovered_and_stabilized(frames_dir, tmp_path):
+    # An identity "network" + ECC: the links are recovered from the images; their chain must match the pan.
+    al = Aligner(Constant(np.eye(3)), dict(PRESETS["ihn-1s"]), device="cpu")
+    out = tmp_path / "stable"
+    recs = list(sq.run_sequence(al, frames_dir, reference="middle", stabilized=out, every=1, batch_size=2,
+                                refine="ecc", confidence="fast"))
+    ref = N // 2
+    for k, r in enumerate(recs):
+        assert geo.corner_error(np.array(r["H_to_reference"]), true_ref_H(k, ref), FH, FW) < 0.1, k
+        if k:
+            assert r["refined"] is True and r["refine_status"] == "ok" and r["confidence"]["score"] > 0.9
+        assert r["stabilized"] == str(out / f"{k:06d}.png")
+    # Every stabilised frame shows the reference frame where it overlaps it.
+    reference = cv2.imread(str(frames_dir / f"f{ref:03d}.png")).astype(int)
+    for k in (0, N - 1):
+        st = cv2.imread(str(out / f"{k:06d}.png")).astype(int)
+        assert st.shape == reference.shape
+        inner = (slice(15, FH - 15), slice(15, FW - 15))
+        assert np.abs(st[inner] - reference[inner]).mean() < 4
+    with pytest.raises(OutputError, match="does not exist"):
+        list(sq.run_sequence(al, frames_dir, stabilized=tmp_path / "no" / "dir"))
+
+
+def test_cli_sequence(frames_dir, tmp_path):
+    w = str(tmp_path / "tiny.pt")
+    make_weights(w, "ihn-1s", name="tiny-1s")
+    out = tmp_path / "st"
+    r = ihn(["align", "--sequence", frames_dir, "--weights", w, "--iters", 2, "--every", 2, "--stabilized", out,
+             "--confidence", "full"])
+    assert r.exit_code == 0, r.stderr
+    assert re.fullmatch(r"3 frames in \d+\.\d\d s \(\d+\.\d\d fps\)\n", r.stderr), r.stderr
+    recs = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [rec["frame"] for rec in recs] == [0, 2, 4] and [rec["previous"] for rec in recs] == [None, 0, 2]
+    assert list(recs[1]) == ["frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
+                             "H_to_previous", "confidence", "refined", "refine_status", "elapsed_ms", "stabilized"]
+    assert recs[1]["size"] == [FW, FH] and recs[1]["confidence"]["mode"] == "full"
+    np.testing.assert_allclose(recs[2]["H_to_reference"],
+                               geo.compose(recs[1]["H_to_reference"], recs[2]["H_to_previous"]), atol=1e-9)
+    assert sorted(p.name for p in out.iterdir()) == ["000000.png", "000002.png", "000004.png"]
+
+    for args, msg in ((["a.png", "b.png"], "give either SRC TGT"), (["-o", "x.png"], "-o cannot be used"),
+                      (["--min-confidence", "0.5"], "--min-confidence cannot be used")):
+        r = ihn(["align", "--sequence", frames_dir, *args])
+        assert r.exit_code == 2 and msg in r.stderr
+    r = ihn(["align", "a.png", "b.png", "--every", "2"])
+    assert r.exit_code == 2 and "--every needs --sequence" in r.stderr
+    # Fails before any work: the weights file does not exist either (that would be exit 7).
+    r = ihn(["align", "--sequence", tmp_path / "missing", "--weights", tmp_path / "none.pt"])
+    assert r.exit_code == 3 and r.stderr == f"Error: sequence not found: '{tmp_path / 'missing'}'\n"
+    r = ihn(["align", "--sequence", frames_dir, "--stabilized", tmp_path / "no" / "dir", "--weights", w])
+    assert r.exit_code == 4 and "does not exist" in r.stderr
