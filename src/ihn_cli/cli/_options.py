@@ -8,11 +8,9 @@ from __future__ import annotations
 
 import functools
 import json
-from pathlib import Path
 
 import click
 
-from ..errors import OutputError
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -67,7 +65,7 @@ def iters_option(f):
     return click.option(
         "--iters",
         "-k",
-        type=click.IntRange(1, 64),
+        type=click.IntRange(1, 1000),  # the paper shows IHN stable at 100
         default=None,
         metavar="K",
         help="Iterations per scale (default: the model's, usually 6).",
@@ -101,7 +99,7 @@ def precision_option(f):
         type=click.Choice(["fp32", "bf16"]),
         default="fp32",
         show_default=True,
-        help="Numeric precision of the network (bf16 is for GPUs).",
+        help="Numeric precision of the network: bf16 autocast is faster on GPUs and on CPUs with AMX/AVX512-BF16.",
     )(f)
 
 
@@ -169,15 +167,9 @@ def check_image_output(path: str | None) -> None:
     """
     if path is None:
         return
-    from ..imageio import WRITE_EXTENSIONS
+    from ..imageio import check_output_path
 
-    p = Path(path)
-    if p.suffix.lower() not in WRITE_EXTENSIONS:
-        what = f"extension '{p.suffix}'" if p.suffix else "no extension"
-        supported = ", ".join(WRITE_EXTENSIONS)
-        raise OutputError(f"cannot write '{p}': unknown image format ({what}); supported: {supported}")
-    if not p.parent.is_dir():
-        raise OutputError(f"cannot write '{p}': directory '{p.parent}' does not exist")
+    check_output_path(path)
 
 
 def echo_json(obj) -> None:
