@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from cli_support import ihn, make_weights
 
+from ihn_cli.errors import ModelError
 from ihn_cli.evaluate import random_texture
 from ihn_cli.weights import registry_path
 
@@ -162,3 +163,18 @@ def test_compare_errors(weights, image_dir, tmp_path):
     assert r.exit_code == 4 and "unknown image format" in r.stderr
     r = ihn(["compare", tmp_path / "no-such-dir", "--methods", "sift"])
     assert r.exit_code == 3 and "not a directory" in r.stderr
+
+
+def test_compare_method_suffixes(weights, image_dir):
+    from ihn_cli.evaluate import resolve_method
+
+    m = resolve_method(f"ihn:{weights}+ecc", device="cpu")
+    assert m.options == {"refine": "ecc"} and m.label == "tiny-1s+ecc" and m.aligner is not None
+    assert resolve_method(f"ihn:{weights}+features+ecc", device="cpu").options == {"init": "features", "refine": "ecc"}
+    with pytest.raises(ModelError, match="apply to IHN methods only"):
+        resolve_method("sift+ecc")
+    r = ihn(["compare", image_dir, "--methods", f"ihn:{weights},ihn:{weights}+ecc", "--pairs-per-image", 1,
+             "--device", "cpu", "--json"])
+    assert r.exit_code == 0, r.stderr
+    coarse, refined = json.loads(r.stdout)["methods"]
+    assert refined["label"] == "tiny-1s+ecc" and refined["n"] == coarse["n"] == 2

@@ -511,21 +511,28 @@ class Method:
         label: the name in tables and plots.
         aligner: the :class:`ihn_cli.api.Aligner` of an IHN method, else None.
         estimate: a baseline's function, else None.
+        options: keyword options of ``Aligner.align_batch`` (``refine``, ``init``) for IHN methods.
     """
 
     spec: str
     label: str
     aligner: object = None
     estimate: Callable | None = None
+    options: dict = field(default_factory=dict)
 
     @property
     def kind(self) -> str:
         return "ihn" if self.aligner is not None else "baseline"
 
 
+# IHN method suffixes: ``ihn-1s+ecc`` = the network then ECC refinement; ``+features`` = SIFT start.
+METHOD_SUFFIXES = {"ecc": {"refine": "ecc"}, "features": {"init": "features"}, "auto": {"init": "auto"}}
+
+
 def resolve_method(spec: str, *, device="auto", precision: str = "fp32", iters: int | None = None) -> Method:
     """A method from its name: a baseline (``sift``, ``orb``, ``magsac``), a registered model
-    (``ihn-1s``, ... see ``ihn models``) or ``ihn:PATH`` (a weights file).
+    (``ihn-1s``, ... see ``ihn models``) or ``ihn:PATH`` (a weights file); an IHN method may end in
+    ``+ecc`` (refine with ECC), ``+features`` or ``+auto`` (the ``--init`` modes), e.g. ``ihn-1s+ecc``.
 
     Raises:
         ModelError: an unknown name, or a registered model without trained weights.
@@ -536,6 +543,16 @@ def resolve_method(spec: str, *, device="auto", precision: str = "fp32", iters: 
     spec = spec.strip()
     if spec in BASELINES:
         return Method(spec, BASELINE_LABELS[spec], estimate=BASELINES[spec])
+    base, suffixes = spec, []
+    while "+" in base and base.rsplit("+", 1)[1] in METHOD_SUFFIXES:
+        base, suffix = base.rsplit("+", 1)
+        suffixes.insert(0, suffix)
+    if suffixes:
+        method = resolve_method(base, device=device, precision=precision, iters=iters)
+        if method.aligner is None:
+            raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto apply to IHN methods only")
+        options = {k: v for suffix in suffixes for k, v in METHOD_SUFFIXES[suffix].items()}
+        return Method(spec, f"{method.label}+{'+'.join(suffixes)}", aligner=method.aligner, options=options)
     if spec.startswith("ihn:"):
         path = spec[len("ihn:"):]
         if not path:
@@ -619,7 +636,8 @@ def run_method(method: Method, pairs: PairSet, *, iters: int | None = None, batc
             idx = list(range(start, min(start + batch_size, n)))
             chunk = [(pairs.src[i], pairs.tgt[i]) for i in idx]
             t0 = time.perf_counter()
-            results = method.aligner.align_batch(chunk, iters=iters, batch_size=len(chunk), on_error="return")
+            results = method.aligner.align_batch(chunk, iters=iters, batch_size=len(chunk), on_error="return",
+                                                 **method.options)
             seconds += time.perf_counter() - t0
             for i, r in zip(idx, results):
                 if isinstance(r, EstimateError):

@@ -59,7 +59,8 @@ class Estimator(nn.Module):
                 flow = (proj - grid).view(B, h, w, 2).permute(0, 3, 1, 2)  # channels-last, like the window
                 coords = proj.transpose(1, 2).reshape(B, 2, h, w)
                 window = corr.lookup(coords)
-            delta, mask = self.gma(torch.cat([window, flow], dim=1))
+            # The GMA may hold bf16 weights (inference without autocast): feed it its own dtype.
+            delta, mask = self.gma(torch.cat([window, flow], dim=1).to(self.gma.head.weight.dtype))
             disp = disp + delta.float()
             disps.append(disp)
         return disps, mask
@@ -104,7 +105,8 @@ class IHN(nn.Module):
         two = scales == 2
         B = src.shape[0]
         # One encoder pass over both images (normalisation is per image, so this equals two passes).
-        pair = torch.cat([src, tgt]).contiguous(memory_format=torch.channels_last)
+        dtype = self.encoder.proj_q.weight.dtype  # fp32, or bf16 for a model cast with .bfloat16()
+        pair = torch.cat([src, tgt]).to(dtype).contiguous(memory_format=torch.channels_last)
         fq, fh = self.encoder(pair, half=two)
         fq_s, fq_t = fq[:B], fq[B:]
         fh_s = fh[:B] if two else None
@@ -116,7 +118,8 @@ class IHN(nn.Module):
             H1 = H.detach()
             with _no_autocast(src.device.type):
                 tgt_w = warp_by_H(tgt.float(), H1)
-            _, fh_t = self.encoder(tgt_w.contiguous(memory_format=torch.channels_last), quarter=False, half=True)
+            tgt_w = tgt_w.to(dtype).contiguous(memory_format=torch.channels_last)
+            _, fh_t = self.encoder(tgt_w, quarter=False, half=True)
             res, mask = self.est2(fh_s, fh_t, iters, S)
             with _no_autocast(src.device.type):
                 composed = [geo.H_to_disp(geo.compose(H1, geo.disp_to_H(d, S, S)), S, S) for d in res]
