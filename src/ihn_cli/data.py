@@ -156,6 +156,11 @@ def make_pair(img: np.ndarray, rng: np.random.Generator, opts: PairOptions, img_
     return src, tgt, disp
 
 
+def _to_nchw(images) -> np.ndarray:
+    """``n`` x ``(S, S, 3)`` uint8 -> ``(n, 3, S, S)`` float32 in [0, 1], the network's input."""
+    return np.stack(images).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+
+
 class PairSource:
     """Deterministic pairs from a set of 320x240 images: ``batch(seed, index, n)`` is the same on every call."""
 
@@ -172,8 +177,7 @@ class PairSource:
     def batch(self, seed: int, start: int, n: int):
         """Pairs ``start .. start+n-1``: ``(src (n,3,S,S) float32 [0,1], tgt, disp (n,4,2))`` as numpy."""
         srcs, tgts, disps = zip(*(self.pair(seed, start + k) for k in range(n)))
-        to = lambda xs: np.stack(xs).transpose(0, 3, 1, 2).astype(np.float32) / 255.0  # noqa: E731
-        return to(srcs), to(tgts), np.stack(disps)
+        return _to_nchw(srcs), _to_nchw(tgts), np.stack(disps)
 
 
 def eval_pairs(images: list[np.ndarray], per_image: int, seed: int, opts: PairOptions | None = None):
@@ -185,5 +189,4 @@ def eval_pairs(images: list[np.ndarray], per_image: int, seed: int, opts: PairOp
             rng = np.random.default_rng([seed, i, k])
             s, t, d = make_pair(img, rng, opts)
             srcs.append(s), tgts.append(t), disps.append(d)
-    to = lambda xs: np.stack(xs).transpose(0, 3, 1, 2).astype(np.float32) / 255.0  # noqa: E731
-    return to(srcs), to(tgts), np.stack(disps)
+    return _to_nchw(srcs), _to_nchw(tgts), np.stack(disps)
