@@ -16,6 +16,7 @@ import signal
 import time
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
@@ -126,6 +127,9 @@ class Trainer:
         self.cfg = cfg
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
+        # OpenCV's own thread pool fights torch's for the same cores: a batch of 8 pairs took
+        # 113 ms with it and 1.9 ms without, next to a running training step.
+        cv2.setNumThreads(1)
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         if self.world > 1 and cfg.device.startswith("cuda"):
