@@ -496,7 +496,7 @@ def decide(ecc_summary, confident, kept) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--val", default="/work/shared/photos/val")
+    p.add_argument("--val", default="../shared/photos/val")
     p.add_argument("--per-image", type=int, default=8, help="pairs per validation photo (128 px sets)")
     p.add_argument("--seed", type=int, default=RNG_SEED)
     p.add_argument("--weights", default=None, help="a trained weights file for the init and cost sections")
