@@ -26,10 +26,6 @@ class InstanceNorm(nn.Module):
         return F.group_norm(x, x.shape[1], eps=1e-5)
 
 
-def instance_norm(c: int) -> nn.Module:
-    return InstanceNorm()
-
-
 class ResidualBlock(nn.Module):
     """Two 3x3 conv + instance norm + ReLU, with a 1x1 shortcut when the width changes."""
 
@@ -38,8 +34,8 @@ class ResidualBlock(nn.Module):
         self.conv1 = nn.Conv2d(cin, cout, 3, padding=1)
         self.conv2 = nn.Conv2d(cout, cout, 3, padding=1)
         # Instance norm: the two images of a pair are normalised alike whatever the batch size.
-        self.norm1 = instance_norm(cout)
-        self.norm2 = instance_norm(cout)
+        self.norm1 = InstanceNorm()
+        self.norm2 = InstanceNorm()
         self.skip = None if cin == cout else nn.Conv2d(cin, cout, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -66,7 +62,7 @@ class Encoder(nn.Module):
     def __init__(self, dim: int = 256, widths=(64, 64, 128), half: bool = False):
         super().__init__()
         c0, c1, c2 = widths
-        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), instance_norm(c0), nn.ReLU(inplace=True))
+        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), InstanceNorm(), nn.ReLU(inplace=True))
         self.unit1 = BasicUnit(c0, c1)  # shared by both scales
         self.unit2 = BasicUnit(c1, c2)
         self.proj_q = nn.Conv2d(c2, dim, 1)
