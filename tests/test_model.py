@@ -6,7 +6,7 @@ import torch
 
 from ihn_cli import geometry as geo
 from ihn_cli.model import PRESETS, build_model
-from ihn_cli.model.corr import CorrVolume
+from ihn_cli.model.corr import BandCorrVolume, CorrVolume
 from ihn_cli.model.ihn import warp_by_H
 
 
@@ -127,6 +127,56 @@ def test_fast_lookup_equals_grid_sample_reference():
     fast, ref = corr.lookup(coords), corr.lookup_reference(coords)
     assert fast.shape == ref.shape == (2, 162, 16, 16)
     assert torch.allclose(fast, ref, atol=1e-5)
+
+
+def _grid(B, H, W):
+    ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    return torch.stack([xs, ys]).float()[None].expand(B, -1, -1, -1)
+
+
+def test_fast_lookup_gradient_equals_reference_gradient():
+    # The lookups share one gradient buffer (model.corr.Level); autograd's own path is the oracle.
+    torch.manual_seed(2)
+    fs = torch.randn(2, 8, 10, 12, requires_grad=True)
+    ft = torch.randn(2, 8, 10, 12, requires_grad=True)
+    coords = [_grid(2, 10, 12) + torch.randn(2, 2, 10, 12) * 3 for _ in range(3)]
+    w = torch.randn(2, 162, 10, 12)
+
+    def grads(fast):
+        v = CorrVolume(fs, ft, radius=4)
+        look = v.lookup if fast else v.lookup_reference
+        loss = sum((look(c) * w).sum() * (k + 1) for k, c in enumerate(coords))
+        return torch.autograd.grad(loss, [fs, ft])
+
+    for a, b in zip(grads(True), grads(False)):
+        assert a.abs().max() > 0.1 and torch.allclose(a, b, atol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(2, 24, 24), (1, 20, 28)])
+def test_band_volume_equals_all_pairs_inside_the_band(shape):
+    B, H, W = shape
+    torch.manual_seed(3)
+    fs = torch.randn(B, 16, H, W, requires_grad=True)
+    ft = torch.randn(B, 16, H, W, requires_grad=True)
+    near = [_grid(B, H, W) + torch.empty(B, 2, H, W).uniform_(-6, 4) for _ in range(2)]
+    w = torch.randn(B, 162, H, W)
+    full, band = CorrVolume(fs, ft, 4), BandCorrVolume(fs, ft, 4, margin=16, tile=8)
+    for c in near:
+        assert torch.allclose(band.lookup(c), full.lookup(c), atol=1e-5)
+    gf = torch.autograd.grad(sum((full.lookup(c) * w).sum() for c in near), [fs, ft])
+    gb = torch.autograd.grad(sum((band.lookup(c) * w).sum() for c in near), [fs, ft])
+    for a, b in zip(gf, gb):
+        assert torch.allclose(a, b, atol=1e-4)
+    # Far outside the band the windows differ (read as zero), which is the point of the band.
+    fs, ft = torch.randn(1, 16, 16, 48), torch.randn(1, 16, 16, 48)
+    far = _grid(1, 16, 48) - torch.tensor([10.0, 0.0]).view(1, 2, 1, 1)
+    a, b = BandCorrVolume(fs, ft, 4, margin=16, tile=8).lookup(far), CorrVolume(fs, ft, 4).lookup(far)
+    assert not torch.allclose(a, b, atol=1e-3)
+
+
+def test_band_volume_refuses_misaligned_margin():
+    with pytest.raises(ValueError):
+        BandCorrVolume(torch.randn(1, 4, 8, 8), torch.randn(1, 4, 8, 8), 4, margin=12, tile=8)
 
 
 def test_instance_norm_kernels_agree():

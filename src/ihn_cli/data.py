@@ -187,6 +187,8 @@ def eval_pairs(images: list[np.ndarray], per_image: int, seed: int, opts: PairOp
     for i, img in enumerate(images):
         for k in range(per_image):
             rng = np.random.default_rng([seed, i, k])
-            s, t, d = make_pair(img, rng, opts)
+            # Moving objects come from another image of the set, never the pair's own.
+            donor = images[(i + 1 + k) % len(images)] if opts.moving_objects and len(images) > 1 else None
+            s, t, d = make_pair(img, rng, opts, donor=donor)
             srcs.append(s), tgts.append(t), disps.append(d)
     return _to_nchw(srcs), _to_nchw(tgts), np.stack(disps)

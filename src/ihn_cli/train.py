@@ -176,7 +176,8 @@ class Trainer:
         self.val = None
         if cfg.val:
             vimgs, _ = D.load_folder(cfg.val)
-            self.val = D.eval_pairs(vimgs, cfg.val_per_image, seed=1234, opts=D.PairOptions(rho=cfg.rho))
+            self.val = D.eval_pairs(vimgs, cfg.val_per_image, seed=1234, opts=D.PairOptions(
+                rho=cfg.rho, moving_objects=cfg.moving_objects, size=self.arch["image_size"]))
         self._stop = False
 
     def _init_from(self, path: str):

@@ -6,14 +6,15 @@ from .ihn import IHN
 
 __all__ = ["IHN", "PRESETS", "build_model", "CONFIG_KEYS"]
 
-_BASE = {"dim": 256, "n1": 128, "n2": 80, "radius": 4, "iters": 6, "image_size": 128}
+_BASE = {"dim": 256, "n1": 128, "n2": 80, "radius": 4, "iters": 6, "image_size": 128, "band2": 0}
 
 # The paper's four variants: 1-/2-scale, static (GMA) or moving-objects (GMA-mov).
 PRESETS = {
     "ihn-1s": {**_BASE, "scales": 1, "mov": False},
-    "ihn-2s": {**_BASE, "scales": 2, "mov": False},
+    # 2-scale: the 1/2-scale correlation in a +-16 px band (see model.corr.BandCorrVolume).
+    "ihn-2s": {**_BASE, "scales": 2, "mov": False, "band2": 16},
     "ihn-mov-1s": {**_BASE, "scales": 1, "mov": True},
-    "ihn-mov-2s": {**_BASE, "scales": 2, "mov": True},
+    "ihn-mov-2s": {**_BASE, "scales": 2, "mov": True, "band2": 16},
 }
 
 CONFIG_KEYS = frozenset(PRESETS["ihn-1s"])

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .. import geometry as geo
-from .corr import CorrVolume
+from .corr import BandCorrVolume, CorrVolume
 from .encoder import Encoder
 from .gma import GMA, GMAMov
 
@@ -35,9 +35,9 @@ def feature_grid(h: int, w: int, device) -> torch.Tensor:
 class Estimator(nn.Module):
     """The iterative homography estimator at one feature resolution (``stride`` image px per feature px)."""
 
-    def __init__(self, width: int, radius: int, mov: bool, size: int, stride: int):
+    def __init__(self, width: int, radius: int, mov: bool, size: int, stride: int, band: int = 0):
         super().__init__()
-        self.radius, self.size, self.stride = radius, size, stride
+        self.radius, self.size, self.stride, self.band = radius, size, stride, band
         cin = 2 * (2 * radius + 1) ** 2 + 2  # two correlation windows + homography flow
         self.gma = (GMAMov if mov else GMA)(cin, width, size)
 
@@ -45,7 +45,10 @@ class Estimator(nn.Module):
         """Returns (list of ``(B, 4, 2)`` displacements in image pixels, one per iteration; last mask or None)."""
         B, _, h, w = feat_s.shape
         dev = feat_s.device
-        corr = CorrVolume(feat_s, feat_t, self.radius)
+        if self.band:
+            corr = BandCorrVolume(feat_s, feat_t, self.radius, margin=self.band)
+        else:
+            corr = CorrVolume(feat_s, feat_t, self.radius)
         grid = feature_grid(h, w, dev).expand(B, -1, -1)  # X, feature px
         s = float(self.stride)
         grid_img = grid * s + (s - 1) / 2  # the same points in image px (pixel-centre frame)
@@ -87,14 +90,16 @@ class IHN(nn.Module):
     """
 
     def __init__(self, scales: int = 1, mov: bool = False, dim: int = 256, n1: int = 128, n2: int = 80,
-                 radius: int = 4, iters: int = 6, image_size: int = 128):
+                 radius: int = 4, iters: int = 6, image_size: int = 128, band2: int = 0):
         super().__init__()
         if scales not in (1, 2):
             raise ValueError("scales must be 1 or 2")
         self.scales, self.iters, self.image_size = scales, iters, image_size
         self.encoder = Encoder(dim, half=scales == 2)
         self.est1 = Estimator(n1, radius, mov, image_size // 4, stride=4)
-        self.est2 = Estimator(n2, radius, mov, image_size // 2, stride=2) if scales == 2 else None
+        # band2 > 0: the 1/2 scale correlates only target positions within band2 feature px of the
+        # source (its residual after H_1 is small); 0: all pairs, as in the paper.
+        self.est2 = Estimator(n2, radius, mov, image_size // 2, stride=2, band=band2) if scales == 2 else None
         # Channels-last convolutions and pools are several times faster on CPUs (oneDNN).
         self.to(memory_format=torch.channels_last)
 
