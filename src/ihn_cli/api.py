@@ -25,6 +25,8 @@ Around the network (see :mod:`ihn_cli.refine` and :mod:`ihn_cli.confidence`):
 
 from __future__ import annotations
 
+import copy
+
 import logging
 import time
 from dataclasses import dataclass, field
@@ -233,8 +235,8 @@ class Aligner:
         config: its ``build_model`` config (``image_size``, ``iters``, ``scales``, ``mov``, ...).
         name: the model's name, reported in results.
         device: ``"auto"`` (CUDA if available, else CPU), ``"cpu"`` or ``"cuda"``.
-        precision: ``"fp32"`` or ``"bf16"`` (autocast; falls back to fp32 with a logged warning
-            where the device cannot do bf16).
+        precision: ``"fp32"`` or ``"bf16"`` (a bf16 copy of the weights, under autocast; falls back to
+            fp32 with a logged warning where the device cannot do bf16).
         iters: default iterations per scale (else the config's ``iters``).
         info: the weights file's info (``ihn_cli.weights.load_weights``), kept as ``self.info``.
     """
@@ -254,6 +256,10 @@ class Aligner:
         self.image_size = int(self.config.get("image_size", 128))
         self.max_scales = int(self.config.get("scales", 1))
         self.iters = _check_iters(iters if iters is not None else self.config.get("iters", 6))
+        if precision == "bf16":
+            # bf16 weights rather than autocast alone: autocast re-casts every convolution's fp32
+            # weights at every call, six times per estimator. A copy, so the caller's model is untouched.
+            model = copy.deepcopy(model).to(dtype=torch.bfloat16)
         self.model = model.to(self.device).eval()
 
     @classmethod

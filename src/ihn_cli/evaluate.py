@@ -728,7 +728,7 @@ class _StageClock:
     def __init__(self, model, device):
         self.device = device
         self.totals = {"encoder": 0.0, "estimator": 0.0}
-        self.features = []  # (feat_s, feat_t, radius) per estimator call
+        self.features = []  # (estimator, feat_s, feat_t) per estimator call
         self._start = {}
         self._handles = []
         parts = [("encoder", model.encoder), ("estimator", model.est1), ("estimator", getattr(model, "est2", None))]
@@ -741,7 +741,7 @@ class _StageClock:
     def _pre(self, stage, module):
         def hook(mod, args):
             if stage == "estimator":
-                self.features.append((args[0], args[1], module.radius))
+                self.features.append((module, args[0], args[1]))
             _sync(self.device)
             self._start[stage] = time.perf_counter()
 
@@ -763,7 +763,7 @@ def stage_split(aligner, pairs: PairSet, *, iters: int | None = None) -> dict:
     """Median time per pair (ms) of each part of the network, one pair at a time.
 
     A separate pass with forward hooks on ``model.encoder`` / ``model.est1`` (/ ``est2``); the
-    correlation volume is timed by building ``CorrVolume`` again from the features each
+    correlation volume is timed by building it again (``Estimator.volume``) from the features each
     estimator received, under the same autocast, and the iterations are the estimator's time
     minus it. ``other`` is the rest of ``Aligner.align``: resizing, DLT and the frame change.
 
@@ -772,8 +772,6 @@ def stage_split(aligner, pairs: PairSet, *, iters: int | None = None) -> dict:
         medians need not add up to the total's exactly).
     """
     import torch
-
-    from .model.corr import CorrVolume
 
     dev = aligner.device
     autocast = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=aligner.precision == "bf16")
@@ -793,10 +791,10 @@ def stage_split(aligner, pairs: PairSet, *, iters: int | None = None) -> dict:
             total = time.perf_counter() - t0
             corr = 0.0
             with torch.inference_mode(), torch.autocast(**autocast):
-                for fs, ft, radius in clock.features:
+                for est, fs, ft in clock.features:
                     _sync(dev)
                     c0 = time.perf_counter()
-                    CorrVolume(fs, ft, radius)
+                    est.volume(fs, ft)
                     _sync(dev)
                     corr += time.perf_counter() - c0
             enc, est = clock.totals["encoder"], clock.totals["estimator"]

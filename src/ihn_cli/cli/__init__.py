@@ -44,6 +44,10 @@ class LazyGroup(click.Group):
             return super().get_command(ctx, name)
         target, _ = COMMANDS[name]
         module_name, attr = target.split(":")
+        if name in ("align", "bench", "compare", "train"):
+            from ..runtime import keep_freed_memory
+
+            keep_freed_memory()  # the network's big buffers are reused instead of page-faulted in again
         return getattr(importlib.import_module(module_name), attr)
 
     def format_commands(self, ctx, formatter):

@@ -19,15 +19,13 @@ class CorrVolume:
         B, D, H, W = feat_s.shape
         self.radius = radius
         self.shape = (B, H, W)
-        fs = feat_s.flatten(2).transpose(1, 2)  # (B, HW, D)
+        # Scaled by 1/sqrt(D) so the volume's magnitude does not grow with the feature width
+        # (applied to the small source map rather than the H*W times larger volume).
+        fs = feat_s.flatten(2).transpose(1, 2) * D**-0.5  # (B, HW, D)
         ft = feat_t.flatten(2)  # (B, D, HW)
-        # Scaled by 1/sqrt(D) so the volume's magnitude does not grow with the feature width.
-        corr = torch.relu(torch.bmm(fs, ft) / D**0.5)  # (B, HW_s, HW_t)
-        # Stored fp32 even under bf16 autocast: the lookup blends neighbours with fp32 weights.
-        corr = corr.float().reshape(B * H * W, 1, H, W)
-        self.levels = [Level(corr), Level(F.avg_pool2d(corr, 2, stride=2))]
-        # Integer taps -r .. r+1: a bilinear window of 2r+1 samples needs 2r+2 integer neighbours.
-        self.taps = torch.arange(-radius, radius + 2, device=feat_s.device)
+        corr = torch.relu(torch.bmm(fs, ft)).reshape(B * H * W, 1, H, W)  # (B*HW_s, 1, H, W)
+        self.levels = [Level(corr), Level(pool2(corr))]
+        self.taps = taps(radius, feat_s.device)
 
     def lookup(self, coords: torch.Tensor) -> torch.Tensor:
         """Sample both levels around ``coords`` (fast path; equal to :meth:`lookup_reference`).
@@ -40,10 +38,8 @@ class CorrVolume:
         """
         B, H, W = self.shape
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
-        out = []
-        for i, corr in enumerate(self.levels):
-            pos = (centre + 0.5) / 2**i - 0.5  # pixel-centre frame of level i
-            out.append(sample_windows(corr, corr.h, corr.w, pos, self.taps))
+        out = [sample_windows(level, (centre + 0.5) / 2**i - 0.5, self.taps)  # level i's pixel-centre frame
+               for i, level in enumerate(self.levels)]
         # A (B, H, W, C) tensor seen as (B, C, H, W): channels-last, what the GMA's convolutions want.
         return torch.cat(out, dim=-1).view(B, H, W, -1).permute(0, 3, 1, 2)
 
@@ -63,7 +59,7 @@ class CorrVolume:
         dy, dx = torch.meshgrid(r, r, indexing="ij")
         offsets = torch.stack([dx, dy], dim=-1).view(1, r.numel(), r.numel(), 2)
         for i, level in enumerate(self.levels):
-            corr = level.data.view(-1, 1, level.h, level.w)
+            corr = level.data.float()
             h, w = level.h, level.w
             # Pixel centre convention: level i has position (x + 0.5) / 2^i - 0.5.
             pos = (centre + 0.5) / 2**i - 0.5 + offsets
@@ -73,6 +69,21 @@ class CorrVolume:
             s = F.grid_sample(corr, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
             out.append(s.view(B, H, W, -1))
         return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+def taps(radius: int, device) -> torch.Tensor:
+    """Integer taps ``-r .. r+1``: a bilinear window of 2r+1 samples needs 2r+2 integer neighbours."""
+    return torch.arange(-radius, radius + 2, device=device)
+
+
+def pool2(corr: torch.Tensor) -> torch.Tensor:
+    """``(n, 1, h, w)`` -> ``(n, 1, h/2, w/2)``: 2x2 average (``avg_pool2d``'s maths, odd edges dropped).
+
+    Four strided sums: ~2x faster than ``avg_pool2d`` on these many tiny single-channel maps.
+    """
+    h2, w2 = corr.shape[-2] // 2, corr.shape[-1] // 2
+    c = corr[..., : 2 * h2, : 2 * w2]
+    return (c[..., 0::2, 0::2] + c[..., 1::2, 0::2] + c[..., 0::2, 1::2] + c[..., 1::2, 1::2]) * 0.25
 
 
 class _Source(torch.autograd.Function):
@@ -109,21 +120,23 @@ class _Gather(torch.autograd.Function):
 
 
 class Level:
-    """One level of a correlation volume, ``(n, 1, h, w)`` stored as ``(n, h*w)``, read by gathers.
+    """One level of a correlation volume: ``n`` maps of ``h x w`` with a one-pixel zero ring.
 
-    In training every iteration's lookup reads the level; autograd's own gather backward would fill a
-    zero gradient of the whole volume per lookup and then add them up (most of a 2-scale training
+    A window tap outside the map is clamped onto the ring and so reads zero, without masks.
+    In training every iteration's lookup reads the level; autograd's own gather backward would fill
+    a zero gradient of the whole volume per lookup and then add them up (most of a 2-scale training
     step). Here the lookups scatter into one shared buffer that is handed back once.
     """
 
     def __init__(self, corr: torch.Tensor):
-        self.h, self.w = corr.shape[-2:]
-        flat = corr.reshape(corr.shape[0], self.h * self.w)
-        self.data = flat  # differentiable as usual (the reference lookup reads this)
-        self.vol, self.grad, self.token = flat, None, None
-        if torch.is_grad_enabled() and flat.requires_grad:
-            self.vol = flat.detach()
-            self.token = _Source.apply(flat, self)
+        n, _, self.h, self.w = corr.shape
+        self.data = corr  # unpadded and differentiable as usual (the reference lookup reads this)
+        # fp32 even under bf16 autocast: the lookup blends neighbours with fp32 weights.
+        ring = F.pad(corr.float(), (1, 1, 1, 1)).view(n, -1)
+        self.vol, self.grad, self.token = ring, None, None
+        if torch.is_grad_enabled() and ring.requires_grad:
+            self.vol = ring.detach()
+            self.token = _Source.apply(ring, self)
 
     def gather(self, idx: torch.Tensor) -> torch.Tensor:
         if self.token is None:
@@ -131,35 +144,30 @@ class Level:
         return _Gather.apply(self.token, self, idx)
 
 
-def sample_windows(vol, h: int, w: int, pos: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
-    """Bilinear ``(2r+1)^2`` windows around ``pos`` in per-row maps, zero outside the map.
+def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """Bilinear ``(2r+1)^2`` windows around ``pos`` in each of a level's maps, zero outside the map.
 
     The window's offsets are whole pixels, so all its samples share one pair of bilinear weights:
     gather the ``(2r+2)^2`` integer neighbours once, then blend them along x and y. Positions and
-    weights stay fp32 even when the volume is bf16.
+    weights stay fp32.
 
     Args:
-        vol: a :class:`Level` (or an ``(n, h*w)`` tensor): one ``h x w`` map per row (e.g. one source
-            position's correlations).
-        pos: ``(n, 2)`` window centres (x, y) in each map's pixel-centre frame.
-        taps: ``(2r+2,)`` integer offsets ``-r .. r+1``.
+        level: ``n`` maps.
+        pos: ``(n, 2)`` window centres (x, y), one per map, in the map's pixel-centre frame.
+        taps: ``(2r+2,)`` integer offsets ``-r .. r+1`` (see :func:`taps`).
     Returns:
         ``(n, (2r+1)^2)`` samples, row-major (dy, dx).
     """
     n, k = pos.shape[0], taps.numel()
     base = torch.floor(pos)
     frac = pos - base
-    base = base.long()
-    xs = base[:, 0:1] + taps  # (n, k)
-    ys = base[:, 1:2] + taps
-    inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-    idx = ys.clamp(0, h - 1)[:, :, None] * w + xs.clamp(0, w - 1)[:, None, :]
-    idx = idx.view(n, k * k)
-    g = (vol.gather(idx) if isinstance(vol, Level) else torch.gather(vol, 1, idx)).view(n, k, k)
-    g = g * inside.to(g.dtype)  # zeros outside the map, as grid_sample's zero padding
-    fx, fy = frac[:, 0, None, None], frac[:, 1, None, None]
-    gx = g[:, :, :-1] * (1 - fx) + g[:, :, 1:] * fx  # (n, k, k-1)
-    win = gx[:, :-1] * (1 - fy) + gx[:, 1:] * fy  # (n, k-1, k-1)
+    base = base.long() + 1  # the ring shifts the map by one pixel
+    xs = (base[:, 0:1] + taps).clamp_(0, level.w + 1)  # (n, k), off-map taps land on the zero ring
+    ys = (base[:, 1:2] + taps).clamp_(0, level.h + 1)
+    idx = ys[:, :, None] * (level.w + 2) + xs[:, None, :]
+    g = level.gather(idx.view(n, k * k)).view(n, k, k)
+    gx = torch.lerp(g[:, :, :-1], g[:, :, 1:], frac[:, 0, None, None])  # (n, k, k-1)
+    win = torch.lerp(gx[:, :-1], gx[:, 1:], frac[:, 1, None, None])  # (n, k-1, k-1)
     return win.reshape(n, (k - 1) ** 2)
 
 
@@ -189,31 +197,29 @@ class BandCorrVolume:
         fs = F.pad(feat_s, (0, Wp - W, 0, Hp - H))
         ft = F.pad(feat_t, (margin, Wp - W + margin, margin, Hp - H + margin))  # zeros beyond the image
         # Tiles: (B, D, ny, T, nx, T) -> (B*ny*nx, T*T, D) source, (B, ny+2m, nx+2m, D, T*T) target.
-        fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B * ny * nx, T * T, D)
+        fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B * ny * nx, T * T, D) * D**-0.5
         ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5)
         ft = ft.reshape(B, ny + 2 * m, nx + 2 * m, D, T * T)
         # One batched product per tile offset (a, b) of the region: plain GEMMs, no im2col copy.
         blocks = [torch.bmm(fs, ft[:, a : a + ny, b : b + nx].reshape(B * ny * nx, D, T * T))
                   for a in range(2 * m + 1) for b in range(2 * m + 1)]
-        corr = torch.relu(torch.stack(blocks, dim=2) / D**0.5).float()  # (B*ny*nx, T*T, (2m+1)^2, T*T)
+        corr = torch.relu(torch.stack(blocks, dim=2))  # (B*ny*nx, T*T, (2m+1)^2, T*T)
         # -> (B, ny, Ty, nx, Tx, L, L): one L x L region per source pixel, row-major pixel order.
         corr = corr.view(B, ny, nx, T, T, 2 * m + 1, 2 * m + 1, T, T).permute(0, 1, 3, 2, 4, 5, 7, 6, 8)
         corr = corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
-        self.levels = [Level(corr), Level(F.avg_pool2d(corr, 2, stride=2))]
+        self.levels = [Level(corr), Level(pool2(corr))]
         # Each source pixel's region origin (x, y) in the finest level's target frame.
         ys, xs = torch.meshgrid(torch.arange(H, device=feat_s.device), torch.arange(W, device=feat_s.device),
                                 indexing="ij")
         origin = torch.stack([xs // tile * tile - margin, ys // tile * tile - margin], dim=-1).float()
         self.origin = origin.view(1, H * W, 2).expand(B, -1, -1).reshape(B * H * W, 2)
-        self.taps = torch.arange(-radius, radius + 2, device=feat_s.device)
+        self.taps = taps(radius, feat_s.device)
 
     def lookup(self, coords: torch.Tensor) -> torch.Tensor:
         """As :meth:`CorrVolume.lookup`: ``(B, 2, H, W)`` positions -> ``(B, 2 (2r+1)^2, H, W)``."""
         B, H, W = self.shape
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
-        out = []
-        for i, corr in enumerate(self.levels):
-            # Level i of the region starts at origin / 2^i (whole cells: margin and tile are even).
-            pos = (centre + 0.5) / 2**i - 0.5 - self.origin / 2**i
-            out.append(sample_windows(corr, corr.h, corr.w, pos, self.taps))
+        # Level i of a region starts at origin / 2^i (whole cells: margin and tile are even).
+        out = [sample_windows(level, (centre + 0.5) / 2**i - 0.5 - self.origin / 2**i, self.taps)
+               for i, level in enumerate(self.levels)]
         return torch.cat(out, dim=-1).view(B, H, W, -1).permute(0, 3, 1, 2)

@@ -41,14 +41,17 @@ class Estimator(nn.Module):
         cin = 2 * (2 * radius + 1) ** 2 + 2  # two correlation windows + homography flow
         self.gma = (GMAMov if mov else GMA)(cin, width, size)
 
+    def volume(self, feat_s, feat_t):
+        """The correlation volume this estimator looks up: all pairs, or the band (``band`` > 0)."""
+        if self.band:
+            return BandCorrVolume(feat_s, feat_t, self.radius, margin=self.band)
+        return CorrVolume(feat_s, feat_t, self.radius)
+
     def forward(self, feat_s, feat_t, iters: int, image_size: int):
         """Returns (list of ``(B, 4, 2)`` displacements in image pixels, one per iteration; last mask or None)."""
         B, _, h, w = feat_s.shape
         dev = feat_s.device
-        if self.band:
-            corr = BandCorrVolume(feat_s, feat_t, self.radius, margin=self.band)
-        else:
-            corr = CorrVolume(feat_s, feat_t, self.radius)
+        corr = self.volume(feat_s, feat_t)
         grid = feature_grid(h, w, dev).expand(B, -1, -1)  # X, feature px
         s = float(self.stride)
         grid_img = grid * s + (s - 1) / 2  # the same points in image px (pixel-centre frame)

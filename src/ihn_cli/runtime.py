@@ -1,0 +1,38 @@
+"""Process-level tuning for CPU inference and training.
+
+glibc serves allocations above its mmap threshold (a few MB after warm-up) with fresh ``mmap``
+pages and returns them on free, so every forward pass page-faults its correlation volume and
+feature maps in again. Keeping freed memory in the heap avoids that: measured here, ihn-1s bf16
+at batch 1 went from about 48 to 41 ms per pair (1 thread, docs/benchmarks.md). The cost is that
+the process keeps its peak memory until it exits, which suits a command-line run.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_done = False
+
+
+def keep_freed_memory(limit_bytes: int = 256 << 20) -> bool:
+    """Ask glibc to serve allocations up to ``limit_bytes`` from the heap and not to trim it.
+
+    Returns True when applied (Linux with glibc), False elsewhere (nothing changes there).
+    Idempotent; affects the whole process, so the library leaves it to the caller (the CLI does it).
+    """
+    global _done
+    if _done:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl and others have no mallopt
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, int(limit_bytes)) == 1 and mallopt(_M_TRIM_THRESHOLD, int(limit_bytes)) == 1
+    _done = ok
+    return ok
