@@ -408,7 +408,10 @@ def load_weights(path, *, expected_sha256: str | None = None, device="cpu"):
     path = Path(path)
     blob, digest = _read_blob(path, expected_sha256)
     _check_blob(blob, path)
-    config = blob["config"]
+    from .model import LATER_KEYS
+
+    config = {**LATER_KEYS, **blob["config"]}  # files written before a key existed
+    blob["config"] = config
     model = _build(config, path)
     sd = blob["state_dict"]
     _check_state_dict(model, sd, path)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from .ihn import IHN
 
-__all__ = ["IHN", "PRESETS", "build_model", "CONFIG_KEYS"]
+__all__ = ["IHN", "PRESETS", "build_model", "CONFIG_KEYS", "LATER_KEYS"]
 
 _BASE = {"dim": 256, "n1": 128, "n2": 80, "radius": 4, "iters": 6, "image_size": 128, "band2": 0}
 
@@ -18,6 +18,9 @@ PRESETS = {
 }
 
 CONFIG_KEYS = frozenset(PRESETS["ihn-1s"])
+
+# Keys added after weights were first written, with the value that files without them were built with.
+LATER_KEYS = {"band2": 0}
 
 
 def build_model(config: dict) -> IHN:
