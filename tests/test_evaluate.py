@@ -152,9 +152,21 @@ def test_synthetic_pairs_are_the_papers_protocol():
     c = np.float32([[0, 0], [127, 0], [127, 127], [0, 127]])
     ref = cv2.getPerspectiveTransform(c, c + disp[0])
     np.testing.assert_allclose(ps.H_gt[0], ref / ref[2, 2], atol=1e-6)
-    assert ps.info == {"protocol": "synthetic", "rho": 20.0, "size": 128, "pairs_per_image": 2, "seed": 7, "images": 1}
+    assert ps.info == {"protocol": "synthetic", "rho": 20.0, "size": 128, "pairs_per_image": 2, "seed": 7, "images": 1,
+                       "moving_objects": False}
     with pytest.raises(InputError, match="cannot make pairs"):
         E.synthetic_pairs(images, 1, seed=0, rho=60)
+
+
+def test_synthetic_pairs_with_moving_objects_change_only_the_source():
+    images = [E.random_texture(240, 320, seed=3), np.zeros((240, 320, 3), np.uint8)]  # donor: black patches
+    plain = E.synthetic_pairs(images, 2, seed=7, rho=20)
+    mov = E.synthetic_pairs(images, 2, seed=7, rho=20, moving_objects=True)
+    assert mov.info["moving_objects"] is True
+    np.testing.assert_array_equal(mov.tgt[0], plain.tgt[0])
+    np.testing.assert_array_equal(mov.H_gt, plain.H_gt)
+    pasted = np.all(mov.src[0] == 0, axis=-1) & ~np.all(plain.src[0] == 0, axis=-1)
+    assert 0.01 < pasted.mean() < 0.5  # 1-3 ellipses of 1/8..1/3 of the side
 
 
 H_REF = np.array([[0.9, 0.05, 12.5], [-0.04, 1.1, -7.25], [1e-4, -2e-4, 1.0]])

@@ -227,6 +227,9 @@ def _degenerate(corners: np.ndarray, w_h: np.ndarray, frame_area: float) -> str 
 # the predictor
 
 
+CPU_CHUNK = 4  # pairs per network forward on a CPU (measured best of 1, 2, 4, 8, 16 here)
+
+
 class Aligner:
     """Aligns image pairs with an IHN model.
 
@@ -314,14 +317,20 @@ class Aligner:
         """``(B, 3, S, S)`` x 2 -> (model-frame H ``(B, 3, 3)`` float64 numpy, mask ``(B, h, w)`` or None)."""
         src = src.to(self.device, torch.float32)
         tgt = tgt.to(self.device, torch.float32)
+        # On a CPU the network takes at most CPU_CHUNK pairs at a time: larger batches spill the
+        # caches and get slower per pair (docs/benchmarks.md). A GPU takes the whole batch.
+        step = CPU_CHUNK if self.device.type == "cpu" else len(src)
+        Hs, masks = [], []
         with torch.inference_mode(), torch.autocast(
             device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
         ):
-            out = self.model(src, tgt, iters=iters, scales=scales)
-        H = out["H"].float().cpu().numpy().astype(np.float64)
-        mask = out.get("mask")
-        if mask is not None:
-            mask = mask.float().cpu().numpy()[:, 0]
+            for i in range(0, len(src), step):
+                out = self.model(src[i : i + step], tgt[i : i + step], iters=iters, scales=scales)
+                Hs.append(out["H"].float().cpu())
+                if out.get("mask") is not None:
+                    masks.append(out["mask"].float().cpu())
+        H = torch.cat(Hs).numpy().astype(np.float64)
+        mask = torch.cat(masks).numpy()[:, 0] if masks else None
         return H, mask
 
     def _result(self, H_model, mask, src_wh, tgt_wh, iters, scales, elapsed_ms) -> AlignResult:

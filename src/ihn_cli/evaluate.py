@@ -304,7 +304,7 @@ def bench_images(folder: str | None = None) -> tuple[list[np.ndarray], str]:
 
 
 def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho: float = 32.0, size: int = 128,
-                    limit: int | None = None) -> PairSet:
+                    limit: int | None = None, moving_objects: bool = False) -> PairSet:
     """The paper's protocol (``data.eval_pairs``): ``per_image`` pairs from each 320x240 image.
 
     Args:
@@ -312,6 +312,8 @@ def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho:
         per_image, seed: as ``data.eval_pairs``; the set is a pure function of them.
         rho: maximum corner shift, px; size: the crops' side.
         limit: keep only the first ``limit`` pairs.
+        moving_objects: paste 1-3 patches of other images onto each source (the IHN-mov setting; the
+            same pairs as ``ihn train --moving-objects``'s validation).
     Returns:
         a :class:`PairSet` of ``size x size`` uint8 RGB pairs, ground truth from the displacements.
     Raises:
@@ -320,7 +322,8 @@ def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho:
     from . import data
 
     try:
-        src, tgt, disp = data.eval_pairs(images, per_image, seed, data.PairOptions(size=size, rho=rho))
+        opts = data.PairOptions(size=size, rho=rho, moving_objects=moving_objects)
+        src, tgt, disp = data.eval_pairs(images, per_image, seed, opts)
     except ValueError as e:
         raise InputError(f"cannot make pairs: {e}") from None
     if limit is not None:
@@ -329,7 +332,7 @@ def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho:
     H_gt = geo.disp_to_H(disp.astype(np.float64), size, size)
     names = [f"image {i // per_image} pair {i % per_image}" for i in range(len(src))]
     info = {"protocol": "synthetic", "rho": float(rho), "size": int(size), "pairs_per_image": int(per_image),
-            "seed": int(seed), "images": len(images)}
+            "seed": int(seed), "images": len(images), "moving_objects": bool(moving_objects)}
     return PairSet([to_u8(s) for s in src], [to_u8(t) for t in tgt], H_gt, names, info)
 
 

@@ -21,6 +21,8 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
               help="Seed of the synthetic pairs (1234 = ihn train's validation set).")
 @click.option("--rho", type=click.FloatRange(1, 56), default=32.0, show_default=True, metavar="PX",
               help="Maximum corner shift of the synthetic pairs, px.")
+@click.option("--moving-objects", is_flag=True,
+              help="Paste 1-3 patches of other images onto each synthetic source (the IHN-mov setting).")
 @click.option("--gt", "gt_list", metavar="LIST", default=None,
               help="Real pairs instead: each line SRC<TAB>TGT<TAB>H_FILE (paths relative to LIST's folder).")
 @click.option("--plot", metavar="FILE.png", default=None,
@@ -31,7 +33,7 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
 @device_option
 @precision_option
 @click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
-def compare(data, methods, pairs_per_image, seed, rho, gt_list, plot, iters, batch_size, device, precision, as_json):
+def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, plot, iters, batch_size, device, precision, as_json):
     """Compare methods on the same pairs: MACE, median, p90, < 1 px, < 3 px, failures, ms per pair.
 
     The pairs are synthetic, made from the images in DIR with the paper's protocol (each
@@ -60,9 +62,9 @@ def compare(data, methods, pairs_per_image, seed, rho, gt_list, plot, iters, bat
         from ..data import load_folder
 
         images, _ = load_folder(data)
-        pairs = E.synthetic_pairs(images, pairs_per_image, seed, rho=rho)
+        pairs = E.synthetic_pairs(images, pairs_per_image, seed, rho=rho, moving_objects=moving_objects)
         subtitle = (f"{_n_pairs(len(pairs), 'synthetic')} from {data}: 128x128, rho {rho:g} px, "
-                    f"{pairs_per_image} per image, seed {seed}")
+                    f"{pairs_per_image} per image, seed {seed}" + (", moving objects" if moving_objects else ""))
 
     with _Progress(len(pairs)) as factory:
         results = E.evaluate_methods(chosen, pairs, iters=iters, batch_size=batch_size, progress_factory=factory)

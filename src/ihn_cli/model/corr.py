@@ -27,21 +27,22 @@ class CorrVolume:
         self.levels = [Level(corr), Level(pool2(corr))]
         self.taps = taps(radius, feat_s.device)
 
-    def lookup(self, coords: torch.Tensor) -> torch.Tensor:
+    def lookup(self, coords: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """Sample both levels around ``coords`` (fast path; equal to :meth:`lookup_reference`).
 
         Args:
             coords: ``(B, 2, H, W)`` projected target positions ``x'`` (x, y) in feature pixels
                 of the finest level, one per source position.
+            out: optional ``(B, H, W, C)`` buffer, ``C >= 2 (2r+1)^2``, of any float dtype: the
+                windows are written into its first channels (saves the GMA input's concatenation).
         Returns:
-            ``(B, 2 * (2r+1)^2, H, W)`` correlation slices, finest level first, window row-major (dy, dx).
+            ``(B, 2 * (2r+1)^2, H, W)`` correlation slices, finest level first, window row-major (dy, dx);
+            a channels-last view (of ``out`` when given).
         """
         B, H, W = self.shape
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
-        out = [sample_windows(level, (centre + 0.5) / 2**i - 0.5, self.taps)  # level i's pixel-centre frame
-               for i, level in enumerate(self.levels)]
-        # A (B, H, W, C) tensor seen as (B, C, H, W): channels-last, what the GMA's convolutions want.
-        return torch.cat(out, dim=-1).view(B, H, W, -1).permute(0, 3, 1, 2)
+        pos = [(centre + 0.5) / 2**i - 0.5 for i in range(len(self.levels))]  # level i's pixel-centre frame
+        return _write_windows(self.levels, pos, self.taps, self.shape, out)
 
     def lookup_reference(self, coords: torch.Tensor) -> torch.Tensor:
         """The same as :meth:`lookup` through ``grid_sample`` (slower; kept as the test oracle).
@@ -83,7 +84,8 @@ def pool2(corr: torch.Tensor) -> torch.Tensor:
     """
     h2, w2 = corr.shape[-2] // 2, corr.shape[-1] // 2
     c = corr[..., : 2 * h2, : 2 * w2]
-    return (c[..., 0::2, 0::2] + c[..., 1::2, 0::2] + c[..., 0::2, 1::2] + c[..., 1::2, 1::2]) * 0.25
+    rows = c[..., 0::2, :] + c[..., 1::2, :]  # pairs of rows first: the second sum is half the size
+    return (rows[..., 0::2] + rows[..., 1::2]) * 0.25
 
 
 class _Source(torch.autograd.Function):
@@ -132,7 +134,14 @@ class Level:
         n, _, self.h, self.w = corr.shape
         self.data = corr  # unpadded and differentiable as usual (the reference lookup reads this)
         # fp32 even under bf16 autocast: the lookup blends neighbours with fp32 weights.
-        ring = F.pad(corr.float(), (1, 1, 1, 1)).view(n, -1)
+        # One pass: convert into the interior, zero only the ring (F.pad after .float() is two).
+        ring = corr.new_empty((n, 1, self.h + 2, self.w + 2), dtype=torch.float32)
+        ring[..., 0, :] = 0
+        ring[..., -1, :] = 0
+        ring[..., :, 0] = 0
+        ring[..., :, -1] = 0
+        ring[..., 1:-1, 1:-1] = corr
+        ring = ring.view(n, -1)
         self.vol, self.grad, self.token = ring, None, None
         if torch.is_grad_enabled() and ring.requires_grad:
             self.vol = ring.detach()
@@ -142,6 +151,19 @@ class Level:
         if self.token is None:
             return torch.gather(self.vol, 1, idx)
         return _Gather.apply(self.token, self, idx)
+
+
+def _write_windows(levels, positions, taps, shape, out):
+    """Every level's windows side by side in ``out`` ``(B, H, W, C)`` (new fp32 when None)."""
+    B, H, W = shape
+    n, c = B * H * W, (taps.numel() - 1) ** 2
+    if out is None:
+        out = torch.empty(B, H, W, len(levels) * c, device=positions[0].device)
+    flat = out.view(n, out.shape[-1])
+    for i, (level, pos) in enumerate(zip(levels, positions)):
+        flat[:, i * c : (i + 1) * c] = sample_windows(level, pos, taps)
+    # A (B, H, W, C) tensor seen as (B, C, H, W): channels-last, what the GMA's convolutions want.
+    return out[..., : len(levels) * c].permute(0, 3, 1, 2)
 
 
 def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
@@ -199,11 +221,16 @@ class BandCorrVolume:
         # Tiles: (B, D, ny, T, nx, T) -> (B*ny*nx, T*T, D) source, (B, ny+2m, nx+2m, D, T*T) target.
         fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B * ny * nx, T * T, D) * D**-0.5
         ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5)
-        ft = ft.reshape(B, ny + 2 * m, nx + 2 * m, D, T * T)
-        # One batched product per tile offset (a, b) of the region: plain GEMMs, no im2col copy.
-        blocks = [torch.bmm(fs, ft[:, a : a + ny, b : b + nx].reshape(B * ny * nx, D, T * T))
-                  for a in range(2 * m + 1) for b in range(2 * m + 1)]
-        corr = torch.relu(torch.stack(blocks, dim=2))  # (B*ny*nx, T*T, (2m+1)^2, T*T)
+        ft = ft.reshape(B, (ny + 2 * m) * (nx + 2 * m), D, T * T)
+        # Each source tile's (2m+1)^2 target tiles, picked by one index_select (its backward is one
+        # index_add, where slicing per offset would add up (2m+1)^2 full-size gradients).
+        gy, gx = torch.meshgrid(torch.arange(ny, device=fs.device), torch.arange(nx, device=fs.device), indexing="ij")
+        oa, ob = torch.meshgrid(torch.arange(2 * m + 1, device=fs.device), torch.arange(2 * m + 1, device=fs.device),
+                                indexing="ij")
+        pick = ((gy.reshape(-1, 1) + oa.reshape(1, -1)) * (nx + 2 * m) + gx.reshape(-1, 1) + ob.reshape(1, -1))
+        nb = ft.index_select(1, pick.reshape(-1)).view(B, ny * nx, (2 * m + 1) ** 2, D, T * T)
+        nb = nb.transpose(2, 3).reshape(B * ny * nx, D, (2 * m + 1) ** 2 * T * T)
+        corr = torch.relu(torch.bmm(fs, nb)).view(B * ny * nx, T * T, (2 * m + 1) ** 2, T * T)
         # -> (B, ny, Ty, nx, Tx, L, L): one L x L region per source pixel, row-major pixel order.
         corr = corr.view(B, ny, nx, T, T, 2 * m + 1, 2 * m + 1, T, T).permute(0, 1, 3, 2, 4, 5, 7, 6, 8)
         corr = corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
@@ -215,11 +242,10 @@ class BandCorrVolume:
         self.origin = origin.view(1, H * W, 2).expand(B, -1, -1).reshape(B * H * W, 2)
         self.taps = taps(radius, feat_s.device)
 
-    def lookup(self, coords: torch.Tensor) -> torch.Tensor:
+    def lookup(self, coords: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """As :meth:`CorrVolume.lookup`: ``(B, 2, H, W)`` positions -> ``(B, 2 (2r+1)^2, H, W)``."""
         B, H, W = self.shape
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
         # Level i of a region starts at origin / 2^i (whole cells: margin and tile are even).
-        out = [sample_windows(level, (centre + 0.5) / 2**i - 0.5 - self.origin / 2**i, self.taps)
-               for i, level in enumerate(self.levels)]
-        return torch.cat(out, dim=-1).view(B, H, W, -1).permute(0, 3, 1, 2)
+        pos = [(centre + 0.5) / 2**i - 0.5 - self.origin / 2**i for i in range(len(self.levels))]
+        return _write_windows(self.levels, pos, self.taps, self.shape, out)

@@ -39,9 +39,9 @@ class ResidualBlock(nn.Module):
         self.skip = None if cin == cout else nn.Conv2d(cin, cout, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = torch.relu(self.norm1(self.conv1(x)))
+        y = torch.relu_(self.norm1(self.conv1(x)))  # in place: the norm's output has no other use
         y = self.norm2(self.conv2(y))
-        return torch.relu(y + (x if self.skip is None else self.skip(x)))
+        return torch.relu_(y.add_(x if self.skip is None else self.skip(x)))
 
 
 class BasicUnit(nn.Sequential):

@@ -57,16 +57,18 @@ class Estimator(nn.Module):
         grid_img = grid * s + (s - 1) / 2  # the same points in image px (pixel-centre frame)
         disp = torch.zeros(B, 4, 2, device=dev)
         disps, mask = [], None
+        dtype = self.gma.head.weight.dtype  # bf16 for a model cast with .bfloat16() (inference)
+        ch = 2 * (2 * self.radius + 1) ** 2
         for _ in range(iters):
             disp = disp.detach()  # as in RAFT: each iteration learns its own step
+            # The GMA's input, (B, h, w, windows + flow), filled in place: no concatenation copy.
+            x = torch.empty(B, h, w, ch + 2, device=dev, dtype=dtype)
             with _no_autocast(dev.type):
                 H = geo.disp_to_H(disp, image_size, image_size)
                 proj = (geo.project(H, grid_img) - (s - 1) / 2) / s  # X', feature px
-                flow = (proj - grid).view(B, h, w, 2).permute(0, 3, 1, 2)  # channels-last, like the window
-                coords = proj.transpose(1, 2).reshape(B, 2, h, w)
-                window = corr.lookup(coords)
-            # The GMA may hold bf16 weights (inference without autocast): feed it its own dtype.
-            delta, mask = self.gma(torch.cat([window, flow], dim=1).to(self.gma.head.weight.dtype))
+                x[..., ch:] = (proj - grid).view(B, h, w, 2)  # homography flow
+                corr.lookup(proj.transpose(1, 2).reshape(B, 2, h, w), out=x)
+            delta, mask = self.gma(x.permute(0, 3, 1, 2))  # channels-last view
             disp = disp + delta.float()
             disps.append(disp)
         return disps, mask
