@@ -100,7 +100,7 @@ def test_full_confidence_runs_both_directions_in_one_forward():
     assert net.batches == [2]  # one forward, both directions
     assert res.confidence.mode == "full" and res.confidence.fb_error_px == pytest.approx(0.0, abs=1e-3)
     al.align_batch([(src, tgt)] * 3, confidence="full", batch_size=3)
-    assert net.batches[-1] == 6
+    assert net.batches[-2:] == [4, 2]  # 6 directions in one batch, fed to the CPU network 4 at a time
     res = al.align(src, tgt, confidence="fast")
     assert net.batches[-1] == 1 and res.confidence.fb_error_px is None
     assert al.align(src, tgt, confidence="none").confidence is None
