@@ -256,7 +256,8 @@ def test_to_dict_is_json():
     res = al.align(_img(200, 300, 1), _img(400, 150, 2))
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
-                      "target_size", "device", "precision", "init", "refined", "refine_status", "confidence"}
+                      "target_size", "device", "precision", "init", "passes", "refined", "refine_status",
+                      "confidence"}
     assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
     assert d["refined"] is False and d["refine_status"] == "off"
     assert d["confidence"] is None  # the library's default: the network alone
@@ -307,3 +308,25 @@ def test_from_file_and_from_pretrained(tmp_path, monkeypatch):
     assert a.name == "ihn-1s" and a.info["sha256"] == sha and b.name == "ihn-1s" and b.info["meta"] == {"steps": 3}
     np.testing.assert_allclose(a.align(img, img2).tgt_H_src, ref, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(b.align(img, img2, iters=2).tgt_H_src, ref, rtol=1e-6, atol=1e-6)
+
+
+def test_passes_compose_and_stop_when_the_agreement_drops():
+    # The target is the source moved 6 px right; the stand-in network answers a 2 px step each
+    # pass. Passes 1-3 reach 6 px; a 4th (8 px) lowers the NCC and is dropped.
+    src = _img(128, 128, 5)
+    step = np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]])
+    tgt = cv2.warpAffine(src, np.float64([[1, 0, 6], [0, 1, 0]]), (128, 128), borderMode=cv2.BORDER_REFLECT)
+    net = FixedH(step)
+    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu")
+    one = al.align(src, tgt)
+    assert one.passes == 1 and len(net.calls) == 1
+    np.testing.assert_allclose(one.tgt_H_src[0, 2], 2.0, atol=1e-4)
+    res = al.align(src, tgt, passes=5)
+    assert res.passes == 3 and res.to_dict()["passes"] == 3
+    assert len(net.calls) == 1 + 4  # pass 4 ran and was dropped, so pass 5 did not run
+    np.testing.assert_allclose(res.tgt_H_src, [[1, 0, 6], [0, 1, 0], [0, 0, 1]], atol=1e-4)
+    [batched] = al.align_batch([(src, tgt)], passes=5)
+    np.testing.assert_allclose(batched.tgt_H_src, res.tgt_H_src, atol=1e-9)
+    for bad in (0, 9, 2.5, True):
+        with pytest.raises(InputError, match="passes"):
+            al.align(src, tgt, passes=bad)

@@ -71,6 +71,7 @@ class AlignResult:
             ``failed``, ``diverged`` or ``worse`` (see :class:`ihn_cli.refine.RefineResult`);
             refine_detail: one line on why.
         confidence: a :class:`ihn_cli.confidence.Confidence`, or None (``confidence="none"``).
+        passes: network passes kept (1 = the network once; see ``Aligner.align(passes=...)``).
     """
 
     tgt_H_src: np.ndarray
@@ -88,6 +89,7 @@ class AlignResult:
     refine_status: str = "off"
     refine_detail: str = field(default="", repr=False)
     confidence: conf.Confidence | None = None
+    passes: int = 1
 
     @property
     def inverse(self) -> np.ndarray:
@@ -115,6 +117,7 @@ class AlignResult:
             "device": self.device,
             "precision": self.precision,
             "init": dict(self.init),
+            "passes": int(self.passes),
             "refined": bool(self.refined),
             "refine_status": self.refine_status,
             "confidence": None if self.confidence is None else self.confidence.to_dict(),
@@ -164,6 +167,15 @@ def _check_iters(iters) -> int:
     if iters < 1:
         raise InputError("iters must be >= 1")
     return int(iters)
+
+
+MAX_PASSES = 8
+
+
+def _check_passes(passes) -> int:
+    if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not 1 <= passes <= MAX_PASSES:
+        raise InputError(f"passes must be an integer from 1 to {MAX_PASSES}, not {passes!r}")
+    return int(passes)
 
 
 def _read(img, what: str):
@@ -227,6 +239,7 @@ def _degenerate(corners: np.ndarray, w_h: np.ndarray, frame_area: float) -> str 
 # the predictor
 
 
+PASS_NCC_SIDE = 256  # the NCC that accepts or rejects a further pass is computed at this size
 CPU_CHUNK = 4  # pairs per network forward on a CPU (measured best of 1, 2, 4, 8, 16 here)
 
 
@@ -379,13 +392,39 @@ class Aligner:
         res.tgt_H_src, res.src_wh = H, tuple(src_wh)
         return res
 
-    def _run(self, items, iters, scales, init, refine, confidence, fail) -> dict:
+    def _more_passes(self, items, grays, coarse, passes, iters, scales):
+        """Passes 2..``passes``: the network again on the source re-warped by the current estimate,
+        composed with it. A pass is kept only where it does not lower the photometric agreement
+        (NCC on the overlap): repeated passes converge on most pairs but can run away on a few."""
+        live = [(i, a, b, a_wh, b_wh, ga, gb) for (i, a, b, a_wh, b_wh), (ga, gb) in zip(items, grays) if i in coarse]
+        score = {i: conf.ncc(ga, gb, coarse[i].tgt_H_src, max_side=PASS_NCC_SIDE)[0] for i, *_, ga, gb in live}
+        for _ in range(passes - 1):
+            if not live:
+                return
+            srcs = [self._tensor(rf.prewarp(a, coarse[i].tgt_H_src, b_wh)) for i, a, b, a_wh, b_wh, _, _ in live]
+            tgts = [self._tensor(b) for _, _, b, *_ in live]
+            H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
+            kept = []
+            for k, (i, a, b, a_wh, b_wh, ga, gb) in enumerate(live):
+                try:
+                    cand = self._coarse(H[k], None if mask is None else mask[k], coarse[i].tgt_H_src, a_wh, b_wh,
+                                        iters, scales)
+                except IHNError:
+                    continue  # a degenerate pass: keep the previous estimate, stop this pair
+                value = conf.ncc(ga, gb, cand.tgt_H_src, max_side=PASS_NCC_SIDE)[0]
+                if value >= score[i]:
+                    cand.passes = coarse[i].passes + 1
+                    coarse[i], score[i] = cand, value
+                    kept.append((i, a, b, a_wh, b_wh, ga, gb))
+            live = kept
+
+    def _run(self, items, iters, scales, init, refine, confidence, fail, passes: int = 1) -> dict:
         """Align prepared pairs with one network forward; ``items`` is ``[(i, a_rgb, b_rgb, a_wh, b_wh)]``.
 
         Returns ``{i: AlignResult}`` for the pairs done; a pair's IHNError goes to ``fail(i, e)`` instead.
         """
         # Grayscale copies at full size, for the steps around the network (features, ECC, confidence).
-        need_gray = init != "identity" or refine != "none" or confidence != "none"
+        need_gray = init != "identity" or refine != "none" or confidence != "none" or passes > 1
         grays = [(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY)) if need_gray
                  else (None, None) for _, a, b, _, _ in items]
         plans, srcs, tgts = [], [], []
@@ -399,14 +438,21 @@ class Aligner:
                 tgts.append(self._tensor(a))
         H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
         step = 2 if confidence == "full" else 1
+        coarse = {}
+        for k, ((i, a, b, a_wh, b_wh), (pre, info)) in enumerate(zip(items, plans)):
+            j = k * step
+            try:
+                coarse[i] = self._coarse(H[j], None if mask is None else mask[j], pre, a_wh, b_wh, iters, scales)
+            except IHNError as e:
+                fail(i, e)
+        if passes > 1:
+            self._more_passes(items, grays, coarse, passes, iters, scales)
         done = {}
         for k, ((i, a, b, a_wh, b_wh), (ga, gb), (pre, info)) in enumerate(zip(items, grays, plans)):
             j = k * step
-            try:
-                res = self._coarse(H[j], None if mask is None else mask[j], pre, a_wh, b_wh, iters, scales)
-            except IHNError as e:
-                fail(i, e)
+            if i not in coarse:
                 continue
+            res = coarse[i]
             res.init = info
             if refine == "ecc":
                 r = rf.refine_ecc(ga, gb, res.tgt_H_src)
@@ -425,7 +471,7 @@ class Aligner:
         return done
 
     def align(self, src, tgt, *, iters: int | None = None, scales: int | None = None, init: str = "identity",
-              refine: str = "none", confidence: str = "none") -> AlignResult:
+              refine: str = "none", confidence: str = "none", passes: int = 1) -> AlignResult:
         """Estimate ``tgt_H_src`` between two images.
 
         Args:
@@ -436,6 +482,9 @@ class Aligner:
             init: ``identity`` (default), ``features`` or ``auto``.
             refine: ``none`` (default) or ``ecc``.
             confidence: ``none`` (default), ``fast`` or ``full``.
+            passes: network passes (default 1). Each further pass runs the network on the source
+                re-warped by the estimate so far and composes the answers (coarse to fine: for
+                motion beyond the training range); a pass that lowers the NCC is dropped.
             The defaults are the network alone (what ``ihn compare`` and ``ihn bench`` measure);
             ``ihn align`` defaults to ``refine="ecc"`` and ``confidence="fast"``.
         Raises:
@@ -443,11 +492,12 @@ class Aligner:
         """
         iters, scales = self._settings(iters, scales)
         init, refine, confidence = self._options(init, refine, confidence)
+        passes = _check_passes(passes)
         a, b = _read(src, "source"), _read(tgt, "target")
         t0 = time.perf_counter()
         errors = []
         done = self._run([(0, *self._prepare(a, b))], iters, scales, init, refine, confidence,
-                         lambda i, e: errors.append(e))
+                         lambda i, e: errors.append(e), passes=passes)
         if errors:
             raise errors[0]
         res = done[0]
@@ -456,14 +506,14 @@ class Aligner:
 
     def align_batch(self, pairs, *, iters: int | None = None, scales: int | None = None, batch_size: int = 16,
                     on_error: str = "raise", init: str = "identity", refine: str = "none",
-                    confidence: str = "none") -> list:
+                    confidence: str = "none", passes: int = 1) -> list:
         """Align many pairs, one network forward per chunk of ``batch_size`` pairs.
 
         Args:
             pairs: iterable of ``(src, tgt)``, each a path or an array as in :meth:`align`.
             on_error: ``"raise"`` (the first bad pair raises its IHNError, its index in the hint) or
                 ``"return"`` (a bad pair's slot in the answer holds its IHNError instead).
-            init, refine, confidence: as in :meth:`align`.
+            init, refine, confidence, passes: as in :meth:`align`.
         Returns:
             one :class:`AlignResult` (or IHNError) per pair, in order; the same answers as
             :meth:`align` one pair at a time.
@@ -474,6 +524,7 @@ class Aligner:
             raise InputError("batch_size must be >= 1")
         iters, scales = self._settings(iters, scales)
         init, refine, confidence = self._options(init, refine, confidence)
+        passes = _check_passes(passes)
         pairs = list(pairs)
         results: list = [None] * len(pairs)
 
@@ -501,7 +552,7 @@ class Aligner:
                     fail(i, e)
             if not prepared:
                 continue
-            done = self._run(prepared, iters, scales, init, refine, confidence, fail)
+            done = self._run(prepared, iters, scales, init, refine, confidence, fail, passes=passes)
             for i, res in done.items():
                 results[i] = res
             per_pair = (time.perf_counter() - t0) * 1000.0 / len(prepared)

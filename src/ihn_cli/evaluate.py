@@ -514,7 +514,7 @@ class Method:
         label: the name in tables and plots.
         aligner: the :class:`ihn_cli.api.Aligner` of an IHN method, else None.
         estimate: a baseline's function, else None.
-        options: keyword options of ``Aligner.align_batch`` (``refine``, ``init``) for IHN methods.
+        options: keyword options of ``Aligner.align_batch`` (``refine``, ``init``, ``passes``) for IHN methods.
     """
 
     spec: str
@@ -529,13 +529,15 @@ class Method:
 
 
 # IHN method suffixes: ``ihn-1s+ecc`` = the network then ECC refinement; ``+features`` = SIFT start.
-METHOD_SUFFIXES = {"ecc": {"refine": "ecc"}, "features": {"init": "features"}, "auto": {"init": "auto"}}
+METHOD_SUFFIXES = {"ecc": {"refine": "ecc"}, "features": {"init": "features"}, "auto": {"init": "auto"},
+                   **{f"p{n}": {"passes": n} for n in range(2, 9)}}  # ``+p2``: two network passes
 
 
 def resolve_method(spec: str, *, device="auto", precision: str = "fp32", iters: int | None = None) -> Method:
     """A method from its name: a baseline (``sift``, ``orb``, ``magsac``), a registered model
     (``ihn-1s``, ... see ``ihn models``) or ``ihn:PATH`` (a weights file); an IHN method may end in
-    ``+ecc`` (refine with ECC), ``+features`` or ``+auto`` (the ``--init`` modes), e.g. ``ihn-1s+ecc``.
+    ``+ecc`` (refine with ECC), ``+features`` or ``+auto`` (the ``--init`` modes), ``+p2`` .. ``+p8``
+    (network passes), e.g. ``ihn-1s+ecc``, ``ihn-1s+p2+ecc``.
 
     Raises:
         ModelError: an unknown name, or a registered model without trained weights.
@@ -553,7 +555,7 @@ def resolve_method(spec: str, *, device="auto", precision: str = "fp32", iters: 
     if suffixes:
         method = resolve_method(base, device=device, precision=precision, iters=iters)
         if method.aligner is None:
-            raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto apply to IHN methods only")
+            raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto, +pN apply to IHN methods only")
         options = {k: v for suffix in suffixes for k, v in METHOD_SUFFIXES[suffix].items()}
         return Method(spec, f"{method.label}+{'+'.join(suffixes)}", aligner=method.aligner, options=options)
     if spec.startswith("ihn:"):

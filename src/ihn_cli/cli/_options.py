@@ -111,7 +111,7 @@ def aligner_options(f):
 
 
 def estimate_options(f):
-    """``--init``, ``--refine``, ``--confidence`` and ``--min-confidence`` (None = no minimum)."""
+    """``--init``, ``--passes``, ``--refine``, ``--confidence`` and ``--min-confidence`` (None = no minimum)."""
     f = click.option(
         "--min-confidence",
         type=click.FloatRange(0.0, 1.0),
@@ -135,6 +135,15 @@ def estimate_options(f):
         show_default=True,
         help="ecc: refine the network's estimate with OpenCV's ECC at the images' own resolution "
         "(capped at 1024 px), kept only when it converges and improves the agreement.",
+    )(f)
+    f = click.option(
+        "--passes",
+        type=click.IntRange(1, 8),
+        default=1,
+        show_default=True,
+        metavar="N",
+        help="Network passes: each further pass aligns the source re-warped by the estimate so far "
+        "(coarse to fine, for motion beyond the training range); one that lowers the NCC is dropped.",
     )(f)
     f = click.option(
         "--init",

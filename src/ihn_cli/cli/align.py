@@ -62,8 +62,8 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
               help="With --sequence: write every frame warped into the reference frame, as DIR/NNNNNN.png.")
 @click.option("--every", type=click.IntRange(1), default=1, show_default=True, metavar="N",
               help="With --sequence: use every N-th frame only.")
-def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device, precision, init, refine, confidence,
-          min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every):
+def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device, precision, init, passes, refine,
+          confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -92,7 +92,7 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
     """
     if min_confidence is not None and confidence == "none":
         raise click.UsageError("--min-confidence needs a confidence: use --confidence fast or full")
-    estimate = {"init": init, "refine": refine, "confidence": confidence}
+    estimate = {"init": init, "passes": passes, "refine": refine, "confidence": confidence}
     if sequence is not None:
         if src is not None or tgt is not None or batch is not None:
             raise click.UsageError("give either SRC TGT, --batch FILE or --sequence DIR|VIDEO")
