@@ -217,3 +217,22 @@ def test_aligner_refine_options_and_errors():
         al.align(src, tgt, refine="fast")
     with pytest.raises(InputError, match="^unknown init 'sift'"):
         al.align(src, tgt, init="sift")
+
+
+def test_ecc_ignores_what_the_mov_mask_marks_as_moving():
+    src, tgt = pair_with(H_TRUE, H_, W_)
+    # A "moving object": a foreign patch pasted over a large part of the source only.
+    src = src.copy()
+    src[10:90, 20:110] = texture(80, 90, seed=9)
+    mask = np.ones((H_, W_), np.float32)
+    mask[10:90, 20:110] = 0.0
+    start = moved(H_TRUE, 2.0, W_, H_)
+    plain = rf.refine_ecc(src, tgt, start)
+    masked = rf.refine_ecc(src, tgt, start, src_mask=mask)
+    e_plain = geo.corner_error(plain.tgt_H_src, H_TRUE, H_, W_)
+    e_masked = geo.corner_error(masked.tgt_H_src, H_TRUE, H_, W_)
+    assert masked.refined and e_masked < 0.1, masked.detail
+    assert e_masked < 0.5 * e_plain
+    # An all-zero mask says nothing: the same as no mask.
+    none = rf.refine_ecc(src, tgt, start, src_mask=np.zeros((H_, W_), np.float32))
+    np.testing.assert_allclose(none.tgt_H_src, plain.tgt_H_src)

@@ -455,7 +455,7 @@ class Aligner:
             res = coarse[i]
             res.init = info
             if refine == "ecc":
-                r = rf.refine_ecc(ga, gb, res.tgt_H_src)
+                r = rf.refine_ecc(ga, gb, res.tgt_H_src, src_mask=res.mask)  # -mov: moving objects ignored
                 res.tgt_H_src, res.refined, res.refine_status, res.refine_detail = (
                     r.tgt_H_src, r.refined, r.status, r.detail)
             back = None

@@ -187,9 +187,12 @@ class RefineResult:
     elapsed_ms: float = 0.0
 
 
+MIN_MASK_PIXELS = 64  # fewer valid pixels than this and the mask is ignored
+
+
 def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_level_side: int = MIN_LEVEL_SIDE,
                iters: int = ECC_ITERS, eps: float = ECC_EPS, gauss_filt_size: int = GAUSS_FILT_SIZE,
-               max_shift_px: float | None = None) -> RefineResult:
+               max_shift_px: float | None = None, src_mask=None) -> RefineResult:
     """Refine ``tgt_H_src`` with ECC (``MOTION_HOMOGRAPHY``), coarse to fine, with a guard.
 
     Args:
@@ -201,6 +204,9 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
         gauss_filt_size: ECC's Gaussian pre-filter size (odd; 1 = none).
         max_shift_px: the divergence limit in target pixels; None = :data:`MAX_SHIFT_MODEL_PX`
             scaled from 128 to the target's long side.
+        src_mask: optional ``(h_s, w_s)`` inlier weights in [0, 1] at the source's size (an -mov
+            model's mask): ECC then ignores the pixels under 0.5 (moving objects), seen through
+            each level's start warp in the target's frame.
     Returns:
         a :class:`RefineResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
     """
@@ -224,7 +230,13 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
         for f in factors:
             s, t = _resized(src_g, f), _resized(tgt_g, f)
             W0 = geo.resize_H(H, src_wh, _wh(s), tgt_wh, _wh(t)).astype(np.float32)
-            _, W = cv2.findTransformECC(s, t, W0, cv2.MOTION_HOMOGRAPHY, criteria, None, int(gauss_filt_size))
+            valid = None
+            if src_mask is not None:  # ECC's mask marks valid pixels of its input image, the target
+                m = cv2.resize((np.asarray(src_mask) >= 0.5).astype(np.uint8), _wh(s), interpolation=cv2.INTER_NEAREST)
+                valid = cv2.warpPerspective(m, W0.astype(np.float64), _wh(t), flags=cv2.INTER_NEAREST)
+                if int(valid.sum()) < MIN_MASK_PIXELS:
+                    valid = None  # (nearly) everything masked: the mask says nothing usable
+            _, W = cv2.findTransformECC(s, t, W0, cv2.MOTION_HOMOGRAPHY, criteria, valid, int(gauss_filt_size))
             H = geo.resize_H(W.astype(np.float64), _wh(s), src_wh, _wh(t), tgt_wh)
     except cv2.error as e:
         why = " ".join(str(e).split()).split(" error: ")[-1]
