@@ -1,17 +1,32 @@
 #!/bin/bash
+# Speed measurements in a quiet window (no training running). Output: /tmp/quiet.txt (copied to docs/quiet_bench_raw.txt).
 # The 4000x3000 pair: the example pair upscaled with cv2.resize(..., (4000, 3000), INTER_CUBIC) into /tmp/big_{src,tgt}.jpg.
-# Speed measurements in a quiet window (no training running). Output: /tmp/quiet.txt (copied to docs/quiet_bench_raw.txt)
-cd /work/main
+# Usage: bash scripts/bench_quiet.sh [IHN_1S_WEIGHTS] [IHN_MOV_1S_WEIGHTS]
+cd "$(dirname "$0")/.."
 W=${1:-weights/ihn-1s.pt}
+MOV=${2:-weights/ihn-mov-1s.pt}
+if [ ! -f /tmp/big_src.jpg ]; then
+  python -c "
+import cv2
+for n in ('src', 'tgt'):
+    im = cv2.imread(f'examples/coffee_{n}.jpg'); cv2.imwrite(f'/tmp/big_{n}.jpg', cv2.resize(im, (4000, 3000), interpolation=cv2.INTER_CUBIC))"
+fi
 {
 echo "== machine"; lscpu | grep "Model name"; nproc; python -c "import torch; print('torch', torch.__version__)"
 echo "== training step"; python scripts/train_step_speed.py
 echo "== ihn --help x5"; for i in 1 2 3 4 5; do /usr/bin/time -f "%e s" ihn --help >/dev/null; done
 echo "== bench ihn-1s fp32 batch 16"; ihn bench --weights $W --iters 6 --pairs 50 --batch-size 16 --precision fp32 --json
 echo "== bench ihn-1s bf16 batch 16"; ihn bench --weights $W --iters 6 --pairs 50 --batch-size 16 --precision bf16 --json
+echo "== bench ihn-1s bf16 batch 4"; ihn bench --weights $W --iters 6 --pairs 50 --batch-size 4 --precision bf16 --json --no-baseline
 echo "== bench ihn-2s bf16 random-init"; ihn bench --model ihn-2s --random-init --iters 6 --pairs 30 --batch-size 16 --precision bf16 --json --no-baseline
-echo "== bench ihn-mov-1s bf16 random-init"; ihn bench --model ihn-mov-1s --random-init --iters 6 --pairs 30 --precision bf16 --json --no-baseline
-echo "== align example pair, process start to exit"; for r in none ecc; do /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W --refine $r >/dev/null; done
+if [ -f "$MOV" ]; then
+  echo "== bench ihn-mov-1s bf16"; ihn bench --weights $MOV --iters 6 --pairs 30 --precision bf16 --json --no-baseline
+else
+  echo "== bench ihn-mov-1s bf16 random-init"; ihn bench --model ihn-mov-1s --random-init --iters 6 --pairs 30 --precision bf16 --json --no-baseline
+fi
+echo "== align example pair, process start to exit"
+for r in none ecc; do /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W --refine $r >/dev/null; done
+/usr/bin/time -f "%e s wall, %M KB peak RSS (defaults: --passes 2 --refine ecc)" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W >/dev/null
 echo "== align 4000x3000 pair"; /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W --refine none >/dev/null
 /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W -o /tmp/big_w.jpg >/dev/null
 } > /tmp/quiet.txt 2>&1

@@ -1,5 +1,7 @@
 """Median training-step time of ihn-1s and ihn-2s at batch 8, bf16 autocast and fp32 (random inputs)."""
 import torch, time
+from ihn_cli.runtime import keep_freed_memory
+keep_freed_memory()  # as `ihn train` does (glibc would page-fault the big buffers in at every step)
 from ihn_cli.model import PRESETS, build_model
 from ihn_cli.train import sequence_loss
 for name in ["ihn-1s", "ihn-2s"]:
