@@ -11,7 +11,7 @@ from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
-    "model", "iters", "scales", "elapsed_ms", "device", "precision", "init", "refined", "refine_status",
+    "model", "iters", "scales", "elapsed_ms", "device", "precision", "init", "passes", "refined", "refine_status",
     "confidence", "outputs",
 ]  # fmt: skip
 
@@ -254,3 +254,11 @@ def test_estimate_defaults(pair, weights):
     assert rec["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
     assert rec["refine_status"] in ("ok", "failed", "diverged", "worse")  # ECC ran (random network: any verdict)
     assert rec["confidence"]["mode"] == "fast" and rec["confidence"]["fb_error_px"] is None
+    assert rec["passes"] in (1, 2)  # 2 asked; a second pass that lowers the NCC is not kept
+
+
+def test_passes_option(pair, weights):
+    rec = json.loads(_align([*pair, "--passes", "1", "--refine", "none"], weights).stdout)
+    assert rec["passes"] == 1
+    r = _align([*pair, "--passes", "9"], weights)
+    assert r.exit_code == 2 and "--passes" in r.stderr

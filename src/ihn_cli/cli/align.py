@@ -161,7 +161,7 @@ def result_record(source: str, target: str, result, outputs: dict) -> dict:
         "elapsed_ms": round(d["elapsed_ms"], 3),
         "device": d["device"],
         "precision": d["precision"],
-        **{k: d[k] for k in ("init", "refined", "refine_status", "confidence")},
+        **{k: d[k] for k in ("init", "passes", "refined", "refine_status", "confidence")},
         "outputs": outputs,
     }
 
