@@ -174,6 +174,18 @@ def test_band_volume_equals_all_pairs_inside_the_band(shape):
     assert not torch.allclose(a, b, atol=1e-3)
 
 
+def test_lookup_into_a_buffer_equals_the_plain_lookup():
+    torch.manual_seed(4)
+    fs, ft = torch.randn(2, 8, 12, 12), torch.randn(2, 8, 12, 12)
+    coords = _grid(2, 12, 12) + torch.randn(2, 2, 12, 12) * 3
+    corr = CorrVolume(fs, ft, radius=4)
+    buf = torch.full((2, 12, 12, 164), 7.0, dtype=torch.bfloat16)
+    view = corr.lookup(coords, out=buf)
+    assert view.shape == (2, 162, 12, 12) and view.dtype == torch.bfloat16
+    assert torch.allclose(view.float(), corr.lookup(coords), atol=2e-2, rtol=1e-2)
+    assert torch.all(buf[..., 162:] == 7.0)  # the channels after the windows are left alone
+
+
 def test_band_volume_refuses_misaligned_margin():
     with pytest.raises(ValueError):
         BandCorrVolume(torch.randn(1, 4, 8, 8), torch.randn(1, 4, 8, 8), 4, margin=12, tile=8)
