@@ -121,6 +121,19 @@ def test_compare_synthetic_json_and_plot(weights, image_dir, tmp_path):
     assert "MACE" in r.stderr and "SIFT+MAGSAC++" in r.stderr and "2 synthetic pairs" in r.stderr
 
 
+def test_compare_moving_objects_and_pass_suffix(weights, image_dir):
+    r = ihn(["compare", image_dir, "--methods", f"ihn:{weights}+p2,sift", "--pairs-per-image", 1, "--seed", 5,
+             "--moving-objects", "--device", "cpu", "--json"])
+    assert r.exit_code == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["moving_objects"] is True and rec["pairs"] == 2
+    assert [m["label"] for m in rec["methods"]] == ["tiny-1s+p2", "SIFT+RANSAC"]
+    plain = json.loads(ihn(["compare", image_dir, "--methods", "sift", "--pairs-per-image", 1, "--seed", 5,
+                            "--json"]).stdout)
+    assert plain["moving_objects"] is False
+    assert plain["methods"][0]["ace"] != rec["methods"][1]["ace"]  # SIFT saw different sources
+
+
 def test_compare_gt_list_full_resolution(weights, tmp_path):
     # A 320x240 pair with a known perspective change, cut from a larger texture; H as OpenCV XML.
     big = random_texture(400, 480, seed=9)
