@@ -475,8 +475,8 @@ def decide(ecc_summary, confident, kept) -> str:
                  f"`ihn bench` measure) unless asked. gaussFiltSize {rf.GAUSS_FILT_SIZE} gave the lowest MACE of the "
                  f"gaussFiltSize variants in {gauss_best} of the {len(settings)} settings; ECC without the pyramid "
                  f"was worse than with it in {pyr_worse} of the {len(pyr)} full-size settings.")
-    lines.append(f"* **`--init` stays `identity` by default.** Features cost a SIFT pass on every pair and only "
-                 f"matter beyond the training range, where they were confident on "
+    lines.append("* **`--init` stays `identity` by default.** Features cost a SIFT pass on every pair and only "
+                 "matter beyond the training range, where they were confident on "
                  + ", ".join(f"{pct(v)} ({k})" for k, v in confident.items() if k != "rho 32")
                  + " of the 128 px pairs: use `--init auto` (or `features`) for large motion and rotations. "
                  "SIFT on 128 px crops whose corners moved by half to three quarters of the crop finds few "

@@ -8,7 +8,6 @@ import pytest
 
 from ihn_cli.errors import InputError, MatrixError
 from ihn_cli.render import (
-    OUTLINE_COLOR,
     check_homography,
     parse_size,
     render_mask,
