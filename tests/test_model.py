@@ -174,6 +174,26 @@ def test_band_volume_equals_all_pairs_inside_the_band(shape):
     assert not torch.allclose(a, b, atol=1e-3)
 
 
+def test_training_lookups_leave_no_reference_cycle():
+    # A cycle through the autograd graph (level -> token -> node -> level) is not freed by
+    # reference counting: every training step would leak its volume.
+    import gc
+    import weakref
+
+    gc.disable()
+    try:
+        fs = torch.randn(1, 8, 8, 8, requires_grad=True)
+        ft = torch.randn(1, 8, 8, 8, requires_grad=True)
+        vol = CorrVolume(fs, ft, radius=4)
+        watch = [weakref.ref(level) for level in vol.levels] + [weakref.ref(level.vol) for level in vol.levels]
+        vol.lookup(_grid(1, 8, 8) + 0.5).sum().backward()
+        assert fs.grad is not None and fs.grad.abs().sum() > 0
+        del vol
+        assert all(w() is None for w in watch)
+    finally:
+        gc.enable()
+
+
 def test_lookup_into_a_buffer_equals_the_plain_lookup():
     torch.manual_seed(4)
     fs, ft = torch.randn(2, 8, 12, 12), torch.randn(2, 8, 12, 12)

@@ -88,17 +88,27 @@ def pool2(corr: torch.Tensor) -> torch.Tensor:
     return (rows[..., 0::2] + rows[..., 1::2]) * 0.25
 
 
+class _Accumulator:
+    """The one gradient buffer of a level. Holds no tensor of the graph, so that neither autograd
+    node below refers back to the :class:`Level` (a cycle through the graph would leak the volume)."""
+
+    __slots__ = ("grad", "like")
+
+    def __init__(self, like: torch.Tensor):
+        self.grad, self.like = None, (like.shape, like.dtype, like.device)
+
+
 class _Source(torch.autograd.Function):
-    """Links a volume to its :class:`Level`: backward hands on the gradient the lookups accumulated."""
+    """Links a volume to its lookups: backward hands on the gradient they accumulated."""
 
     @staticmethod
-    def forward(ctx, vol, level):
-        ctx.level = level
+    def forward(ctx, vol, acc):
+        ctx.acc = acc
         return vol.new_zeros(())
 
     @staticmethod
     def backward(ctx, _):
-        grad, ctx.level.grad = ctx.level.grad, None
+        grad, ctx.acc.grad = ctx.acc.grad, None
         return grad, None
 
 
@@ -106,19 +116,20 @@ class _Gather(torch.autograd.Function):
     """``gather(vol, 1, idx)`` whose backward scatter-adds into the level's one shared gradient."""
 
     @staticmethod
-    def forward(ctx, token, level, idx):
-        ctx.level = level
+    def forward(ctx, token, vol, idx, acc):
+        ctx.acc = acc
         ctx.save_for_backward(idx)
-        return torch.gather(level.vol, 1, idx)
+        return torch.gather(vol, 1, idx)
 
     @staticmethod
     def backward(ctx, grad_out):
         (idx,) = ctx.saved_tensors
-        level = ctx.level
-        if level.grad is None:
-            level.grad = torch.zeros_like(level.vol)
-        level.grad.scatter_add_(1, idx, grad_out.to(level.grad.dtype))
-        return grad_out.new_zeros(()), None, None
+        acc = ctx.acc
+        if acc.grad is None:
+            shape, dtype, device = acc.like
+            acc.grad = torch.zeros(shape, dtype=dtype, device=device)
+        acc.grad.scatter_add_(1, idx, grad_out.to(acc.grad.dtype))
+        return grad_out.new_zeros(()), None, None, None
 
 
 class Level:
@@ -142,15 +153,16 @@ class Level:
         ring[..., :, -1] = 0
         ring[..., 1:-1, 1:-1] = corr
         ring = ring.view(n, -1)
-        self.vol, self.grad, self.token = ring, None, None
+        self.vol, self.token, self.acc = ring, None, None
         if torch.is_grad_enabled() and ring.requires_grad:
             self.vol = ring.detach()
-            self.token = _Source.apply(ring, self)
+            self.acc = _Accumulator(self.vol)
+            self.token = _Source.apply(ring, self.acc)
 
     def gather(self, idx: torch.Tensor) -> torch.Tensor:
         if self.token is None:
             return torch.gather(self.vol, 1, idx)
-        return _Gather.apply(self.token, self, idx)
+        return _Gather.apply(self.token, self.vol, idx, self.acc)
 
 
 def _write_windows(levels, positions, taps, shape, out):
