@@ -26,7 +26,6 @@ Around the network (see :mod:`ihn_cli.refine` and :mod:`ihn_cli.confidence`):
 from __future__ import annotations
 
 import copy
-
 import logging
 import time
 from dataclasses import dataclass, field
@@ -240,7 +239,7 @@ def _degenerate(corners: np.ndarray, w_h: np.ndarray, frame_area: float) -> str 
 
 
 PASS_NCC_SIDE = 256  # the NCC that accepts or rejects a further pass is computed at this size
-CPU_CHUNK = 4  # pairs per network forward on a CPU (measured best of 1, 2, 4, 8, 16 here)
+CPU_CHUNK = 4  # pairs per network forward on a CPU (measured here: 60 pairs/s at 4, 54 at 16, 45 at 1)
 
 
 class Aligner:
@@ -392,7 +391,7 @@ class Aligner:
         res.tgt_H_src, res.src_wh = H, tuple(src_wh)
         return res
 
-    def _more_passes(self, items, grays, coarse, passes, iters, scales):
+    def _more_passes(self, items, grays, tgt_tensors, coarse, passes, iters, scales):
         """Passes 2..``passes``: the network again on the source re-warped by the current estimate,
         composed with it. A pass is kept only where it does not lower the photometric agreement
         (NCC on the overlap): repeated passes converge on most pairs but can run away on a few."""
@@ -402,7 +401,7 @@ class Aligner:
             if not live:
                 return
             srcs = [self._tensor(rf.prewarp(a, coarse[i].tgt_H_src, b_wh)) for i, a, b, a_wh, b_wh, _, _ in live]
-            tgts = [self._tensor(b) for _, _, b, *_ in live]
+            tgts = [tgt_tensors[i] for i, *_ in live]  # the targets do not change between passes
             H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
             kept = []
             for k, (i, a, b, a_wh, b_wh, ga, gb) in enumerate(live):
@@ -419,7 +418,7 @@ class Aligner:
             live = kept
 
     def _run(self, items, iters, scales, init, refine, confidence, fail, passes: int = 1) -> dict:
-        """Align prepared pairs with one network forward; ``items`` is ``[(i, a_rgb, b_rgb, a_wh, b_wh)]``.
+        """Align prepared pairs (one network forward per pass); ``items`` is ``[(i, a_rgb, b_rgb, a_wh, b_wh)]``.
 
         Returns ``{i: AlignResult}`` for the pairs done; a pair's IHNError goes to ``fail(i, e)`` instead.
         """
@@ -427,12 +426,13 @@ class Aligner:
         need_gray = init != "identity" or refine != "none" or confidence != "none" or passes > 1
         grays = [(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY)) if need_gray
                  else (None, None) for _, a, b, _, _ in items]
-        plans, srcs, tgts = [], [], []
+        plans, srcs, tgts, tgt_tensors = [], [], [], {}
         for (i, a, b, a_wh, b_wh), (ga, gb) in zip(items, grays):
             pre, info = self._initial(ga, gb, init) if init != "identity" else (None, _init_info(init))
             plans.append((pre, info))
             srcs.append(self._tensor(a if pre is None else rf.prewarp(a, pre, b_wh)))
-            tgts.append(self._tensor(b))
+            tgt_tensors[i] = self._tensor(b)
+            tgts.append(tgt_tensors[i])
             if confidence == "full":  # the backward direction, in the same forward
                 srcs.append(self._tensor(b if pre is None else rf.prewarp(b, geo.invert(pre), a_wh)))
                 tgts.append(self._tensor(a))
@@ -446,7 +446,7 @@ class Aligner:
             except IHNError as e:
                 fail(i, e)
         if passes > 1:
-            self._more_passes(items, grays, coarse, passes, iters, scales)
+            self._more_passes(items, grays, tgt_tensors, coarse, passes, iters, scales)
         done = {}
         for k, ((i, a, b, a_wh, b_wh), (ga, gb), (pre, info)) in enumerate(zip(items, grays, plans)):
             j = k * step

@@ -41,8 +41,8 @@ Timing
 Wall time with ``time.perf_counter``, after warm-up calls, with ``torch.cuda.synchronize()``
 around every measured region on CUDA. The network's time is split into encoder / correlation
 volume / iterations with forward hooks on ``model.encoder`` and the estimators
-(``model.est1``, ``model.est2``) during a separate pass; an estimator builds its
-``CorrVolume`` inside its forward, so the correlation volume is timed by building it again
+(``model.est1``, ``model.est2``) during a separate pass; an estimator builds its correlation
+volume inside its forward, so the volume is timed by building it again (``Estimator.volume``)
 from the features the estimator received (the model files are not changed), and the
 iterations are the estimator's time minus that. Peak memory is the process's peak RSS
 (``getrusage``) on CPU and ``torch.cuda.max_memory_allocated`` on CUDA.
