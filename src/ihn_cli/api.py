@@ -39,6 +39,7 @@ from . import confidence as conf
 from . import geometry as geo
 from . import refine as rf
 from .errors import EstimateError, IHNError, InputError, ModelError
+from .model.packed import pack_convolutions
 
 __all__ = ["AlignResult", "Aligner", "INITS", "REFINES", "CONFIDENCES"]
 
@@ -276,6 +277,10 @@ class Aligner:
             # weights at every call, six times per estimator. A copy, so the caller's model is untouched.
             model = copy.deepcopy(model).to(dtype=torch.bfloat16)
         self.model = model.to(self.device).eval()
+        if precision == "bf16" and self.device.type == "cpu":
+            # oneDNN weights reordered once, not per call (model.packed). On the copy only; the fp32
+            # path stays plain PyTorch, the reference the bf16 path is measured against.
+            pack_convolutions(self.model)
 
     @classmethod
     def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "fp32",

@@ -119,7 +119,39 @@ def disp_to_H(disp, h: int, w: int):
     d = _as_torch(disp)
     c = image_corners(h, w, like=d)
     c = c.expand_as(d) if d.dim() == 3 else c
-    return _back(dlt(c, c + d), like_np)
+    if like_np:
+        return _back(dlt(c, c + d), like_np)
+    return _rect_to_quad(c + d, h, w)
+
+
+def _rect_to_quad(quad, h: int, w: int):
+    """``tgt_H_src`` mapping the corners of an ``h x w`` frame onto ``quad`` ``(B, 4, 2)`` (TL, TR, BR, BL).
+
+    Closed form (Heckbert's square-to-quad mapping, then the frame's scale), the same homography as
+    :func:`dlt` without building and solving the 8x8 system: a few batched element-wise ops, which
+    matters in the network's iterations (about 3x fewer kernel calls). Float32 at least, like :func:`dlt`.
+    """
+    torch = _torch()
+    single = quad.dim() == 2
+    q = quad[None] if single else quad
+    q = q.to(torch.float64 if q.dtype == torch.float64 else torch.float32)
+    p0, p1, p2, p3 = q.unbind(-2)  # (B, 2) each
+    s = p0 - p1 + p2 - p3
+    d1, d2 = p1 - p2, p3 - p2
+    # The three 2-D cross products den = d1 x d2, g' = s x d2, h' = d1 x s in one go.
+    a = torch.stack([d1, s, d1], dim=1)
+    b = torch.stack([d2, d2, s], dim=1)
+    t = a * b.flip(-1)
+    cross = t[..., 0] - t[..., 1]  # (B, 3)
+    gh = cross[:, 1:] / cross[:, :1]  # (B, 2): the perspective terms of the unit square's mapping
+    # Columns 0 and 1 of the unit-square mapping: p1 (1 + g) - p0 and p3 (1 + h) - p0, each (x, y).
+    cols = q[:, 1::2] * (1 + gh)[..., None] - p0[:, None]  # (B, 2 columns, 2 rows)
+    top = torch.cat([cols.transpose(1, 2), p0[..., None]], dim=-1)  # (B, 2, 3)
+    bottom = torch.cat([gh, torch.ones_like(gh[:, :1])], dim=-1)[:, None]  # (B, 1, 3)
+    # Unit square -> frame: divide the x and y columns by (w - 1) and (h - 1).
+    scale = torch.tensor([1.0 / (w - 1), 1.0 / (h - 1), 1.0], dtype=q.dtype, device=q.device)
+    H = torch.cat([top, bottom], dim=1) * scale
+    return H[0] if single else H
 
 
 def project(H, pts):

@@ -22,9 +22,13 @@ class CorrVolume:
         # Scaled by 1/sqrt(D) so the volume's magnitude does not grow with the feature width
         # (applied to the small source map rather than the H*W times larger volume).
         fs = feat_s.flatten(2).transpose(1, 2) * D**-0.5  # (B, HW, D)
-        ft = feat_t.flatten(2)  # (B, D, HW)
-        corr = torch.relu(torch.bmm(fs, ft)).reshape(B * H * W, 1, H, W)  # (B*HW_s, 1, H, W)
-        self.levels = [Level(corr), Level(pool2(corr))]
+        # The target map with a one-pixel zero ring: the product then comes out with the Level's zero
+        # ring already in place (ReLU(0) = 0), for ~13 % more multiply-adds instead of a padding copy.
+        ft = F.pad(feat_t, (1, 1, 1, 1)).flatten(2)  # (B, D, (H+2)(W+2))
+        # fp32 for the lookup's blend; converting before the ReLU makes it one in-place pass.
+        ring = torch.bmm(fs, ft).float().relu_().view(B * H * W, 1, H + 2, W + 2)
+        level0 = Level(ring)
+        self.levels = [level0, Level(ringed(pool2(level0.data)))]
         self.taps = taps(radius, feat_s.device)
 
     def lookup(self, coords: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -132,6 +136,14 @@ class _Gather(torch.autograd.Function):
         return grad_out.new_zeros(()), None, None, None
 
 
+def ringed(corr: torch.Tensor) -> torch.Tensor:
+    """``(n, 1, h, w)`` -> ``(n, 1, h+2, w+2)`` fp32 with a one-pixel zero ring (what :class:`Level` takes).
+
+    Padded in the input's dtype, then converted: for bf16 about twice as fast as the other order.
+    """
+    return F.pad(corr, (1, 1, 1, 1)).float()
+
+
 class Level:
     """One level of a correlation volume: ``n`` maps of ``h x w`` with a one-pixel zero ring.
 
@@ -139,19 +151,16 @@ class Level:
     In training every iteration's lookup reads the level; autograd's own gather backward would fill
     a zero gradient of the whole volume per lookup and then add them up (most of a 2-scale training
     step). Here the lookups scatter into one shared buffer that is handed back once.
+
+    Args:
+        ring: ``(n, 1, h+2, w+2)`` fp32 maps whose outermost pixels are zero (see :func:`ringed`);
+            fp32 even under bf16 autocast, because the lookup blends neighbours with fp32 weights.
     """
 
-    def __init__(self, corr: torch.Tensor):
-        n, _, self.h, self.w = corr.shape
-        self.data = corr  # unpadded and differentiable as usual (the reference lookup reads this)
-        # fp32 even under bf16 autocast: the lookup blends neighbours with fp32 weights.
-        # One pass: convert into the interior, zero only the ring (F.pad after .float() is two).
-        ring = corr.new_empty((n, 1, self.h + 2, self.w + 2), dtype=torch.float32)
-        ring[..., 0, :] = 0
-        ring[..., -1, :] = 0
-        ring[..., :, 0] = 0
-        ring[..., :, -1] = 0
-        ring[..., 1:-1, 1:-1] = corr
+    def __init__(self, ring: torch.Tensor):
+        n, _, h2, w2 = ring.shape
+        self.h, self.w = h2 - 2, w2 - 2
+        self.data = ring[..., 1:-1, 1:-1]  # the maps without the ring, differentiable (the reference lookup reads this)
         ring = ring.view(n, -1)
         self.vol, self.token, self.acc = ring, None, None
         if torch.is_grad_enabled() and ring.requires_grad:
@@ -246,7 +255,7 @@ class BandCorrVolume:
         # -> (B, ny, Ty, nx, Tx, L, L): one L x L region per source pixel, row-major pixel order.
         corr = corr.view(B, ny, nx, T, T, 2 * m + 1, 2 * m + 1, T, T).permute(0, 1, 3, 2, 4, 5, 7, 6, 8)
         corr = corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
-        self.levels = [Level(corr), Level(pool2(corr))]
+        self.levels = [Level(ringed(corr)), Level(ringed(pool2(corr)))]
         # Each source pixel's region origin (x, y) in the finest level's target frame.
         ys, xs = torch.meshgrid(torch.arange(H, device=feat_s.device), torch.arange(W, device=feat_s.device),
                                 indexing="ij")

@@ -1,6 +1,6 @@
 """Siamese feature encoder (paper Sec. 3.1).
 
-A 7x7 convolutional block, then ``q = 2`` basic units (a stride-2 max-pool and two residual
+A 7x7 convolutional block (conv, instance norm, ReLU), then ``q = 2`` basic units (a stride-2 max-pool and two residual
 blocks each), then a linear 1x1 projection to ``D`` channels: 1/4-resolution features. The
 2-scale model also projects the output of the first (shared) unit: 1/2-resolution features.
 """
@@ -26,6 +26,22 @@ class InstanceNorm(nn.Module):
         return F.group_norm(x, x.shape[1], eps=1e-5)
 
 
+class MaxPool2x2(nn.Module):
+    """2x2 max-pool, stride 2 (``F.max_pool2d``'s maths, odd edges dropped).
+
+    In inference, as the maximum of strided views: on the encoder's large channels-last maps about
+    2x faster than ``max_pool2d`` (which also computes argmax indices); training keeps the latter.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return F.max_pool2d(x, 2)
+        h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2
+        x = x[..., :h, :w]
+        rows = torch.maximum(x[..., 0::2, :], x[..., 1::2, :])
+        return torch.maximum(rows[..., 0::2], rows[..., 1::2])
+
+
 class ResidualBlock(nn.Module):
     """Two 3x3 conv + instance norm + ReLU, with a 1x1 shortcut when the width changes."""
 
@@ -48,7 +64,7 @@ class BasicUnit(nn.Sequential):
     """Stride-2 max-pool followed by two residual blocks."""
 
     def __init__(self, cin: int, cout: int):
-        super().__init__(nn.MaxPool2d(2), ResidualBlock(cin, cout), ResidualBlock(cout, cout))
+        super().__init__(MaxPool2x2(), ResidualBlock(cin, cout), ResidualBlock(cout, cout))
 
 
 class Encoder(nn.Module):
@@ -62,14 +78,17 @@ class Encoder(nn.Module):
     def __init__(self, dim: int = 256, widths=(64, 64, 128), half: bool = False):
         super().__init__()
         c0, c1, c2 = widths
-        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), InstanceNorm(), nn.ReLU(inplace=True))
+        # The stem's ReLU is applied after unit1's max-pool (see forward).
+        self.stem = nn.Sequential(nn.Conv2d(3, c0, 7, padding=3), InstanceNorm())
         self.unit1 = BasicUnit(c0, c1)  # shared by both scales
         self.unit2 = BasicUnit(c1, c2)
         self.proj_q = nn.Conv2d(c2, dim, 1)
         self.proj_h = nn.Conv2d(c1, dim, 1) if half else None
 
     def forward(self, img: torch.Tensor, quarter: bool = True, half: bool = False):
-        x = self.unit1(self.stem(img * 2.0 - 1.0))
+        pool, block1, block2 = self.unit1
+        # ReLU after the pool, not before: the two commute and the pooled map is 4x smaller.
+        x = block2(block1(torch.relu_(pool(self.stem(img * 2.0 - 1.0)))))
         feat_h = self.proj_h(x) if half and self.proj_h is not None else None
         feat_q = self.proj_q(self.unit2(x)) if quarter else None
         return feat_q, feat_h

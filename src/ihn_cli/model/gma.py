@@ -17,8 +17,12 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def conv_gn(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.GroupNorm(max(cout // 16, 1), cout))
+
+
 def conv_gn_relu(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.GroupNorm(max(cout // 16, 1), cout), nn.ReLU(inplace=True))
+    return nn.Sequential(*conv_gn(cin, cout), nn.ReLU(inplace=True))
 
 
 def _to_disp(cube: torch.Tensor) -> torch.Tensor:
@@ -33,7 +37,9 @@ class GMA(nn.Module):
         super().__init__()
         n_units = int(math.log2(size // 2))
         self.units = nn.ModuleList(
-            nn.Sequential(conv_gn_relu(cin if i == 0 else width, width), nn.MaxPool2d(2)) for i in range(n_units)
+            # The basic unit's ReLU after its pool: the two commute, and the pooled map is 4x smaller.
+            nn.Sequential(conv_gn(cin if i == 0 else width, width), nn.MaxPool2d(2), nn.ReLU(inplace=True))
+            for i in range(n_units)
         )
         self.head = nn.Conv2d(width, 2, 1)
         # Start near the identity: the first iterations then refine instead of jumping.
