@@ -39,6 +39,23 @@ def test_dlt_batched_torch_float32_and_float64():
         np.testing.assert_allclose(H64[i].numpy(), ref, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.parametrize("h,w", [(96, 160), (160, 96), (3000, 4000)])
+def test_closed_form_disp_to_H_matches_getPerspectiveTransform(h, w):
+    # The torch path is a closed form (no 8x8 solve): same homography as OpenCV's, any frame shape.
+    rng = np.random.default_rng(3)
+    d = random_disp(rng, 6, rho=0.2 * min(h, w))
+    H = geo.disp_to_H(torch.tensor(d), h, w)
+    c = geo.image_corners(h, w)
+    for i in range(6):
+        ref = cv2.getPerspectiveTransform(c.astype(np.float32), (c + d[i]).astype(np.float32))
+        # (OpenCV takes float32 points: entries near zero differ by ~1e-8, i.e. < 1e-4 px at x = 4000.)
+        np.testing.assert_allclose(H[i].numpy(), ref, rtol=1e-5, atol=2e-8)
+    np.testing.assert_allclose(geo.project(H, torch.tensor(c).expand(6, 4, 2)).numpy(), c + d, atol=1e-9 * max(h, w))
+    single = geo.disp_to_H(torch.tensor(d[0], dtype=torch.float32), h, w)
+    assert single.shape == (3, 3) and single.dtype == torch.float32
+    np.testing.assert_allclose(geo.project(single.double(), torch.tensor(c)).numpy(), c + d[0], atol=2e-3 * max(h, w) / 128)
+
+
 def test_disp_round_trip():
     rng = np.random.default_rng(2)
     d = random_disp(rng, 6)

@@ -220,3 +220,57 @@ def test_instance_norm_kernels_agree():
     training = InstanceNorm()(x.clone().requires_grad_())
     ref = torch.nn.functional.instance_norm(x, eps=1e-5)
     assert torch.allclose(inference, ref, atol=1e-5) and torch.allclose(training, ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_packed_convolution_equals_conv2d(dtype):
+    from ihn_cli.model.packed import PackedConv2d, packing_available
+
+    if not packing_available():
+        pytest.skip("no oneDNN in this torch build")
+    torch.manual_seed(0)
+    for cin, cout, k, pad, size in [(164, 128, 3, 1, 32), (128, 2, 1, 0, 2), (3, 64, 7, 3, 20)]:
+        conv = torch.nn.Conv2d(cin, cout, k, padding=pad).to(dtype)
+        packed = PackedConv2d(conv)
+        with torch.inference_mode():
+            # Packed for the first shape, then used at other batch sizes and layouts.
+            for b, cl in [(1, True), (4, True), (2, False)]:
+                x = torch.randn(b, cin, size, size).to(dtype)
+                x = x.contiguous(memory_format=torch.channels_last) if cl else x
+                ref = torch.nn.functional.conv2d(x, conv.weight, conv.bias, padding=pad)
+                tol = 1e-2 if dtype == torch.bfloat16 else 1e-4
+                torch.testing.assert_close(packed(x).float(), ref.float(), rtol=tol, atol=tol)
+        assert packed._packed is not None  # the packed path ran
+
+
+def test_packed_model_keeps_weights_and_outputs():
+    from ihn_cli.model.packed import PackedConv2d, pack_convolutions, packing_available
+
+    if not packing_available():
+        pytest.skip("no oneDNN in this torch build")
+    torch.manual_seed(0)
+    m = build_model({**PRESETS["ihn-mov-1s"], "iters": 2}).eval().bfloat16()
+    keys = set(m.state_dict())
+    src, tgt = torch.rand(2, 3, 128, 128).bfloat16(), torch.rand(2, 3, 128, 128).bfloat16()
+    with torch.inference_mode():
+        ref = m(src, tgt)["disp"].float()
+        pack_convolutions(m)
+        out = m(src, tgt)["disp"].float()
+    assert any(isinstance(x, PackedConv2d) for x in m.modules())
+    assert not any(type(x) is torch.nn.Conv2d for x in m.modules())
+    assert set(m.state_dict()) == keys  # the weights file format is untouched
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-3)
+    # Training still works on a packed module (autograd takes the plain convolution).
+    conv = next(x for x in m.modules() if isinstance(x, PackedConv2d)).float()
+    x = torch.randn(1, conv.weight.shape[1], 8, 8, requires_grad=True)
+    conv(x).sum().backward()
+    assert x.grad is not None
+
+
+@pytest.mark.parametrize("shape", [(2, 64, 32, 32), (1, 8, 7, 9)])
+def test_strided_max_pool_equals_max_pool2d(shape):
+    from ihn_cli.model.encoder import MaxPool2x2
+
+    x = torch.randn(shape).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        assert torch.equal(MaxPool2x2()(x), torch.nn.functional.max_pool2d(x, 2))
