@@ -25,9 +25,15 @@ def conv_gn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(*conv_gn(cin, cout), nn.ReLU(inplace=True))
 
 
-def _to_disp(cube: torch.Tensor) -> torch.Tensor:
-    """``(B, 2, 2, 2)`` conv output (channel = dx/dy, 2x2 grid = TL TR / BL BR) to ``(B, 4, 2)`` TL, TR, BR, BL."""
-    return cube.flatten(2).transpose(1, 2)[:, [0, 1, 3, 2]]
+def _head_disp(head: nn.Conv2d, g: torch.Tensor) -> torch.Tensor:
+    """The 1x1 ``head`` on the ``(B, C, 2, 2)`` map -> ``(B, 4, 2)`` displacement of TL, TR, BR, BL.
+
+    Computed as one small matrix product over the four positions (the same maths as the
+    convolution, which costs several times more as a call on a 2x2 map).
+    """
+    w = head.weight
+    y = F.linear(g.permute(0, 2, 3, 1), w.view(w.shape[0], -1), head.bias)  # (B, 2, 2, dx/dy): TL TR / BL BR
+    return y.reshape(g.shape[0], 4, 2)[:, [0, 1, 3, 2]]
 
 
 class GMA(nn.Module):
@@ -54,7 +60,7 @@ class GMA(nn.Module):
         return (x, skips) if keep else x
 
     def forward(self, x: torch.Tensor):
-        return _to_disp(self.head(self.reduce(x))), None
+        return _head_disp(self.head, self.reduce(x)), None
 
 
 class GMAMov(GMA):
@@ -79,5 +85,5 @@ class GMAMov(GMA):
             y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             y = up(torch.cat([y, skip], dim=1))
         mask = torch.sigmoid(self.mask_head(y))
-        disp = _to_disp(self.head(self.reduce(local * mask)))
+        disp = _head_disp(self.head, self.reduce(local * mask))
         return disp, mask
