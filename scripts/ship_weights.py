@@ -1,0 +1,72 @@
+"""Ship a trained weights file: copy it into weights/ and record it in the registry.
+
+    python scripts/ship_weights.py RUN_FILE NAME --command "ihn train ..." [--append] \
+        [--accuracy KEY=VALUE ...]
+
+RUN_FILE is what ``ihn train`` exported (e.g. runs/ihn-2s/ihn-2s.pt); its provenance (the file's
+``meta``) becomes a new training stage. ``--append`` adds the stage to the registry entry's earlier
+stages (a run that continued the shipped weights with --init); otherwise the entry starts over.
+Accuracy values are parsed as JSON where they can be (numbers), else kept as strings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+from ihn_cli import weights as W  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run_file")
+    ap.add_argument("name")
+    ap.add_argument("--command", action="append", required=True, help="The command(s) that trained this stage.")
+    ap.add_argument("--append", action="store_true", help="Continue the entry's earlier stages.")
+    ap.add_argument("--accuracy", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--description", default=None)
+    args = ap.parse_args()
+
+    _, info = W.load_weights(args.run_file)  # verifies the file loads (no code executed)
+    stage = dict(info["meta"])
+    dest = ROOT / "weights" / f"{args.name}.pt"
+    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{args.name}.", suffix=".tmp")
+    os.close(fd)
+    shutil.copyfile(args.run_file, tmp)
+    os.replace(tmp, dest)
+    sha = W.sha256_file(dest)
+
+    old = W.read_registry()["models"].get(args.name, {})
+    prov = old.get("provenance", {}) if args.append else {}
+    stages = list(prov.get("stages", [])) + [stage]
+    provenance = {
+        "stages": stages,
+        "steps_total": sum(s["steps"] for s in stages),
+        "pairs_seen_total": sum(s["pairs_seen"] for s in stages),
+        "train_seconds_total": sum(s["train_seconds"] for s in stages),
+        "commands": list(prov.get("commands", [])) + args.command,
+    }
+    accuracy = {}
+    for item in args.accuracy:
+        key, _, value = item.partition("=")
+        try:
+            accuracy[key] = json.loads(value)
+        except json.JSONDecodeError:
+            accuracy[key] = value
+    entry = W.register(args.name, file=dest.name, sha256=sha, config=info["config"], provenance=provenance,
+                       accuracy=accuracy or None, description=args.description)
+    print(json.dumps({"name": args.name, "file": str(dest.relative_to(ROOT)), "sha256": sha,
+                      "steps_total": provenance["steps_total"]}, indent=1))
+    assert entry["sha256"] == sha
+
+
+if __name__ == "__main__":
+    main()
