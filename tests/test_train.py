@@ -11,6 +11,7 @@ import torch
 from ihn_cli import data as D
 from ihn_cli import geometry as geo
 from ihn_cli.train import Trainer, TrainConfig, mace, sequence_loss
+from ihn_cli.model import PRESETS, build_model
 
 # A tiny network (64x64 input, 32-d features): the same code paths, seconds per run.
 TINY = {"dim": 32, "n1": 32, "n2": 16, "image_size": 64}
@@ -182,3 +183,30 @@ def test_cli_train_skips_corrupt_file_and_exports(folder, tmp_path):
     assert "corrupt.png" in (out / "train.log").read_text()
     res = CliRunner().invoke(main, ["train", str(folder), "--arch", "depth=3"])
     assert res.exit_code == 2 and "expected KEY=VALUE" in res.stderr
+
+
+def test_scale2_jitter_moves_only_the_training_start_of_scale_2():
+    torch.manual_seed(0)
+    m = build_model({**PRESETS["ihn-2s"], **TINY, "iters": 2})
+    src, tgt = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    m.train()
+    torch.manual_seed(1)
+    plain = m(src, tgt)
+    torch.manual_seed(1)
+    jittered = m(src, tgt, h1_jitter=4.0)
+    k = plain["scale_iters"][0]
+    # Scale 1 is untouched; scale 2 starts from a different H_1, so its composed answers move.
+    for a, b in zip(plain["disps"][:k], jittered["disps"][:k]):
+        torch.testing.assert_close(a, b)
+    assert (plain["disps"][k] - jittered["disps"][k]).abs().max() > 0.5
+    assert (plain["disps"][k] - jittered["disps"][k]).abs().max() < 4.0 + 1.0  # at most the jitter (+ one step)
+    m.eval()  # inference ignores it
+    with torch.no_grad():
+        torch.testing.assert_close(m(src, tgt)["disp"], m(src, tgt, h1_jitter=4.0)["disp"])
+
+
+def test_scale2_jitter_trains_and_is_recorded(folder, tmp_path):
+    cfg = _cfg(folder, tmp_path / "j", steps=2, model="ihn-2s", scale2_jitter=3.0)
+    t = Trainer(cfg)
+    t.run()
+    assert t.provenance()["scale2_jitter"] == 3.0

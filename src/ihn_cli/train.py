@@ -46,6 +46,7 @@ class TrainConfig:
     blur: float = 0.0
     noise: float = 0.0
     moving_objects: bool = False
+    scale2_jitter: float = 0.0  # px; 2 scales: perturb the scale-1 estimate scale 2 starts from (IHN.forward)
     seed: int = 0
     precision: str = "bf16"  # bf16 | fp32
     device: str = "cpu"
@@ -227,7 +228,7 @@ class Trainer:
         src, tgt = torch.from_numpy(src).to(self.device), torch.from_numpy(tgt).to(self.device)
         gt = torch.from_numpy(gt).to(self.device)
         with _autocast(cfg):
-            out = self.net(src, tgt, iters=cfg.iters)
+            out = self.net(src, tgt, iters=cfg.iters, h1_jitter=cfg.scale2_jitter)
         loss = sequence_loss(out["disps"], gt, out["scale_iters"], cfg.alpha)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -308,6 +309,7 @@ class Trainer:
             "trained_with": "ihn train", "data": cfg.data, "val": cfg.val, "steps": self.step, "batch": cfg.batch,
             "pairs_seen": self.step * cfg.batch * self.world, "processes": self.world, "lr": cfg.lr, "schedule": f"one-cycle, {cfg.steps} steps",
             "rho": cfg.rho, "photometric": cfg.photometric, "moving_objects": cfg.moving_objects,
+            "scale2_jitter": cfg.scale2_jitter,
             "precision": cfg.precision, "hardware": hardware(), "train_seconds": round(self.elapsed),
             "val_mace": vals[-1] if vals else None, "init": cfg.init,
             "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -108,7 +108,11 @@ class IHN(nn.Module):
         # Channels-last convolutions and pools are several times faster on CPUs (oneDNN).
         self.to(memory_format=torch.channels_last)
 
-    def forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int | None = None, scales: int | None = None):
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int | None = None, scales: int | None = None,
+                h1_jitter: float = 0.0):
+        """``h1_jitter`` (training only, 2 scales): move the corners of the scale-1 estimate that scale 2
+        starts from by up to this many px (uniform, per corner and axis), so that scale 2 learns from
+        residuals of that size; a warm-started scale 1 leaves it ~0.4 px to learn from otherwise."""
         iters = iters or self.iters
         scales = min(scales or self.scales, self.scales)
         S = self.image_size
@@ -126,6 +130,10 @@ class IHN(nn.Module):
             H = geo.disp_to_H(disps[-1], S, S)
         if two:
             H1 = H.detach()
+            if h1_jitter > 0 and self.training:
+                with _no_autocast(src.device.type):
+                    d1 = disps[-1].detach()
+                    H1 = geo.disp_to_H(d1 + (torch.rand_like(d1) * 2 - 1) * h1_jitter, S, S)
             with _no_autocast(src.device.type):
                 tgt_w = warp_by_H(tgt.float(), H1)
             tgt_w = tgt_w.to(dtype).contiguous(memory_format=torch.channels_last)
