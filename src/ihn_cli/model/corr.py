@@ -182,12 +182,12 @@ def _write_windows(levels, positions, taps, shape, out):
         out = torch.empty(B, H, W, len(levels) * c, device=positions[0].device)
     flat = out.view(n, out.shape[-1])
     for i, (level, pos) in enumerate(zip(levels, positions)):
-        sample_windows(level, pos, taps, out=flat[:, i * c : (i + 1) * c])
+        flat[:, i * c : (i + 1) * c] = sample_windows(level, pos, taps)
     # A (B, H, W, C) tensor seen as (B, C, H, W): channels-last, what the GMA's convolutions want.
     return out[..., : len(levels) * c].permute(0, 3, 1, 2)
 
 
-def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     """Bilinear ``(2r+1)^2`` windows around ``pos`` in each of a level's maps, zero outside the map.
 
     The window's offsets are whole pixels, so all its samples share one pair of bilinear weights:
@@ -198,9 +198,8 @@ def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor, out: tor
         level: ``n`` maps.
         pos: ``(n, 2)`` window centres (x, y), one per map, in the map's pixel-centre frame.
         taps: ``(2r+2,)`` integer offsets ``-r .. r+1`` (see :func:`taps`).
-        out: optional ``(n, (2r+1)^2)`` destination (any float dtype, rows may be strided).
     Returns:
-        ``(n, (2r+1)^2)`` samples, row-major (dy, dx) (``out`` when given).
+        ``(n, (2r+1)^2)`` samples, row-major (dy, dx).
     """
     n, k = pos.shape[0], taps.numel()
     base = torch.floor(pos)
@@ -212,8 +211,7 @@ def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor, out: tor
     g = level.gather(idx.view(n, k * k)).view(n, k, k)
     gx = torch.lerp(g[:, :, :-1], g[:, :, 1:], frac[:, 0, None, None])  # (n, k, k-1)
     win = torch.lerp(gx[:, :-1], gx[:, 1:], frac[:, 1, None, None])  # (n, k-1, k-1)
-    # (Into a bf16 buffer the fp32 windows need a converting copy anyway: no lerp(out=) here.)
-    return win.reshape(n, (k - 1) ** 2) if out is None else out.copy_(win.view(n, (k - 1) ** 2))
+    return win.reshape(n, (k - 1) ** 2)
 
 
 class BandCorrVolume:
