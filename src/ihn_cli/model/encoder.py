@@ -1,8 +1,9 @@
 """Siamese feature encoder (paper Sec. 3.1).
 
 A 7x7 convolutional block (conv, instance norm, ReLU), then ``q = 2`` basic units (a stride-2
-max-pool and two residual blocks each), then a linear 1x1 projection to ``D`` channels: 1/4-resolution features. The
-2-scale model also projects the output of the first (shared) unit: 1/2-resolution features.
+max-pool and two residual blocks each), then a linear 1x1 projection to ``D`` channels:
+1/4-resolution features. The 2-scale model also projects the output of the first (shared) unit:
+1/2-resolution features.
 """
 
 from __future__ import annotations
