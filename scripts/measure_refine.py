@@ -501,6 +501,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=RNG_SEED)
     p.add_argument("--weights", default=None, help="a trained weights file for the init and cost sections")
     p.add_argument("--out", default="docs/refine.md")
+    p.add_argument("--conditions", default="a training job was sharing them, so the times are upper bounds",
+                   help="what else ran on the machine, for the header")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -543,8 +545,7 @@ def main(argv=None):
     doc = f"""# Refinement, large motion and confidence: measurements
 
 Produced by `scripts/measure_refine.py`; every number below comes from this command, run on
-{platform.machine()} with 1 thread ({os.cpu_count()} CPUs; a training job was sharing them, so the
-times are upper bounds), OpenCV {cv2.__version__}, torch {torch.__version__}, in {total:.0f} s:
+{platform.machine()} with 1 thread ({os.cpu_count()} CPUs; {args.conditions}), OpenCV {cv2.__version__}, torch {torch.__version__}, in {total:.0f} s:
 
 ```
 {cmd.strip()}

@@ -210,3 +210,25 @@ def test_scale2_jitter_trains_and_is_recorded(folder, tmp_path):
     t = Trainer(cfg)
     t.run()
     assert t.provenance()["scale2_jitter"] == 3.0
+
+
+def test_freeze_scale1_keeps_the_scale1_path_and_trains_scale_2(folder, tmp_path):
+    cfg = _cfg(folder, tmp_path / "f", steps=2, model="ihn-2s", scale2_jitter=2.0, freeze=["scale1"])
+    t = Trainer(cfg)
+    before = {k: v.clone() for k, v in t.model.state_dict().items()}
+    t.run()
+    after = t.model.state_dict()
+    frozen = [k for k in before if k.startswith(("encoder.stem", "encoder.unit", "encoder.proj_q", "est1."))]
+    trained = [k for k in before if k.startswith(("encoder.proj_h", "est2.")) and after[k].is_floating_point()]
+    assert frozen and trained
+    for k in frozen:
+        torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)
+    assert any(not torch.equal(after[k], before[k]) for k in trained)
+    assert t.provenance()["freeze"] == ["scale1"]
+
+
+def test_freeze_prefix_that_matches_nothing_is_refused(folder, tmp_path):
+    from ihn_cli.errors import ModelError
+
+    with pytest.raises(ModelError, match="matches no parameter"):
+        Trainer(_cfg(folder, tmp_path / "g", steps=1, freeze=["est9."]))

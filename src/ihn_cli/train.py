@@ -47,6 +47,7 @@ class TrainConfig:
     noise: float = 0.0
     moving_objects: bool = False
     scale2_jitter: float = 0.0  # px; 2 scales: perturb the scale-1 estimate scale 2 starts from (IHN.forward)
+    freeze: list = field(default_factory=list)  # parameter-name prefixes (or "scale1") kept fixed
     seed: int = 0
     precision: str = "bf16"  # bf16 | fp32
     device: str = "cpu"
@@ -59,6 +60,35 @@ class TrainConfig:
     init: str | None = None  # weights file to start from (e.g. ihn-1s for ihn-2s)
     export: str | None = None  # weights file written at the end
     arch: dict = field(default_factory=dict)  # overrides of the preset (e.g. a tiny model for tests)
+
+
+# What ``--freeze scale1`` stands for: everything the 1/4-scale estimate depends on. Frozen, a
+# warm-started 2-scale model keeps its scale-1 answer exactly and only the 1/2 scale learns.
+SCALE1_PREFIXES = ("encoder.stem.", "encoder.unit1.", "encoder.unit2.", "encoder.proj_q.", "est1.")
+
+
+def freeze_parameters(model: torch.nn.Module, prefixes) -> int:
+    """Stop gradients for the parameters whose names start with one of ``prefixes``; returns how many.
+
+    ``"scale1"`` expands to :data:`SCALE1_PREFIXES`. A prefix that matches nothing is an error
+    (a typo would otherwise train everything silently).
+    """
+    from .errors import ModelError
+
+    expanded = []
+    for p in prefixes:
+        expanded.extend(SCALE1_PREFIXES if p == "scale1" else [p])
+    names = [n for n, _ in model.named_parameters()]
+    for p in expanded:
+        if not any(n.startswith(p) for n in names):
+            raise ModelError(f"--freeze '{p}' matches no parameter of this model",
+                             hint="use 'scale1' or a prefix such as 'encoder.' or 'est1.'")
+    count = 0
+    for n, param in model.named_parameters():
+        if any(n.startswith(p) for p in expanded):
+            param.requires_grad_(False)
+            count += 1
+    return count
 
 
 def sequence_loss(disps, gt, scale_iters, alpha: float) -> torch.Tensor:
@@ -152,11 +182,15 @@ class Trainer:
         self.model = build_model(self.arch).to(self.device)
         if cfg.init and not resume:
             self._init_from(cfg.init)
+        if cfg.freeze:
+            n = freeze_parameters(self.model, cfg.freeze)
+            log.info("froze %d parameter tensors (%s)", n, ", ".join(cfg.freeze))
         # Gradients are averaged across processes; every rank starts from rank 0's weights.
         self.net = self.model
         if self.world > 1:
             self.net = torch.nn.parallel.DistributedDataParallel(self.model)
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay, eps=1e-8)
         self.sched = torch.optim.lr_scheduler.OneCycleLR(
             self.opt, max_lr=cfg.lr, total_steps=cfg.steps + 100, pct_start=cfg.pct_start,
             cycle_momentum=False, anneal_strategy="linear",
@@ -232,7 +266,7 @@ class Trainer:
         loss = sequence_loss(out["disps"], gt, out["scale_iters"], cfg.alpha)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_([p for p in self.model.parameters() if p.requires_grad], 1.0)
         self.opt.step()
         self.sched.step()
         self.step += 1
@@ -309,7 +343,7 @@ class Trainer:
             "trained_with": "ihn train", "data": cfg.data, "val": cfg.val, "steps": self.step, "batch": cfg.batch,
             "pairs_seen": self.step * cfg.batch * self.world, "processes": self.world, "lr": cfg.lr, "schedule": f"one-cycle, {cfg.steps} steps",
             "rho": cfg.rho, "photometric": cfg.photometric, "moving_objects": cfg.moving_objects,
-            "scale2_jitter": cfg.scale2_jitter,
+            "scale2_jitter": cfg.scale2_jitter, "freeze": list(cfg.freeze),
             "precision": cfg.precision, "hardware": hardware(), "train_seconds": round(self.elapsed),
             "val_mace": vals[-1] if vals else None, "init": cfg.init,
             "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -29,6 +29,9 @@ import click
 @click.option("--scale2-jitter", type=click.FloatRange(0, 32), default=0.0, show_default=True, metavar="PX",
               help="2 scales: move the corners of the scale-1 estimate that scale 2 starts from by up to PX "
                    "(training only; gives a warm-started scale 2 residuals to learn from).")
+@click.option("--freeze", multiple=True, metavar="PREFIX",
+              help="Keep the parameters whose names start with PREFIX fixed (repeatable); 'scale1' = the "
+                   "encoder's 1/4-scale path and estimator, so a 2-scale model trains only its 1/2 scale.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--precision", type=click.Choice(["bf16", "fp32"]), default="bf16", show_default=True)
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
@@ -47,7 +50,7 @@ import click
               help="Override an architecture value of the preset, e.g. --arch n1=64 (repeatable).")
 @click.option("--export-only", is_flag=True, help="Export the checkpoint in --out without training.")
 def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters, rho, photometric, blur, noise,
-          moving_objects, scale2_jitter, seed, precision, device, threads, out_dir, ckpt_every, val_every, log_every, val_per_image, resume,
+          moving_objects, scale2_jitter, freeze, seed, precision, device, threads, out_dir, ckpt_every, val_every, log_every, val_per_image, resume,
           init, export, arch, export_only):
     """Train IHN on the images in DATA (any size, any format) with synthetic homographies.
 
@@ -76,7 +79,7 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
     cfg = TrainConfig(
         data=data, pairs_b=pairs_b, model=model, val=val, steps=steps, batch=batch, lr=lr,
         weight_decay=weight_decay, alpha=alpha, iters=iters, rho=rho, photometric=photometric, blur=blur,
-        noise=noise, moving_objects=moving_objects, scale2_jitter=scale2_jitter, seed=seed, precision=precision, device=device,
+        noise=noise, moving_objects=moving_objects, scale2_jitter=scale2_jitter, freeze=list(freeze), seed=seed, precision=precision, device=device,
         threads=threads, out_dir=out_dir, ckpt_every=ckpt_every, val_every=val_every, log_every=log_every,
         val_per_image=val_per_image, init=init, export=export, arch=_parse_arch(arch),
     )

@@ -111,8 +111,10 @@ class IHN(nn.Module):
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int | None = None, scales: int | None = None,
                 h1_jitter: float = 0.0):
         """``h1_jitter`` (training only, 2 scales): move the corners of the scale-1 estimate that scale 2
-        starts from by up to this many px (uniform, per corner and axis), so that scale 2 learns from
-        residuals of that size; a warm-started scale 1 leaves it ~0.4 px to learn from otherwise."""
+        starts from by up to this many px, so that scale 2 learns from residuals of that size; a
+        warm-started scale 1 leaves it ~0.4 px to learn from otherwise. Each pair draws its own bound
+        in [0, h1_jitter] and then each corner and axis uniformly within it: a fixed bound taught
+        scale 2 to fix px-sized errors but left sub-px ones worse (the residuals it meets in use)."""
         iters = iters or self.iters
         scales = min(scales or self.scales, self.scales)
         S = self.image_size
@@ -133,7 +135,8 @@ class IHN(nn.Module):
             if h1_jitter > 0 and self.training:
                 with _no_autocast(src.device.type):
                     d1 = disps[-1].detach()
-                    H1 = geo.disp_to_H(d1 + (torch.rand_like(d1) * 2 - 1) * h1_jitter, S, S)
+                    bound = torch.rand(B, 1, 1, device=d1.device) * h1_jitter
+                    H1 = geo.disp_to_H(d1 + (torch.rand_like(d1) * 2 - 1) * bound, S, S)
             with _no_autocast(src.device.type):
                 tgt_w = warp_by_H(tgt.float(), H1)
             tgt_w = tgt_w.to(dtype).contiguous(memory_format=torch.channels_last)
