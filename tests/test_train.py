@@ -232,3 +232,14 @@ def test_freeze_prefix_that_matches_nothing_is_refused(folder, tmp_path):
 
     with pytest.raises(ModelError, match="matches no parameter"):
         Trainer(_cfg(folder, tmp_path / "g", steps=1, freeze=["est9."]))
+
+
+def test_resume_with_another_freeze_set_is_refused(folder, tmp_path):
+    from ihn_cli.errors import ModelError
+
+    out = tmp_path / "r"
+    Trainer(_cfg(folder, out, steps=1, model="ihn-2s", freeze=["est1."])).run()
+    with pytest.raises(ModelError, match="trained with --freeze"):
+        Trainer(_cfg(folder, out, steps=2, model="ihn-2s"), resume=True)
+    t = Trainer(_cfg(folder, out, steps=2, model="ihn-2s", freeze=["est1."]), resume=True)
+    assert t.step == 1

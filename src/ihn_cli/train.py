@@ -227,6 +227,13 @@ class Trainer:
 
     def _resume(self):
         ck = load_checkpoint(self.ckpt_path)
+        was = list(ck.get("train_config", {}).get("freeze", []))
+        if was != list(self.cfg.freeze):
+            from .errors import ModelError
+
+            # The optimiser holds state for the trainable tensors only: another set cannot continue it.
+            raise ModelError(f"the checkpoint in '{self.cfg.out_dir}' was trained with --freeze {was or 'none'}",
+                             hint="resume with the same --freeze options")
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["opt"])
         self.sched.load_state_dict(ck["sched"])

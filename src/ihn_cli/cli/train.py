@@ -30,8 +30,9 @@ import click
               help="2 scales: move the corners of the scale-1 estimate that scale 2 starts from by up to PX "
                    "(training only; gives a warm-started scale 2 residuals to learn from).")
 @click.option("--freeze", multiple=True, metavar="PREFIX",
-              help="Keep the parameters whose names start with PREFIX fixed (repeatable); 'scale1' = the "
-                   "encoder's 1/4-scale path and estimator, so a 2-scale model trains only its 1/2 scale.")
+              help="Keep the parameters whose names start with PREFIX fixed (repeatable), e.g. est1. "
+                   "encoder.unit2. encoder.proj_q. (what only the 1/4 scale uses); 'scale1' = those and "
+                   "the shared stem and first unit.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--precision", type=click.Choice(["bf16", "fp32"]), default="bf16", show_default=True)
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")

@@ -113,8 +113,8 @@ class IHN(nn.Module):
         """``h1_jitter`` (training only, 2 scales): move the corners of the scale-1 estimate that scale 2
         starts from by up to this many px, so that scale 2 learns from residuals of that size; a
         warm-started scale 1 leaves it ~0.4 px to learn from otherwise. Each pair draws its own bound
-        in [0, h1_jitter] and then each corner and axis uniformly within it: a fixed bound taught
-        scale 2 to fix px-sized errors but left sub-px ones worse (the residuals it meets in use)."""
+        in [0, h1_jitter] and then each corner and axis uniformly within it, so that sub-px residuals
+        (those it meets in use) are as common as px-sized ones."""
         iters = iters or self.iters
         scales = min(scales or self.scales, self.scales)
         S = self.image_size
