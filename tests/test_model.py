@@ -174,6 +174,35 @@ def test_band_volume_equals_all_pairs_inside_the_band(shape):
     assert not torch.allclose(a, b, atol=1e-3)
 
 
+@pytest.mark.parametrize("shape,margin", [((2, 16, 24, 24), 16), ((1, 8, 20, 28), 16), ((3, 8, 13, 9), 8),
+                                          ((1, 8, 64, 64), 16)])
+def test_band_volume_fast_build_equals_the_differentiable_one(shape, margin):
+    from ihn_cli.model.corr import _band_regions, _band_regions_ringed, ringed
+
+    torch.manual_seed(5)
+    fs, ft = torch.randn(*shape), torch.randn(*shape)
+    ref = ringed(_band_regions(fs, ft, margin, 8))
+    with torch.no_grad():
+        fast = _band_regions_ringed(fs, ft, margin, 8)
+    assert fast.shape == ref.shape and fast.dtype == torch.float32 and fast.is_contiguous()
+    assert torch.allclose(fast, ref, atol=1e-5)
+    # Under bf16 autocast both multiply in bf16 (the same products, summed in another order).
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        ref16, fast16 = ringed(_band_regions(fs, ft, margin, 8)), _band_regions_ringed(fs, ft, margin, 8)
+    assert torch.allclose(fast16, ref16, atol=5e-2, rtol=2e-2)
+    assert (fast16 - ref).abs().max() < 0.1
+
+
+def test_band_volume_picks_the_fast_build_only_without_gradients():
+    torch.manual_seed(6)
+    fs, ft = torch.randn(1, 8, 16, 16), torch.randn(1, 8, 16, 16)
+    c = _grid(1, 16, 16) + torch.randn(1, 2, 16, 16)
+    with torch.no_grad():
+        a = BandCorrVolume(fs, ft, 4, margin=16, tile=8).lookup(c)
+    b = BandCorrVolume(fs.requires_grad_(), ft, 4, margin=16, tile=8).lookup(c)
+    assert b.requires_grad and torch.allclose(a, b.detach(), atol=1e-5)
+
+
 def test_training_lookups_leave_no_reference_cycle():
     # A cycle through the autograd graph (level -> token -> node -> level) is not freed by
     # reference counting: every training step would leak its volume.

@@ -233,29 +233,13 @@ class BandCorrVolume:
         B, D, H, W = feat_s.shape
         self.radius, self.margin, self.tile = radius, margin, tile
         self.shape = (B, H, W)
-        T, m = tile, margin // tile  # the region is (2m+1) x (2m+1) target tiles around the source tile
-        Hp, Wp = -(-H // T) * T, -(-W // T) * T  # padded to whole tiles
-        ny, nx = Hp // T, Wp // T
-        L = T + 2 * margin
-        fs = F.pad(feat_s, (0, Wp - W, 0, Hp - H))
-        ft = F.pad(feat_t, (margin, Wp - W + margin, margin, Hp - H + margin))  # zeros beyond the image
-        # Tiles: (B, D, ny, T, nx, T) -> (B*ny*nx, T*T, D) source, (B, ny+2m, nx+2m, D, T*T) target.
-        fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B * ny * nx, T * T, D) * D**-0.5
-        ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5)
-        ft = ft.reshape(B, (ny + 2 * m) * (nx + 2 * m), D, T * T)
-        # Each source tile's (2m+1)^2 target tiles, picked by one index_select (its backward is one
-        # index_add, where slicing per offset would add up (2m+1)^2 full-size gradients).
-        gy, gx = torch.meshgrid(torch.arange(ny, device=fs.device), torch.arange(nx, device=fs.device), indexing="ij")
-        oa, ob = torch.meshgrid(torch.arange(2 * m + 1, device=fs.device), torch.arange(2 * m + 1, device=fs.device),
-                                indexing="ij")
-        pick = ((gy.reshape(-1, 1) + oa.reshape(1, -1)) * (nx + 2 * m) + gx.reshape(-1, 1) + ob.reshape(1, -1))
-        nb = ft.index_select(1, pick.reshape(-1)).view(B, ny * nx, (2 * m + 1) ** 2, D, T * T)
-        nb = nb.transpose(2, 3).reshape(B * ny * nx, D, (2 * m + 1) ** 2 * T * T)
-        corr = torch.relu(torch.bmm(fs, nb)).view(B * ny * nx, T * T, (2 * m + 1) ** 2, T * T)
-        # -> (B, ny, Ty, nx, Tx, L, L): one L x L region per source pixel, row-major pixel order.
-        corr = corr.view(B, ny, nx, T, T, 2 * m + 1, 2 * m + 1, T, T).permute(0, 1, 3, 2, 4, 5, 7, 6, 8)
-        corr = corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
-        self.levels = [Level(ringed(corr)), Level(ringed(pool2(corr)))]
+        if torch.is_grad_enabled() and (feat_s.requires_grad or feat_t.requires_grad):
+            corr = _band_regions(feat_s, feat_t, margin, tile)
+            ring0 = ringed(corr)
+        else:
+            ring0 = _band_regions_ringed(feat_s, feat_t, margin, tile)
+            corr = ring0[..., 1:-1, 1:-1]
+        self.levels = [Level(ring0), Level(ringed(pool2(corr)))]
         # Each source pixel's region origin (x, y) in the finest level's target frame.
         ys, xs = torch.meshgrid(torch.arange(H, device=feat_s.device), torch.arange(W, device=feat_s.device),
                                 indexing="ij")
@@ -270,3 +254,79 @@ class BandCorrVolume:
         # Level i of a region starts at origin / 2^i (whole cells: margin and tile are even).
         pos = [(centre + 0.5) / 2**i - 0.5 - self.origin / 2**i for i in range(len(self.levels))]
         return _write_windows(self.levels, pos, self.taps, self.shape, out)
+
+
+def _band_regions(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
+    """``(B*H*W, 1, L, L)``, ``L = tile + 2 margin``: each source pixel's ReLU correlation with its tile's
+    target region (:class:`BandCorrVolume`). Differentiable; for training, and the oracle of
+    :func:`_band_regions_ringed`."""
+    B, D, H, W = feat_s.shape
+    T, m = tile, margin // tile  # the region is (2m+1) x (2m+1) target tiles around the source tile
+    Hp, Wp = -(-H // T) * T, -(-W // T) * T  # padded to whole tiles
+    ny, nx = Hp // T, Wp // T
+    L = T + 2 * margin
+    fs = F.pad(feat_s, (0, Wp - W, 0, Hp - H))
+    ft = F.pad(feat_t, (margin, Wp - W + margin, margin, Hp - H + margin))  # zeros beyond the image
+    # Tiles: (B, D, ny, T, nx, T) -> (B*ny*nx, T*T, D) source, (B, ny+2m, nx+2m, D, T*T) target.
+    fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B * ny * nx, T * T, D) * D**-0.5
+    ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5)
+    ft = ft.reshape(B, (ny + 2 * m) * (nx + 2 * m), D, T * T)
+    # Each source tile's (2m+1)^2 target tiles, picked by one index_select (its backward is one
+    # index_add, where slicing per offset would add up (2m+1)^2 full-size gradients).
+    gy, gx = torch.meshgrid(torch.arange(ny, device=fs.device), torch.arange(nx, device=fs.device), indexing="ij")
+    oa, ob = torch.meshgrid(torch.arange(2 * m + 1, device=fs.device), torch.arange(2 * m + 1, device=fs.device),
+                            indexing="ij")
+    pick = ((gy.reshape(-1, 1) + oa.reshape(1, -1)) * (nx + 2 * m) + gx.reshape(-1, 1) + ob.reshape(1, -1))
+    nb = ft.index_select(1, pick.reshape(-1)).view(B, ny * nx, (2 * m + 1) ** 2, D, T * T)
+    nb = nb.transpose(2, 3).reshape(B * ny * nx, D, (2 * m + 1) ** 2 * T * T)
+    corr = torch.relu(torch.bmm(fs, nb)).view(B * ny * nx, T * T, (2 * m + 1) ** 2, T * T)
+    # -> (B, ny, Ty, nx, Tx, L, L): one L x L region per source pixel, row-major pixel order.
+    corr = corr.view(B, ny, nx, T, T, 2 * m + 1, 2 * m + 1, T, T).permute(0, 1, 3, 2, 4, 5, 7, 6, 8)
+    corr = corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
+    return corr
+
+
+def _band_regions_ringed(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
+    """:func:`_band_regions`, already ringed (``(B*H*W, 1, L+2, L+2)`` fp32, see :func:`ringed`); no autograd.
+
+    For a tile offset ``(oa, ob)`` the target tile of source tile ``(gy, gx)`` is ``(gy+oa, gx+ob)``:
+    in the row-major grid of target tiles, a fixed distance from the source tile's index once both
+    grids have the same row length. So each offset is one batched GEMM over slices of the two tile
+    arrays, with no copy of the regions (the index_select and transposition of :func:`_band_regions`
+    moved ~50 MB per 1/2-scale pair). The price: the batch runs over every column of the padded
+    target grid (``nx + 2m`` instead of ``nx``; the extra products are dropped).
+    """
+    B, D, H, W = feat_s.shape
+    T, m = tile, margin // tile
+    Hp, Wp = -(-H // T) * T, -(-W // T) * T
+    ny, nx = Hp // T, Wp // T
+    gw, k = nx + 2 * m, 2 * m + 1  # tile columns of the padded target grid; region tiles per side
+    L = T + 2 * margin
+    dev = feat_s.device
+    dtype = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else feat_s.dtype
+    # (B, tiles, T*T, D), row-major tiles: the source padded to gw tile columns (zeros), the target
+    # padded by the margin (zeros beyond the image, as in _band_regions).
+    fs = F.pad(feat_s.to(dtype) * D**-0.5, (0, Wp - W + 2 * margin, 0, Hp - H))
+    fs = fs.view(B, D, ny, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, ny * gw, T * T, D)
+    ft = F.pad(feat_t.to(dtype), (margin, Wp - W + margin, margin, Hp - H + margin))
+    ft = ft.view(B, D, ny + 2 * m, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, (ny + 2 * m) * gw, T * T, D)
+    J, n_t = ny * gw, ft.shape[1]
+    prod = torch.empty(B, k, k, J, T * T, T * T, dtype=dtype, device=dev)  # (b, oa, ob, j, (sy, sx), (ty, tx))
+    for b in range(B):
+        for oa in range(k):
+            for ob in range(k):
+                o = oa * gw + ob
+                n = min(J, n_t - o)  # the last rows' extra columns run past the grid; never used
+                torch.bmm(fs[b, :n], ft[b, o : o + n].transpose(1, 2), out=prod[b, oa, ob, :n])
+                prod[b, oa, ob, n:] = 0
+    # Zero-filled whole: writing only the ring's sides measured slower (strided writes touch the same lines).
+    ring = torch.zeros(B, Hp, Wp, L + 2, L + 2, device=dev)
+    # (b, oa, ob, gy, gx, sy, sx, ty, tx) -> (b, gy, sy, gx, sx, oa, ty, ob, tx), columns gx < nx: one
+    # copy reorders and converts to fp32, straight into the ring's interior.
+    reg = prod.view(B, k, k, ny, gw, T, T, T, T)[:, :, :, :, :nx].permute(0, 3, 5, 4, 6, 1, 7, 2, 8)
+    inner = ring.view(B, ny, T, nx, T, L + 2, L + 2)[..., 1:-1, 1:-1].view(B, ny, T, nx, T, k, T, k, T)
+    inner.copy_(reg)
+    ring.relu_()  # on the contiguous fp32 result: bf16 element-wise ops are several times slower here
+    if (Hp, Wp) != (H, W):
+        ring = ring[:, :H, :W].contiguous()
+    return ring.view(B * H * W, 1, L + 2, L + 2)
