@@ -176,31 +176,55 @@ def test_band_volume_equals_all_pairs_inside_the_band(shape):
 
 @pytest.mark.parametrize("shape,margin", [((2, 16, 24, 24), 16), ((1, 8, 20, 28), 16), ((3, 8, 13, 9), 8),
                                           ((1, 8, 64, 64), 16)])
-def test_band_volume_fast_build_equals_the_differentiable_one(shape, margin):
-    from ihn_cli.model.corr import _band_regions, _band_regions_ringed, ringed
+def test_band_levels_equal_the_reference_build(shape, margin):
+    from ihn_cli.model.corr import band_levels, band_regions_reference, pool2, ringed
 
     torch.manual_seed(5)
-    fs, ft = torch.randn(*shape), torch.randn(*shape)
-    ref = ringed(_band_regions(fs, ft, margin, 8))
-    with torch.no_grad():
-        fast = _band_regions_ringed(fs, ft, margin, 8)
-    assert fast.shape == ref.shape and fast.dtype == torch.float32 and fast.is_contiguous()
-    assert torch.allclose(fast, ref, atol=1e-5)
+    fs, ft = torch.randn(*shape, requires_grad=True), torch.randn(*shape, requires_grad=True)
+    ref = band_regions_reference(fs, ft, margin, 8)
+    refs = [ringed(ref), ringed(pool2(ref))]
+    fast = band_levels(fs, ft, margin, 8)
+    for a, b in zip(fast, refs):
+        assert a.shape == b.shape and a.dtype == torch.float32 and a.is_contiguous()
+        assert torch.allclose(a, b, atol=1e-5)
+    w = [torch.randn(r.shape) for r in refs]
+    for use in ([0], [1], [0, 1]):  # either level's gradient alone, and both
+        g_ref = torch.autograd.grad(sum((refs[i] * w[i]).sum() for i in use), [fs, ft], retain_graph=True)
+        g_fast = torch.autograd.grad(sum((fast[i] * w[i]).sum() for i in use), [fs, ft], retain_graph=True)
+        for a, b in zip(g_ref, g_fast):
+            assert a.abs().max() > 0.1 and torch.allclose(a, b, atol=1e-4)
     # Under bf16 autocast both multiply in bf16 (the same products, summed in another order).
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        ref16, fast16 = ringed(_band_regions(fs, ft, margin, 8)), _band_regions_ringed(fs, ft, margin, 8)
+        ref16 = ringed(band_regions_reference(fs, ft, margin, 8))
+        fast16 = band_levels(fs, ft, margin, 8)[0]
+    assert fast16.dtype == torch.float32
     assert torch.allclose(fast16, ref16, atol=5e-2, rtol=2e-2)
-    assert (fast16 - ref).abs().max() < 0.1
+    assert (fast16 - refs[0]).abs().max() < 0.1
 
 
-def test_band_volume_picks_the_fast_build_only_without_gradients():
-    torch.manual_seed(6)
-    fs, ft = torch.randn(1, 8, 16, 16), torch.randn(1, 8, 16, 16)
-    c = _grid(1, 16, 16) + torch.randn(1, 2, 16, 16)
-    with torch.no_grad():
-        a = BandCorrVolume(fs, ft, 4, margin=16, tile=8).lookup(c)
-    b = BandCorrVolume(fs.requires_grad_(), ft, 4, margin=16, tile=8).lookup(c)
-    assert b.requires_grad and torch.allclose(a, b.detach(), atol=1e-5)
+def test_band_volume_gradient_in_bf16_matches_the_reference_build():
+    from ihn_cli.model.corr import band_levels, band_regions_reference, pool2, ringed
+
+    torch.manual_seed(7)
+    fs, ft = torch.randn(2, 16, 16, 16, requires_grad=True), torch.randn(2, 16, 16, 16, requires_grad=True)
+
+    def loss(levels):
+        g = torch.Generator().manual_seed(0)
+        return sum((lv * torch.randn(lv.shape, generator=g)).sum() for lv in levels)
+
+    def reference(fs, ft):
+        r = band_regions_reference(fs, ft, 8, 8)
+        return [ringed(r), ringed(pool2(r))]
+
+    g32 = torch.autograd.grad(loss(band_levels(fs, ft, 8, 8)), [fs, ft])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        new, ref = band_levels(fs, ft, 8, 8), reference(fs, ft)
+    g16, r16 = torch.autograd.grad(loss(new), [fs, ft]), torch.autograd.grad(loss(ref), [fs, ft])
+    for a, b, c in zip(g32, g16, r16):
+        assert b.dtype == torch.float32
+        # bf16 flips a few ReLUs near zero, for both builds alike: compare means, and with the reference.
+        assert (b - a).abs().mean() < 0.03 * a.abs().mean()
+        assert (b - c).abs().mean() < 0.005 * a.abs().mean() and (b - c).abs().max() < 0.02 * a.abs().max()
 
 
 def test_training_lookups_leave_no_reference_cycle():

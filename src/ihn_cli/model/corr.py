@@ -233,13 +233,7 @@ class BandCorrVolume:
         B, D, H, W = feat_s.shape
         self.radius, self.margin, self.tile = radius, margin, tile
         self.shape = (B, H, W)
-        if torch.is_grad_enabled() and (feat_s.requires_grad or feat_t.requires_grad):
-            corr = _band_regions(feat_s, feat_t, margin, tile)
-            ring0 = ringed(corr)
-        else:
-            ring0 = _band_regions_ringed(feat_s, feat_t, margin, tile)
-            corr = ring0[..., 1:-1, 1:-1]
-        self.levels = [Level(ring0), Level(ringed(pool2(corr)))]
+        self.levels = [Level(ring) for ring in band_levels(feat_s, feat_t, margin, tile)]
         # Each source pixel's region origin (x, y) in the finest level's target frame.
         ys, xs = torch.meshgrid(torch.arange(H, device=feat_s.device), torch.arange(W, device=feat_s.device),
                                 indexing="ij")
@@ -256,10 +250,11 @@ class BandCorrVolume:
         return _write_windows(self.levels, pos, self.taps, self.shape, out)
 
 
-def _band_regions(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
+def band_regions_reference(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
     """``(B*H*W, 1, L, L)``, ``L = tile + 2 margin``: each source pixel's ReLU correlation with its tile's
-    target region (:class:`BandCorrVolume`). Differentiable; for training, and the oracle of
-    :func:`_band_regions_ringed`."""
+    target region (:class:`BandCorrVolume`), by one index_select and one GEMM per source tile.
+    The test oracle of :func:`band_levels`, and the build used before it (~50 MB of copies per
+    1/2-scale pair and a slow backward)."""
     B, D, H, W = feat_s.shape
     T, m = tile, margin // tile  # the region is (2m+1) x (2m+1) target tiles around the source tile
     Hp, Wp = -(-H // T) * T, -(-W // T) * T  # padded to whole tiles
@@ -286,47 +281,123 @@ def _band_regions(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile:
     return corr
 
 
-def _band_regions_ringed(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
-    """:func:`_band_regions`, already ringed (``(B*H*W, 1, L+2, L+2)`` fp32, see :func:`ringed`); no autograd.
+def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int):
+    """Both levels of the band volume, ringed (:func:`ringed`), fp32: ``(B*H*W, 1, L+2, L+2)`` and
+    ``(B*H*W, 1, L/2+2, L/2+2)``, ``L = tile + 2 margin``.
 
-    For a tile offset ``(oa, ob)`` the target tile of source tile ``(gy, gx)`` is ``(gy+oa, gx+ob)``:
-    in the row-major grid of target tiles, a fixed distance from the source tile's index once both
-    grids have the same row length. So each offset is one batched GEMM over slices of the two tile
-    arrays, with no copy of the regions (the index_select and transposition of :func:`_band_regions`
-    moved ~50 MB per 1/2-scale pair). The price: the batch runs over every column of the padded
-    target grid (``nx + 2m`` instead of ``nx``; the extra products are dropped).
+    Level 0 equals ``ringed(band_regions_reference(...))`` and level 1 ``ringed(pool2(...))`` of it,
+    values and gradients (tests). For a tile offset ``(oa, ob)`` the target tile of source tile
+    ``(gy, gx)`` is ``(gy+oa, gx+ob)``: in the row-major grid of target tiles, a fixed distance from
+    the source tile's index once both grids have the same row length. So each offset is one batched
+    GEMM over slices of the two tile arrays, with no copy of the regions; the price is that the
+    batch runs over every column of the padded target grid (``nx + 2m`` instead of ``nx``; the
+    extra products are dropped). See :class:`_BandVolume`.
     """
     B, D, H, W = feat_s.shape
     T, m = tile, margin // tile
     Hp, Wp = -(-H // T) * T, -(-W // T) * T
     ny, nx = Hp // T, Wp // T
-    gw, k = nx + 2 * m, 2 * m + 1  # tile columns of the padded target grid; region tiles per side
-    L = T + 2 * margin
+    gw = nx + 2 * m  # tile columns of the padded target grid
     dev = feat_s.device
     dtype = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else feat_s.dtype
     # (B, tiles, T*T, D), row-major tiles: the source padded to gw tile columns (zeros), the target
-    # padded by the margin (zeros beyond the image, as in _band_regions).
+    # padded by the margin (zeros beyond the image).
     fs = F.pad(feat_s.to(dtype) * D**-0.5, (0, Wp - W + 2 * margin, 0, Hp - H))
     fs = fs.view(B, D, ny, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, ny * gw, T * T, D)
     ft = F.pad(feat_t.to(dtype), (margin, Wp - W + margin, margin, Hp - H + margin))
     ft = ft.view(B, D, ny + 2 * m, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, (ny + 2 * m) * gw, T * T, D)
-    J, n_t = ny * gw, ft.shape[1]
-    prod = torch.empty(B, k, k, J, T * T, T * T, dtype=dtype, device=dev)  # (b, oa, ob, j, (sy, sx), (ty, tx))
+    return _BandVolume.apply(fs.contiguous(), ft.contiguous(), (B, H, W, T, m))
+
+
+class _BandVolume(torch.autograd.Function):
+    """Tile arrays -> both ringed levels of the band volume (:func:`band_levels`), with its own backward.
+
+    Autograd through the plain ops (reorder, ReLU, ring, 2x2 pooling) filled and copied a dozen
+    full-size (~230 MB at batch 8) gradient buffers per training step; here the backward is one
+    pass that adds the pooled level's gradient to level 0's, masks it by the ReLU and reorders it,
+    then 50 GEMMs on slices (the reference build's backward took a transposition copy and a slow
+    strided GEMM of the whole regions: ~1.6 s of a 4 s ihn-2s step). Gradients are summed in fp32
+    and returned in the inputs' dtype.
+    """
+
+    @staticmethod
+    def forward(ctx, fs, ft, geometry):
+        B, H, W, T, m = geometry
+        J, TT = fs.shape[1], T * T
+        k, L = 2 * m + 1, T + 2 * m * T
+        gw = J // -(-H // T)
+        ny, nx = J // gw, gw - 2 * m
+        Hp, Wp = ny * T, nx * T
+        prod = fs.new_empty(B, k, k, J, TT, TT)  # (b, oa, ob, j, (sy, sx), (ty, tx))
+        for b, oa, ob, o, n in _offsets(B, k, gw, J, ft.shape[1]):
+            torch.bmm(fs[b, :n], ft[b, o : o + n].transpose(1, 2), out=prod[b, oa, ob, :n])
+        # Zero-filled whole: writing only the ring's sides measured slower (strided writes touch the same lines).
+        ring = torch.zeros(B, Hp, Wp, L + 2, L + 2, device=fs.device)
+        # (b, oa, ob, gy, gx, sy, sx, ty, tx) -> (b, gy, sy, gx, sx, oa, ty, ob, tx), columns gx < nx:
+        # one copy reorders and converts to fp32, straight into the ring's interior.
+        _interior(ring, ny, nx, T, k).copy_(_products_view(prod, ny, nx, gw, T, k))
+        ring.relu_()  # on the contiguous fp32 result: bf16 element-wise ops are several times slower here
+        if (Hp, Wp) != (H, W):
+            ring = ring[:, :H, :W].contiguous()
+        ring0 = ring.view(B * H * W, 1, L + 2, L + 2)
+        ring1 = ringed(pool2(ring0[..., 1:-1, 1:-1]))
+        ctx.save_for_backward(fs, ft, ring0)
+        ctx.geometry = geometry
+        return ring0, ring1
+
+    @staticmethod
+    def backward(ctx, g0, g1):
+        fs, ft, ring0 = ctx.saved_tensors
+        B, H, W, T, m = ctx.geometry
+        J, TT = fs.shape[1], T * T
+        k, L = 2 * m + 1, T + 2 * m * T
+        gw = J // -(-H // T)
+        ny, nx = J // gw, gw - 2 * m
+        n = B * H * W
+        # The regions' gradient: level 0's interior, plus a quarter of level 1's for each of the 2x2
+        # pixels it averaged, where the ReLU passed.
+        if g0 is None:
+            g0 = torch.zeros_like(ring0)
+        g0 = g0[:, 0, 1:-1, 1:-1].view(n, L // 2, 2, L // 2, 2)
+        if g1 is None:
+            g = g0.contiguous()
+        else:  # one pass: level 0's gradient plus the pooled level's, broadcast over each 2x2 cell
+            g = torch.add(g0, g1[:, 0, 1:-1, 1:-1].reshape(n, L // 2, 1, L // 2, 1), alpha=0.25)
+        g = g.view(n, L, L).masked_fill_(ring0[:, 0, 1:-1, 1:-1] <= 0, 0)  # the ReLU's gradient
+        if (ny * T, nx * T) != (H, W):
+            full = torch.zeros(B, ny * T, nx * T, L, L, device=g.device)
+            full[:, :H, :W] = g.view(B, H, W, L, L)
+            g = full
+        gprod = fs.new_zeros(B, k, k, J, TT, TT)  # tile columns past the grid get no gradient
+        _products_view(gprod, ny, nx, gw, T, k).copy_(g.view(B, ny, T, nx, T, k, T, k, T))
+        gfs = torch.zeros(fs.shape, device=fs.device) if ctx.needs_input_grad[0] else None
+        gft = torch.zeros(ft.shape, device=ft.device) if ctx.needs_input_grad[1] else None
+        for b, oa, ob, o, cnt in _offsets(B, k, gw, J, ft.shape[1]):
+            gp = gprod[b, oa, ob, :cnt]  # (cnt, source px, target px)
+            if gfs is not None:
+                gfs[b, :cnt] += torch.bmm(gp, ft[b, o : o + cnt])
+            if gft is not None:
+                gft[b, o : o + cnt] += torch.bmm(gp.transpose(1, 2), fs[b, :cnt])
+        return (None if gfs is None else gfs.to(fs.dtype)), (None if gft is None else gft.to(ft.dtype)), None
+
+
+def _products_view(prod, ny, nx, gw, T, k):
+    """``(B, k, k, J, T*T, T*T)`` products seen as ``(b, gy, sy, gx, sx, oa, ty, ob, tx)``, columns ``gx < nx``."""
+    B = prod.shape[0]
+    return prod.view(B, k, k, ny, gw, T, T, T, T)[:, :, :, :, :nx].permute(0, 3, 5, 4, 6, 1, 7, 2, 8)
+
+
+def _interior(ring, ny, nx, T, k):
+    """``(B, Hp, Wp, L+2, L+2)`` regions' interiors seen as ``(b, gy, sy, gx, sx, oa, ty, ob, tx)``."""
+    B, S = ring.shape[0], ring.shape[-1]
+    return ring.view(B, ny, T, nx, T, S, S)[..., 1:-1, 1:-1].view(B, ny, T, nx, T, k, T, k, T)
+
+
+def _offsets(B: int, k: int, gw: int, J: int, n_t: int):
+    """``(b, oa, ob, o, n)``: the target tile distance ``o`` of each offset and how many source tiles
+    ``n`` have their target tile inside the grid (the rest are tile columns past it, never used)."""
     for b in range(B):
         for oa in range(k):
             for ob in range(k):
                 o = oa * gw + ob
-                n = min(J, n_t - o)  # the last rows' extra columns run past the grid; never used
-                torch.bmm(fs[b, :n], ft[b, o : o + n].transpose(1, 2), out=prod[b, oa, ob, :n])
-                prod[b, oa, ob, n:] = 0
-    # Zero-filled whole: writing only the ring's sides measured slower (strided writes touch the same lines).
-    ring = torch.zeros(B, Hp, Wp, L + 2, L + 2, device=dev)
-    # (b, oa, ob, gy, gx, sy, sx, ty, tx) -> (b, gy, sy, gx, sx, oa, ty, ob, tx), columns gx < nx: one
-    # copy reorders and converts to fp32, straight into the ring's interior.
-    reg = prod.view(B, k, k, ny, gw, T, T, T, T)[:, :, :, :, :nx].permute(0, 3, 5, 4, 6, 1, 7, 2, 8)
-    inner = ring.view(B, ny, T, nx, T, L + 2, L + 2)[..., 1:-1, 1:-1].view(B, ny, T, nx, T, k, T, k, T)
-    inner.copy_(reg)
-    ring.relu_()  # on the contiguous fp32 result: bf16 element-wise ops are several times slower here
-    if (Hp, Wp) != (H, W):
-        ring = ring[:, :H, :W].contiguous()
-    return ring.view(B * H * W, 1, L + 2, L + 2)
+                yield b, oa, ob, o, min(J, n_t - o)
