@@ -252,7 +252,7 @@ class BandCorrVolume:
 
 def band_regions_reference(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
     """``(B*H*W, 1, L, L)``, ``L = tile + 2 margin``: each source pixel's ReLU correlation with its tile's
-    target region (:class:`BandCorrVolume`), by one index_select and one GEMM per source tile.
+    target region (:class:`BandCorrVolume`), by one index_select and one batched GEMM (a matrix per source tile).
     The test oracle of :func:`band_levels`, and the build used before it (~50 MB of copies per
     1/2-scale pair and a slow backward)."""
     B, D, H, W = feat_s.shape
