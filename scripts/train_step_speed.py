@@ -13,11 +13,11 @@ from ihn_cli.runtime import keep_freed_memory
 
 keep_freed_memory()  # as `ihn train` does (glibc would page-fault the big buffers in at every step)
 from ihn_cli.model import PRESETS, build_model  # noqa: E402
-from ihn_cli.train import sequence_loss  # noqa: E402
+from ihn_cli.train import freeze_parameters, sequence_loss  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("models", nargs="*", default=["ihn-1s", "ihn-2s"])
-ap.add_argument("--freeze", action="append", default=[], help="parameter-name prefix kept fixed (repeatable)")
+ap.add_argument("--freeze", action="append", default=[], help="as ihn train --freeze (repeatable)")
 ap.add_argument("--jitter", type=float, default=0.0, help="--scale2-jitter of ihn train")
 ap.add_argument("--bf16-only", action="store_true")
 args = ap.parse_args()
@@ -25,9 +25,7 @@ for name in args.models:
     torch.manual_seed(0)
     m = build_model(PRESETS[name])
     m.train()
-    for pname, p in m.named_parameters():
-        if pname.startswith(tuple(args.freeze)):
-            p.requires_grad_(False)
+    freeze_parameters(m, args.freeze)  # as `ihn train --freeze` does ('scale1' included)
     B = 8
     s = torch.rand(B, 3, 128, 128); t = torch.rand(B, 3, 128, 128); gt = torch.randn(B, 4, 2) * 10
     for prec in ["bf16"] if args.bf16_only else ["bf16", "fp32"]:

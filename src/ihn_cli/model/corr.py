@@ -306,7 +306,7 @@ def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: i
     fs = fs.view(B, D, ny, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, ny * gw, T * T, D)
     ft = F.pad(feat_t.to(dtype), (margin, Wp - W + margin, margin, Hp - H + margin))
     ft = ft.view(B, D, ny + 2 * m, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, (ny + 2 * m) * gw, T * T, D)
-    return _BandVolume.apply(fs.contiguous(), ft.contiguous(), (B, H, W, T, m))
+    return _BandVolume.apply(fs.contiguous(), ft.contiguous(), (B, H, W, T, m, ny, nx))
 
 
 class _BandVolume(torch.autograd.Function):
@@ -316,17 +316,14 @@ class _BandVolume(torch.autograd.Function):
     full-size (~230 MB at batch 8) gradient buffers per training step; here the backward is one
     pass that adds the pooled level's gradient to level 0's, masks it by the ReLU and reorders it,
     then 50 GEMMs on slices (the reference build's backward took a transposition copy and a slow
-    strided GEMM of the whole regions: ~1.6 s of a 4 s ihn-2s step). Gradients are summed in fp32
+    strided GEMM of the whole regions: ~1.6 s of a 4.6 s ihn-2s step). Gradients are summed in fp32
     and returned in the inputs' dtype.
     """
 
     @staticmethod
     def forward(ctx, fs, ft, geometry):
-        B, H, W, T, m = geometry
-        J, TT = fs.shape[1], T * T
-        k, L = 2 * m + 1, T + 2 * m * T
-        gw = J // -(-H // T)
-        ny, nx = J // gw, gw - 2 * m
+        B, H, W, T, m, ny, nx = geometry  # ny x nx source tiles of T x T, margin m tiles
+        J, TT, k, L, gw = _dims(geometry)
         Hp, Wp = ny * T, nx * T
         prod = fs.new_empty(B, k, k, J, TT, TT)  # (b, oa, ob, j, (sy, sx), (ty, tx))
         for b, oa, ob, o, n in _offsets(B, k, gw, J, ft.shape[1]):
@@ -348,11 +345,8 @@ class _BandVolume(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g0, g1):
         fs, ft, ring0 = ctx.saved_tensors
-        B, H, W, T, m = ctx.geometry
-        J, TT = fs.shape[1], T * T
-        k, L = 2 * m + 1, T + 2 * m * T
-        gw = J // -(-H // T)
-        ny, nx = J // gw, gw - 2 * m
+        B, H, W, T, m, ny, nx = ctx.geometry
+        J, TT, k, L, gw = _dims(ctx.geometry)
         n = B * H * W
         # The regions' gradient: level 0's interior, plus a quarter of level 1's for each of the 2x2
         # pixels it averaged, where the ReLU passed.
@@ -379,6 +373,14 @@ class _BandVolume(torch.autograd.Function):
             if gft is not None:
                 gft[b, o : o + cnt] += torch.bmm(gp.transpose(1, 2), fs[b, :cnt])
         return (None if gfs is None else gfs.to(fs.dtype)), (None if gft is None else gft.to(ft.dtype)), None
+
+
+def _dims(geometry):
+    """``(J, T*T, k, L, gw)`` of a band geometry: source tiles in the padded grid, pixels per tile,
+    region tiles per side, region size, tile columns of the padded grids."""
+    _, _, _, T, m, ny, nx = geometry
+    gw = nx + 2 * m
+    return ny * gw, T * T, 2 * m + 1, T + 2 * m * T, gw
 
 
 def _products_view(prod, ny, nx, gw, T, k):
