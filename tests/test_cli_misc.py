@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
-from cli_support import ihn, make_pair, make_weights, tiny_config
+from cli_support import H, W, ihn, make_pair, make_weights, read_rgb, tiny_config
 
 from ihn_cli import __version__
 from ihn_cli.cli import COMMANDS
@@ -198,3 +199,30 @@ def test_broken_pipe_in_process_is_quiet(monkeypatch):
     monkeypatch.setattr(ihn_cli.weights, "list_models", gone)
     r = ihn(["models"])
     assert (r.exit_code, r.stdout, r.stderr) == (141, "", "")
+
+
+# The console entry point skips the interpreter's teardown after align & co (cli.run): the output
+# must still be complete, the exit status kept, and IHN_NO_QUICK_EXIT=1 must give the same.
+_RUN = "from ihn_cli.cli import run; run()"
+
+
+def _run_cli(args, quick: bool, tmp_path):
+    env = dict(os.environ, IHN_NO_QUICK_EXIT="0" if quick else "1")
+    return subprocess.run([sys.executable, "-c", _RUN, *args], capture_output=True, text=True, timeout=120,
+                          env=env, cwd=tmp_path)  # fmt: skip
+
+
+@pytest.mark.parametrize("quick", [True, False])
+def test_align_through_the_entry_point_writes_everything_and_keeps_the_status(tmp_path, quick):
+    a, b = make_pair(tmp_path)
+    make_weights(tmp_path / "w.pt")
+    ok = _run_cli(["align", a, b, "--weights", "w.pt", "-o", "warped.png"], quick, tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    record = json.loads(ok.stdout)
+    assert record["outputs"]["warped"].endswith("warped.png") and (tmp_path / "warped.png").is_file()
+    assert read_rgb(tmp_path / "warped.png").shape == (H, W, 3)
+    inproc = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt")])
+    assert record["homography"] == json.loads(inproc.stdout)["homography"]
+    bad = _run_cli(["align", a, "missing.png", "--weights", "w.pt"], quick, tmp_path)
+    assert (bad.returncode, bad.stdout) == (3, "")
+    assert bad.stderr.startswith("Error: image not found: 'missing.png'")

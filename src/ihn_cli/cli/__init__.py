@@ -10,13 +10,21 @@ Adding a command is one line in :data:`COMMANDS` plus its module ``ihn_cli/cli/<
 from __future__ import annotations
 
 import importlib
+import logging
+import os
+import sys
 
 import click
 
 from .. import __version__
 from ._errors import error_edge
 
-__all__ = ["main", "COMMANDS"]
+__all__ = ["main", "run", "COMMANDS"]
+
+# Commands after which :func:`run` may skip the interpreter's teardown (see there). Not `train`:
+# it may have worker processes and threads to wind down, and a run of hours gains nothing.
+QUICK_EXIT = frozenset({"align", "warp", "models", "bench", "compare"})
+_quick_exit = False
 
 # name -> ("module:function", short help shown by `ihn --help`). The function is a click.Command.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -42,6 +50,8 @@ class LazyGroup(click.Group):
     def get_command(self, ctx, name):
         if name not in COMMANDS:
             return super().get_command(ctx, name)
+        global _quick_exit
+        _quick_exit = name in QUICK_EXIT
         target, _ = COMMANDS[name]
         module_name, attr = target.split(":")
         if name in ("align", "bench", "compare", "train"):
@@ -81,3 +91,33 @@ def main():
 
     Set IHN_DEBUG=1 to see a traceback for unexpected errors.
     """
+
+
+def run() -> None:
+    """The console entry point: :func:`main`, then, once its output is flushed, ``os._exit``.
+
+    With torch loaded, the interpreter's teardown (freeing every module, torch's own atexit work)
+    takes ~0.25 s here, an eighth of a whole ``ihn align``; none of it matters to a process whose
+    outputs are all written (atomically, and closed) by then. Only after the commands in
+    :data:`QUICK_EXIT`, only when torch was imported, and never with ``IHN_NO_QUICK_EXIT=1``
+    (profilers and coverage tools need their atexit hooks).
+    """
+    try:
+        main()  # standalone mode: always ends in SystemExit
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    if not (_quick_exit and "torch" in sys.modules) or os.environ.get("IHN_NO_QUICK_EXIT") == "1":
+        sys.exit(code)
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message") prints it and exits 1
+        print(code, file=sys.stderr)
+        code = 1
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`) or stream: nothing left to say
+            pass
+    os._exit(code)
