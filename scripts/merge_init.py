@@ -35,25 +35,25 @@ torch.manual_seed(args.seed)
 config = dict(PRESETS[args.model])
 model = build_model(config)
 own = model.state_dict()
-origin = {k: "random" for k in own}
-sources = []
+renames = [r.partition("=")[::2] for r in args.rename]  # (FROM, TO) pairs
+taken_keys, sources = set(), []
 for spec in args.take:
     path, _, prefixes = spec.partition(":")
     prefixes = tuple(p for p in prefixes.split(",") if p) or ("",)
     src, _ = load_weights(path)
     named = {}
     for k, v in src.state_dict().items():
-        for old, _, new in (r.partition("=") for r in args.rename):
+        for old, new in renames:
             if k.startswith(old):
                 k = new + k[len(old):]
         named[k] = v
     taken = {k: v for k, v in named.items() if k in own and own[k].shape == v.shape and k.startswith(prefixes)}
     own.update(taken)
-    origin.update({k: path for k in taken})
+    taken_keys |= taken.keys()
     sources.append({"file": path, "sha256": sha256_file(path), "prefixes": list(prefixes), "tensors": len(taken)})
     print(f"{path}: {len(taken)} tensors", file=sys.stderr)
 model.load_state_dict(own)
-left = sorted(k for k, o in origin.items() if o == "random")
+left = sorted(own.keys() - taken_keys)
 print(f"random init: {len(left)} tensors: {', '.join(left)}", file=sys.stderr)
 meta = {"merged_from": sources, "renamed": args.rename, "random": left, "seed": args.seed}
 sha = save_weights(args.out, model, config, args.model, meta)

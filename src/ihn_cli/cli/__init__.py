@@ -97,7 +97,7 @@ def run() -> None:
     """The console entry point: :func:`main`, then, once its output is flushed, ``os._exit``.
 
     With torch loaded, the interpreter's teardown (freeing every module, torch's own atexit work)
-    took 0.2-0.6 s of a ~2 s ``ihn align`` here (README, Speed); none of it matters to a process whose
+    took 0.2-0.65 s of a ~2 s ``ihn align`` here (README, Speed); none of it matters to a process whose
     outputs are all written (atomically, and closed) by then. Only after the commands in
     :data:`QUICK_EXIT`, only when torch was imported, and never with ``IHN_NO_QUICK_EXIT=1``
     (profilers and coverage tools need their atexit hooks).
