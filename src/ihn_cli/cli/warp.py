@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
 import numpy as np
 
-from ..errors import InputError, MatrixError
+from ..errors import InputError
 from ._options import check_image_output
 
-__all__ = ["warp", "parse_matrix"]
+__all__ = ["warp"]
 
 @click.command()
 @click.argument("src", metavar="SRC")
@@ -43,6 +42,7 @@ def warp(src, matrix, output, size, like, inverse):
     check_image_output(output)
     out_wh = _parse_size(size) if size is not None else None
 
+    from ..homography_files import parse_matrix
     from ..imageio import image_size, read_image, write_image
     from ..render import warp_image
 
@@ -76,69 +76,3 @@ def _read_text(matrix: str) -> str:
         raise InputError(f"matrix file not found: '{matrix}'") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read matrix '{matrix}': {getattr(e, 'strerror', None) or e}") from None
-
-
-def parse_matrix(text: str, name: str = "<stdin>"):
-    """Parse a homography from ``ihn align``'s JSON (or NDJSON: its first line) or a bare 3x3 list.
-
-    Args:
-        text: the file's contents.
-        name: how to name the matrix in messages (its path, or '<stdin>').
-    Returns:
-        ``(H, sizes)``: ``H`` a ``(3, 3)`` float64 array (finite, not singular), and ``sizes``
-        ``{"source_size": (w, h), "target_size": (w, h)}`` with the entries the JSON had.
-    Raises:
-        MatrixError: not JSON, no "homography", not 3x3 numbers, non-finite, or singular.
-    """
-    from ..render import check_homography
-
-    where = f"matrix '{name}'"
-    text = text.strip()
-    if not text:
-        raise MatrixError(f"{where} is empty")
-    try:
-        obj = json.loads(text)
-    except ValueError:
-        # NDJSON (ihn align --batch): use its first line.
-        first = text.splitlines()[0]
-        try:
-            obj = json.loads(first)
-        except ValueError as e:
-            raise MatrixError(f"{where} is not JSON: {e}") from None
-
-    sizes = {}
-    if isinstance(obj, dict):
-        if "homography" not in obj:
-            if "error" in obj:
-                raise MatrixError(f"{where} is a failed alignment: {obj['error']}")
-            raise MatrixError(f"{where} has no \"homography\" field")
-        for key in ("source_size", "target_size"):
-            if key in obj:
-                sizes[key] = _size(obj[key], f"{where}: {key}")
-        obj = obj["homography"]
-
-    # Numbers only: np.asarray would also take strings such as "1".
-    if not (isinstance(obj, list) and all(isinstance(row, list) for row in obj)) or not all(
-        _is_number(v) for row in obj for v in row
-    ):
-        raise MatrixError(f"{where} is not a 3x3 list of numbers")
-    try:
-        return check_homography(obj), sizes
-    except OverflowError:  # an integer too large for a float
-        raise MatrixError(f"{where}: homography has non-finite entries") from None
-    except MatrixError as e:
-        raise MatrixError(f"{where}: {e.message}") from None
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _size(value, where: str):
-    if (
-        isinstance(value, list)
-        and len(value) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-    ):
-        return tuple(value)
-    raise MatrixError(f"{where} must be [width, height] in pixels")

@@ -1,0 +1,218 @@
+"""Timing of an aligner: latency, the network's stage split, peak memory, and ``ihn bench``'s run.
+
+Wall time with ``time.perf_counter``, after warm-up calls, with ``torch.cuda.synchronize()``
+around every measured region on CUDA. The network's time is split into encoder / correlation
+volume / iterations with forward hooks on ``model.encoder`` and the estimators
+(``model.est1``, ``model.est2``) during a separate pass; an estimator builds its correlation
+volume inside its forward, so the volume is timed by building it again (``Estimator.volume``)
+from the features the estimator received (the model files are not changed), and the
+iterations are the estimator's time minus that. Peak memory is the process's peak RSS
+(``getrusage``) on CPU and ``torch.cuda.max_memory_allocated`` on CUDA.
+"""
+
+from __future__ import annotations
+
+import math
+import resource
+import sys
+import time
+
+import numpy as np
+
+from ..errors import EstimateError
+from .baselines import BASELINE_LABELS, sift_ransac
+from .pairs import PairSet
+
+__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench"]
+
+
+def _sync(device) -> None:
+    import torch
+
+    if getattr(device, "type", str(device)).startswith("cuda"):
+        torch.cuda.synchronize(device)
+
+
+def latency_stats(ms) -> dict:
+    """``{"mean", "median", "p90", "min"}`` of a list of latencies (ms)."""
+    a = np.asarray(ms, np.float64)
+    return {"mean": float(a.mean()), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "min": float(a.min())}
+
+
+def _time_each(fn, items, device=None) -> np.ndarray:
+    """Call ``fn(*item)`` for each item; wall time of each call in ms (synchronised on CUDA)."""
+    out = []
+    for item in items:
+        _sync(device)
+        t0 = time.perf_counter()
+        fn(*item)
+        _sync(device)
+        out.append((time.perf_counter() - t0) * 1000.0)
+    return np.asarray(out)
+
+
+class _StageClock:
+    """Forward hooks that add up the time spent in ``model.encoder`` and the estimators, and keep
+    the features each estimator received (to time its correlation volume afterwards)."""
+
+    def __init__(self, model, device):
+        self.device = device
+        self.totals = {"encoder": 0.0, "estimator": 0.0}
+        self.features = []  # (estimator, feat_s, feat_t) per estimator call
+        self._start = {}
+        self._handles = []
+        parts = [("encoder", model.encoder), ("estimator", model.est1), ("estimator", getattr(model, "est2", None))]
+        for stage, module in parts:
+            if module is None:
+                continue
+            self._handles.append(module.register_forward_pre_hook(self._pre(stage, module)))
+            self._handles.append(module.register_forward_hook(self._post(stage)))
+
+    def _pre(self, stage, module):
+        def hook(mod, args):
+            if stage == "estimator":
+                self.features.append((module, args[0], args[1]))
+            _sync(self.device)
+            self._start[stage] = time.perf_counter()
+
+        return hook
+
+    def _post(self, stage):
+        def hook(mod, args, output):
+            _sync(self.device)
+            self.totals[stage] += time.perf_counter() - self._start.pop(stage)
+
+        return hook
+
+    def remove(self):
+        for h in self._handles:
+            h.remove()
+
+
+def stage_split(aligner, pairs: PairSet, *, iters: int | None = None) -> dict:
+    """Median time per pair (ms) of each part of the network, one pair at a time.
+
+    A separate pass with forward hooks on ``model.encoder`` / ``model.est1`` (/ ``est2``); the
+    correlation volume is timed by building it again (``Estimator.volume``) from the features each
+    estimator received, under the same autocast, and the iterations are the estimator's time
+    minus it. ``other`` is the rest of ``Aligner.align``: resizing, DLT and the frame change.
+
+    Returns:
+        ``{"encoder", "corr", "iters", "other", "total"}`` (medians over the pairs, ms; the parts'
+        medians need not add up to the total's exactly).
+    """
+    import torch
+
+    dev = aligner.device
+    autocast = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=aligner.precision == "bf16")
+    rows = {k: [] for k in ("encoder", "corr", "iters", "other", "total")}
+    clock = _StageClock(aligner.model, dev)
+    try:
+        for s, t in zip(pairs.src, pairs.tgt):
+            clock.totals = {"encoder": 0.0, "estimator": 0.0}
+            clock.features = []
+            _sync(dev)
+            t0 = time.perf_counter()
+            try:
+                aligner.align(s, t, iters=iters)
+            except EstimateError:
+                pass  # a random-init network may answer nonsense; its time still counts
+            _sync(dev)
+            total = time.perf_counter() - t0
+            corr = 0.0
+            with torch.inference_mode(), torch.autocast(**autocast):
+                for est, fs, ft in clock.features:
+                    _sync(dev)
+                    c0 = time.perf_counter()
+                    est.volume(fs, ft)
+                    _sync(dev)
+                    corr += time.perf_counter() - c0
+            enc, est = clock.totals["encoder"], clock.totals["estimator"]
+            rows["encoder"].append(enc)
+            rows["corr"].append(min(corr, est))
+            rows["iters"].append(max(est - corr, 0.0))
+            rows["other"].append(max(total - enc - est, 0.0))
+            rows["total"].append(total)
+    finally:
+        clock.remove()
+    return {k: float(np.median(v)) * 1000.0 for k, v in rows.items()}
+
+
+def reset_peak_memory(device) -> None:
+    """Start a new CUDA peak-memory count (nothing to do on CPU: RSS peaks cannot be reset)."""
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def peak_memory(device) -> dict:
+    """``{"what", "mib"}``: CUDA's ``max_memory_allocated`` since the last reset on CUDA, else the
+    process's peak resident set size (whole process lifetime, everything in it)."""
+    import torch
+
+    if device.type == "cuda":
+        return {"what": "CUDA max memory allocated", "mib": torch.cuda.max_memory_allocated(device) / 2**20}
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_bytes = rss if sys.platform == "darwin" else rss * 1024  # Linux reports KiB, macOS bytes
+    return {"what": "process peak RSS", "mib": rss_bytes / 2**20}
+
+
+def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = None, batch_size: int = 1,
+              baseline: bool = True, split: bool = True) -> dict:
+    """Time ``aligner`` on ``pairs`` (and SIFT+RANSAC on the same pairs).
+
+    Order: ``warmup`` untimed pairs; each pair in sequence through ``Aligner.align`` (batch 1,
+    end to end: resize, network, frame change); the stage split (:func:`stage_split`); with
+    ``batch_size`` > 1, ``Aligner.align_batch`` over the pairs (cycled to whole batches) after one
+    untimed batch; SIFT+RANSAC after its own warm-up.
+
+    Returns:
+        a JSON-able dict: ``latency_ms`` (mean, median, p90, min), ``fps`` (1000 / mean latency),
+        ``split_ms``, ``batched`` (``{"batch_size", "pairs_per_s"}`` or None), ``peak_memory``,
+        ``baseline`` (SIFT's ``latency_ms``, ``fps``, ``failures``) or None, ``ratio``
+        (IHN fps / SIFT fps) or None.
+    """
+    dev = aligner.device
+    items = list(zip(pairs.src, pairs.tgt))
+    warm = [items[i % len(items)] for i in range(warmup)]
+    reset_peak_memory(dev)
+
+    def align(s, t):
+        try:
+            aligner.align(s, t, iters=iters)
+        except EstimateError:
+            pass  # untrained networks may give degenerate answers; speed is what is measured
+
+    _time_each(align, warm, dev)
+    lat = _time_each(align, items, dev)
+    out = {"latency_ms": latency_stats(lat), "fps": 1000.0 / float(lat.mean())}
+    out["split_ms"] = stage_split(aligner, pairs, iters=iters) if split else None
+
+    out["batched"] = None
+    if batch_size > 1:
+        n = math.ceil(len(items) / batch_size) * batch_size
+        cycled = [items[i % len(items)] for i in range(n)]
+        aligner.align_batch(cycled[:batch_size], iters=iters, batch_size=batch_size, on_error="return")
+        _sync(dev)
+        t0 = time.perf_counter()
+        aligner.align_batch(cycled, iters=iters, batch_size=batch_size, on_error="return")
+        _sync(dev)
+        out["batched"] = {"batch_size": int(batch_size), "pairs": n, "pairs_per_s": n / (time.perf_counter() - t0)}
+    out["peak_memory"] = peak_memory(dev)
+
+    out["baseline"] = out["ratio"] = None
+    if baseline:
+        for s, t in warm:
+            sift_ransac(s, t)
+        results = []
+
+        def sift(s, t):
+            results.append(sift_ransac(s, t))
+
+        sl = _time_each(sift, items)
+        out["baseline"] = {"method": "sift", "label": BASELINE_LABELS["sift"], "latency_ms": latency_stats(sl),
+                           "fps": 1000.0 / float(sl.mean()), "failures": sum(r is None for r in results)}
+        out["ratio"] = out["fps"] / out["baseline"]["fps"]
+    return out

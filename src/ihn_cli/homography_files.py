@@ -1,0 +1,211 @@
+"""Homography files: ground truth for ``ihn compare --gt`` (OpenCV FileStorage XML/YAML, JSON,
+plain text) and the matrix ``ihn warp`` reads (``ihn align``'s JSON or NDJSON, a bare 3x3 list).
+
+Both take a matrix as ``tgt_H_src`` in the images' own pixels, as is (see :mod:`ihn_cli.geometry`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .errors import InputError, MatrixError
+
+__all__ = ["read_homography", "parse_matrix", "json_homography"]
+
+# Node names tried first when an OpenCV FileStorage file holds several 3x3 matrices.
+_GT_NODE_NAMES = ("homography", "h", "tgt_h_src", "h1to2", "h12", "h_1_2")
+
+
+def read_homography(path) -> np.ndarray:
+    """Read a ground-truth homography file.
+
+    Formats (chosen by extension, else by content):
+
+    * OpenCV FileStorage XML / YAML (``.xml``, ``.yml``, ``.yaml``): the one 3x3 matrix node in
+      it (an ``opencv-matrix`` or a list of 9 numbers); with several, the one named
+      ``homography``, ``H``, ``tgt_H_src``, ``H1to2``, ...
+    * JSON (``.json``): ``ihn align``'s object (its ``homography`` field) or a bare 3x3 list.
+    * Plain text (anything else, e.g. Oxford's ``H1to2p``): 9 whitespace-separated numbers,
+      row-major; ``#`` starts a comment.
+
+    The matrix is taken as ``tgt_H_src`` in the images' own pixels, as is.
+
+    Returns:
+        ``(3, 3)`` float64, normalised to ``H[2, 2] = 1`` when that entry is not 0.
+    Raises:
+        InputError: the file is missing or unreadable. MatrixError: it holds no usable matrix.
+    """
+    from .render import check_homography
+
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"ground-truth file not found: '{p}'") from None
+    except IsADirectoryError:
+        raise InputError(f"ground-truth file '{p}' is a directory") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read ground-truth file '{p}': {getattr(e, 'strerror', None) or e}") from None
+    ext = p.suffix.lower()
+    head = text.lstrip()[:16]
+    if ext in (".xml", ".yml", ".yaml") or head.startswith(("<?xml", "%YAML", "<opencv_storage")):
+        H = _read_filestorage(text, p)
+    elif ext == ".json" or head.startswith(("{", "[")):
+        H = _read_json(text, p)
+    else:
+        H = _read_plain(text, p)
+    try:
+        H = check_homography(H)
+    except MatrixError as e:
+        raise MatrixError(f"ground truth '{p}': {e.message}") from None
+    return geo.normalize(H) if H[2, 2] != 0 else H
+
+
+def _read_filestorage(text: str, p: Path) -> np.ndarray:
+    from .imageio import _quiet_cv2
+
+    where = f"ground truth '{p}'"
+    with _quiet_cv2():
+        try:
+            fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        except Exception:  # cv2.error, or SystemError wrapping it for a parse failure
+            raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file") from None
+    try:
+        if not fs.isOpened():
+            raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file")
+        found = {}
+        for key in fs.root().keys():
+            m = _node_matrix(fs.getNode(key))
+            if m is not None and m.shape == (3, 3):
+                found[key] = m
+    finally:
+        fs.release()
+    if not found:
+        raise MatrixError(f"{where} has no 3x3 matrix")
+    if len(found) == 1:
+        return next(iter(found.values()))
+    for want in _GT_NODE_NAMES:
+        for key, m in found.items():
+            if key.lower() == want:
+                return m
+    raise MatrixError(f"{where} has several 3x3 matrices ({', '.join(found)}); name the homography 'H'")
+
+
+def _node_matrix(node) -> np.ndarray | None:
+    """A FileNode as a float64 array: an ``opencv-matrix`` map, or a sequence of 9 numbers; else None."""
+    try:
+        if node.isMap():
+            m = node.mat()
+            return None if m is None else np.asarray(m, np.float64).reshape(m.shape[0], -1)
+        if node.isSeq() and node.size() == 9:
+            vals = [node.at(i) for i in range(9)]
+            if all(v.isReal() or v.isInt() for v in vals):
+                return np.array([v.real() for v in vals], np.float64).reshape(3, 3)
+    except cv2.error:
+        return None
+    return None
+
+
+def _read_json(text: str, p: Path) -> np.ndarray:
+    where = f"ground truth '{p}'"
+    try:
+        obj = json.loads(text)
+    except ValueError as e:
+        raise MatrixError(f"{where} is not valid JSON: {e}") from None
+    return json_homography(obj, where)[0]
+
+
+def json_homography(obj, where: str) -> tuple[list, dict]:
+    """The homography in a parsed JSON value: ``ihn align``'s object (its ``"homography"``, and
+    ``"source_size"`` / ``"target_size"`` when present) or a bare list of lists.
+
+    Args:
+        obj: the parsed JSON value; where: how to name it in messages.
+    Returns:
+        ``(rows, sizes)``: the matrix as a list of lists of numbers (its shape and values not yet
+        checked: see :func:`ihn_cli.render.check_homography`), and ``{"source_size": (w, h),
+        "target_size": (w, h)}`` with the entries the object had.
+    Raises:
+        MatrixError: a failed alignment's record, no "homography", not numbers, a bad size.
+    """
+    sizes = {}
+    if isinstance(obj, dict):
+        if "homography" not in obj:
+            if "error" in obj:
+                raise MatrixError(f"{where} is a failed alignment: {obj['error']}")
+            raise MatrixError(f"{where} has no \"homography\" field")
+        for key in ("source_size", "target_size"):
+            if key in obj:
+                sizes[key] = _size(obj[key], f"{where}: {key}")
+        obj = obj["homography"]
+    # Numbers only: np.asarray would also take strings such as "1".
+    if not (isinstance(obj, list) and all(isinstance(row, list) for row in obj)) or not all(
+        _is_number(v) for row in obj for v in row
+    ):
+        raise MatrixError(f"{where} is not a 3x3 list of numbers")
+    return obj, sizes
+
+
+def parse_matrix(text: str, name: str = "<stdin>") -> tuple[np.ndarray, dict]:
+    """Parse a homography from ``ihn align``'s JSON (or NDJSON: its first line) or a bare 3x3 list.
+
+    Args:
+        text: the file's contents.
+        name: how to name the matrix in messages (its path, or '<stdin>').
+    Returns:
+        ``(H, sizes)``: ``H`` a ``(3, 3)`` float64 array (finite, not singular), and ``sizes``
+        ``{"source_size": (w, h), "target_size": (w, h)}`` with the entries the JSON had.
+    Raises:
+        MatrixError: not JSON, no "homography", not 3x3 numbers, non-finite, or singular.
+    """
+    from .render import check_homography
+
+    where = f"matrix '{name}'"
+    text = text.strip()
+    if not text:
+        raise MatrixError(f"{where} is empty")
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        # NDJSON (ihn align --batch): use its first line.
+        first = text.splitlines()[0]
+        try:
+            obj = json.loads(first)
+        except ValueError as e:
+            raise MatrixError(f"{where} is not JSON: {e}") from None
+    rows, sizes = json_homography(obj, where)
+    try:
+        return check_homography(rows), sizes
+    except OverflowError:  # an integer too large for a float
+        raise MatrixError(f"{where}: homography has non-finite entries") from None
+    except MatrixError as e:
+        raise MatrixError(f"{where}: {e.message}") from None
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _size(value, where: str):
+    if (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
+    ):
+        return tuple(value)
+    raise MatrixError(f"{where} must be [width, height] in pixels")
+
+
+def _read_plain(text: str, p: Path) -> np.ndarray:
+    tokens = [t for line in text.splitlines() for t in line.split("#", 1)[0].split()]
+    if len(tokens) != 9:
+        raise MatrixError(f"ground truth '{p}' must hold 9 numbers (a 3x3 matrix), found {len(tokens)} values")
+    try:
+        return np.array([float(t) for t in tokens], np.float64).reshape(3, 3)
+    except ValueError:
+        raise MatrixError(f"ground truth '{p}' holds something that is not a number") from None
