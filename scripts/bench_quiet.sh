@@ -1,5 +1,5 @@
 #!/bin/bash
-# Speed measurements in a quiet window (no training running). Output: /tmp/quiet.txt (copied to docs/quiet_bench_raw.txt).
+# Speed measurements in a quiet window (nothing else running). Output: /tmp/quiet.txt (kept as docs/measurements/bench_xeon_amx_2cores.txt).
 # The 4000x3000 pair: the example pair upscaled with cv2.resize(..., (4000, 3000), INTER_CUBIC) into /tmp/big_{src,tgt}.jpg.
 # Usage: bash scripts/bench_quiet.sh [IHN_1S_WEIGHTS] [IHN_MOV_1S_WEIGHTS]
 cd "$(dirname "$0")/.."
