@@ -13,8 +13,10 @@ This module does not import torch.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import os
+import stat
 import struct
 import sys
 import tempfile
@@ -37,6 +39,11 @@ __all__ = [
     "write_image",
     "check_output_path",
     "atomic_write",
+    "check_writable",
+    "remove_stale_temps",
+    "read_image_reduced",
+    "reduce_image",
+    "reduced_size",
     "to_rgb_float",
     "to_uint8_rgb",
     "image_size",
@@ -105,7 +112,40 @@ def read_image(path, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
             corrupt, smaller than 2x2, or more than ``max_pixels`` pixels.
     """
     data, name = _read_bytes(path)
-    return _decode(data, name, max_pixels)
+    return _decode(data, name, max_pixels)[0]
+
+
+def reduced_size(wh: tuple[int, int], max_side: int) -> tuple[int, int]:
+    """``(w, h)`` shrunk so that the long side is at most ``max_side`` (the aspect kept, each side
+    rounded, at least 1); as it is when it already fits."""
+    w, h = wh
+    if max(w, h) <= max_side:
+        return w, h
+    f = max_side / max(w, h)
+    return max(1, round(w * f)), max(1, round(h * f))
+
+
+def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, tuple[int, int]]:
+    """Read an image at a working resolution: its long side at most ``max_side`` pixels.
+
+    For large photos that are aligned but never written at full size: a JPEG is decoded at
+    1/2, 1/4 or 1/8 scale directly (libjpeg's DCT scaling, through Pillow's ``draft``), so its
+    full-size pixels are never held; other formats are decoded, shrunk (area averaging) and
+    the full-size array freed at once.
+
+    Args:
+        path: as :func:`read_image`.
+        max_side: the long side of the answer, at most (a smaller image is returned as it is).
+    Returns:
+        ``(image, full_wh)``: the image as :func:`read_image` gives it, at
+        ``reduced_size(full_wh, max_side)``, and ``(w, h)`` of the full image (EXIF orientation
+        applied).
+    Raises:
+        InputError: as :func:`read_image`.
+    """
+    data, name = _read_bytes(path)
+    arr, full_wh = _decode(data, name, max_pixels, max_side=max_side)
+    return arr, full_wh
 
 
 def _read_bytes(path) -> tuple[bytes, str]:
@@ -120,7 +160,7 @@ def _read_bytes(path) -> tuple[bytes, str]:
     else:
         p = Path(os.fspath(path))
         name = str(p)
-        if not p.exists():
+        if _stat(p, name, InputError) is None:
             raise InputError(f"image not found: '{name}'")
         if p.is_dir():
             raise InputError(f"'{name}' is a directory, not an image")
@@ -135,7 +175,63 @@ def _read_bytes(path) -> tuple[bytes, str]:
     return data, name
 
 
-def _decode(data: bytes, name: str, max_pixels: int) -> np.ndarray:
+def _stat(p: Path, name: str, error: type) -> os.stat_result | None:
+    """``os.stat(p)``, or None when nothing is there; a name the system refuses (a NUL byte, a
+    name or path too long, a symlink loop) raises ``error``: InputError ("cannot read ...") or
+    OutputError ("cannot write ...")."""
+    verb = "write" if error is OutputError else "read"
+    try:
+        return p.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except ValueError:  # os.stat's "embedded null byte"
+        raise error(f"cannot {verb} {_shown(name)}: the name holds a NUL byte") from None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            why = "too many levels of symbolic links (a symlink loop)"
+        elif e.errno == errno.ENAMETOOLONG:
+            why = "file name too long"
+        elif isinstance(e, PermissionError):
+            why = "permission denied"
+        else:
+            why = e.strerror or _one_line(e)
+        raise error(f"cannot {verb} {_shown(name)}: {why}") from None
+
+
+#: Longest name a message quotes in full; longer ones are cut in the middle.
+_MAX_NAME_SHOWN = 120
+
+
+def _shown(name: str) -> str:
+    """``'name'`` for a message, cut to :data:`_MAX_NAME_SHOWN` characters, NUL bytes escaped."""
+    name = name.replace("\0", "\\0")
+    if len(name) <= _MAX_NAME_SHOWN:
+        return f"'{name}'"
+    half = _MAX_NAME_SHOWN // 2
+    return f"'{name[:half]}...{name[-half:]}' ({len(name)} characters)"
+
+
+def _decode(data: bytes, name: str, max_pixels: int, max_side: int | None = None):
+    """``(array, full_wh)``: the decoded image (shrunk to ``max_side`` when given) and its full size."""
+    arr, full_wh = _decode_full(data, name, max_pixels, max_side)
+    if max_side is not None:
+        arr = _resize_to(arr, reduced_size(full_wh, max_side))
+    return np.ascontiguousarray(arr), full_wh
+
+
+def _resize_to(arr: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
+    if image_size(arr) == tuple(wh):
+        return arr
+    return cv2.resize(np.ascontiguousarray(arr), tuple(wh), interpolation=cv2.INTER_AREA)
+
+
+def reduce_image(img: np.ndarray, max_side: int) -> np.ndarray:
+    """An image array shrunk (area averaging) so that its long side is at most ``max_side``;
+    the array itself when it already fits. Same dtype and channels."""
+    return _resize_to(np.asarray(img), reduced_size(image_size(img), max_side))
+
+
+def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
     # Pillow warns about corrupt EXIF blocks and about large images; the size check below
     # replaces its bomb warning, and a bad EXIF block is not worth a message.
     with warnings.catch_warnings():
@@ -157,10 +253,17 @@ def _decode(data: bytes, name: str, max_pixels: int) -> np.ndarray:
             if arr is None:
                 raise InputError(f"'{name}' is not an image (unrecognised format)")
             _check_size(arr.shape[1], arr.shape[0], name, max_pixels)
-            return arr
+            return arr, image_size(arr)
 
         w, h = im.size
         _check_size(w, h, name, max_pixels)
+        full_wh = (h, w) if _orientation(im) in (5, 6, 7, 8) else (w, h)
+        if max_side is not None and im.format == "JPEG":
+            # libjpeg decodes straight at the smallest of 1/1, 1/2, 1/4, 1/8 that still covers
+            # the working size (draft's size is in stored, not EXIF-rotated, orientation).
+            stored = reduced_size((w, h), max_side)
+            with contextlib.suppress(*_DECODE_ERRORS):
+                im.draft(im.mode, stored)
 
         if _pillow_loses_bits(im, data):
             arr = _decode_cv2(data)
@@ -183,8 +286,10 @@ def _decode(data: bytes, name: str, max_pixels: int) -> np.ndarray:
             else:
                 arr = _pil_to_array(_exif_transpose(im))
 
-    _check_size(arr.shape[1], arr.shape[0], name, max_pixels)
-    return np.ascontiguousarray(arr)
+    if max_side is None:
+        _check_size(arr.shape[1], arr.shape[0], name, max_pixels)
+        full_wh = image_size(arr)
+    return arr, full_wh
 
 
 def _check_size(w: int, h: int, name: str, max_pixels: int) -> None:
@@ -408,30 +513,51 @@ def _supported() -> str:
 def check_output_path(path) -> None:
     """Refuse, before any work, an image output path that :func:`write_image` would refuse.
 
-    Checks the extension (one of :data:`WRITE_EXTENSIONS`, case-insensitive) and the place:
-    the parent folder must exist and be a folder, and ``path`` must not be a folder. Writing
-    can still fail later (permissions, a full disk); this only catches the mistakes that can
-    be seen up front.
+    Checks the extension (one of :data:`WRITE_EXTENSIONS`, case-insensitive), then the place
+    with :func:`check_writable`. Writing can still fail later (a full disk, a folder removed
+    meanwhile); this catches what can be seen up front.
 
     Raises:
         OutputError: with the same one-line message :func:`write_image` would give.
     """
     p = Path(os.fspath(path))
+    _check_extension(p)
+    check_writable(p)
+
+
+def _check_extension(p: Path) -> None:
     if p.suffix.lower() not in WRITE_EXTENSIONS:
         what = f"extension '{p.suffix}'" if p.suffix else "no extension"
-        raise OutputError(f"cannot write '{p}': unknown image format ({what}); supported: {_supported()}")
-    _check_destination(p)
+        raise OutputError(f"cannot write {_shown(str(p))}: unknown image format ({what}); supported: {_supported()}")
 
 
 def _check_destination(p: Path) -> None:
     """The checks :func:`atomic_write` makes before creating its temporary file."""
     parent = p.parent
-    if not parent.exists():
+    parent_st = _stat(parent, str(parent), OutputError)
+    if parent_st is None:
         raise OutputError(f"cannot write '{p}': directory '{parent}' does not exist")
-    if not parent.is_dir():
+    if not stat.S_ISDIR(parent_st.st_mode):
         raise OutputError(f"cannot write '{p}': '{parent}' is not a directory")
-    if p.is_dir():
+    st = _stat(p, str(p), OutputError)
+    if st is not None and stat.S_ISDIR(st.st_mode):
         raise OutputError(f"cannot write '{p}': it is a directory")
+
+
+def check_writable(path) -> None:
+    """Refuse, before any work, a destination that :func:`atomic_write` could not write: the
+    checks of its destination, then a real try: a temporary file is created next to ``path``
+    and removed at once (permissions, a read-only file system, a name too long for it).
+
+    Raises:
+        OutputError: with the message :func:`atomic_write` would give.
+    """
+    p = Path(os.fspath(path))
+    _check_destination(p)
+    fd, tmp = _make_temp(p)
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
 
 
 def write_image(path, img, *, quality: int = 95) -> None:
@@ -452,7 +578,8 @@ def write_image(path, img, *, quality: int = 95) -> None:
             a missing or unwritable directory, or an encoder failure.
     """
     p = Path(os.fspath(path))
-    check_output_path(p)
+    _check_extension(p)
+    _check_destination(p)
     enc = WRITE_EXTENSIONS[p.suffix.lower()]
     try:
         a = _check_array(img)
@@ -512,14 +639,31 @@ def _default_file_mode() -> int:
     return 0o666 & ~umask
 
 
+def _make_temp(p: Path) -> tuple[int, str]:
+    """A new temporary file ``.NAME.XXXXXXXX.tmp`` next to ``p``: ``(fd, path)``. Raises OutputError."""
+    try:
+        return tempfile.mkstemp(prefix=f".{p.name}.", suffix=TEMP_SUFFIX, dir=p.parent)
+    except PermissionError:
+        raise OutputError(f"cannot write {_shown(str(p))}: permission denied") from None
+    except OSError as e:
+        raise OutputError(f"cannot write {_shown(str(p))}: {e.strerror or _one_line(e)}") from None
+
+
+#: The suffix of :func:`atomic_write`'s temporary files (``.NAME.XXXXXXXX.tmp``).
+TEMP_SUFFIX = ".tmp"
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb", *, encoding: str | None = "utf-8") -> Iterator[IO]:
     """Open ``path`` for writing so that it appears complete or not at all.
 
-    Yields a file object for a temporary file in the same directory; when the block ends
-    without an exception the data is flushed, fsync'ed and renamed over ``path`` (which keeps
-    its permissions if it existed). On any exception the temporary file is removed, ``path``
-    is left as it was, and the exception propagates (an ``OSError`` as :class:`OutputError`).
+    The one implementation of atomic writes: images, JSON, weights files and training
+    checkpoints all go through it. Yields a file object for a temporary file
+    ``.NAME.XXXXXXXX.tmp`` in the same directory; when the block ends without an exception the
+    data is flushed, fsync'ed and renamed over ``path`` (which keeps its permissions if it
+    existed). On any exception, KeyboardInterrupt included (the CLI raises one for SIGTERM too),
+    the temporary file is removed, ``path`` is left as it was, and the exception propagates
+    (an ``OSError`` as :class:`OutputError`).
 
     Args:
         path: the destination file.
@@ -531,30 +675,45 @@ def atomic_write(path, mode: str = "wb", *, encoding: str | None = "utf-8") -> I
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")
     p = Path(os.fspath(path))
-    parent = p.parent
     _check_destination(p)
     try:
         file_mode = p.stat().st_mode & 0o7777 if p.exists() else _default_file_mode()
     except OSError:
         file_mode = _default_file_mode()
 
+    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=parent)
-    except PermissionError:
-        raise OutputError(f"cannot write '{p}': permission denied") from None
-    except OSError as e:
-        raise OutputError(f"cannot write '{p}': {e.strerror or _one_line(e)}") from None
-
-    try:
+        fd, tmp = _make_temp(p)
         with os.fdopen(fd, mode, encoding=None if "b" in mode else encoding) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, file_mode)
         os.replace(tmp, p)
-    except BaseException as e:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(e, OSError):
-            raise OutputError(f"cannot write '{p}': {e.strerror or _one_line(e)}") from None
-        raise
+        tmp = None
+    except OSError as e:
+        raise OutputError(f"cannot write {_shown(str(p))}: {e.strerror or _one_line(e)}") from None
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def remove_stale_temps(path) -> list[str]:
+    """Remove the temporary files that interrupted :func:`atomic_write` calls (a kill -9, a power
+    cut) left next to ``path``; returns their paths. Only names of the exact form
+    ``.NAME.XXXXXXXX.tmp`` are touched. Run it only when no other process writes ``path``."""
+    p = Path(os.fspath(path))
+    removed = []
+    prefix = f".{p.name}."
+    try:
+        names = os.listdir(p.parent)
+    except OSError:
+        return removed
+    for n in names:
+        middle = n[len(prefix):-len(TEMP_SUFFIX)] if n.startswith(prefix) and n.endswith(TEMP_SUFFIX) else ""
+        if len(middle) == 8 and middle.replace("_", "").isalnum():
+            with contextlib.suppress(OSError):
+                os.unlink(p.parent / n)
+                removed.append(str(p.parent / n))
+    return removed

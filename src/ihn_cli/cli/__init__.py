@@ -17,7 +17,7 @@ import sys
 import click
 
 from .. import __version__
-from ._errors import error_edge
+from ._errors import error_edge, one_line_usage
 
 __all__ = ["main", "run", "COMMANDS"]
 
@@ -72,6 +72,12 @@ class LazyGroup(click.Group):
         if rows:
             with formatter.section("Commands"):
                 formatter.write_dl(rows)
+
+    def parse_args(self, ctx, args):
+        try:
+            return super().parse_args(ctx, args)
+        except click.UsageError as e:  # `ihn --bogus`: one line, as inside the commands
+            raise one_line_usage(e) from None
 
     def invoke(self, ctx):
         with error_edge():

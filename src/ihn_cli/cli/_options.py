@@ -23,6 +23,8 @@ __all__ = [
     "estimate_options",
     "load_aligner",
     "check_image_output",
+    "check_outputs",
+    "same_file",
     "echo_json",
 ]
 
@@ -170,17 +172,52 @@ def load_aligner(model: str | None, weights: str | None, device: str, precision:
     return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters)
 
 
-def check_image_output(path: str | None) -> None:
+def check_image_output(path: str | None, inputs=()) -> None:
     """Fail fast, before any work, on an output path that :func:`ihn_cli.imageio.write_image`
-    would refuse: an unknown extension or a missing directory. None = no output, fine.
+    would refuse or could not write (an unknown extension, a missing or unwritable directory),
+    or that is one of the ``inputs`` (image paths; ``-`` = stdin is skipped). None = no output, fine.
 
     Raises OutputError (the same wording as ``write_image``).
     """
     if path is None:
         return
+    from ..errors import OutputError
     from ..imageio import check_output_path
 
     check_output_path(path)
+    for source in inputs:
+        if source is not None and source != "-" and same_file(path, source):
+            raise OutputError(f"cannot write '{path}': it is the input image '{source}'",
+                              hint="writing it would replace the image read")
+
+
+def check_outputs(outputs: dict, inputs=()) -> None:
+    """:func:`check_image_output` for every ``{option: path}``, and no two options naming one file.
+
+    Raises OutputError.
+    """
+    from ..errors import OutputError
+
+    given = [(opt, path) for opt, path in outputs.items() if path is not None]
+    for i, (opt, path) in enumerate(given):
+        for other, other_path in given[:i]:
+            if same_file(path, other_path):
+                raise OutputError(f"{other} and {opt} name the same file '{path}'", hint="give each output its own file")
+        check_image_output(path, inputs)
+
+
+def same_file(a: str, b: str) -> bool:
+    """Whether two paths name one file (the same inode when both exist, else the same real path)."""
+    import os
+
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        pass
+    try:
+        return os.path.realpath(a) == os.path.realpath(b)
+    except (OSError, ValueError):
+        return False
 
 
 def echo_json(obj) -> None:

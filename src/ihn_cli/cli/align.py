@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import sys
-
 import click
 
-from ..errors import IHNError, InputError, LowConfidenceError, ModelError
-from ._options import aligner_options, check_image_output, echo_json, estimate_options, load_aligner
+from ..errors import IHNError, LowConfidenceError, ModelError
+from ._options import aligner_options, check_outputs, echo_json, estimate_options, load_aligner
 
-__all__ = ["align", "result_record"]
+__all__ = ["align", "result_record", "full_frame_result"]
 
-# One line of a batch file: SOURCE<TAB>TARGET[<TAB>OUTPUT].
+# One line of a batch file (cli/_batch.BATCH_LINE, not imported here: --help stays cheap).
 _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 
 
@@ -126,21 +124,19 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
     if src == "-" and tgt == "-":
         raise click.UsageError("SRC and TGT cannot both be '-' (stdin)")
     # Bad output paths fail before any work is done.
-    check_image_output(warped)
-    check_image_output(overlay)
-    check_image_output(mask)
+    check_outputs({"-o": warped, "--overlay": overlay, "--mask": mask}, inputs=(src, tgt))
 
-    from ..imageio import read_image
-
-    src_img = read_image(src)
-    tgt_img = read_image(tgt)
+    src_img, src_work, src_wh = _read_for_work(src, full=warped is not None or overlay is not None)
+    tgt_img, tgt_work, tgt_wh = _read_for_work(tgt, full=overlay is not None)
     aligner = load_aligner(model, weights, device, precision, iters)
     if mask is not None and not aligner.config.get("mov"):
         raise ModelError(
             f"--mask needs a model with an inlier mask; '{aligner.name}' has none",
             hint="use a -mov model, e.g. --model ihn-mov-2s",
         )
-    result = aligner.align(src_img, tgt_img, iters=iters, scales=scales, **estimate)
+    result = aligner.align(src_work, tgt_work, iters=iters, scales=scales, **estimate)
+    del src_work, tgt_work
+    result = full_frame_result(result, image_wh(src_img), image_wh(tgt_img), src_wh, tgt_wh)
     _check_confidence(result, min_confidence)
     outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask)
     record = result_record(src, tgt, result, outputs)
@@ -148,6 +144,45 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
         echo_json(record)
     else:
         click.echo(_text_summary(record))
+
+
+def _read_for_work(path: str, full: bool):
+    """``(image, working_copy, full_wh)``: ``image`` at full size when ``full`` (an output needs it),
+    else the working copy itself; the working copy has its long side at most ``refine.MAX_SIDE``
+    (what the alignment uses at most), read at that size where the format allows."""
+    from ..imageio import read_image, read_image_reduced, reduce_image
+    from ..refine import MAX_SIDE
+
+    if not full:
+        work, wh = read_image_reduced(path, MAX_SIDE)
+        return work, work, wh
+    img = read_image(path)
+    return img, reduce_image(img, MAX_SIDE), image_wh(img)
+
+
+def full_frame_result(result, src_work_wh, tgt_work_wh, src_wh, tgt_wh):
+    """``result`` of images aligned at working sizes, re-expressed for the full-size images:
+    the homography between the full frames (``geometry.resize_H``), their sizes, the
+    forward-backward error in full target pixels. The mask stays at the working size (it is
+    resized when written). Returns ``result`` itself when nothing was reduced."""
+    import dataclasses
+
+    from .. import geometry as geo
+
+    src_work_wh, tgt_work_wh = tuple(src_work_wh), tuple(tgt_work_wh)
+    src_wh, tgt_wh = tuple(src_wh), tuple(tgt_wh)
+    if (src_work_wh, tgt_work_wh) == (src_wh, tgt_wh):
+        return result
+    H = geo.normalize(geo.resize_H(result.tgt_H_src, src_work_wh, src_wh, tgt_work_wh, tgt_wh))
+    conf = result.confidence
+    if conf is not None and conf.fb_error_px is not None:
+        conf = dataclasses.replace(conf, fb_error_px=conf.fb_error_px * max(tgt_wh) / max(tgt_work_wh))
+    return dataclasses.replace(result, tgt_H_src=H, src_wh=src_wh, tgt_wh=tgt_wh, confidence=conf)
+
+
+def image_wh(img) -> tuple[int, int]:
+    """``(w, h)`` of an ``(H, W[, C])`` array."""
+    return int(img.shape[1]), int(img.shape[0])
 
 
 def result_record(source: str, target: str, result, outputs: dict) -> dict:
@@ -177,16 +212,20 @@ def _check_confidence(result, min_confidence) -> None:
 
 
 def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=None) -> dict:
-    """Write the requested images; ``{"warped": path|None, "overlay": ..., "mask": ...}``."""
-    from ..imageio import image_size, write_image
+    """Write the requested images; ``{"warped": path|None, "overlay": ..., "mask": ...}``.
+
+    ``src_img`` is needed for ``warped`` and ``overlay``, ``tgt_img`` for ``overlay`` only; the
+    output sizes come from ``result`` (TGT's size for the warped image, SRC's for the mask).
+    """
+    from ..imageio import write_image
     from ..render import render_mask, render_overlay, warp_image
 
     if warped is not None:
-        write_image(warped, warp_image(src_img, result.tgt_H_src, image_size(tgt_img)))
+        write_image(warped, warp_image(src_img, result.tgt_H_src, tuple(result.tgt_wh)))
     if overlay is not None:
         write_image(overlay, render_overlay(src_img, tgt_img, result.tgt_H_src))
     if mask is not None:
-        write_image(mask, render_mask(result.mask, image_size(src_img)))
+        write_image(mask, render_mask(result.mask, tuple(result.src_wh)))
     return {"warped": warped, "overlay": overlay, "mask": mask}
 
 
@@ -229,111 +268,22 @@ def _text_summary(r: dict) -> str:
 
 def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, estimate,
                  min_confidence) -> None:
-    """Run ``ihn align --batch``: stream the file, align in chunks, one NDJSON line per pair."""
-    stream = _open_batch(batch)
+    """Run ``ihn align --batch`` (see ``_batch``): one NDJSON line per pair, exit 1 if any failed."""
+    from ._batch import run_batch
+
+    if batch != "-":
+        _batch_file_readable(batch)  # a bad path fails before the model is loaded
     aligner = load_aligner(model, weights, device, precision, iters)
-    total = failed = 0
-    chunk = []  # parsed entries, in file order; flushed once it holds batch_size alignable pairs
-    alignable = 0
-    try:
-        for lineno, raw in enumerate(stream, 1):
-            entry = _parse_line(lineno, raw)
-            if entry is None:
-                continue
-            chunk.append(entry)
-            alignable += "error" not in entry
-            if alignable == batch_size:
-                failed += _run_chunk(aligner, chunk, iters, scales, estimate, min_confidence)
-                total += len(chunk)
-                chunk, alignable = [], 0
-        if chunk:
-            failed += _run_chunk(aligner, chunk, iters, scales, estimate, min_confidence)
-            total += len(chunk)
-    finally:
-        if batch != "-":
-            stream.close()
+    total, failed = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
+                              min_confidence, _write_outputs, result_record, _check_confidence)
     if failed:
         raise IHNError(f"{failed} of {total} pairs failed (see their \"error\" fields)")
 
 
-def _open_batch(batch: str):
-    if batch == "-":
-        return sys.stdin
-    try:
-        return open(batch, encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"batch file not found: '{batch}'") from None
-    except OSError as e:
-        raise InputError(f"cannot read batch file '{batch}': {e.strerror or e}") from None
+def _batch_file_readable(batch: str) -> None:
+    from ._batch import _open_batch
 
-
-def _parse_line(lineno: int, raw: str) -> dict | None:
-    """One batch line as ``{"line", "source", "target", "output"}`` (plus ``"error"`` when bad),
-    or None for a blank or comment line."""
-    line = raw.rstrip("\r\n")
-    if not line.strip() or line.lstrip().startswith("#"):
-        return None
-    cols = line.split("\t")
-    entry = {
-        "line": lineno,
-        "source": cols[0],
-        "target": cols[1] if len(cols) > 1 else None,
-        "output": (cols[2] or None) if len(cols) > 2 else None,
-    }
-    if len(cols) not in (2, 3):
-        entry["error"] = f"expected {_BATCH_LINE}, got {len(cols)} column(s)"
-    elif not entry["source"] or not entry["target"]:
-        entry["error"] = "empty SOURCE or TARGET"
-    elif "-" in (entry["source"], entry["target"], entry["output"]):
-        entry["error"] = "'-' (stdin or stdout) cannot be used inside a batch file"
-    else:
-        try:
-            check_image_output(entry["output"])
-        except IHNError as e:
-            entry["error"] = str(e)
-    return entry
-
-
-def _run_chunk(aligner, chunk: list, iters, scales, estimate, min_confidence) -> int:
-    """Read, align and write one chunk of entries, print their records in order; return the failures."""
-    from ..imageio import read_image
-
-    todo = []
-    for e in chunk:
-        if "error" in e:
-            continue
-        try:
-            e["images"] = (read_image(e["source"]), read_image(e["target"]))
-        except IHNError as err:
-            e["error"] = str(err)
-        else:
-            todo.append(e)
-
-    pairs = [e["images"] for e in todo]
-    results = []
-    if pairs:  # one forward pass for the chunk; a pair that fails gets its IHNError in its slot
-        results = aligner.align_batch(pairs, iters=iters, scales=scales, batch_size=len(pairs), on_error="return",
-                                      **estimate)
-    for e, result in zip(todo, results):
-        if isinstance(result, IHNError):
-            e["error"] = str(result)
-            continue
-        try:
-            _check_confidence(result, min_confidence)
-            outputs = _write_outputs(result, *e["images"], warped=e["output"])
-        except IHNError as err:
-            e["error"] = str(err)
-            continue
-        e["record"] = {"line": e["line"], **result_record(e["source"], e["target"], result, outputs)}
-
-    failed = 0
-    for e in chunk:
-        if "record" in e:
-            echo_json(e["record"])
-        else:
-            failed += 1
-            echo_json({"line": e["line"], "source": e["source"], "target": e["target"], "error": e["error"]})
-    return failed
+    _open_batch(batch).close()
 
 
 # ----------------------------------------------------------------------------------------------

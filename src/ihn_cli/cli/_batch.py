@@ -1,0 +1,265 @@
+"""``ihn align --batch``: read pair lines, align them in chunks, one NDJSON record per line.
+
+No line can stop the batch: a line that is not UTF-8, holds a NUL byte, is longer than
+:data:`MAX_LINE_BYTES` (never held nor echoed whole), names a missing or unreadable image, or
+fails in the network gets an ``"error"`` record with its 1-based line number, and the batch goes
+on. Images are read at the working resolution the alignment needs (``refine.MAX_SIDE``), and a
+chunk is sent through the network once it holds ``batch_size`` pairs, or :data:`CHUNK_BYTES` of
+pixels, or when a slow input (a pipe) has been quiet for :data:`IDLE_FLUSH_S`.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import stat
+import sys
+from typing import Iterator
+
+from ..errors import IHNError, InputError
+from ._options import check_image_output, echo_json
+
+__all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "run_batch", "read_lines", "parse_line"]
+
+#: One line of a batch file.
+BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
+#: The longest line taken (three paths of PATH_MAX bytes fit); a longer one is an error record.
+MAX_LINE_BYTES = 16384
+#: The decoded pixels one chunk may hold before it goes through the network, whatever its pair count.
+CHUNK_BYTES = 256 << 20
+#: After this long without input from a pipe or terminal, the pairs read so far are answered.
+IDLE_FLUSH_S = 0.25
+# What read_lines yields when a pipe has been idle for IDLE_FLUSH_S.
+IDLE = None
+_BLOCK = 1 << 16
+
+
+def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confidence, write_outputs,
+              result_record, check_confidence) -> tuple[int, int]:
+    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin); returns ``(pairs, failed)``.
+
+    ``write_outputs``, ``result_record`` and ``check_confidence`` are ``ihn align``'s own, so that
+    a batch record is exactly the single-pair record plus its ``"line"``.
+    """
+    f = _open_batch(batch)
+    total = failed = 0
+    chunk, alignable, nbytes = [], 0, 0
+
+    def flush():
+        nonlocal chunk, alignable, nbytes, total, failed
+        failed += _run_chunk(aligner, chunk, align_kw, min_confidence, write_outputs, result_record,
+                             check_confidence)
+        total += len(chunk)
+        chunk, alignable, nbytes = [], 0, 0
+
+    try:
+        for item in read_lines(f, MAX_LINE_BYTES, IDLE_FLUSH_S):
+            if item is IDLE:
+                if chunk:
+                    flush()
+                continue
+            entry = parse_line(*item)
+            if entry is None:
+                continue
+            if "error" not in entry:
+                nbytes += _load(entry)
+            chunk.append(entry)
+            alignable += "error" not in entry
+            if alignable >= batch_size or nbytes >= CHUNK_BYTES:
+                flush()
+        if chunk:
+            flush()
+    finally:
+        if batch != "-":
+            f.close()
+    return total, failed
+
+
+def _open_batch(batch: str):
+    if batch == "-":
+        return getattr(sys.stdin, "buffer", sys.stdin)
+    try:
+        return open(batch, "rb")
+    except FileNotFoundError:
+        raise InputError(f"batch file not found: '{batch}'") from None
+    except IsADirectoryError:
+        raise InputError(f"batch file '{batch}' is a directory") from None
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read batch file '{batch}': {getattr(e, 'strerror', None) or e}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# lines
+
+
+def read_lines(f, max_bytes: int, idle_s: float | None) -> Iterator:
+    """The lines of the binary stream ``f`` as ``(lineno, line_bytes, length)``, 1-based, without
+    the newline; ``line_bytes`` is None for a line longer than ``max_bytes`` (its bytes are
+    skipped, never held). Where ``f`` is a pipe or a terminal, :data:`IDLE` is yielded each
+    time it has had nothing to read for ``idle_s`` seconds (None: never).
+    """
+    fd, poll = _fd(f), False
+    if fd is not None and idle_s is not None:
+        try:
+            poll = not stat.S_ISREG(os.fstat(fd).st_mode)
+        except OSError:
+            poll = False
+    buf, pos, lineno = bytearray(), 0, 0
+    skipping, skipped = False, 0
+    while True:
+        nl = buf.find(b"\n", pos)
+        if nl >= 0:
+            lineno += 1
+            if skipping:
+                yield lineno, None, skipped + nl - pos
+                skipping, skipped = False, 0
+            else:
+                yield lineno, bytes(buf[pos:nl]), nl - pos
+            pos = nl + 1
+            continue
+        del buf[:pos]
+        pos = 0
+        if len(buf) > max_bytes:  # drop the long line's bytes as they come
+            skipping, skipped = True, skipped + len(buf)
+            buf.clear()
+        block = _read_block(f, fd, idle_s if poll else None)
+        if block is None:
+            yield IDLE
+            continue
+        if not block:  # end of input; a last line without newline still counts
+            if buf or skipping:
+                lineno += 1
+                yield (lineno, None, skipped + len(buf)) if skipping else (lineno, bytes(buf), len(buf))
+            return
+        buf += block
+
+
+def _fd(f) -> int | None:
+    try:
+        return f.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is an OSError
+        return None
+
+
+def _read_block(f, fd, timeout):
+    """Up to one block of bytes; b"" at the end; None when nothing came within ``timeout``."""
+    if fd is None:
+        return f.read(_BLOCK)
+    if timeout is not None:
+        try:
+            ready, _, _ = select.select([fd], [], [], timeout)
+        except (OSError, ValueError):  # not selectable here (e.g. a Windows pipe): just block
+            ready = [fd]
+        if not ready:
+            return None
+    return os.read(fd, _BLOCK)
+
+
+def parse_line(lineno: int, raw: bytes | None, length: int) -> dict | None:
+    """One batch line as ``{"line", "source", "target", "output"}`` (plus ``"error"`` when bad),
+    or None for a blank or comment line."""
+    if raw is None:
+        return {"line": lineno, "source": None, "target": None, "output": None,
+                "error": f"line is {length} bytes long, more than {MAX_LINE_BYTES}: skipped"}
+    if raw.endswith(b"\r"):
+        raw = raw[:-1]
+    try:
+        line = raw.decode("utf-8")
+        bad_utf8 = None
+    except UnicodeDecodeError as e:
+        line = raw.decode("utf-8", errors="replace")
+        bad_utf8 = f"line is not valid UTF-8 (byte 0x{raw[e.start]:02x} at byte {e.start + 1})"
+    if not line.strip() or line.lstrip().startswith("#"):
+        return None
+    cols = line.split("\t")
+    entry = {
+        "line": lineno,
+        "source": cols[0],
+        "target": cols[1] if len(cols) > 1 else None,
+        "output": (cols[2] or None) if len(cols) > 2 else None,
+    }
+    if bad_utf8 is not None:
+        entry["error"] = bad_utf8
+    elif "\0" in line:
+        entry["error"] = "line holds a NUL byte"
+    elif len(cols) not in (2, 3):
+        entry["error"] = f"expected {BATCH_LINE}, got {len(cols)} column(s)"
+    elif not entry["source"] or not entry["target"]:
+        entry["error"] = "empty SOURCE or TARGET"
+    elif "-" in (entry["source"], entry["target"], entry["output"]):
+        entry["error"] = "'-' (stdin or stdout) cannot be used inside a batch file"
+    else:
+        try:
+            check_image_output(entry["output"], inputs=(entry["source"], entry["target"]))
+        except IHNError as e:
+            entry["error"] = str(e)
+    return entry
+
+
+# ----------------------------------------------------------------------------------------------
+# chunks
+
+
+def _load(entry: dict) -> int:
+    """Read an entry's two images at the working resolution (or set its "error"); their bytes."""
+    from ..imageio import read_image_reduced
+    from ..refine import MAX_SIDE
+
+    try:
+        src, src_wh = read_image_reduced(entry["source"], MAX_SIDE)
+        tgt, tgt_wh = read_image_reduced(entry["target"], MAX_SIDE)
+    except IHNError as err:
+        entry["error"] = str(err)
+        return 0
+    entry["images"] = (src, tgt)
+    entry["full_wh"] = (src_wh, tgt_wh)
+    return src.nbytes + tgt.nbytes
+
+
+def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outputs, result_record,
+               check_confidence) -> int:
+    """Align and write one chunk of entries, print their records in order; return the failures."""
+    from .align import full_frame_result, image_wh
+
+    todo = [e for e in chunk if "error" not in e]
+    results = []
+    if todo:  # one forward pass for the chunk; a pair that fails gets its IHNError in its slot
+        results = aligner.align_batch([e["images"] for e in todo], batch_size=len(todo), on_error="return",
+                                      **align_kw)
+    for e, result in zip(todo, results):
+        src, tgt = e.pop("images")
+        if isinstance(result, IHNError):
+            e["error"] = str(result)
+            continue
+        try:
+            result = full_frame_result(result, image_wh(src), image_wh(tgt), *e["full_wh"])
+            check_confidence(result, min_confidence)
+            if e["output"] is not None:
+                src = _full_image(e["source"], src, e["full_wh"][0])
+            outputs = write_outputs(result, src, None, warped=e["output"])
+        except IHNError as err:
+            e["error"] = str(err)
+            continue
+        e["record"] = {"line": e["line"], **result_record(e["source"], e["target"], result, outputs)}
+
+    failed = 0
+    for e in chunk:
+        if "record" in e:
+            echo_json(e["record"])
+        else:
+            failed += 1
+            echo_json({"line": e["line"], "source": e["source"], "target": e["target"], "error": e["error"]})
+    return failed
+
+
+def _full_image(path: str, reduced, full_wh):
+    """The image at full size for writing: read again when the working copy was reduced."""
+    from ..imageio import read_image
+    from .align import image_wh
+
+    if image_wh(reduced) == tuple(full_wh):
+        return reduced
+    img = read_image(path)
+    if image_wh(img) != tuple(full_wh):  # the file changed since it was read
+        raise InputError(f"'{path}' changed while the batch ran")
+    return img
