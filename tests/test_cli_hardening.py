@@ -1,0 +1,217 @@
+"""Hostile input at the CLI edge: batch lines no line can stop, outputs checked before the work,
+signals, one-line usage errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import cv2
+import numpy as np
+import pytest
+from ihn_cli import geometry as geo
+from cli_support import ihn, make_pair, make_weights, textured
+
+LONG = "/tmp/" + "0" * 300 + ".png"  # one name of 300 characters: ENAMETOOLONG
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("weights") / "tiny-1s.pt")
+    make_weights(path, "ihn-1s", name="tiny-1s")
+    return path
+
+
+@pytest.fixture()
+def pair(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    make_pair(tmp_path)
+    return "a.png", "b.png"
+
+
+def _batch(weights, *args, input=None):
+    return ihn(["align", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", 1, "--batch", *args],
+               input=input)
+
+
+def test_batch_file_bad_bytes_each_line_its_own_error(pair, weights):
+    big = b"x" * (1 << 20)  # longer than a line may be: skipped, never echoed
+    lines = [
+        b"a.png\tb.png",
+        b"a\xff.png\tb.png",
+        b"a.png\tb\x00.png",
+        b"a.png\tb.png\t" + LONG.encode(),
+        b"a.png\t" + LONG.encode(),
+        big,
+        b"a.png\ta.png\ta.png",
+        b"b.png\ta.png",
+    ]
+    with open("pairs.tsv", "wb") as f:
+        f.write(b"\n".join(lines) + b"\n")
+    r = _batch(weights, "pairs.tsv")
+    assert r.exit_code == 1
+    assert r.stderr == 'Error: 6 of 8 pairs failed (see their "error" fields)\n'
+    assert len(r.stdout) < 20_000
+    recs = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [rec["line"] for rec in recs] == list(range(1, 9))
+    assert "homography" in recs[0] and "homography" in recs[7]
+    assert recs[1]["error"] == "line is not valid UTF-8 (byte 0xff at byte 2)"
+    assert recs[2]["error"] == "line holds a NUL byte"
+    assert recs[3]["error"].startswith("cannot write '/tmp/000") and recs[3]["error"].endswith(": file name too long")
+    assert recs[4]["error"].startswith("cannot read '/tmp/000") and recs[4]["error"].endswith(": file name too long")
+    assert recs[5] == {"line": 6, "source": None, "target": None,
+                       "error": f"line is {len(big)} bytes long, more than 16384: skipped"}
+    assert recs[6]["error"] == "cannot write 'a.png': it is the input image 'a.png' (writing it would replace the image read)"
+
+
+def test_batch_stdin_same_records_as_file(pair, weights):
+    text = b"a.png\tb.png\nb\xfe.png\ta.png\n" + b"y" * 20000 + b"\nb.png\ta.png"  # no final newline
+    with open("pairs.tsv", "wb") as f:
+        f.write(text)
+    from_file = _batch(weights, "pairs.tsv")
+    from_stdin = _batch(weights, "-", input=text)
+    assert from_file.exit_code == from_stdin.exit_code == 1
+    strip = [{k: v for k, v in json.loads(line).items() if k != "elapsed_ms"} for line in from_file.stdout.splitlines()]
+    strip2 = [{k: v for k, v in json.loads(line).items() if k != "elapsed_ms"} for line in from_stdin.stdout.splitlines()]
+    assert strip == strip2 and [r["line"] for r in strip] == [1, 2, 3, 4]
+    assert "error" in strip[1] and "error" in strip[2] and "homography" in strip[3]
+
+
+def test_single_align_long_names_and_loops(pair, weights, tmp_path):
+    r = ihn(["align", "a.png", LONG, "--weights", weights])
+    assert r.exit_code == 3 and r.stderr.endswith(": file name too long\n") and r.stderr.count("\n") == 1
+    r = ihn(["align", *pair, "--weights", weights, "-o", LONG])
+    assert r.exit_code == 4 and r.stderr.endswith(": file name too long\n")
+    os.symlink("loop1", "loop2")
+    os.symlink("loop2", "loop1")
+    r = ihn(["align", "a.png", "loop1", "--weights", weights])
+    assert r.exit_code == 3
+    assert r.stderr == "Error: cannot read 'loop1': too many levels of symbolic links (a symlink loop)\n"
+
+
+def test_outputs_checked_before_any_is_written(pair, weights):
+    # /proc refuses new files even to root: the overlay cannot be written, so -o must not be either.
+    r = ihn(["align", *pair, "--weights", weights, "-o", "w.png", "--overlay", "/proc/overlay.png"])
+    assert r.exit_code == 4 and r.stderr.startswith("Error: cannot write '/proc/overlay.png'")
+    assert not os.path.exists("w.png")
+    r = ihn(["align", *pair, "--weights", weights, "-o", "w.png", "--overlay", "./w.png"])
+    assert r.exit_code == 4
+    assert r.stderr == "Error: -o and --overlay name the same file './w.png' (give each output its own file)\n"
+    before = open("a.png", "rb").read()
+    r = ihn(["align", *pair, "--weights", weights, "-o", "a.png"])
+    assert r.exit_code == 4 and "it is the input image 'a.png'" in r.stderr
+    assert open("a.png", "rb").read() == before
+    assert sorted(os.listdir(".")) == ["a.png", "b.png"]  # no output, no temporary file
+
+
+def test_usage_errors_are_one_line():
+    for args, text in ((["--bogus"], "Error: No such option '--bogus' (see 'main --help')\n"),
+                       (["align", "--bogus"], "Error: No such option '--bogus' (see 'main align --help')\n"),
+                       (["align"], "Error: give SRC and TGT (or --batch FILE) (see 'main align --help')\n")):
+        r = ihn(args)
+        assert r.exit_code == 2 and r.stderr == text, r.stderr
+
+
+def test_ctrl_c_in_batch_exits_130_with_valid_ndjson(pair, weights, monkeypatch):
+    from ihn_cli.cli import _batch
+
+    real = _batch._run_chunk
+    calls = []
+
+    def interrupted_second_time(*args, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(_batch, "_run_chunk", interrupted_second_time)
+    r = _batch_cli(weights, "a.png\tb.png\nb.png\ta.png\na.png\tb.png\n")
+    assert r.exit_code == 130
+    assert r.stderr == "Error: interrupted\n"
+    recs = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [rec["line"] for rec in recs] == [1]
+
+
+def _batch_cli(weights, text):
+    return ihn(["align", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", 1,
+                "--batch", "-", "--batch-size", 1], input=text)
+
+
+def test_sigterm_during_a_write_leaves_no_temporary_file(tmp_path):
+    script = textwrap.dedent("""
+        import os, signal, sys, time
+        from ihn_cli.cli._errors import error_edge
+        from ihn_cli.imageio import atomic_write
+        import click
+
+        @click.command()
+        @click.argument("path")
+        def cmd(path):
+            with error_edge():
+                with atomic_write(path, "wb") as f:
+                    f.write(b"half of it")
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    time.sleep(10)
+
+        cmd()
+    """)
+    out = tmp_path / "out.png"
+    p = subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 143
+    assert p.stderr == "Error: terminated (SIGTERM)\n"
+    assert os.listdir(tmp_path) == []
+
+
+def test_batch_answers_a_slow_pipe_before_its_end(pair, weights):
+    """A partial chunk is answered once the pipe has been quiet a moment: the first record comes
+    back while the writer still holds the pipe open."""
+    p = subprocess.Popen([sys.executable, "-m", "ihn_cli", "align", "--weights", weights, "--iters", "2",
+                          "--refine", "none", "--passes", "1", "--batch", "-"],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        p.stdin.write(b"a.png\tb.png\n")
+        p.stdin.flush()
+        first = p.stdout.readline()  # would block until stdin closes without the idle flush
+        assert json.loads(first)["line"] == 1
+        p.stdin.write(b"b.png\ta.png\n")
+        p.stdin.close()
+        rest = p.stdout.read()
+        assert [json.loads(x)["line"] for x in rest.splitlines()] == [2]
+        assert p.wait(timeout=120) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch):
+    """A source bigger than the alignment ever uses reaches the aligner at refine.MAX_SIDE; the
+    record's homography is in the full image's pixels (a 4x upscale of the same scene)."""
+    from ihn_cli.api import Aligner
+    from ihn_cli.refine import MAX_SIDE
+
+    big = cv2.resize(textured(0, 320, 240), (1600, 1200), interpolation=cv2.INTER_CUBIC)
+    cv2.imwrite("big.jpg", big[:, :, ::-1])
+    cv2.imwrite("small.png", cv2.resize(big, (400, 300), interpolation=cv2.INTER_AREA)[:, :, ::-1])
+    seen = []
+    real = Aligner.align
+
+    def spy(self, src, tgt, **kw):
+        res = real(self, src, tgt, **kw)
+        seen.append((src.shape, tgt.shape, res.tgt_H_src.copy()))
+        return res
+
+    monkeypatch.setattr(Aligner, "align", spy)
+    r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1])
+    assert r.exit_code == 0, r.stderr
+    (src_shape, tgt_shape, H_work), = seen
+    assert (src_shape, tgt_shape) == ((MAX_SIDE * 3 // 4, MAX_SIDE, 3), (300, 400, 3))
+    rec = json.loads(r.stdout)
+    assert rec["source_size"] == [1600, 1200] and rec["target_size"] == [400, 300]
+    expected = geo.normalize(geo.resize_H(H_work, (MAX_SIDE, MAX_SIDE * 3 // 4), (1600, 1200), (400, 300), (400, 300)))
+    np.testing.assert_allclose(rec["homography"], expected, rtol=1e-9, atol=1e-9)
+    # Written at full size: -o is at the target's size, warped from the full source.
+    r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "-o", "w.png"])
+    assert r.exit_code == 0 and cv2.imread("w.png").shape == (300, 400, 3)
