@@ -222,7 +222,7 @@ def test_non_finite_and_degenerate_estimates():
     cfg = dict(PRESETS["ihn-1s"])
     with pytest.raises(EstimateError) as e:
         Aligner(FixedH(nan_items=[0]), cfg, name="m", device="cpu").align(img, img)
-    assert e.value.message == "the network's estimate is not finite" and e.value.hint == "model 'm'"
+    assert e.value.message == "the network's estimate has non-finite entries (NaN or inf)" and e.value.hint == "model 'm'"
     assert e.value.exit_code == 8
     flipped = np.array([[-1, 0, 127], [0, 1, 0], [0, 0, 1]], np.float32)  # a mirror image
     with pytest.raises(EstimateError, match=r"^the network's estimate is degenerate \(it flips the source over\)"):

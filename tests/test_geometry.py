@@ -127,3 +127,66 @@ def test_corner_error_hand_cases():
     assert geo.corner_error(T, I, 128, 128) == pytest.approx(5.0)
     b = geo.corner_error(np.stack([I, T]), np.stack([I, I]), 128, 128)
     np.testing.assert_allclose(b, [0.0, 5.0])
+
+
+# ----------------------------------------------------------------------------------------------
+# the validity check, against what warping does
+
+SRC_WH = (32, 32)
+CANVAS_OFFSET = 84.0  # where the source's top-left lands on the canvases below
+
+
+def _coverage(H, canvas: int) -> float:
+    """How many canvas pixels show the source when it is warped with ``H`` (shifted to the canvas's
+    middle), in pixels: OpenCV's inverse mapping, a ones image, bilinear."""
+    T = np.array([[1, 0, CANVAS_OFFSET], [0, 1, CANVAS_OFFSET], [0, 0, 1]])
+    ones = np.ones(SRC_WH[::-1], np.float32)
+    return float(cv2.warpPerspective(ones, T @ H, (canvas, canvas), flags=cv2.INTER_LINEAR).sum())
+
+
+def _quad_area(H) -> float:
+    """The shoelace area of the source's extent ``[-0.5, w - 0.5] x [-0.5, h - 0.5]`` under ``H``."""
+    w, h = SRC_WH
+    q = geo.project(H, np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]]))
+    x, y = q[:, 0], q[:, 1]
+    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def test_proper_homography_warps_onto_its_corner_quadrilateral():
+    rng = np.random.default_rng(3)
+    for disp in random_disp(rng, 20, rho=10.0):
+        H = geo.disp_to_H(disp, SRC_WH[1], SRC_WH[0])
+        assert geo.homography_defect(H, SRC_WH) is None and geo.is_proper(-H, SRC_WH)
+        small, large = _coverage(H, 200), _coverage(H, 400)
+        assert small == pytest.approx(large, abs=1e-3)  # bounded: all of it on the smaller canvas
+        assert small == pytest.approx(_quad_area(H), rel=0.03)
+
+
+def test_horizon_inside_the_source_is_refused_and_unbounded_when_warped():
+    H = np.array([[1, 0, 0], [0, 1, 0], [-0.05, 0, 1.0]])  # w = 0 at x = 20, inside the 32 px source
+    assert geo.homography_defect(H, SRC_WH) == "horizon"
+    assert geo.homography_defect(H, (16, 32)) is None  # a source narrower than 20 px stays in front
+    # The part beyond the horizon is drawn on the far side and reaches to infinity.
+    assert _coverage(H, 400) > _coverage(H, 200) + 100
+
+
+def test_mirror_is_refused_and_warps_mirrored():
+    w, h = SRC_WH
+    H = np.array([[-1.0, 0, w - 1], [0, 1, 0], [0, 0, 1]])
+    assert geo.homography_defect(H, SRC_WH) == "flip"
+    img = np.zeros((h, w), np.float32)
+    img[:, : w // 2] = 1.0
+    out = cv2.warpPerspective(img, H, SRC_WH)
+    assert out[:, : w // 2].max() == 0 and out[:, w // 2 :].min() == 1  # the left half shows on the right
+
+
+def test_collapse_and_what_any_warp_needs():
+    tiny = np.diag([1e-3, 1e-3, 1.0])
+    assert geo.homography_defect(tiny, SRC_WH) == "collapse"
+    assert geo.homography_defect(tiny) is None  # a warp can still use it
+    assert _coverage(tiny, 200) < 1e-4 * SRC_WH[0] * SRC_WH[1] * 10
+    assert geo.homography_defect(np.eye(3)[:2]) == "shape"
+    assert geo.homography_defect(np.full((3, 3), np.nan), SRC_WH) == "non-finite"
+    assert geo.homography_defect([[1, 2, 3], [2, 4, 6], [0, 0, 1]]) == "singular"
+    assert geo.homography_defect(np.array([[1, 0, 1], [0, 1, 0], [0.01, 0, 0]]), SRC_WH) == "horizon"  # w = 0 at TL
+    assert set(geo.DEFECTS) == {"shape", "non-finite", "singular", "horizon", "flip", "collapse"}

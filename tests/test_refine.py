@@ -121,13 +121,6 @@ def test_guard_diverged_and_worse(monkeypatch):
     assert rf.refine_ecc(src, tgt, H_TRUE).status == "failed"
 
 
-def test_is_proper():
-    assert rf.is_proper(np.eye(3), 10, 10) and rf.is_proper(-H_TRUE, W_, H_)
-    assert not rf.is_proper(np.diag([-1.0, 1, 1]), 10, 10)
-    assert not rf.is_proper(np.array([[1, 0, 0], [0, 1, 0], [-0.2, 0, 1.0]]), 10, 10)  # horizon inside
-    assert not rf.is_proper(np.full((3, 3), np.nan), 10, 10)
-
-
 # ----------------------------------------------------------------------------------------------
 # feature-based init
 

@@ -210,31 +210,6 @@ def _resize(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(rgb, (size, size), interpolation=interp)
 
 
-def _degenerate(corners: np.ndarray, w_h: np.ndarray, frame_area: float) -> str | None:
-    """Why the projected corner quadrilateral is unusable, or None.
-
-    ``corners`` ``(4, 2)`` TL, TR, BR, BL in the model frame; ``w_h`` their homogeneous w.
-    """
-    if not np.all(np.isfinite(corners)) or not np.all(np.isfinite(w_h)):
-        return "the network's estimate is not finite"
-    # w is affine in (x, y): one sign at the four corners means one sign on the whole image.
-    # (H is only defined up to scale, so that sign may be negative.)
-    if w_h[0] == 0 or np.any(w_h * np.sign(w_h[0]) <= 0):
-        return "the network's estimate is degenerate (the horizon crosses the source image)"
-    # With w > 0 the quadrilateral is convex; the source's TL, TR, BR, BL runs clockwise in y-down
-    # coordinates (every cross product positive), so a non-positive one means a mirror or a collapse.
-    edges = np.roll(corners, -1, axis=0) - corners
-    nxt = np.roll(edges, -1, axis=0)
-    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
-    if np.any(cross <= 0):
-        return "the network's estimate is degenerate (it flips the source over)"
-    x, y = corners[:, 0], corners[:, 1]
-    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-    if area < 1e-4 * frame_area:
-        return "the network's estimate is degenerate (the source collapses to a point)"
-    return None
-
-
 # ----------------------------------------------------------------------------------------------
 # the predictor
 
@@ -353,17 +328,13 @@ class Aligner:
     def _result(self, H_model, mask, src_wh, tgt_wh, iters, scales, elapsed_ms) -> AlignResult:
         S = self.image_size
         H_model = np.asarray(H_model, np.float64)
-        why = "the network's estimate is not finite" if not np.all(np.isfinite(H_model)) else None
-        if why is None:
-            c = geo.image_corners(S, S)
-            ph = np.c_[c, np.ones(4)] @ H_model.T
-            with np.errstate(all="ignore"):
-                why = _degenerate(ph[:, :2] / ph[:, 2:3], ph[:, 2], float(S * S))
-        if why is not None:
-            raise EstimateError(why, hint=f"model '{self.name}'")
+        # Checked in the model's frame, where both images are S x S: the network's own answer.
+        defect = geo.homography_defect(H_model, (S, S))
+        if defect is not None:
+            raise EstimateError(f"the network's estimate {geo.DEFECTS[defect]}", hint=f"model '{self.name}'")
         H = geo.model_to_image_H(H_model, src_wh, tgt_wh, (S, S))
         if not np.all(np.isfinite(H)):
-            raise EstimateError("the network's estimate is not finite", hint=f"model '{self.name}'")
+            raise EstimateError(f"the network's estimate {geo.DEFECTS['non-finite']}", hint=f"model '{self.name}'")
         if mask is not None:
             m = cv2.resize(np.ascontiguousarray(mask, np.float32), tuple(src_wh), interpolation=cv2.INTER_LINEAR)
             mask = np.clip(m, 0.0, 1.0).astype(np.float32)
@@ -387,7 +358,7 @@ class Aligner:
         # The network aligned the pre-warped source, which lives in the target's frame.
         res = self._result(H_model, mask, tgt_wh, tgt_wh, iters, scales, 0.0)
         H = geo.compose(res.tgt_H_src, pre)
-        if not rf.is_proper(H, *src_wh):
+        if not geo.is_proper(H, src_wh):
             raise EstimateError("the estimate is degenerate after composing with the feature-based start",
                                 hint=f"model '{self.name}'")
         if res.mask is not None:  # back from the pre-warped frame to the source's: m(p) = m'(pre p)

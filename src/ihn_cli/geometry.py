@@ -12,7 +12,12 @@ Convention
   the target, relative to where it was: ``tgt_corner = src_corner + disp``. This is the
   paper's 4-point parameterisation.
 
-Every function takes torch tensors or numpy arrays and answers in the same kind. Batched
+* A *usable* homography (:func:`homography_defect`) is a finite, invertible ``(3, 3)`` matrix; a
+  usable estimate for an ``h x w`` source also keeps the source a picture rather than a fold of
+  it: the horizon (``w = 0``) outside the image, the corners still clockwise, a non-zero area.
+
+Every function takes torch tensors or numpy arrays and answers in the same kind (except the
+validity check, numpy only). Batched
 functions accept a leading batch dimension ``B`` (or none, for a single matrix).
 """
 
@@ -34,6 +39,9 @@ __all__ = [
     "model_to_image_H",
     "image_to_model_H",
     "corner_error",
+    "DEFECTS",
+    "homography_defect",
+    "is_proper",
 ]
 
 
@@ -261,3 +269,74 @@ def corner_error(H_est, H_gt, h: int, w: int):
         c = c.expand(a.shape[0], 4, 2)
     err = (project(a, c) - project(b, c)).norm(dim=-1).mean(dim=-1)
     return _back(err, like_np)
+
+
+#: What :func:`homography_defect` may answer -> the phrase for messages ("homography ..." /
+#: "the network's estimate ...").
+DEFECTS = {
+    "shape": "is not a 3x3 matrix",
+    "non-finite": "has non-finite entries (NaN or inf)",
+    "singular": "is singular (not invertible)",
+    "horizon": "is degenerate (the horizon crosses the source image)",
+    "flip": "is degenerate (it flips the source over)",
+    "collapse": "is degenerate (the source collapses to a point)",
+}
+
+# Below this ratio of singular values a matrix is not invertible in float64 in any useful sense.
+_SINGULAR_RATIO = 1e-12
+# A source whose projection covers less than this share of its own area has collapsed.
+_MIN_AREA_RATIO = 1e-4
+
+
+def homography_defect(H, src_wh=None) -> str | None:
+    """Why ``H`` is not a usable ``tgt_H_src``, or None when it is (numpy; any scale of ``H``).
+
+    Args:
+        H: anything ``np.asarray`` takes, meant as ``(3, 3)``.
+        src_wh: the source's ``(w, h)``, or None to check only what warping needs.
+    Returns:
+        None, or a key of :data:`DEFECTS`:
+
+        * ``shape``, ``non-finite``, ``singular`` (smallest / largest singular value below
+          1e-12): what any warp needs.
+        * with ``src_wh``: ``horizon``: ``w`` (the homogeneous coordinate) changes sign between
+          the four corners, so part of the source lands behind the camera or at infinity; as w is
+          affine in ``(x, y)``, one sign at the corners is one sign on the whole image (``H`` is
+          defined up to scale, so that sign may be negative). ``flip``: with w of one sign the
+          projected corners form a convex quadrilateral, clockwise (TL, TR, BR, BL, y down) unless
+          the source is mirrored or folded flat. ``collapse``: that quadrilateral's area is below
+          1e-4 of the source's ``w * h``.
+    """
+    a = np.asarray(H, dtype=np.float64)
+    if a.shape != (3, 3):
+        return "shape"
+    if not np.all(np.isfinite(a)):
+        return "non-finite"
+    s = np.linalg.svd(a, compute_uv=False)
+    if s[0] == 0 or s[-1] / s[0] < _SINGULAR_RATIO:
+        return "singular"
+    if src_wh is None:
+        return None
+    w, h = int(src_wh[0]), int(src_wh[1])
+    ph = np.c_[image_corners(h, w), np.ones(4)] @ a.T
+    z = ph[:, 2]
+    if z[0] == 0 or np.any(z * np.sign(z[0]) <= 0):
+        return "horizon"
+    c = ph[:, :2] / z[:, None]
+    if not np.all(np.isfinite(c)):
+        return "non-finite"
+    edges = np.roll(c, -1, axis=0) - c
+    nxt = np.roll(edges, -1, axis=0)
+    if np.any(edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0] <= 0):
+        return "flip"
+    x, y = c[:, 0], c[:, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    if area < _MIN_AREA_RATIO * w * h:
+        return "collapse"
+    return None
+
+
+def is_proper(H, src_wh) -> bool:
+    """Whether ``H`` is a usable ``tgt_H_src`` for a source of size ``src_wh = (w, h)``
+    (:func:`homography_defect` finds nothing)."""
+    return homography_defect(H, src_wh) is None

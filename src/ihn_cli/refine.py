@@ -62,7 +62,6 @@ __all__ = [
     "model_frame_motion",
     "choose_init",
     "prewarp",
-    "is_proper",
 ]
 
 log = logging.getLogger("ihn_cli")
@@ -130,22 +129,6 @@ def pyramid_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE) -> lis
     while long_side * factors[0] / 2 >= min_level_side:
         factors.insert(0, factors[0] / 2)
     return factors
-
-
-def is_proper(H, w: int, h: int) -> bool:
-    """Whether ``H`` is finite and keeps the ``w x h`` source's corners a convex, clockwise
-    (not mirrored) quadrilateral in front of the camera (``w > 0`` at every corner)."""
-    H = np.asarray(H, np.float64)
-    if H.shape != (3, 3) or not np.all(np.isfinite(H)):
-        return False
-    ph = np.c_[geo.image_corners(h, w), np.ones(4)] @ H.T
-    z = ph[:, 2] * np.sign(ph[0, 2])
-    if ph[0, 2] == 0 or np.any(z <= 0):
-        return False
-    c = ph[:, :2] / ph[:, 2:3]
-    e = np.roll(c, -1, axis=0) - c
-    n = np.roll(e, -1, axis=0)
-    return bool(np.all(e[:, 0] * n[:, 1] - e[:, 1] * n[:, 0] > 0))
 
 
 def _corner_shift(H_a, H_b, w: int, h: int) -> float:
@@ -241,7 +224,7 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
     except cv2.error as e:
         why = " ".join(str(e).split()).split(" error: ")[-1]
         return done(H0, False, "failed", f"ECC raised: {why}", levels=len(factors))
-    if not is_proper(H, *src_wh):
+    if not geo.is_proper(H, src_wh):
         return done(H0, False, "failed", "ECC gave a non-finite or degenerate warp", levels=len(factors))
     shift = _corner_shift(H0, H, *src_wh)
     if shift > max_shift_px:
@@ -333,7 +316,7 @@ def feature_init(src_img, tgt_img, *, kind: str = "sift", max_side: int = MAX_SI
     src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
     H = geo.resize_H(geo.normalize(W), _wh(src_g), src_wh, _wh(tgt_g), tgt_wh)
     confident = (n_in >= FEATURE_MIN_INLIERS and n_in >= FEATURE_MIN_INLIER_RATIO * len(good)
-                 and is_proper(H, *src_wh))
+                 and geo.is_proper(H, src_wh))
     return FeatureEstimate(H, len(good), n_in, bool(confident), (time.perf_counter() - t0) * 1000.0)
 
 

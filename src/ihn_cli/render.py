@@ -12,6 +12,7 @@ import re
 import cv2
 import numpy as np
 
+from . import geometry as geo
 from .errors import InputError, MatrixError
 from .imageio import to_uint8_rgb
 
@@ -27,23 +28,20 @@ _SIZE_RE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
 
 
 def check_homography(H) -> np.ndarray:
-    """``H`` as a float64 ``(3, 3)`` array, or :class:`MatrixError` when it is not a usable homography.
+    """``H`` as a float64 ``(3, 3)`` array, or :class:`MatrixError` when it cannot be warped with:
+    a wrong shape, non-finite entries, or singular (:func:`ihn_cli.geometry.homography_defect`).
 
-    Accepts anything ``np.asarray`` takes (lists, numpy, CPU torch tensors). Refuses a wrong
-    shape, non-finite entries, and singular matrices (smallest / largest singular value
-    below 1e-12).
+    Accepts anything ``np.asarray`` takes (lists, numpy, CPU torch tensors).
     """
     try:
         a = np.asarray(H, dtype=np.float64)
     except (TypeError, ValueError):
         raise MatrixError("homography must be a 3x3 array of numbers") from None
-    if a.shape != (3, 3):
+    defect = geo.homography_defect(a)
+    if defect == "shape":
         raise MatrixError(f"homography must be 3x3, got shape {a.shape}")
-    if not np.isfinite(a).all():
-        raise MatrixError("homography has non-finite entries (NaN or inf)")
-    s = np.linalg.svd(a, compute_uv=False)
-    if s[0] == 0 or s[-1] / s[0] < 1e-12:
-        raise MatrixError("homography is singular (not invertible)")
+    if defect is not None:
+        raise MatrixError(f"homography {geo.DEFECTS[defect]}")
     return a
 
 
@@ -147,8 +145,8 @@ def render_overlay(src_img, tgt_img, tgt_H_src, *, alpha: float = 0.5, mode: str
     out = np.ascontiguousarray(np.clip(np.round(out), 0, 255).astype(np.uint8))
 
     corners = np.array([[0, 0], [sw - 1, 0], [sw - 1, sh - 1], [0, sh - 1]], np.float64)
-    proj, w = _project(H, corners)
-    if (w > 0).all():
+    proj, _ = _project(H, corners)
+    if geo.homography_defect(H, (sw, sh)) != "horizon":  # the outline is a closed quadrilateral
         thickness = max(2, int(round(max(tw, th) / 250)))
         shift = 4  # sub-pixel vertices (1/16 px)
         # Keep the fixed-point coordinates inside int32; only far-off corners get clipped.

@@ -13,8 +13,8 @@ the images are converted to 8-bit gray first.
 * ``magsac``: SIFT+MAGSAC++. The SIFT matches above, ``cv2.findHomography(method=
   cv2.USAC_MAGSAC, ransacReprojThreshold=3.0, maxIters=2000, confidence=0.995)``.
 
-Fewer than 4 matches after the ratio test, or no usable model (finite, invertible, the whole
-source image in front of the horizon), returns None.
+Fewer than 4 matches after the ratio test, or no usable model (:func:`ihn_cli.geometry.homography_defect`:
+finite, invertible, the whole source in front of the horizon, not mirrored, not collapsed), returns None.
 """
 
 from __future__ import annotations
@@ -81,22 +81,16 @@ def _matches(kind: str, src_img, tgt_img):
 
 
 def _fit(matches, method: int, src_shape) -> np.ndarray | None:
-    """The homography of the matches, or None when there is none or it is unusable: not finite,
-    singular, or sending part of the source image through the horizon (w <= 0 at a corner)."""
+    """The homography of the matches, normalised, or None when there is none or it is not a usable
+    estimate for the source (:func:`ihn_cli.geometry.homography_defect`)."""
     if matches is None:
         return None
     H, _ = cv2.findHomography(matches[0], matches[1], method, RANSAC_REPROJ_PX,
                               maxIters=RANSAC_MAX_ITERS, confidence=RANSAC_CONFIDENCE)
-    if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
-        return None
-    H = geo.normalize(H)
-    if abs(np.linalg.det(H)) < 1e-12:
-        return None
     h, w = src_shape[:2]
-    corners_w = np.c_[geo.image_corners(h, w), np.ones(4)] @ H[2]
-    if np.any(corners_w <= 1e-9):  # w is affine in (x, y): positive at the corners = on the whole image
+    if H is None or not geo.is_proper(H, (w, h)):
         return None
-    return H
+    return geo.normalize(H)
 
 
 def sift_ransac(src_img, tgt_img) -> np.ndarray | None:
