@@ -40,6 +40,7 @@ from . import geometry as geo
 from . import refine as rf
 from .errors import EstimateError, IHNError, InputError, ModelError
 from .model.packed import pack_convolutions
+from .photometric import ncc
 
 __all__ = ["AlignResult", "Aligner", "INITS", "REFINES", "CONFIDENCES"]
 
@@ -372,7 +373,7 @@ class Aligner:
         composed with it. A pass is kept only where it does not lower the photometric agreement
         (NCC on the overlap): repeated passes converge on most pairs but can run away on a few."""
         live = [(i, a, b, a_wh, b_wh, ga, gb) for (i, a, b, a_wh, b_wh), (ga, gb) in zip(items, grays) if i in coarse]
-        score = {i: conf.ncc(ga, gb, coarse[i].tgt_H_src, max_side=PASS_NCC_SIDE)[0] for i, *_, ga, gb in live}
+        score = {i: ncc(ga, gb, coarse[i].tgt_H_src, max_side=PASS_NCC_SIDE)[0] for i, *_, ga, gb in live}
         for _ in range(passes - 1):
             if not live:
                 return
@@ -386,7 +387,7 @@ class Aligner:
                                         iters, scales)
                 except IHNError:
                     continue  # a degenerate pass: keep the previous estimate, stop this pair
-                value = conf.ncc(ga, gb, cand.tgt_H_src, max_side=PASS_NCC_SIDE)[0]
+                value = ncc(ga, gb, cand.tgt_H_src, max_side=PASS_NCC_SIDE)[0]
                 if value >= score[i]:
                     cand.passes = coarse[i].passes + 1
                     coarse[i], score[i] = cand, value

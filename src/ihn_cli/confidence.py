@@ -34,10 +34,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from . import geometry as geo
+from .photometric import gray_float, highpass, ncc
 
 __all__ = [
     "MODES",
@@ -66,8 +66,6 @@ NCC_SCALE = 0.2
 MIN_OVERLAP = 0.05
 #: The forward-backward error, px of the 128 px frame, at which the score is halved.
 FB_SCALE_MODEL_PX = 5.0
-# Fewer valid pixels than this, or a flat image, and ncc is undefined: reported as 0.
-_MIN_PIXELS = 16
 
 
 @dataclass
@@ -92,49 +90,6 @@ class Confidence:
         }
 
 
-def ncc(src_img, tgt_img, tgt_H_src, *, max_side: int | None = None) -> tuple[float, float]:
-    """Photometric agreement of an estimate.
-
-    Args:
-        src_img, tgt_img: the images (any layout ``to_rgb_float`` takes, or ``(h, w)`` float32 gray).
-        tgt_H_src: ``(3, 3)`` in the images' own pixels.
-        max_side: shrink the gray copies to this long side first (None = as they are).
-    Returns:
-        ``(ncc, overlap)``: the zero-mean normalised cross-correlation on the overlap, in [-1, 1]
-        (0.0 when undefined: fewer than 16 overlapping pixels, or no contrast), and the overlap's
-        share of the target's area, in [0, 1].
-    """
-    from .refine import gray_float
-
-    src_wh = (int(np.shape(src_img)[1]), int(np.shape(src_img)[0]))
-    tgt_wh = (int(np.shape(tgt_img)[1]), int(np.shape(tgt_img)[0]))
-    s, _ = gray_float(src_img, max_side)
-    t, _ = gray_float(tgt_img, max_side)
-    H = geo.resize_H(np.asarray(tgt_H_src, np.float64), src_wh, (s.shape[1], s.shape[0]), tgt_wh,
-                     (t.shape[1], t.shape[0]))
-    if not np.all(np.isfinite(H)):
-        return 0.0, 0.0
-    size = (t.shape[1], t.shape[0])
-    warped = cv2.warpPerspective(s, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    # A target pixel is in the overlap when all its interpolation taps come from inside the source.
-    inside = cv2.warpPerspective(np.ones_like(s), H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                 borderValue=0)
-    valid = inside > 0.999
-    n = int(valid.sum())
-    overlap = n / float(t.size)
-    if n < _MIN_PIXELS:
-        return 0.0, overlap
-    a = warped[valid].astype(np.float64)
-    b = t[valid].astype(np.float64)
-    a -= a.mean()
-    b -= b.mean()
-    den = np.sqrt((a * a).sum() * (b * b).sum())
-    if not np.isfinite(den) or den < 1e-12 * n:
-        return 0.0, overlap
-    value = float((a * b).sum() / den)
-    return (value if np.isfinite(value) else 0.0), overlap
-
-
 def fb_error(tgt_H_src, src_H_tgt, tgt_wh) -> float:
     """Forward-backward error: the mean distance, target pixels, by which ``tgt_H_src @ src_H_tgt``
     (target -> source -> target) moves the four corners of the ``tgt_wh = (w, h)`` target.
@@ -146,12 +101,6 @@ def fb_error(tgt_H_src, src_H_tgt, tgt_wh) -> float:
         moved = geo.project(P, c)
         err = float(np.mean(np.linalg.norm(moved - c, axis=1)))
     return err if np.isfinite(err) else float("inf")
-
-
-def highpass(gray: np.ndarray, sigma: float) -> np.ndarray:
-    """``gray`` minus its Gaussian blur of ``sigma`` px (reflected border): ``(h, w)`` float32."""
-    g = np.asarray(gray, np.float32)
-    return g - cv2.GaussianBlur(g, (0, 0), float(sigma), borderType=cv2.BORDER_REFLECT)
 
 
 def combine(ncc_highpass: float, overlap: float, fb_error_px: float | None = None, tgt_wh=None) -> float:
@@ -176,8 +125,6 @@ def assess(src_img, tgt_img, tgt_H_src, mode: str = "fast", src_H_tgt=None) -> C
         mode: ``fast`` (the two ncc) or ``full`` (and the forward-backward error; needs ``src_H_tgt``,
             the pair's estimate in the other direction, or None when that one failed: score 0).
     """
-    from .refine import gray_float
-
     if mode not in MODES:
         raise ValueError(f"unknown confidence mode {mode!r}")
     if mode == "none":

@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
+from .photometric import gray_float, ncc
 
 __all__ = [
     "MAX_SIDE",
@@ -88,27 +89,6 @@ AUTO_MOTION_PX = 24.0
 
 # ----------------------------------------------------------------------------------------------
 # helpers
-
-
-def gray_float(img, max_side: int | None = None) -> tuple[np.ndarray, float]:
-    """An image (any layout :func:`ihn_cli.imageio.to_rgb_float` takes) as ``(h', w')`` float32 gray
-    in [0, 1], shrunk by area averaging so that its long side is at most ``max_side``.
-
-    Returns ``(gray, factor)`` with ``factor = w' / w`` (1.0 when not shrunk).
-    """
-    from .imageio import to_rgb_float
-
-    a = np.asarray(img)
-    if a.ndim == 2 and a.dtype == np.float32:
-        gray = a
-    else:
-        gray = cv2.cvtColor(to_rgb_float(a), cv2.COLOR_RGB2GRAY)
-    h, w = gray.shape
-    if max_side is None or max(h, w) <= max_side:
-        return np.ascontiguousarray(gray), 1.0
-    f = max_side / max(h, w)
-    size = (max(1, round(w * f)), max(1, round(h * f)))
-    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA), size[0] / w
 
 
 def _resized(gray: np.ndarray, factor: float) -> np.ndarray:
@@ -232,8 +212,6 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
                     shift_px=shift, levels=len(factors))
 
     # The guard's photometric check, on the finest level as ECC saw it (same pre-filter).
-    from .confidence import ncc
-
     k = int(gauss_filt_size)
     blur = (lambda a: cv2.GaussianBlur(a, (k, k), 0)) if k > 1 else (lambda a: a)  # noqa: E731
     s, t = blur(src_g), blur(tgt_g)
