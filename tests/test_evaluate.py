@@ -12,6 +12,7 @@ import torch
 
 from ihn_cli import data as D
 from ihn_cli import evaluate as E
+from ihn_cli.features import fit_homography
 from ihn_cli.errors import EstimateError, InputError, MatrixError, ModelError
 
 # --------------------------------------------------------------------------------------------
@@ -103,8 +104,8 @@ def test_baseline_model_through_the_horizon_is_refused():
     rng = np.random.default_rng(0)
     src_pts = np.c_[rng.uniform(0, 60, 50), rng.uniform(0, 127, 50)].astype(np.float32)
     tgt_pts = cv2.perspectiveTransform(src_pts[None].astype(np.float64), H)[0].astype(np.float32)
-    assert E.baselines._fit((src_pts, tgt_pts), cv2.RANSAC, (64, 64)) is not None  # a 64 px wide source is in front
-    assert E.baselines._fit((src_pts, tgt_pts), cv2.RANSAC, (128, 128)) is None
+    assert fit_homography((src_pts, tgt_pts), (64, 64))[0] is not None  # a 64 px wide source is in front
+    assert fit_homography((src_pts, tgt_pts), (128, 128))[0] is None
 
 
 class _FakeAligner:

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from . import features as F
 from . import geometry as geo
 from .photometric import gray_float, ncc
 
@@ -235,8 +236,8 @@ class FeatureEstimate:
     Attributes:
         tgt_H_src: ``(3, 3)`` float64, or None when no usable model was found.
         matches: ratio-test matches; inliers: RANSAC inliers among them.
-        confident: enough inliers (>= :data:`FEATURE_MIN_INLIERS` and >= 25 % of the matches) and
-            a proper (finite, not mirrored, not degenerate) homography.
+        confident: enough inliers (>= :data:`FEATURE_MIN_INLIERS` and >= 25 % of the matches) for
+            a usable homography (:func:`ihn_cli.geometry.homography_defect`).
         elapsed_ms: wall time.
     """
 
@@ -247,21 +248,9 @@ class FeatureEstimate:
     elapsed_ms: float = 0.0
 
 
-_RATIO = 0.75
-_RANSAC_PX = 3.0  # at the working size
-
-
-def _detector(kind: str):
-    if kind == "sift":
-        return cv2.SIFT_create(), cv2.NORM_L2
-    if kind == "orb":
-        return cv2.ORB_create(nfeatures=2000), cv2.NORM_HAMMING
-    raise ValueError(f"unknown feature kind {kind!r} (sift or orb)")
-
-
 def feature_init(src_img, tgt_img, *, kind: str = "sift", max_side: int = MAX_SIDE) -> FeatureEstimate:
-    """SIFT (or ORB) + Lowe's ratio test (0.75) + RANSAC (3 px at the working size, 2000
-    iterations, confidence 0.995) on 8-bit gray copies shrunk to ``max_side``.
+    """SIFT (or ORB) + Lowe's ratio test + RANSAC (:mod:`ihn_cli.features`' settings; the 3 px
+    threshold at the working size) on 8-bit gray copies shrunk to ``max_side``.
 
     SIFT and ORB are rotation invariant, so this finds rotations up to 180 degrees and motions far
     beyond IHN's training range, where the images have enough texture.
@@ -269,33 +258,18 @@ def feature_init(src_img, tgt_img, *, kind: str = "sift", max_side: int = MAX_SI
     Returns a :class:`FeatureEstimate` with ``tgt_H_src`` in the images' own pixels.
     """
     t0 = time.perf_counter()
-    detector, norm = _detector(kind)
     src_g, _ = gray_float(src_img, max_side)
     tgt_g, _ = gray_float(tgt_img, max_side)
     to8 = lambda g: np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)  # noqa: E731
-    kp_s, des_s = detector.detectAndCompute(to8(src_g), None)
-    kp_t, des_t = detector.detectAndCompute(to8(tgt_g), None)
-
-    def none(matches=0, inliers=0):
-        return FeatureEstimate(None, matches, inliers, False, (time.perf_counter() - t0) * 1000.0)
-
-    if des_s is None or des_t is None or len(kp_s) < 4 or len(kp_t) < 2:
-        return none()
-    knn = cv2.BFMatcher(norm).knnMatch(des_s, des_t, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < _RATIO * m[1].distance]
-    if len(good) < 4:
-        return none(len(good))
-    ps = np.float32([kp_s[m.queryIdx].pt for m in good])
-    pt = np.float32([kp_t[m.trainIdx].pt for m in good])
-    W, inl = cv2.findHomography(ps, pt, cv2.RANSAC, _RANSAC_PX, maxIters=2000, confidence=0.995)
-    if W is None or W.shape != (3, 3) or not np.all(np.isfinite(W)) or abs(W[2, 2]) < 1e-12:
-        return none(len(good))
-    n_in = int(inl.sum()) if inl is not None else 0
+    matches = F.match(to8(src_g), to8(tgt_g), kind)
+    n_matches = 0 if matches is None else len(matches[0])
+    W, n_in = F.fit_homography(matches, _wh(src_g))
+    if W is None:
+        return FeatureEstimate(None, n_matches, n_in, False, (time.perf_counter() - t0) * 1000.0)
     src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
-    H = geo.resize_H(geo.normalize(W), _wh(src_g), src_wh, _wh(tgt_g), tgt_wh)
-    confident = (n_in >= FEATURE_MIN_INLIERS and n_in >= FEATURE_MIN_INLIER_RATIO * len(good)
-                 and geo.is_proper(H, src_wh))
-    return FeatureEstimate(H, len(good), n_in, bool(confident), (time.perf_counter() - t0) * 1000.0)
+    H = geo.resize_H(W, _wh(src_g), src_wh, _wh(tgt_g), tgt_wh)
+    confident = n_in >= FEATURE_MIN_INLIERS and n_in >= FEATURE_MIN_INLIER_RATIO * n_matches
+    return FeatureEstimate(H, n_matches, n_in, bool(confident), (time.perf_counter() - t0) * 1000.0)
 
 
 def model_frame_motion(tgt_H_src, src_wh, tgt_wh, size: int = 128) -> float:
