@@ -1,4 +1,4 @@
-"""Render docs/overlay.png for the README: source | target | overlay of the aligned pair.
+"""Render docs/overlay.png for the README: source | target | overlay of the aligned pair | the same 10 px off.
 
     ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg > /tmp/example.json
     python scripts/readme_figure.py /tmp/example.json docs/overlay.png
@@ -13,6 +13,9 @@ import numpy as np
 from ihn_cli.imageio import read_image, to_uint8_rgb, write_image
 from ihn_cli.render import render_overlay
 
+# The last panel moves the estimate this far to the right, to show what a misalignment looks like.
+OFF_PX = 10.0
+
 
 def label(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
@@ -25,11 +28,13 @@ def main(record_path: str, out_path: str) -> None:
     rec = json.loads(open(record_path).read())
     src = to_uint8_rgb(read_image(rec["source"]))
     tgt = to_uint8_rgb(read_image(rec["target"]))
-    H = np.array(rec["homography"])
-    over = render_overlay(src, tgt, H, mode="falsecolor")
+    tgt_H_src = np.array(rec["homography"])
+    shift = np.array([[1.0, 0.0, OFF_PX], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    aligned = render_overlay(src, tgt, tgt_H_src)
+    off = render_overlay(src, tgt, shift @ tgt_H_src)
     gap = np.full((tgt.shape[0], 8, 3), 255, np.uint8)
     panel = np.hstack([label(src, "source"), gap, label(tgt, "target"), gap,
-                       label(over, "aligned (green: source, magenta: target)")])
+                       label(aligned, "--overlay: aligned"), gap, label(off, f"{OFF_PX:.0f} px off")])
     write_image(out_path, panel)
 
 

@@ -83,6 +83,23 @@ def test_outputs_warped_overlay_and_mask(pair, weights):
     assert mask.shape == (H, W) and mask.dtype == np.uint8  # gray, in the source's frame
 
 
+def test_overlay_styles_are_the_library_pictures(pair, weights):
+    from ihn_cli.render import render_overlay
+
+    for style in ("falsecolor", "checker", "blend"):
+        args = [*pair, "--overlay", f"o-{style}.png"] + (["--overlay-style", style] if style != "falsecolor" else [])
+        r = _align(args, weights)
+        assert r.exit_code == 0, r.stderr
+        H_rec = np.array(json.loads(r.stdout)["homography"])
+        expected = render_overlay(read_rgb("a.png"), read_rgb("b.png"), H_rec, style=style)
+        np.testing.assert_array_equal(read_rgb(f"o-{style}.png"), expected)  # falsecolor is the default
+
+    r = _align([*pair, "--overlay-style", "checker"], weights)
+    assert r.exit_code == 2
+    assert r.stderr.endswith("Error: --overlay-style needs --overlay FILE\n")
+    assert r.stdout == ""
+
+
 def test_mask_needs_a_mov_model(pair, weights):
     r = _align([*pair, "--mask", "m.png"], weights)
     assert r.exit_code == 6

@@ -78,7 +78,7 @@ def registry(tmp_path, monkeypatch):
     sha = make_weights(tmp_path / "weights" / "tiny-1s.pt")
     register(
         "tiny-1s", file="tiny-1s.pt", sha256=sha, config=tiny_config("ihn-1s"),
-        accuracy={"val_mace": 12.3456, "pairs": 240}, description="a tiny random model",
+        accuracy={"val_mace_px": 12.3456, "pairs": 240}, description="a tiny random model",
     )  # fmt: skip
     register("ihn-2s", file=None, sha256=None, config=tiny_config("ihn-2s"))
     return tmp_path
@@ -88,16 +88,38 @@ def test_models_table_and_json(registry):
     r = ihn(["models"])
     assert r.exit_code == 0, r.stderr
     assert r.stdout == (
-        "NAME     TRAINED  ACCURACY                  DESCRIPTION\n"
-        "tiny-1s  yes      val_mace=12.3, pairs=240  a tiny random model\n"
-        "ihn-2s   no       -\n"
+        "NAME     SCALES  TRAINED  VAL MACE\n"
+        "tiny-1s  1       yes      12.35 px\n"
+        "ihn-2s   2       no       -\n"
     )
     r = ihn(["models", "--json"])
-    assert json.loads(r.stdout) == [
-        {"name": "tiny-1s", "trained": True, "accuracy": {"val_mace": 12.3456, "pairs": 240},
-         "description": "a tiny random model"},
-        {"name": "ihn-2s", "trained": False, "accuracy": {}, "description": ""},
+    rows = json.loads(r.stdout)
+    assert [{k: row[k] for k in ("name", "scales", "mask", "trained", "file", "accuracy", "description")}
+            for row in rows] == [
+        {"name": "tiny-1s", "scales": 1, "mask": False, "trained": True, "file": "tiny-1s.pt",
+         "accuracy": {"val_mace_px": 12.3456, "pairs": 240}, "description": "a tiny random model"},
+        {"name": "ihn-2s", "scales": 2, "mask": False, "trained": False, "file": None, "accuracy": {},
+         "description": ""},
     ]  # fmt: skip
+    assert rows[0]["config"] == tiny_config("ihn-1s") and len(rows[0]["sha256"]) == 64
+    assert rows[1]["sha256"] is None and rows[1]["provenance"] == {}
+
+
+def test_models_marks_the_figure_of_a_masked_model(registry):
+    from ihn_cli.weights import register
+
+    register("tiny-mov", file=None, sha256=None, config=tiny_config("ihn-mov-1s"), accuracy={"val_mace_px": 0.7166})
+    r = ihn(["models"])
+    assert r.exit_code == 0, r.stderr
+    assert r.stdout.splitlines()[-1] == "tiny-mov  1       no       0.72 px with moving objects"
+
+
+def test_models_lines_of_the_shipped_registry_are_short():
+    r = ihn(["models"])
+    assert r.exit_code == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].split() == ["NAME", "SCALES", "TRAINED", "VAL", "MACE"]
+    assert len(lines) >= 2 and max(map(len, lines)) <= 80
 
 
 def test_model_by_name_unknown_and_untrained(registry):

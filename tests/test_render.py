@@ -8,6 +8,7 @@ import pytest
 
 from ihn_cli.errors import InputError, MatrixError
 from ihn_cli.render import (
+    OVERLAY_STYLES,
     check_homography,
     parse_size,
     render_mask,
@@ -134,13 +135,13 @@ def test_overlay_shape_dtype_and_outline_at_corners():
     src = RNG.integers(0, 256, (40, 50, 3), dtype=np.uint8)
     tgt = np.full((70, 80), 30, np.uint8)  # gray target, different size
     H = np.array([[0.9, 0.1, 10.0], [-0.05, 1.0, 12.0], [1e-4, 2e-4, 1.0]])
-    for mode in ("blend", "falsecolor"):
-        out = render_overlay(src, tgt, H, mode=mode)
+    for style in OVERLAY_STYLES:
+        out = render_overlay(src, tgt, H, style=style)
         assert out.shape == (70, 80, 3) and out.dtype == np.uint8
         corners = [(0, 0), (49, 0), (49, 39), (0, 39)]
         for c in corners:
             x, y = np.round(project(H, c)).astype(int)
-            assert is_outline(out[y, x]), (mode, c, out[y, x])
+            assert is_outline(out[y, x]), (style, c, out[y, x])
         # Far from the quadrilateral there is no outline colour.
         assert not is_outline(out[2, 78]) and not is_outline(out[68, 2])
 
@@ -149,11 +150,11 @@ def test_overlay_blend_values():
     src = np.full((30, 30, 3), 200, np.uint8)
     tgt = np.full((30, 40, 3), 100, np.uint8)
     H = np.array([[0.5, 0, 5.0], [0, 0.5, 5.0], [0, 0, 1]])  # source covers [5, 19.5]^2
-    out = render_overlay(src, tgt, H, alpha=0.25)
+    out = render_overlay(src, tgt, H, style="blend", alpha=0.25)
     np.testing.assert_array_equal(out[12, 12], [125, 125, 125])  # inside: 0.75*100 + 0.25*200
     np.testing.assert_array_equal(out[12, 35], [100, 100, 100])  # outside: the target
-    assert (render_overlay(src, tgt, H, alpha=0.0)[12, 12] == 100).all()
-    assert (render_overlay(src, tgt, H, alpha=1.0)[12, 12] == 200).all()
+    assert (render_overlay(src, tgt, H, style="blend", alpha=0.0)[12, 12] == 100).all()
+    assert (render_overlay(src, tgt, H, style="blend", alpha=1.0)[12, 12] == 200).all()
 
 
 def test_overlay_falsecolor_values():
@@ -161,21 +162,64 @@ def test_overlay_falsecolor_values():
     tgt[:, 15:] = 255  # right half white
     src = np.zeros((30, 30, 3), np.uint8)
     src[:, 10:] = 255  # edge 5 px further left: misaligned under the identity
-    out = render_overlay(src, tgt, np.eye(3), mode="falsecolor")
+    out = render_overlay(src, tgt, np.eye(3), style="falsecolor")
     np.testing.assert_array_equal(out[10, 12], [0, 255, 0])  # source only: green
     np.testing.assert_array_equal(out[10, 20], [255, 255, 255])  # both: white
     np.testing.assert_array_equal(out[10, 5], [0, 0, 0])  # neither: black
     # Target bright, source dark: magenta.
-    out2 = render_overlay(255 - src, 255 - tgt, np.eye(3), mode="falsecolor")
+    out2 = render_overlay(255 - src, 255 - tgt, np.eye(3), style="falsecolor")
     np.testing.assert_array_equal(out2[10, 12], [255, 0, 255])
     # Red and blue always carry the target.
     np.testing.assert_array_equal(out[..., 0][5:25, 5:25], out[..., 2][5:25, 5:25])
 
 
+def test_overlay_checker_alternates_target_and_source_tiles():
+    src = np.full((40, 40, 3), 200, np.uint8)
+    tgt = np.full((40, 40, 3), 50, np.uint8)
+    out = render_overlay(src, tgt, np.eye(3), style="checker", tile=10)
+    np.testing.assert_array_equal(out[15, 5], [200, 200, 200])  # tile (1, 0): the source
+    np.testing.assert_array_equal(out[5, 15], [200, 200, 200])  # tile (0, 1): the source
+    np.testing.assert_array_equal(out[15, 15], [50, 50, 50])  # tile (1, 1): the target
+    np.testing.assert_array_equal(out[25, 5], [50, 50, 50])  # tile (2, 0): the target
+    # Outside the warped source every tile is the target.
+    H = np.array([[0.5, 0, 0], [0, 0.5, 0], [0, 0, 1]])  # source covers [0, 19.5]^2
+    out = render_overlay(src, tgt, H, style="checker", tile=10)
+    np.testing.assert_array_equal(out[35, 25], [50, 50, 50])  # tile (3, 2) would be the source
+
+
+@pytest.mark.parametrize("style", ["falsecolor", "checker"])
+def test_overlay_shows_1px_and_10px_misalignment_differently(style):
+    """How far the overlay departs from an aligned picture grows with the misalignment.
+
+    falsecolor: the mean |green - red| (the source's gray against the target's); checker: the
+    mean |overlay - target| (an aligned source tile reproduces the target). Both measured away
+    from the outline.
+    """
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.integers(0, 256, (96, 128, 3)).astype(np.float32), (0, 0), 2.0)
+    tgt = np.clip((noise - noise.mean()) * 3 + 128, 0, 255).astype(np.uint8)  # texture at all angles
+    tgt_H_src = np.array([[0.95, -0.05, 4.0], [0.04, 0.97, 3.0], [1e-4, -2e-4, 1.0]])
+    src = warp_image(tgt, np.linalg.inv(tgt_H_src), (128, 96))
+    covered = warp_image(np.ones((96, 128), np.float32), tgt_H_src, (128, 96)) > 0.999
+    inner = cv2.erode(covered.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+
+    def departure(dx):
+        H = np.array([[1.0, 0, dx], [0, 1, 0], [0, 0, 1]]) @ tgt_H_src
+        out = render_overlay(src, tgt, H, style=style).astype(np.float32)
+        d = np.abs(out[..., 1] - out[..., 0]) if style == "falsecolor" else np.abs(out - tgt).mean(axis=2)
+        return float(d[inner].mean())
+
+    aligned, off_1px, off_10px = departure(0.0), departure(1.0), departure(10.0)
+    assert off_1px > 3 * aligned
+    assert off_10px > 3 * off_1px
+
+
 def test_overlay_bad_options_and_points_behind_camera():
     img = np.zeros((20, 20, 3), np.uint8)
-    with pytest.raises(InputError, match="mode"):
-        render_overlay(img, img, np.eye(3), mode="sparkle")
+    with pytest.raises(InputError, match="style"):
+        render_overlay(img, img, np.eye(3), style="sparkle")
+    with pytest.raises(InputError, match="tile"):
+        render_overlay(img, img, np.eye(3), style="checker", tile=0)
     with pytest.raises(InputError, match="alpha"):
         render_overlay(img, img, np.eye(3), alpha=1.5)
     # A corner maps behind the camera (w < 0): no outline is drawn, and nothing crashes.

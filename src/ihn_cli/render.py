@@ -16,7 +16,7 @@ from . import geometry as geo
 from .errors import InputError, MatrixError
 from .imageio import to_uint8_rgb
 
-__all__ = ["warp_image", "render_overlay", "render_mask", "parse_size", "check_homography", "OUTLINE_COLOR"]
+__all__ = ["warp_image", "render_overlay", "render_mask", "parse_size", "check_homography", "OUTLINE_COLOR", "OVERLAY_STYLES"]
 
 #: Colour of the projected source outline (RGB); drawn over a dark edge so it shows on any image.
 OUTLINE_COLOR = (255, 255, 0)
@@ -99,29 +99,40 @@ def _project(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ph[:, :2] / safe[:, None], w
 
 
-def render_overlay(src_img, tgt_img, tgt_H_src, *, alpha: float = 0.5, mode: str = "blend") -> np.ndarray:
-    """A picture of the alignment: the warped source over the target, plus the source's outline.
+#: The styles of :func:`render_overlay`; the first is the default.
+OVERLAY_STYLES = ("falsecolor", "checker", "blend")
+
+
+def render_overlay(src_img, tgt_img, tgt_H_src, *, style: str = "falsecolor", alpha: float = 0.5,
+                   tile: int | None = None) -> np.ndarray:
+    """A picture of the alignment: the warped source and the target together, plus the source's outline.
 
     Args:
         src_img, tgt_img: images (any layout :func:`~ihn_cli.imageio.to_uint8_rgb` takes).
         tgt_H_src: ``(3, 3)`` homography from source pixels to target pixels.
-        alpha: weight of the warped source in ``"blend"`` mode (0 = target only).
-        mode: ``"blend"``: ``(1 - alpha) * target + alpha * warped source`` where the warped
-            source is valid, the target elsewhere. ``"falsecolor"``: target gray in red and blue
-            (magenta), warped source gray in green; aligned structure comes out gray / white and
-            misalignment as green and magenta fringes; outside the warped source the target
-            shows in gray.
+        style: ``"falsecolor"``: the target's gray in red and blue, the warped source's gray in
+            green, so that where the two agree the picture is gray and where they differ it is
+            green (the source brighter) or magenta (the target brighter): a misalignment shows
+            as coloured fringes along every edge, wider the larger it is. Outside the warped
+            source the target shows in gray. ``"checker"``: tiles taken alternately from the
+            target and the warped source, in colour; edges break at the tile borders where the
+            two disagree. ``"blend"``: ``(1 - alpha) * target + alpha * warped source``.
+        alpha: weight of the warped source in ``"blend"`` (0 = target only).
+        tile: side of the ``"checker"`` tiles in target pixels; default an eighth of the
+            target's shorter side (at least 4).
     Returns:
         ``(H_t, W_t, 3)`` uint8 RGB at the target's size, with the quadrilateral of the 4
         projected source corners drawn in :data:`OUTLINE_COLOR` (line width grows with the
         image size); the outline is left out when a corner projects behind the camera.
     Raises:
-        MatrixError: bad ``H``; InputError: bad images, ``alpha`` or ``mode``.
+        MatrixError: bad ``H``; InputError: bad images, ``style``, ``alpha`` or ``tile``.
     """
-    if mode not in ("blend", "falsecolor"):
-        raise InputError(f"unknown overlay mode '{mode}' (expected 'blend' or 'falsecolor')")
+    if style not in OVERLAY_STYLES:
+        raise InputError(f"unknown overlay style '{style}' (expected one of: {', '.join(OVERLAY_STYLES)})")
     if not (0.0 <= float(alpha) <= 1.0):
         raise InputError(f"overlay alpha must be in [0, 1], got {alpha}")
+    if tile is not None and int(tile) < 1:
+        raise InputError(f"checker tile must be at least 1 px, got {tile}")
     H = check_homography(tgt_H_src)
     src = to_uint8_rgb(src_img)
     tgt = to_uint8_rgb(tgt_img)
@@ -133,9 +144,14 @@ def render_overlay(src_img, tgt_img, tgt_H_src, *, alpha: float = 0.5, mode: str
     valid = warp_image(np.ones((sh, sw), np.float32), H, (tw, th))[:, :, None]
     t = tgt.astype(np.float32)
 
-    if mode == "blend":
+    if style == "blend":
         a = float(alpha) * valid
         out = t * (1.0 - a) + warped * a
+    elif style == "checker":
+        side = int(tile) if tile is not None else max(4, min(tw, th) // 8)
+        ys, xs = np.mgrid[0:th, 0:tw]
+        from_src = (((ys // side) + (xs // side)) % 2 == 1)[:, :, None] * valid
+        out = t * (1.0 - from_src) + warped * from_src
     else:
         gray_t = t @ np.array([0.299, 0.587, 0.114], np.float32)
         gray_s = warped @ np.array([0.299, 0.587, 0.114], np.float32)

@@ -17,7 +17,10 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.argument("src", required=False, metavar="SRC")
 @click.argument("tgt", required=False, metavar="TGT")
 @click.option("-o", "--output", "warped", metavar="FILE", help="Write SRC warped into TGT's frame, at TGT's size.")
-@click.option("--overlay", metavar="FILE", help="Write an overlay of the warped SRC on TGT.")
+@click.option("--overlay", metavar="FILE", help="Write a picture of the alignment: the warped SRC with TGT.")
+@click.option("--overlay-style", type=click.Choice(["falsecolor", "checker", "blend"]), default=None,
+              help="falsecolor (default): gray where SRC and TGT agree, green / magenta where they differ; "
+                   "checker: alternate tiles of TGT and the warped SRC; blend: half of each.")
 @click.option("--mask", metavar="FILE", help="Write the inlier mask, in SRC's frame (-mov models only).")
 @aligner_options
 @estimate_options
@@ -60,7 +63,7 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
               help="With --sequence: write every frame warped into the reference frame, as DIR/NNNNNN.png.")
 @click.option("--every", type=click.IntRange(1), default=1, show_default=True, metavar="N",
               help="With --sequence: use every N-th frame only.")
-def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device, precision, init, passes, refine,
+def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, init, passes, refine,
           confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
@@ -88,6 +91,8 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
       ihn align --batch pairs.tsv > results.ndjson
       ihn align --sequence frames/ --stabilized stable/ > track.ndjson
     """
+    if overlay_style is not None and overlay is None:
+        raise click.UsageError("--overlay-style needs --overlay FILE")
     if min_confidence is not None and confidence == "none":
         raise click.UsageError("--min-confidence needs a confidence: use --confidence fast or full")
     estimate = {"init": init, "passes": passes, "refine": refine, "confidence": confidence}
@@ -138,7 +143,8 @@ def align(src, tgt, warped, overlay, mask, model, weights, iters, scales, device
     del src_work, tgt_work
     result = full_frame_result(result, image_wh(src_img), image_wh(tgt_img), src_wh, tgt_wh)
     _check_confidence(result, min_confidence)
-    outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask)
+    outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask,
+                             overlay_style=overlay_style or "falsecolor")
     record = result_record(src, tgt, result, outputs)
     if fmt == "json":
         echo_json(record)
@@ -211,11 +217,13 @@ def _check_confidence(result, min_confidence) -> None:
                                  hint="no output written")
 
 
-def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=None) -> dict:
+def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=None,
+                   overlay_style="falsecolor") -> dict:
     """Write the requested images; ``{"warped": path|None, "overlay": ..., "mask": ...}``.
 
     ``src_img`` is needed for ``warped`` and ``overlay``, ``tgt_img`` for ``overlay`` only; the
     output sizes come from ``result`` (TGT's size for the warped image, SRC's for the mask).
+    ``overlay_style`` is one of :data:`ihn_cli.render.OVERLAY_STYLES`.
     """
     from ..imageio import write_image
     from ..render import render_mask, render_overlay, warp_image
@@ -223,7 +231,7 @@ def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=
     if warped is not None:
         write_image(warped, warp_image(src_img, result.tgt_H_src, tuple(result.tgt_wh)))
     if overlay is not None:
-        write_image(overlay, render_overlay(src_img, tgt_img, result.tgt_H_src))
+        write_image(overlay, render_overlay(src_img, tgt_img, result.tgt_H_src, style=overlay_style))
     if mask is not None:
         write_image(mask, render_mask(result.mask, tuple(result.src_wh)))
     return {"warped": warped, "overlay": overlay, "mask": mask}

@@ -10,36 +10,51 @@ __all__ = ["models"]
 
 
 @click.command()
-@click.option("--json", "as_json", is_flag=True, help="One JSON list on stdout instead of a table.")
+@click.option("--json", "as_json", is_flag=True, help="Everything the registry records, as one JSON list.")
 def models(as_json):
-    """List the registered models: name, whether trained weights exist, their accuracy.
+    """List the registered models: name, scales, whether trained weights exist, their accuracy.
 
+    The accuracy is the validation MACE of one network pass (for models with an inlier mask, on
+    pairs with moving objects); --json adds the configuration, the weights file and its sha256,
+    every accuracy figure with how it was measured, and the training provenance.
     The registry is weights/registry.json, or $IHN_WEIGHTS_DIR/registry.json when set.
-    A model without weights cannot be used with --model yet (train it, or pass --weights FILE).
+    A model without weights cannot be used with --model (train it, or pass --weights FILE).
     """
     from ..weights import list_models
 
-    rows = [
-        {
-            "name": name,
-            "trained": bool(entry.get("file")),
-            "accuracy": entry.get("accuracy") or {},
-            "description": entry.get("description") or "",
-        }
-        for name, entry in list_models().items()
-    ]
+    rows = [_row(name, entry) for name, entry in list_models().items()]
     if as_json:
         echo_json(rows)
         return
-    table = [("NAME", "TRAINED", "ACCURACY", "DESCRIPTION")]
-    table += [(r["name"], "yes" if r["trained"] else "no", _accuracy(r["accuracy"]), r["description"]) for r in rows]
-    widths = [max(len(row[i]) for row in table) for i in range(3)]
+    table = [("NAME", "SCALES", "TRAINED", "VAL MACE")]
+    table += [(r["name"], str(r["scales"] or "-"), "yes" if r["trained"] else "no", _mace(r)) for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
     for row in table:
-        click.echo(("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) + "  " + row[3]).rstrip())
+        click.echo("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
 
 
-def _accuracy(acc: dict) -> str:
-    """``{"val_mace": 1.234, ...}`` -> ``"val_mace=1.23, ..."``; ``"-"`` when there is none."""
-    if not acc:
+def _row(name: str, entry: dict) -> dict:
+    config = entry.get("config") or {}
+    return {
+        "name": name,
+        "scales": config.get("scales"),
+        "mask": bool(config.get("mov")),
+        "trained": bool(entry.get("file")),
+        "file": entry.get("file"),
+        "sha256": entry.get("sha256"),
+        "config": config,
+        "accuracy": entry.get("accuracy") or {},
+        "description": entry.get("description") or "",
+        "provenance": entry.get("provenance") or {},
+    }
+
+
+def _mace(row: dict) -> str:
+    """``"0.51 px"`` from the registry's ``val_mace_px``; ``"-"`` when it has none.
+
+    A model with an inlier mask records it on pairs with moving objects, the pairs it is made for.
+    """
+    mace = row["accuracy"].get("val_mace_px")
+    if not isinstance(mace, (int, float)):
         return "-"
-    return ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in acc.items())
+    return f"{mace:.2f} px" + (" with moving objects" if row["mask"] else "")
