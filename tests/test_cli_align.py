@@ -96,7 +96,7 @@ def test_overlay_styles_are_the_library_pictures(pair, weights):
 
     r = _align([*pair, "--overlay-style", "checker"], weights)
     assert r.exit_code == 2
-    assert r.stderr.endswith("Error: --overlay-style needs --overlay FILE\n")
+    assert r.stderr == "Error: --overlay-style needs --overlay FILE (see 'main align --help')\n"
     assert r.stdout == ""
 
 
