@@ -44,7 +44,7 @@ def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, 
     as the identity and as a failure. Errors are the average corner error (ACE) in target pixels.
 
     \b
-      ihn compare ../shared/photos/val --plot ace.png
+      ihn compare my_photos/ --methods ihn-1s,ihn-2s,sift --plot cdf.png
       ihn compare --gt pairs.tsv --methods ihn-2s,sift --json
     """
     from .. import evaluate as E
