@@ -215,3 +215,39 @@ def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch
     # Written at full size: -o is at the target's size, warped from the full source.
     r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "-o", "w.png"])
     assert r.exit_code == 0 and cv2.imread("w.png").shape == (300, 400, 3)
+
+
+# ----------------------------------------------------------------------------------------------
+# warp and matrices
+
+
+def test_warp_matrix_edge_cases(pair, tmp_path):
+    deep = "[" * 100000 + "]" * 100000
+    r = ihn(["warp", "a.png", "--matrix", "-", "-o", "w.png"], input=deep)
+    assert r.exit_code == 5
+    assert r.stderr == "Error: matrix '<stdin>' is not a 3x3 matrix: its JSON is nested too deeply\n"
+    (tmp_path / "deep.json").write_text(deep)
+    from ihn_cli.errors import MatrixError
+    from ihn_cli.homography_files import read_homography
+
+    with pytest.raises(MatrixError, match="nested too deeply"):
+        read_homography(tmp_path / "deep.json")
+    # A scaled identity is the identity, however large the scale.
+    r = ihn(["warp", "a.png", "--matrix", "-", "-o", "w.png"], input="[[1e300, 0, 0], [0, 1e300, 0], [0, 0, 1e300]]")
+    assert r.exit_code == 0, r.stderr
+    assert np.array_equal(cv2.imread("w.png"), cv2.imread("a.png"))
+    r = ihn(["warp", "a.png", "--matrix", "-", "-o", "w.png"], input="[[1e300, 0, 0], [0, 1, 0], [0, 0, 1]]")
+    assert r.exit_code == 5
+    assert r.stderr == "Error: matrix '<stdin>': homography is singular or ill-conditioned (not invertible)\n"
+
+
+def test_warp_size_out_of_range_is_usage_and_output_is_not_the_source(pair):
+    ident = "[[1, 0, 0], [0, 1, 0], [0, 0, 1]]"
+    r = ihn(["warp", "a.png", "--matrix", "-", "-o", "w.png", "--size", "100000x10"], input=ident)
+    assert r.exit_code == 2
+    assert r.stderr == ("Error: Invalid value for --size: invalid size '100000x10': each side must be at most 32767 "
+                        "(see 'main warp --help')\n")
+    before = open("a.png", "rb").read()
+    r = ihn(["warp", "a.png", "--matrix", "-", "-o", "./a.png"], input=ident)
+    assert r.exit_code == 4 and "it is the input image 'a.png'" in r.stderr
+    assert open("a.png", "rb").read() == before

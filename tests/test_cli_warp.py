@@ -79,7 +79,7 @@ def test_ndjson_first_line_and_stdin(here):
         ("[[1, 0], [0, 1]]", "matrix '<stdin>': homography must be 3x3, got shape (2, 2)"),
         ('[["1", 0, 0], [0, 1, 0], [0, 0, 1]]', "matrix '<stdin>' is not a 3x3 list of numbers"),
         ("[[1, 0, 0], [0, 1, 0], [0, 0, NaN]]", "matrix '<stdin>': homography has non-finite entries (NaN or inf)"),
-        ("[[1, 2, 3], [2, 4, 6], [0, 0, 1]]", "matrix '<stdin>': homography is singular (not invertible)"),
+        ("[[1, 2, 3], [2, 4, 6], [0, 0, 1]]", "matrix '<stdin>': homography is singular or ill-conditioned (not invertible)"),
         ('{"homography": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "target_size": [0, 5]}',
          "matrix '<stdin>': target_size must be [width, height] in pixels"),
     ],

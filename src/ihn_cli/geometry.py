@@ -276,7 +276,7 @@ def corner_error(H_est, H_gt, h: int, w: int):
 DEFECTS = {
     "shape": "is not a 3x3 matrix",
     "non-finite": "has non-finite entries (NaN or inf)",
-    "singular": "is singular (not invertible)",
+    "singular": "is singular or ill-conditioned (not invertible)",
     "horizon": "is degenerate (the horizon crosses the source image)",
     "flip": "is degenerate (it flips the source over)",
     "collapse": "is degenerate (the source collapses to a point)",
@@ -297,8 +297,8 @@ def homography_defect(H, src_wh=None) -> str | None:
     Returns:
         None, or a key of :data:`DEFECTS`:
 
-        * ``shape``, ``non-finite``, ``singular`` (smallest / largest singular value below
-          1e-12): what any warp needs.
+        * ``shape``, ``non-finite``, ``singular`` (singular or ill-conditioned: smallest / largest
+          singular value of ``H / max|H|`` below 1e-12): what any warp needs.
         * with ``src_wh``: ``horizon``: ``w`` (the homogeneous coordinate) changes sign between
           the four corners, so part of the source lands behind the camera or at infinity; as w is
           affine in ``(x, y)``, one sign at the corners is one sign on the whole image (``H`` is
@@ -312,8 +312,13 @@ def homography_defect(H, src_wh=None) -> str | None:
         return "shape"
     if not np.all(np.isfinite(a)):
         return "non-finite"
-    s = np.linalg.svd(a, compute_uv=False)
-    if s[0] == 0 or s[-1] / s[0] < _SINGULAR_RATIO:
+    # Judged on H / max|H| (H's scale does not matter): entries of 1e300 neither overflow the
+    # SVD nor read as singular.
+    peak = np.abs(a).max()
+    if peak == 0:
+        return "singular"
+    s = np.linalg.svd(a / peak, compute_uv=False)
+    if s[-1] / s[0] < _SINGULAR_RATIO:
         return "singular"
     if src_wh is None:
         return None

@@ -117,6 +117,8 @@ def _read_json(text: str, p: Path) -> np.ndarray:
         obj = json.loads(text)
     except ValueError as e:
         raise MatrixError(f"{where} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise MatrixError(f"{where} is not a 3x3 matrix: its JSON is nested too deeply") from None
     return json_homography(obj, where)[0]
 
 
@@ -170,14 +172,17 @@ def parse_matrix(text: str, name: str = "<stdin>") -> tuple[np.ndarray, dict]:
     if not text:
         raise MatrixError(f"{where} is empty")
     try:
-        obj = json.loads(text)
-    except ValueError:
-        # NDJSON (ihn align --batch): use its first line.
-        first = text.splitlines()[0]
         try:
-            obj = json.loads(first)
-        except ValueError as e:
-            raise MatrixError(f"{where} is not JSON: {e}") from None
+            obj = json.loads(text)
+        except ValueError:
+            # NDJSON (ihn align --batch): use its first line.
+            first = text.splitlines()[0]
+            try:
+                obj = json.loads(first)
+            except ValueError as e:
+                raise MatrixError(f"{where} is not JSON: {e}") from None
+    except RecursionError:  # e.g. [[[[...]]]] 100000 deep
+        raise MatrixError(f"{where} is not a 3x3 matrix: its JSON is nested too deeply") from None
     rows, sizes = json_homography(obj, where)
     try:
         return check_homography(rows), sizes

@@ -29,9 +29,10 @@ _SIZE_RE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
 
 def check_homography(H) -> np.ndarray:
     """``H`` as a float64 ``(3, 3)`` array, or :class:`MatrixError` when it cannot be warped with:
-    a wrong shape, non-finite entries, or singular (:func:`ihn_cli.geometry.homography_defect`).
+    a wrong shape, non-finite entries, or singular or ill-conditioned (:func:`ihn_cli.geometry.homography_defect`).
 
     Accepts anything ``np.asarray`` takes (lists, numpy, CPU torch tensors).
+    A matrix with entries far from 1 (beyond 1e8 or 1e-8) comes back scaled by a power of two.
     """
     try:
         a = np.asarray(H, dtype=np.float64)
@@ -42,6 +43,11 @@ def check_homography(H) -> np.ndarray:
         raise MatrixError(f"homography must be 3x3, got shape {a.shape}")
     if defect is not None:
         raise MatrixError(f"homography {geo.DEFECTS[defect]}")
+    peak = np.abs(a).max()
+    if not 1e-8 <= peak <= 1e8:
+        # Scaled by a power of two (exact) to entries near 1: the same homography, which OpenCV
+        # could not use with entries of 1e300.
+        a = np.ldexp(a, -np.frexp(peak)[1])
     return a
 
 
@@ -202,4 +208,6 @@ def parse_size(text: str) -> tuple[int, int]:
     w, h = int(m.group(1)), int(m.group(2))
     if w <= 0 or h <= 0:
         raise InputError(f"invalid size '{text}': width and height must be positive")
+    if w > _MAX_SIDE or h > _MAX_SIDE:
+        raise InputError(f"invalid size '{text}': each side must be at most {_MAX_SIDE}")
     return w, h

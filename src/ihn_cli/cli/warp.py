@@ -39,7 +39,7 @@ def warp(src, matrix, output, size, like, inverse):
         raise click.UsageError("--size and --like are mutually exclusive")
     if src == "-" and matrix == "-":
         raise click.UsageError("SRC and --matrix cannot both be '-' (stdin)")
-    check_image_output(output)
+    check_image_output(output, inputs=(src, like))
     out_wh = _parse_size(size) if size is not None else None
 
     from ..homography_files import parse_matrix
