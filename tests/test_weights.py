@@ -62,7 +62,7 @@ def test_round_trip_gives_identical_outputs(saved):
     assert info["sha256"] == sha and "state_dict" not in info
     # The file is a plain dict with float32, contiguous tensors, and no temp file was left behind.
     blob = torch.load(path, map_location="cpu", weights_only=True)
-    assert set(blob) == {"format", "version", "name", "config", "state_dict", "meta"}
+    assert set(blob) == {"format", "version", "name", "config", "state_dict", "meta", "tensors_sha256"}
     assert all(t.dtype == torch.float32 and t.is_contiguous() for t in blob["state_dict"].values())
     assert os.listdir(path.parent) == ["ihn-1s.pt"]
 

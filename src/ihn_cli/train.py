@@ -127,17 +127,54 @@ def evaluate(model, src, tgt, gt, *, iters: int, batch: int = 32, precision: str
 
 
 def _atomic_save(obj, path: str):
-    tmp = f"{path}.{os.getpid()}.tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    from .imageio import atomic_write
+
+    with atomic_write(path, "wb") as f:
+        torch.save(obj, f)
+
+
+def remove_stale_temps(ckpt_path: str) -> list[str]:
+    """Remove what interrupted checkpoint writes left next to ``ckpt_path``: ``atomic_write``'s
+    ``.checkpoint.pt.XXXXXXXX.tmp`` and the ``checkpoint.pt.<pid>.tmp`` of older runs. Returns them."""
+    from .imageio import remove_stale_temps as remove_atomic_temps
+
+    removed = remove_atomic_temps(ckpt_path)
+    folder, name = os.path.split(ckpt_path)
+    for n in os.listdir(folder or "."):
+        pid = n[len(name) + 1:-len(".tmp")] if n.startswith(name + ".") and n.endswith(".tmp") else ""
+        if pid.isdigit():
+            try:
+                os.unlink(os.path.join(folder, n))
+                removed.append(os.path.join(folder, n))
+            except OSError:
+                pass
+    removed += remove_atomic_temps(os.path.join(folder, "history.json"))
+    return removed
+
+
+# What a checkpoint holds, and the type of each entry.
+_CKPT_FIELDS = {"model": dict, "opt": dict, "sched": dict, "step": int, "torch_rng": torch.Tensor}
 
 
 def load_checkpoint(path: str) -> dict:
-    ck = torch.load(path, map_location="cpu", weights_only=True)  # never executes code from the file
-    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
-        from .errors import WeightsError
+    """Read a training checkpoint (``weights_only``: never runs code from the file).
 
+    Raises:
+        WeightsError: missing, empty, truncated, corrupt, foreign or malicious, not a checkpoint,
+        or model tensors that do not match their recorded checksum.
+    """
+    from .errors import WeightsError
+    from .weights import check_tensors, read_torch_file
+
+    ck, _ = read_torch_file(path, "checkpoint", foreign_hint="only ihn-cli training checkpoints are accepted")
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
         raise WeightsError(f"'{path}' is not an ihn-cli training checkpoint")
+    for key, kind in _CKPT_FIELDS.items():
+        if not isinstance(ck.get(key), kind) or isinstance(ck.get(key), bool):
+            raise WeightsError(f"checkpoint '{path}' is malformed: no valid \"{key}\"")
+    if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in ck["model"].items()):
+        raise WeightsError(f"checkpoint '{path}' is malformed: its model state is not tensors")
+    check_tensors(ck["model"], ck.get("model_sha256"), f"checkpoint '{path}'")
     return ck
 
 
@@ -198,7 +235,14 @@ class Trainer:
         self.step = 0
         self.history: list[dict] = []
         self.elapsed = 0.0
-        if resume and os.path.exists(self.ckpt_path):
+        if resume:
+            if not os.path.exists(self.ckpt_path):
+                from .errors import WeightsError
+
+                # A mistyped --out would otherwise start over from step 0 and lose the run.
+                raise WeightsError(f"no checkpoint to resume in '{cfg.out_dir}' ({self.ckpt_path} not found)",
+                                   hint="check --out, or start a new run without --resume")
+            remove_stale_temps(self.ckpt_path)
             self._resume()
         opts = D.PairOptions(rho=cfg.rho, photometric=cfg.photometric, blur=cfg.blur, noise=cfg.noise,
                              moving_objects=cfg.moving_objects, size=self.arch["image_size"])
@@ -234,13 +278,20 @@ class Trainer:
             # The optimiser holds state for the trainable tensors only: another set cannot continue it.
             raise ModelError(f"the checkpoint in '{self.cfg.out_dir}' was trained with --freeze {was or 'none'}",
                              hint="resume with the same --freeze options")
-        self.model.load_state_dict(ck["model"])
-        self.opt.load_state_dict(ck["opt"])
-        self.sched.load_state_dict(ck["sched"])
-        self.step = int(ck["step"])
-        self.history = list(ck.get("history", []))
-        self.elapsed = float(ck.get("elapsed", 0.0))
-        torch.set_rng_state(ck["torch_rng"])
+        try:
+            self.model.load_state_dict(ck["model"])
+            self.opt.load_state_dict(ck["opt"])
+            self.sched.load_state_dict(ck["sched"])
+            self.step = int(ck["step"])
+            self.history = list(ck.get("history", []))
+            self.elapsed = float(ck.get("elapsed", 0.0))
+            torch.set_rng_state(ck["torch_rng"])
+        except Exception as e:  # a checkpoint of another model or options, or damaged state
+            from .errors import WeightsError
+
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise WeightsError(f"the checkpoint in '{self.cfg.out_dir}' does not fit this run: {first}",
+                               hint="resume with the options it was started with") from None
         log.info("resumed from %s at step %d", self.ckpt_path, self.step)
 
     @property
@@ -250,15 +301,18 @@ class Trainer:
     def save_checkpoint(self):
         if not self.is_main:
             return
+        from .imageio import atomic_write
+        from .weights import tensors_sha256
+
+        state = self.model.state_dict()
         _atomic_save({
-            "format": CKPT_FORMAT, "model": self.model.state_dict(), "opt": self.opt.state_dict(),
-            "sched": self.sched.state_dict(), "step": self.step, "config": self.arch,
+            "format": CKPT_FORMAT, "model": state, "model_sha256": tensors_sha256(state),
+            "opt": self.opt.state_dict(), "sched": self.sched.state_dict(), "step": self.step, "config": self.arch,
             "train_config": json.loads(json.dumps(asdict(self.cfg))), "history": self.history,
             "elapsed": self.elapsed, "torch_rng": torch.get_rng_state(),
         }, self.ckpt_path)
-        with open(os.path.join(self.cfg.out_dir, "history.json.tmp"), "w") as f:
+        with atomic_write(os.path.join(self.cfg.out_dir, "history.json"), "w") as f:
             json.dump(self.history, f, indent=1)
-        os.replace(os.path.join(self.cfg.out_dir, "history.json.tmp"), os.path.join(self.cfg.out_dir, "history.json"))
 
     def train_step(self) -> tuple[float, float]:
         cfg = self.cfg

@@ -9,10 +9,13 @@ A weights file is ``torch.save`` of one plain dict (no classes, so it loads with
      "name": "ihn-1s",                      # the model's name
      "config": {...},                       # the build_model config (JSON-able)
      "state_dict": {key: Tensor},           # float tensors stored as float32, on the CPU
-     "meta": {...}}                         # provenance: data, steps, pairs seen, batch, hardware, ...
+     "meta": {...},                         # provenance: data, steps, pairs seen, batch, hardware, ...
+     "tensors_sha256": "<hex>"}             # tensors_sha256(state_dict), checked when loading
 
 It is self-describing, so the output of ``ihn train`` works as ``--weights FILE``. Files are
 only ever read with ``torch.load(..., weights_only=True)``: loading never runs code from the file.
+``tensors_sha256`` catches damage inside a tensor that still unpickles (zeroed bytes, a flipped
+bit); a file without it (written before the field existed) still loads.
 
 Registry
 --------
@@ -56,6 +59,9 @@ __all__ = [
     "load_weights",
     "load_named",
     "sha256_file",
+    "tensors_sha256",
+    "check_tensors",
+    "read_torch_file",
 ]
 
 FORMAT = "ihn-cli-weights"
@@ -80,6 +86,19 @@ def sha256_file(path) -> str:
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
+    return h.hexdigest()
+
+
+def tensors_sha256(state_dict: dict) -> str:
+    """A sha256 over a state dict's tensors: for each key in sorted order its name, dtype, shape
+    and raw bytes (CPU, contiguous). Equal for equal tensors, whatever file holds them."""
+    h = hashlib.sha256()
+    for key in sorted(state_dict):
+        t = state_dict[key].detach().to("cpu").contiguous()
+        h.update(f"{key}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        import torch
+
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
 
 
@@ -260,6 +279,7 @@ def save_weights(path, model, config: dict, name: str, meta: dict | None = None)
         "config": _plain(config, "config"),
         "state_dict": state,
         "meta": _plain(meta or {}, "meta"),
+        "tensors_sha256": tensors_sha256(state),
     }
     buf = io.BytesIO()
     torch.save(blob, buf)
@@ -270,24 +290,44 @@ def save_weights(path, model, config: dict, name: str, meta: dict | None = None)
 
 def _read_blob(path: Path, expected_sha256: str | None):
     """Read, verify and unpickle (weights_only) a weights file. Returns ``(blob, sha256)``."""
+    return read_torch_file(path, "weights file", expected_sha256=expected_sha256,
+                           foreign_hint="only ihn-cli weights files are accepted",
+                           corrupt=f"weights file '{path}' is corrupt or not an ihn-cli weights file")
+
+
+def read_torch_file(path, what: str, *, expected_sha256: str | None = None, foreign_hint: str = "",
+                    corrupt: str | None = None):
+    """Read and unpickle a ``torch.save`` file safely (``weights_only=True``: never runs code).
+
+    Args:
+        path: the file; what: how messages name it (``"weights file"``, ``"checkpoint"``).
+        expected_sha256: if given, the file's bytes must have this sha256 (checked first).
+        foreign_hint, corrupt: the hint for a pickle of foreign objects, the message for junk.
+    Returns:
+        ``(obj, sha256)``: the unpickled object and the sha256 of the file's bytes.
+    Raises:
+        WeightsError: missing, a directory, unreadable, checksum mismatch, empty, corrupt or
+        truncated bytes, or a pickle holding objects other than tensors and plain values.
+    """
     import torch
 
+    path = Path(path)
+    corrupt = corrupt or f"{what} '{path}' is corrupt or truncated"
     if not path.exists():
-        raise WeightsError(f"weights file '{path}' not found")
+        raise WeightsError(f"{what} '{path}' not found")
     if path.is_dir():
-        raise WeightsError(f"weights file '{path}' is a directory")
+        raise WeightsError(f"{what} '{path}' is a directory")
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise WeightsError(f"cannot read weights file '{path}': {e.strerror or e}") from None
+        raise WeightsError(f"cannot read {what} '{path}': {e.strerror or e}") from None
     digest = hashlib.sha256(data).hexdigest()
     # Check the bytes before unpickling anything, and unpickle the very bytes that were checked.
     if expected_sha256 is not None and digest != expected_sha256.strip().lower():
         raise WeightsError(
-            f"checksum mismatch for weights file '{path}'",
+            f"checksum mismatch for {what} '{path}'",
             hint=f"expected sha256 {expected_sha256[:12]}..., got {digest[:12]}...; the file is corrupt or was replaced",
         )
-    corrupt = f"weights file '{path}' is corrupt or not an ihn-cli weights file"
     # Junk bytes fed to the weights-only unpickler mostly fail as "unsupported global", which
     # would read as a malicious pickle; only bytes that look like torch data get that far.
     if not _looks_like_torch(data):
@@ -296,19 +336,19 @@ def _read_blob(path: Path, expected_sha256: str | None):
         with warnings.catch_warnings():
             # torch warns about unusual pickle protocols before refusing; the error says enough.
             warnings.simplefilter("ignore")
-            blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         # The weights-only unpickler fails alike on foreign objects and on damaged bytes; a
         # pickle that parses cleanly was refused for what it holds, anything else is corrupt.
         if _parses_as_pickle(data):
             raise WeightsError(
-                f"refused to load weights file '{path}': it holds pickled objects other than tensors",
-                hint="only ihn-cli weights files are accepted",
+                f"refused to load {what} '{path}': it holds pickled objects other than tensors",
+                hint=foreign_hint or None,
             ) from None
         raise WeightsError(corrupt) from None
     except Exception:  # torch raises RuntimeError, EOFError, ValueError, ... on bad bytes
         raise WeightsError(corrupt) from None
-    return blob, digest
+    return obj, digest
 
 
 def _looks_like_torch(data: bytes) -> bool:
@@ -354,6 +394,35 @@ def _check_blob(blob, path: Path) -> None:
         raise WeightsError(f"weights file '{path}' has no valid state_dict")
     if not isinstance(blob.get("meta", {}), dict) or not isinstance(blob.get("name", ""), str):
         raise WeightsError(f"weights file '{path}' has a malformed name or meta")
+    check_tensors(sd, blob.get("tensors_sha256"), f"weights file '{path}'")
+
+
+def check_tensors(state_dict: dict, expected: str | None, where: str) -> None:
+    """Compare :func:`tensors_sha256` of ``state_dict`` with the one its file recorded
+    (None: the file has none, nothing to check). Raises WeightsError on a mismatch."""
+    if expected is None:
+        return
+    if not isinstance(expected, str) or tensors_sha256(state_dict) != expected:
+        raise WeightsError(f"{where} is corrupt: its tensors do not match their recorded checksum",
+                           hint="the file was damaged after it was written; use an intact copy")
+
+
+# Allowed values of the integer config keys (a file's config is data, not trusted to be sane:
+# iters=0 or dim=10**9 would fail later, or allocate without bound).
+_CONFIG_RANGES = {"dim": (8, 4096), "n1": (1, 4096), "n2": (1, 4096), "radius": (1, 16), "iters": (1, 1000),
+                  "image_size": (32, 1024), "band2": (0, 64), "scales": (1, 2)}
+
+
+def _check_config(config: dict, path: Path) -> None:
+    for key, (lo, hi) in _CONFIG_RANGES.items():
+        if key not in config:
+            continue
+        v = config[key]
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise WeightsError(f"weights file '{path}' has an invalid config: {key}={v!r} (expected an integer "
+                               f"from {lo} to {hi})")
+    if "mov" in config and not isinstance(config["mov"], bool):
+        raise WeightsError(f"weights file '{path}' has an invalid config: mov={config['mov']!r} (expected true or false)")
 
 
 def _build(config: dict, path: Path):
@@ -364,6 +433,7 @@ def _build(config: dict, path: Path):
     unknown = set(config) - known
     if unknown:
         raise WeightsError(f"weights file '{path}' has a config with unknown keys: {_few(unknown)}")
+    _check_config(config, path)
     try:
         return build_model(dict(config))
     except Exception as e:  # a bad value in a file's config is the file's fault, not a crash

@@ -59,7 +59,6 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
     --resume continues exactly where the run stopped.
     """
     from ..errors import InputError
-    from ..train import TrainConfig, Trainer
 
     if pairs:
         if data:
@@ -73,10 +72,23 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
         if not os.path.isdir(d):
             raise InputError(f"not a directory: '{d}'")
     out_dir = out_dir or os.path.join("runs", model)
-    os.makedirs(out_dir, exist_ok=True)
+    if (resume or export_only) and not os.path.isdir(out_dir):
+        from ..errors import WeightsError
+
+        raise WeightsError(f"no checkpoint to resume: '{out_dir}' does not exist",
+                           hint="check --out, or start a new run without --resume")
     main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 logs and writes
-    if main_rank:
-        _setup_logging(os.path.join(out_dir, "train.log"))
+    with _run_folder(out_dir, main_rank):
+        _train(data, pairs_b, val, model, steps, batch, lr, weight_decay, alpha, iters, rho, photometric, blur,
+               noise, moving_objects, scale2_jitter, freeze, seed, precision, device, threads, out_dir, ckpt_every,
+               val_every, log_every, val_per_image, resume, init, export, arch, export_only, main_rank)
+
+
+def _train(data, pairs_b, val, model, steps, batch, lr, weight_decay, alpha, iters, rho, photometric, blur, noise,
+           moving_objects, scale2_jitter, freeze, seed, precision, device, threads, out_dir, ckpt_every, val_every,
+           log_every, val_per_image, resume, init, export, arch, export_only, main_rank):
+    from ..train import TrainConfig, Trainer
+
     cfg = TrainConfig(
         data=data, pairs_b=pairs_b, model=model, val=val, steps=steps, batch=batch, lr=lr,
         weight_decay=weight_decay, alpha=alpha, iters=iters, rho=rho, photometric=photometric, blur=blur,
@@ -117,12 +129,49 @@ def _parse_arch(items) -> dict:
     return out
 
 
-def _setup_logging(path: str):
-    log = logging.getLogger("ihn_cli")
-    log.setLevel(logging.INFO)
-    fh = logging.FileHandler(path)
-    fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    log.addHandler(fh)
+class _run_folder:
+    """The run folder for the duration of ``ihn train``: created if needed, ``train.log`` (every
+    record) in it, and warnings (skipped files, ...) on stderr too. When the command fails before a
+    checkpoint exists (bad data, bad options), what it created is removed again: no ``train.log``
+    and no folder of a run that never started."""
+
+    def __init__(self, out_dir: str, main_rank: bool):
+        self.out_dir, self.main_rank = out_dir, main_rank
+        self.log_path = os.path.join(out_dir, "train.log")
+        self.handlers = []
+
+    def __enter__(self):
+        self.created_dir = not os.path.isdir(self.out_dir)
+        os.makedirs(self.out_dir, exist_ok=True)
+        self.had_log = os.path.exists(self.log_path)
+        log = logging.getLogger("ihn_cli")
+        log.setLevel(logging.INFO)
+        if self.main_rank:
+            fh = logging.FileHandler(self.log_path)
+            fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+            err = logging.StreamHandler(sys.stderr)
+            err.setLevel(logging.WARNING)
+            err.setFormatter(logging.Formatter("Warning: %(message)s"))
+            self.handlers = [fh, err]
+            for h in self.handlers:
+                log.addHandler(h)
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        log = logging.getLogger("ihn_cli")
+        for h in self.handlers:
+            log.removeHandler(h)
+            h.close()
+        failed = kind is not None and not (issubclass(kind, SystemExit) and exc.code in (0, None, 130))
+        if failed and not os.path.exists(os.path.join(self.out_dir, "checkpoint.pt")):
+            if not self.had_log and os.path.exists(self.log_path):
+                os.unlink(self.log_path)
+            if self.created_dir:
+                try:
+                    os.rmdir(self.out_dir)  # only when empty
+                except OSError:
+                    pass
+        return False
 
 
 class _progress:
