@@ -238,12 +238,13 @@ def _run_cli(args, quick: bool, tmp_path):
 def test_align_through_the_entry_point_writes_everything_and_keeps_the_status(tmp_path, quick):
     a, b = make_pair(tmp_path)
     make_weights(tmp_path / "w.pt")
-    ok = _run_cli(["align", a, b, "--weights", "w.pt", "-o", "warped.png"], quick, tmp_path)
+    # fp32 asked for: the subprocess sees the real CPU, where --precision auto may pick bf16.
+    ok = _run_cli(["align", a, b, "--weights", "w.pt", "--precision", "fp32", "-o", "warped.png"], quick, tmp_path)
     assert ok.returncode == 0, ok.stderr
     record = json.loads(ok.stdout)
     assert record["outputs"]["warped"].endswith("warped.png") and (tmp_path / "warped.png").is_file()
     assert read_rgb(tmp_path / "warped.png").shape == (H, W, 3)
-    inproc = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt")])
+    inproc = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt"), "--precision", "fp32"])
     assert record["homography"] == json.loads(inproc.stdout)["homography"]
     bad = _run_cli(["align", a, "missing.png", "--weights", "w.pt"], quick, tmp_path)
     assert (bad.returncode, bad.stdout) == (3, "")

@@ -37,6 +37,7 @@ import torch
 
 from . import confidence as conf
 from . import geometry as geo
+from . import precision as prec
 from . import refine as rf
 from .errors import EstimateError, IHNError, InputError, ModelError
 from .model.packed import pack_convolutions
@@ -46,7 +47,7 @@ __all__ = ["AlignResult", "Aligner", "INITS", "REFINES", "CONFIDENCES"]
 
 log = logging.getLogger("ihn_cli")
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = prec.PRECISIONS
 INITS = ("identity", "features", "auto")
 REFINES = ("none", "ecc")
 CONFIDENCES = conf.MODES
@@ -64,7 +65,8 @@ class AlignResult:
             confidence for this pair (in a batch, the chunk's time shared evenly among its pairs;
             reading files not included).
         mask: ``(h, w)`` float32 inlier mask in [0, 1] at the source image's size (-mov models), else None.
-        device, precision: where and how the network ran.
+        device, precision: where and how the network ran; precision_reason: why that precision
+            (``auto`` resolves per device, see :mod:`ihn_cli.precision`).
         init: ``{"mode", "used", "inliers", "motion_px"}``: the init asked for, the one used
             (``identity`` or ``features``), the feature estimate's RANSAC inliers and its corner
             motion in px of the 128 frame (None where the features were not run or found nothing).
@@ -85,6 +87,7 @@ class AlignResult:
     mask: np.ndarray | None = field(default=None, repr=False)
     device: str = "cpu"
     precision: str = "fp32"
+    precision_reason: str = "asked for"
     init: dict = field(default_factory=lambda: _init_info("identity"))
     refined: bool = False
     refine_status: str = "off"
@@ -117,6 +120,7 @@ class AlignResult:
             "target_size": [int(self.tgt_wh[0]), int(self.tgt_wh[1])],
             "device": self.device,
             "precision": self.precision,
+            "precision_reason": self.precision_reason,
             "init": dict(self.init),
             "passes": int(self.passes),
             "refined": bool(self.refined),
@@ -227,21 +231,25 @@ class Aligner:
         config: its ``build_model`` config (``image_size``, ``iters``, ``scales``, ``mov``, ...).
         name: the model's name, reported in results.
         device: ``"auto"`` (CUDA if available, else CPU), ``"cpu"`` or ``"cuda"``.
-        precision: ``"fp32"`` or ``"bf16"`` (a bf16 copy of the weights, under autocast; falls back to
-            fp32 with a logged warning where the device cannot do bf16).
+        precision: ``"auto"`` (bf16 where the device computes it natively, else fp32; see
+            :mod:`ihn_cli.precision`), ``"fp32"`` or ``"bf16"`` (a bf16 copy of the weights, under
+            autocast; falls back to fp32 with a logged warning where the device cannot do bf16 at all).
         iters: default iterations per scale (else the config's ``iters``).
         info: the weights file's info (``ihn_cli.weights.load_weights``), kept as ``self.info``.
     """
 
-    def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "fp32",
+    def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "auto",
                  iters: int | None = None, info: dict | None = None):
         if precision not in PRECISIONS:
-            raise ModelError(f"unknown precision '{precision}'", hint="use fp32 or bf16")
+            raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32 or bf16")
         self.device = _resolve_device(device)
+        choice = prec.choose(precision, self.device.type, device_index=self.device.index)
+        precision = choice.precision
         if precision == "bf16" and not _bf16_supported(self.device):
             log.warning("bf16 is not supported on this %s; using fp32", self.device.type)
+            choice = prec.Choice("fp32", f"bf16 is not supported on this {self.device.type}")
             precision = "fp32"
-        self.precision = precision
+        self.precision, self.precision_reason = precision, choice.reason
         self.config = dict(config)
         self.name = name
         self.info = info or {}
@@ -259,7 +267,7 @@ class Aligner:
             pack_convolutions(self.model)
 
     @classmethod
-    def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "fp32",
+    def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "auto",
                         iters: int | None = None) -> "Aligner":
         """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
 
@@ -272,7 +280,7 @@ class Aligner:
         return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info)
 
     @classmethod
-    def from_file(cls, path, *, device="auto", precision: str = "fp32", iters: int | None = None) -> "Aligner":
+    def from_file(cls, path, *, device="auto", precision: str = "auto", iters: int | None = None) -> "Aligner":
         """A weights file (e.g. the output of ``ihn train``). Raises WeightsError for a bad file."""
         from .weights import load_weights
 
@@ -342,6 +350,7 @@ class Aligner:
         return AlignResult(
             tgt_H_src=H, src_wh=tuple(src_wh), tgt_wh=tuple(tgt_wh), model=self.name, iters=iters, scales=scales,
             elapsed_ms=elapsed_ms, mask=mask, device=self.device.type, precision=self.precision,
+            precision_reason=self.precision_reason,
         )
 
     def _initial(self, a_gray: np.ndarray, b_gray: np.ndarray, mode: str):

@@ -22,6 +22,7 @@ import torch
 
 from . import data as D
 from .model import PRESETS, build_model
+from .precision import choose as choose_precision
 
 log = logging.getLogger("ihn_cli")
 
@@ -49,7 +50,7 @@ class TrainConfig:
     scale2_jitter: float = 0.0  # px; 2 scales: perturb the scale-1 estimate scale 2 starts from (IHN.forward)
     freeze: list = field(default_factory=list)  # parameter-name prefixes (or "scale1") kept fixed
     seed: int = 0
-    precision: str = "bf16"  # bf16 | fp32
+    precision: str = "auto"  # auto | bf16 | fp32 (auto: bf16 where the device computes it natively)
     device: str = "cpu"
     threads: int = 0  # 0: torch's default
     out_dir: str = "runs/ihn-1s"
@@ -203,6 +204,9 @@ class Trainer:
         if self.world > 1 and cfg.device.startswith("cuda"):
             cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
         self.device = torch.device(cfg.device)
+        choice = choose_precision(cfg.precision, self.device.type, device_index=self.device.index)
+        cfg.precision, self.precision_reason = choice.precision, choice.reason
+        log.info("precision %s (%s)", choice.precision, choice.reason)
         if self.world > 1 and not torch.distributed.is_initialized():
             # Launched by torchrun: gloo on CPU, nccl on GPU.
             torch.distributed.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
@@ -405,7 +409,7 @@ class Trainer:
             "pairs_seen": self.step * cfg.batch * self.world, "processes": self.world, "lr": cfg.lr, "schedule": f"one-cycle, {cfg.steps} steps",
             "rho": cfg.rho, "photometric": cfg.photometric, "moving_objects": cfg.moving_objects,
             "scale2_jitter": cfg.scale2_jitter, "freeze": list(cfg.freeze),
-            "precision": cfg.precision, "hardware": hardware(), "train_seconds": round(self.elapsed),
+            "precision": cfg.precision, "precision_reason": self.precision_reason, "hardware": hardware(), "train_seconds": round(self.elapsed),
             "val_mace": vals[-1] if vals else None, "init": cfg.init,
             "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }

@@ -100,10 +100,11 @@ def device_option(f):
 def precision_option(f):
     return click.option(
         "--precision",
-        type=click.Choice(["fp32", "bf16"]),
-        default="fp32",
+        type=click.Choice(["auto", "fp32", "bf16"]),
+        default="auto",
         show_default=True,
-        help="Numeric precision of the network: bf16 autocast is faster on GPUs and on CPUs with AMX/AVX512-BF16.",
+        help="Numeric precision of the network: auto = bf16 where the device computes it natively "
+        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32.",
     )(f)
 
 

@@ -202,6 +202,7 @@ def result_record(source: str, target: str, result, outputs: dict) -> dict:
         "elapsed_ms": round(d["elapsed_ms"], 3),
         "device": d["device"],
         "precision": d["precision"],
+        "precision_reason": d["precision_reason"],
         **{k: d[k] for k in ("init", "passes", "refined", "refine_status", "confidence")},
         "outputs": outputs,
     }

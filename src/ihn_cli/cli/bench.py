@@ -67,6 +67,7 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         "config": aligner.config,
         "device": aligner.device.type,
         "precision": aligner.precision,
+        "precision_reason": aligner.precision_reason,
         "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()},
         "iters": int(run_iters),
         "pairs": len(pairs),
@@ -127,7 +128,7 @@ def _table(r: dict) -> None:
     console = Console(stderr=True)
     th = r["threads"]
     console.print(f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']}), {r['iters']} iterations")
-    console.print(f"{r['device']} {r['precision']}, threads torch {th['torch']} / opencv {th['opencv']}; "
+    console.print(f"{r['device']} {r['precision']} ({r['precision_reason']}), threads torch {th['torch']} / opencv {th['opencv']}; "
                   f"{r['pairs']} pairs 128x128 from {r['pairs_from']} after {r['warmup']} warm-up")
     t = Table(title="one pair at a time", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for col in ("method", "fps", "median ms", "p90 ms", "min ms"):

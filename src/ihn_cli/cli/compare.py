@@ -80,6 +80,7 @@ def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, 
             **pairs.info,
             "device": ihn.device.type if ihn is not None else None,
             "precision": ihn.precision if ihn is not None else None,
+            "precision_reason": ihn.precision_reason if ihn is not None else None,
             "methods": results,
             "plot": plot,
         })

@@ -34,7 +34,9 @@ import click
                    "encoder.unit2. encoder.proj_q. (what only the 1/4 scale uses); 'scale1' = those and "
                    "the shared stem and first unit.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--precision", type=click.Choice(["bf16", "fp32"]), default="bf16", show_default=True)
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
+              help="auto = bf16 where the device computes it natively (GPUs from Ampere on, CPUs with "
+                   "AMX-BF16 or AVX512-BF16), else fp32.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @click.option("--threads", type=click.IntRange(0), default=0, help="Torch CPU threads (0 = default).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,

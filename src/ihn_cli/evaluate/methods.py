@@ -46,7 +46,7 @@ METHOD_SUFFIXES = {"ecc": {"refine": "ecc"}, "features": {"init": "features"}, "
                    **{f"p{n}": {"passes": n} for n in range(2, 9)}}  # ``+p2``: two network passes
 
 
-def resolve_method(spec: str, *, device="auto", precision: str = "fp32", iters: int | None = None) -> Method:
+def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: int | None = None) -> Method:
     """A method from its name: a baseline (``sift``, ``orb``, ``magsac``), a registered model
     (``ihn-1s``, ... see ``ihn models``) or ``ihn:PATH`` (a weights file); an IHN method may end in
     ``+ecc`` (refine with ECC), ``+features`` or ``+auto`` (the ``--init`` modes), ``+p2`` .. ``+p8``
