@@ -19,6 +19,7 @@ import measure_refine as M  # noqa: E402
 
 from ihn_cli import Aligner, geometry as geo  # noqa: E402
 from ihn_cli.data import load_folder  # noqa: E402
+from ihn_cli.pipeline import NETWORK  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--weights", default="weights/ihn-1s.pt")
@@ -27,7 +28,7 @@ ap.add_argument("--per-image", type=int, default=4)
 ap.add_argument("--rhos", default="32,48,64,96")
 args = ap.parse_args()
 torch.set_num_threads(1)
-al = Aligner.from_file(args.weights, device="cpu", precision="bf16")
+al = Aligner.from_file(args.weights, device="cpu", precision="bf16", pipeline=NETWORK)
 images, _ = load_folder(args.val)
 base = [cv2.resize(im, (512, 384), interpolation=cv2.INTER_AREA) for im in images]
 S = 128

@@ -37,6 +37,7 @@ from ihn_cli import geometry as geo
 from ihn_cli import refine as rf
 from ihn_cli.api import Aligner
 from ihn_cli.model import PRESETS, build_model
+from ihn_cli.pipeline import NETWORK
 
 S = 128
 RNG_SEED = 0
@@ -471,8 +472,7 @@ def decide(ecc_summary, confident, kept) -> str:
     lines.append(f"* **`--refine ecc` is `ihn align`'s default.** With the default settings ECC lowered the "
                  f"corner error in {len(better)} of the {len(default)} settings of section 1 ("
                  + "; ".join(parts) + "). The guard's verdicts are in the last column. `--refine none` skips it; "
-                 "the library's `Aligner.align` keeps `refine=\"none\"` (the network alone, what `ihn compare` and "
-                 f"`ihn bench` measure) unless asked. gaussFiltSize {rf.GAUSS_FILT_SIZE} gave the lowest MACE of the "
+                 f"a bare model name in `ihn compare` and `ihn bench` measures the network alone. gaussFiltSize {rf.GAUSS_FILT_SIZE} gave the lowest MACE of the "
                  f"gaussFiltSize variants in {gauss_best} of the {len(settings)} settings; ECC without the pyramid "
                  f"was worse than with it in {pyr_worse} of the {len(pyr)} full-size settings.")
     lines.append("* **`--init` stays `identity` by default.** Features cost a SIFT pass on every pair and only "
@@ -509,12 +509,12 @@ def main(argv=None):
 
     images, _ = data.load_folder(args.val)
     if args.weights:
-        aligner = Aligner.from_file(args.weights, device="cpu")
+        aligner = Aligner.from_file(args.weights, device="cpu", pipeline=NETWORK)
         model_note = f"trained weights `{args.weights}`"
     else:
         torch.manual_seed(0)
         cfg = dict(PRESETS["ihn-1s"])
-        aligner = Aligner(build_model(cfg), cfg, name="ihn-1s (random init)", device="cpu")
+        aligner = Aligner(build_model(cfg), cfg, name="ihn-1s (random init)", device="cpu", pipeline=NETWORK)
         model_note = "a random-init ihn-1s (no trained weights were available)"
 
     t_start = time.perf_counter()

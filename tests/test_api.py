@@ -15,6 +15,7 @@ from ihn_cli import weights as W
 from ihn_cli.api import AlignResult, Aligner
 from ihn_cli.errors import EstimateError, InputError, ModelError
 from ihn_cli.model import PRESETS, build_model
+from ihn_cli.pipeline import DEFAULT, NETWORK, Pipeline
 
 S = 128
 # A proper, clearly non-affine homography in the 128 x 128 model frame.
@@ -77,12 +78,12 @@ def _scale(w, h):
 
 @pytest.fixture(scope="module")
 def real_aligner():
-    return Aligner(_real(), dict(PRESETS["ihn-1s"]), name="ihn-1s", device="cpu")
+    return Aligner(_real(), dict(PRESETS["ihn-1s"]), name="ihn-1s", device="cpu", pipeline=NETWORK)
 
 
 def test_model_frame_to_image_pixels():
     fake = FixedH()
-    al = Aligner(fake, dict(PRESETS["ihn-1s"]), name="fake", device="cpu")
+    al = Aligner(fake, dict(PRESETS["ihn-1s"]), name="fake", device="cpu", pipeline=NETWORK)
     src = np.full((200, 300, 3), 64, np.uint8)  # 300 wide, 200 high
     tgt = np.full((400, 150), 65535 // 4, np.uint16)  # 150 wide, 400 high, gray 16-bit
     res = al.align(src, tgt)
@@ -112,7 +113,7 @@ def test_resize_matches_opencv_pixels():
     # The preprocessing is cv2.resize, whose pixel-centre mapping is what frame_scale assumes:
     # a blob at source pixel p shows up at S_src @ p in the model frame.
     fake = FixedH()
-    al = Aligner(fake, dict(PRESETS["ihn-1s"]), device="cpu")
+    al = Aligner(fake, dict(PRESETS["ihn-1s"]), device="cpu", pipeline=NETWORK)
     src = np.zeros((256, 384), np.float32)
     cv2.circle(src, (300, 60), 12, 1.0, -1)
     al.align(src, src)
@@ -128,7 +129,7 @@ def test_align_batch_equals_align(real_aligner):
              (_img(300, 240, 5), _img(300, 240, 6))]
     one = [real_aligner.align(s, t, iters=3) for s, t in pairs]
     rec = Recorder(real_aligner.model)
-    al = Aligner(rec, real_aligner.config, name="ihn-1s", device="cpu")
+    al = Aligner(rec, real_aligner.config, name="ihn-1s", device="cpu", pipeline=NETWORK)
     many = al.align_batch(pairs, iters=3, batch_size=2)
     assert rec.n_calls == 2  # one forward per chunk
     for a, b in zip(one, many):
@@ -252,7 +253,7 @@ def test_non_finite_and_degenerate_estimates():
 
 
 def test_to_dict_is_json():
-    al = Aligner(FixedH(), dict(PRESETS["ihn-1s"]), name="fake", device="cpu")
+    al = Aligner(FixedH(), dict(PRESETS["ihn-1s"]), name="fake", device="cpu", pipeline=NETWORK)
     res = al.align(_img(200, 300, 1), _img(400, 150, 2))
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
@@ -260,7 +261,7 @@ def test_to_dict_is_json():
                       "confidence"}
     assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
     assert d["refined"] is False and d["refine_status"] == "off"
-    assert d["confidence"] is None  # the library's default: the network alone
+    assert d["confidence"] is None  # the network alone
     d = al.align(_img(200, 300, 1), _img(400, 150, 2), confidence="full").to_dict()
     assert set(d["confidence"]) == {"mode", "score", "ncc", "ncc_highpass", "overlap", "fb_error_px"}
     assert d["confidence"]["mode"] == "full" and isinstance(d["confidence"]["fb_error_px"], float)
@@ -317,7 +318,7 @@ def test_passes_compose_and_stop_when_the_agreement_drops():
     step = np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]])
     tgt = cv2.warpAffine(src, np.float64([[1, 0, 6], [0, 1, 0]]), (128, 128), borderMode=cv2.BORDER_REFLECT)
     net = FixedH(step)
-    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu")
+    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu", pipeline=NETWORK)
     one = al.align(src, tgt)
     assert one.passes == 1 and len(net.calls) == 1
     np.testing.assert_allclose(one.tgt_H_src[0, 2], 2.0, atol=1e-4)
@@ -330,3 +331,33 @@ def test_passes_compose_and_stop_when_the_agreement_drops():
     for bad in (0, 9, 2.5, True):
         with pytest.raises(InputError, match="passes"):
             al.align(src, tgt, passes=bad)
+
+
+def test_default_pipeline_is_ihn_aligns():
+    # One set of defaults: a library user gets what `ihn align` runs (two passes, ECC, a confidence).
+    from ihn_cli.cli.align import align as align_command
+    from ihn_cli.pipeline import REFINES
+
+    options = {p.name: p for p in align_command.params}
+    assert {k: options[k].default for k in ("init", "passes", "refine", "confidence")} == DEFAULT.as_dict()
+    assert list(options["refine"].type.choices) == list(REFINES)  # a new mode reaches the CLI by itself
+
+    src = _img(128, 128, 5)
+    tgt = cv2.warpAffine(src, np.float64([[1, 0, 6], [0, 1, 0]]), (128, 128), borderMode=cv2.BORDER_REFLECT)
+    net = FixedH(np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]]))
+    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu")
+    assert al.pipeline == DEFAULT
+    res = al.align(src, tgt)
+    assert len(net.calls) == DEFAULT.passes and res.passes == 2
+    assert res.refine_status != "off" and res.confidence is not None and res.confidence.mode == "fast"
+    # ECC finishes what two 2 px passes started: the 6 px shift.
+    np.testing.assert_allclose(res.tgt_H_src, [[1, 0, 6], [0, 1, 0], [0, 0, 1]], atol=0.05)
+    # Steps given to align override the aligner's pipeline; the aligner's own can be set once.
+    net.calls.clear()
+    assert al.align(src, tgt, passes=1, refine="none").refine_status == "off" and len(net.calls) == 1
+    custom = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu", pipeline=DEFAULT.with_(confidence="none"))
+    assert custom.align(src, tgt).confidence is None
+    with pytest.raises(InputError, match="unknown refine 'fast'"):
+        Pipeline(refine="fast")
+    with pytest.raises(InputError, match="pipeline must be"):
+        Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu", pipeline={"passes": 1})

@@ -18,7 +18,7 @@ BENCH_FIELDS = {
     "model", "weights", "config", "device", "precision", "precision_reason", "threads", "iters", "pairs", "warmup", "pair_size",
     "pairs_from", "seed", "latency_ms", "fps", "split_ms", "batched", "peak_memory", "baseline", "ratio",
 }  # fmt: skip
-METHOD_FIELDS = ["method", "label", "kind", "n", "mace", "median", "p90", "under_1px", "under_3px", "failures",
+METHOD_FIELDS = ["method", "label", "kind", "pipeline", "n", "mace", "median", "p90", "under_1px", "under_3px", "failures",
                  "ms_per_pair"]  # fmt: skip
 
 
@@ -119,6 +119,7 @@ def test_compare_synthetic_json_and_plot(weights, image_dir, tmp_path):
     assert img is not None and img.shape == (800, 1200, 3)
     # The table on stderr.
     assert "MACE" in r.stderr and "SIFT+MAGSAC++" in r.stderr and "2 synthetic pairs" in r.stderr
+    assert "pipeline" in r.stderr and "1 pass" in r.stderr and [m["pipeline"] for m in methods] == ["1 pass"] + [None] * 3
 
 
 def test_compare_moving_objects_and_pass_suffix(weights, image_dir):
@@ -180,10 +181,17 @@ def test_compare_errors(weights, image_dir, tmp_path):
 
 def test_compare_method_suffixes(weights, image_dir):
     from ihn_cli.evaluate import resolve_method
+    from ihn_cli.pipeline import DEFAULT, NETWORK, Pipeline
 
     m = resolve_method(f"ihn:{weights}+ecc", device="cpu")
-    assert m.options == {"refine": "ecc"} and m.label == "tiny-1s+ecc" and m.aligner is not None
-    assert resolve_method(f"ihn:{weights}+features+ecc", device="cpu").options == {"init": "features", "refine": "ecc"}
+    assert m.pipeline == Pipeline(passes=1, refine="ecc", confidence="none") and m.label == "tiny-1s+ecc"
+    assert m.aligner is not None and m.options == m.pipeline.as_dict()
+    assert resolve_method(f"ihn:{weights}+features+ecc", device="cpu").pipeline == Pipeline(
+        init="features", passes=1, refine="ecc", confidence="none")
+    # A bare name is the network alone; +default is what `ihn align` runs, without the confidence.
+    assert resolve_method(f"ihn:{weights}", device="cpu").pipeline == NETWORK
+    assert resolve_method(f"ihn:{weights}+default", device="cpu").pipeline == DEFAULT.with_(confidence="none")
+    assert resolve_method(f"ihn:{weights}+default+p1", device="cpu").pipeline.describe() == "1 pass + ecc"
     with pytest.raises(ModelError, match="apply to IHN methods only"):
         resolve_method("sift+ecc")
     r = ihn(["compare", image_dir, "--methods", f"ihn:{weights},ihn:{weights}+ecc", "--pairs-per-image", 1,
@@ -191,3 +199,4 @@ def test_compare_method_suffixes(weights, image_dir):
     assert r.exit_code == 0, r.stderr
     coarse, refined = json.loads(r.stdout)["methods"]
     assert refined["label"] == "tiny-1s+ecc" and refined["n"] == coarse["n"] == 2
+    assert (coarse["pipeline"], refined["pipeline"]) == ("1 pass", "1 pass + ecc")

@@ -15,6 +15,7 @@ from ihn_cli import confidence as conf
 from ihn_cli import geometry as geo
 from ihn_cli.api import Aligner
 from ihn_cli.model import PRESETS
+from ihn_cli.pipeline import NETWORK
 from test_refine import pair_with, texture
 
 W, H = 160, 120
@@ -94,7 +95,7 @@ class TwoWay(nn.Module):
 def test_full_confidence_runs_both_directions_in_one_forward():
     Hm = geo.disp_to_H(np.array([[3.0, -2.0], [5.0, 4.0], [-6.0, 7.0], [2.0, -3.0]]), 128, 128)
     net = TwoWay(Hm)
-    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu")
+    al = Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu", pipeline=NETWORK)
     src, tgt = texture(H, W, 1), texture(H, W, 2)
     res = al.align(src, tgt, confidence="full")
     assert net.batches == [2]  # one forward, both directions

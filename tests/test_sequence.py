@@ -17,6 +17,7 @@ from ihn_cli import sequence as sq
 from ihn_cli.api import Aligner
 from ihn_cli.errors import InputError, OutputError
 from ihn_cli.model import PRESETS
+from ihn_cli.pipeline import NETWORK
 from test_refine import texture
 
 FW, FH = 96, 80  # frame size
@@ -110,7 +111,7 @@ def test_read_frames_video(frames_dir, tmp_path):
 def test_composition_exact_with_a_constant_network(frames_dir):
     Hm = geo.disp_to_H(np.array([[1.0, -0.5], [0.5, 1.0], [-1.0, 0.5], [0.5, -1.0]]), 128, 128)
     Hm = Hm.astype(np.float32).astype(np.float64)  # what the network answers, exactly
-    al = Aligner(Constant(Hm), dict(PRESETS["ihn-1s"]), device="cpu")
+    al = Aligner(Constant(Hm), dict(PRESETS["ihn-1s"]), device="cpu", pipeline=NETWORK)
     link = geo.model_to_image_H(Hm, (FW, FH), (FW, FH))
     for reference, ref in (("first", 0), ("middle", N // 2)):
         recs = list(sq.run_sequence(al, frames_dir, reference=reference, batch_size=4, confidence="none"))

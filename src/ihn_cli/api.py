@@ -10,17 +10,12 @@ Each image is converted to RGB float in [0, 1] and resized on its own to the mod
 images' own pixels with :func:`ihn_cli.geometry.model_to_image_H` (pixel centres at integer
 coordinates, as OpenCV).
 
-Around the network (see :mod:`ihn_cli.refine` and :mod:`ihn_cli.confidence`):
-
-* ``init``: ``identity`` (the network alone), ``features`` (a SIFT + RANSAC estimate pre-warps
-  the source, the network aligns the pre-warped pair, the two are composed) or ``auto``
-  (features only when they are confident and move a corner by more than 24 px of the 128 frame,
-  i.e. beyond most of the training range).
-* ``refine``: ``none`` or ``ecc`` (OpenCV's ECC from the network's estimate, at the images' own
-  resolution capped at 1024 px, with a guard that keeps the network's answer when ECC fails,
-  diverges or lowers the photometric agreement).
-* ``confidence``: ``none``, ``fast`` (photometric agreement, ncc) or ``full`` (ncc and the
-  forward-backward error; both directions go through the network in one batch).
+Around the network, the steps of a :class:`ihn_cli.pipeline.Pipeline` (``init``, ``passes``,
+``refine``, ``confidence``; see :mod:`ihn_cli.pipeline`). An aligner runs
+:data:`ihn_cli.pipeline.DEFAULT` unless told otherwise, the same as ``ihn align``: two network
+passes, ECC refinement at the images' own resolution (capped at 1024 px, kept only when it
+converges and raises the photometric agreement) and a fast confidence score.
+``Aligner(..., pipeline=NETWORK)`` or ``align(..., passes=1, refine="none")`` gives the network alone.
 """
 
 from __future__ import annotations
@@ -39,18 +34,16 @@ from . import confidence as conf
 from . import geometry as geo
 from . import precision as prec
 from . import refine as rf
+from .pipeline import CONFIDENCES, DEFAULT, INITS, NETWORK, REFINES, Pipeline
 from .errors import EstimateError, IHNError, InputError, ModelError
 from .model.packed import pack_convolutions
 from .photometric import ncc
 
-__all__ = ["AlignResult", "Aligner", "INITS", "REFINES", "CONFIDENCES"]
+__all__ = ["AlignResult", "Aligner", "Pipeline", "INITS", "REFINES", "CONFIDENCES"]
 
 log = logging.getLogger("ihn_cli")
 
 PRECISIONS = prec.PRECISIONS
-INITS = ("identity", "features", "auto")
-REFINES = ("none", "ecc")
-CONFIDENCES = conf.MODES
 
 
 @dataclass
@@ -137,12 +130,6 @@ def _init_info(mode: str) -> dict:
     return rf.choose_init(None, mode, (1, 1), (1, 1))[1]
 
 
-def _check_choice(value, choices, what: str) -> str:
-    if value not in choices:
-        raise InputError(f"unknown {what} {value!r}", hint="use " + ", ".join(choices))
-    return value
-
-
 def _resolve_device(device) -> torch.device:
     if device is None or str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -172,15 +159,6 @@ def _check_iters(iters) -> int:
     if iters < 1:
         raise InputError("iters must be >= 1")
     return int(iters)
-
-
-MAX_PASSES = 8
-
-
-def _check_passes(passes) -> int:
-    if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not 1 <= passes <= MAX_PASSES:
-        raise InputError(f"passes must be an integer from 1 to {MAX_PASSES}, not {passes!r}")
-    return int(passes)
 
 
 def _read(img, what: str):
@@ -215,6 +193,38 @@ def _resize(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(rgb, (size, size), interpolation=interp)
 
 
+@dataclass
+class _Pair:
+    """One pair on its way through :meth:`Aligner._run`.
+
+    Attributes:
+        index: its position in the caller's list.
+        src, tgt: ``(h, w, 3)`` float32 RGB in [0, 1], at the images' own size.
+        src_gray, tgt_gray: ``(h, w)`` float32 gray copies, for the steps around the network (None
+            when the pipeline has none).
+        pre: the feature start's ``tgt_H_src`` that pre-warps the source, or None.
+        init: the result's ``init`` record (see :class:`AlignResult`).
+        result: the answer so far, None until the network has answered (or when it failed).
+    """
+
+    index: int
+    src: np.ndarray
+    tgt: np.ndarray
+    src_gray: np.ndarray | None = None
+    tgt_gray: np.ndarray | None = None
+    pre: np.ndarray | None = None
+    init: dict = field(default_factory=lambda: _init_info("identity"))
+    result: AlignResult | None = None
+
+    @property
+    def src_wh(self) -> tuple[int, int]:
+        return int(self.src.shape[1]), int(self.src.shape[0])
+
+    @property
+    def tgt_wh(self) -> tuple[int, int]:
+        return int(self.tgt.shape[1]), int(self.tgt.shape[0])
+
+
 # ----------------------------------------------------------------------------------------------
 # the predictor
 
@@ -236,10 +246,12 @@ class Aligner:
             autocast; falls back to fp32 with a logged warning where the device cannot do bf16 at all).
         iters: default iterations per scale (else the config's ``iters``).
         info: the weights file's info (``ihn_cli.weights.load_weights``), kept as ``self.info``.
+        pipeline: the steps around the network that :meth:`align` runs unless told otherwise
+            (:data:`ihn_cli.pipeline.DEFAULT`, the same as ``ihn align``'s).
     """
 
     def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "auto",
-                 iters: int | None = None, info: dict | None = None):
+                 iters: int | None = None, info: dict | None = None, pipeline: Pipeline = DEFAULT):
         if precision not in PRECISIONS:
             raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32 or bf16")
         self.device = _resolve_device(device)
@@ -256,6 +268,9 @@ class Aligner:
         self.image_size = int(self.config.get("image_size", 128))
         self.max_scales = int(self.config.get("scales", 1))
         self.iters = _check_iters(iters if iters is not None else self.config.get("iters", 6))
+        if not isinstance(pipeline, Pipeline):
+            raise InputError(f"pipeline must be an ihn_cli.pipeline.Pipeline, not {type(pipeline).__name__}")
+        self.pipeline = pipeline
         if precision == "bf16":
             # bf16 weights rather than autocast alone: autocast re-casts every convolution's fp32
             # weights at every call, six times per estimator. A copy, so the caller's model is untouched.
@@ -268,7 +283,7 @@ class Aligner:
 
     @classmethod
     def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "auto",
-                        iters: int | None = None) -> "Aligner":
+                        iters: int | None = None, pipeline: Pipeline = DEFAULT) -> "Aligner":
         """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
 
         Raises ModelError for an unknown or untrained name, WeightsError for a bad file.
@@ -277,17 +292,20 @@ class Aligner:
 
         dev = _resolve_device(device)
         model, info = load_named(name, device=dev)
-        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info)
+        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info,
+                   pipeline=pipeline)
 
     @classmethod
-    def from_file(cls, path, *, device="auto", precision: str = "auto", iters: int | None = None) -> "Aligner":
+    def from_file(cls, path, *, device="auto", precision: str = "auto", iters: int | None = None,
+                  pipeline: Pipeline = DEFAULT) -> "Aligner":
         """A weights file (e.g. the output of ``ihn train``). Raises WeightsError for a bad file."""
         from .weights import load_weights
 
         dev = _resolve_device(device)
         model, info = load_weights(path, device=dev)
         name = info.get("name") or Path(path).stem
-        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info)
+        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info,
+                   pipeline=pipeline)
 
     # ------------------------------------------------------------------------------------------
 
@@ -300,15 +318,13 @@ class Aligner:
             raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
         return iters, int(scales)
 
-    def _options(self, init, refine, confidence) -> tuple[str, str, str]:
-        return (_check_choice(init, INITS, "init"), _check_choice(refine, REFINES, "refine"),
-                _check_choice(confidence, CONFIDENCES, "confidence"))
+    def _pipeline(self, init, passes, refine, confidence) -> Pipeline:
+        """This aligner's pipeline with the steps given (None = this aligner's own)."""
+        return self.pipeline.with_(init=init, passes=passes, refine=refine, confidence=confidence)
 
-    def _prepare(self, src, tgt):
-        """Two image arrays -> (src ``(h, w, 3)`` float32 RGB in [0, 1], tgt, src_wh, tgt_wh)."""
-        a = _rgb(src, "source")
-        b = _rgb(tgt, "target")
-        return a, b, (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
+    def _prepare(self, i: int, src, tgt) -> "_Pair":
+        """Two image arrays -> a :class:`_Pair` (RGB float32 in [0, 1]); bad arrays -> InputError."""
+        return _Pair(i, _rgb(src, "source"), _rgb(tgt, "target"))
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
         """``(h, w, 3)`` float32 RGB -> ``(3, S, S)`` tensor, the network's input."""
@@ -377,87 +393,92 @@ class Aligner:
         res.tgt_H_src, res.src_wh = H, tuple(src_wh)
         return res
 
-    def _more_passes(self, items, grays, tgt_tensors, coarse, passes, iters, scales):
+    def _more_passes(self, pairs: list, tgt_tensors: dict, passes: int, iters, scales) -> None:
         """Passes 2..``passes``: the network again on the source re-warped by the current estimate,
         composed with it. A pass is kept only where it does not lower the photometric agreement
         (NCC on the overlap): repeated passes converge on most pairs but can run away on a few."""
-        live = [(i, a, b, a_wh, b_wh, ga, gb) for (i, a, b, a_wh, b_wh), (ga, gb) in zip(items, grays) if i in coarse]
-        score = {i: ncc(ga, gb, coarse[i].tgt_H_src, max_side=PASS_NCC_SIDE)[0] for i, *_, ga, gb in live}
+        live = [p for p in pairs if p.result is not None]
+        score = {p.index: ncc(p.src_gray, p.tgt_gray, p.result.tgt_H_src, max_side=PASS_NCC_SIDE)[0] for p in live}
         for _ in range(passes - 1):
             if not live:
                 return
-            srcs = [self._tensor(rf.prewarp(a, coarse[i].tgt_H_src, b_wh)) for i, a, b, a_wh, b_wh, _, _ in live]
-            tgts = [tgt_tensors[i] for i, *_ in live]  # the targets do not change between passes
+            srcs = [self._tensor(rf.prewarp(p.src, p.result.tgt_H_src, p.tgt_wh)) for p in live]
+            tgts = [tgt_tensors[p.index] for p in live]  # the targets do not change between passes
             H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
             kept = []
-            for k, (i, a, b, a_wh, b_wh, ga, gb) in enumerate(live):
+            for k, p in enumerate(live):
                 try:
-                    cand = self._coarse(H[k], None if mask is None else mask[k], coarse[i].tgt_H_src, a_wh, b_wh,
-                                        iters, scales)
+                    cand = self._coarse(H[k], None if mask is None else mask[k], p.result.tgt_H_src, p.src_wh,
+                                        p.tgt_wh, iters, scales)
                 except IHNError:
                     continue  # a degenerate pass: keep the previous estimate, stop this pair
-                value = ncc(ga, gb, cand.tgt_H_src, max_side=PASS_NCC_SIDE)[0]
-                if value >= score[i]:
-                    cand.passes = coarse[i].passes + 1
-                    coarse[i], score[i] = cand, value
-                    kept.append((i, a, b, a_wh, b_wh, ga, gb))
+                value = ncc(p.src_gray, p.tgt_gray, cand.tgt_H_src, max_side=PASS_NCC_SIDE)[0]
+                if value >= score[p.index]:
+                    cand.passes = p.result.passes + 1
+                    p.result, score[p.index] = cand, value
+                    kept.append(p)
             live = kept
 
-    def _run(self, items, iters, scales, init, refine, confidence, fail, passes: int = 1) -> dict:
-        """Align prepared pairs (one network forward per pass); ``items`` is ``[(i, a_rgb, b_rgb, a_wh, b_wh)]``.
+    def _run(self, pairs: list, iters, scales, pipe: Pipeline, fail) -> dict:
+        """Align prepared pairs (one network forward per pass) with the steps of ``pipe``.
 
-        Returns ``{i: AlignResult}`` for the pairs done; a pair's IHNError goes to ``fail(i, e)`` instead.
+        Returns ``{pair.index: AlignResult}`` for the pairs done; a pair's IHNError goes to
+        ``fail(index, error)`` instead.
         """
+        full = pipe.confidence == "full"
         # Grayscale copies at full size, for the steps around the network (features, ECC, confidence).
-        need_gray = init != "identity" or refine != "none" or confidence != "none" or passes > 1
-        grays = [(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY)) if need_gray
-                 else (None, None) for _, a, b, _, _ in items]
-        plans, srcs, tgts, tgt_tensors = [], [], [], {}
-        for (i, a, b, a_wh, b_wh), (ga, gb) in zip(items, grays):
-            pre, info = self._initial(ga, gb, init) if init != "identity" else (None, _init_info(init))
-            plans.append((pre, info))
-            srcs.append(self._tensor(a if pre is None else rf.prewarp(a, pre, b_wh)))
-            tgt_tensors[i] = self._tensor(b)
-            tgts.append(tgt_tensors[i])
-            if confidence == "full":  # the backward direction, in the same forward
-                srcs.append(self._tensor(b if pre is None else rf.prewarp(b, geo.invert(pre), a_wh)))
-                tgts.append(self._tensor(a))
+        if pipe != NETWORK:
+            for p in pairs:
+                p.src_gray = cv2.cvtColor(p.src, cv2.COLOR_RGB2GRAY)
+                p.tgt_gray = cv2.cvtColor(p.tgt, cv2.COLOR_RGB2GRAY)
+        srcs, tgts, tgt_tensors = [], [], {}
+        for p in pairs:
+            if pipe.init != "identity":
+                p.pre, p.init = self._initial(p.src_gray, p.tgt_gray, pipe.init)
+            else:
+                p.init = _init_info("identity")
+            srcs.append(self._tensor(p.src if p.pre is None else rf.prewarp(p.src, p.pre, p.tgt_wh)))
+            tgt_tensors[p.index] = self._tensor(p.tgt)
+            tgts.append(tgt_tensors[p.index])
+            if full:  # the backward direction, in the same forward
+                srcs.append(self._tensor(p.tgt if p.pre is None else rf.prewarp(p.tgt, geo.invert(p.pre), p.src_wh)))
+                tgts.append(self._tensor(p.src))
         H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
-        step = 2 if confidence == "full" else 1
-        coarse = {}
-        for k, ((i, a, b, a_wh, b_wh), (pre, info)) in enumerate(zip(items, plans)):
+        step = 2 if full else 1
+        for k, p in enumerate(pairs):
             j = k * step
             try:
-                coarse[i] = self._coarse(H[j], None if mask is None else mask[j], pre, a_wh, b_wh, iters, scales)
+                p.result = self._coarse(H[j], None if mask is None else mask[j], p.pre, p.src_wh, p.tgt_wh,
+                                        iters, scales)
             except IHNError as e:
-                fail(i, e)
-        if passes > 1:
-            self._more_passes(items, grays, tgt_tensors, coarse, passes, iters, scales)
+                fail(p.index, e)
+        if pipe.passes > 1:
+            self._more_passes(pairs, tgt_tensors, pipe.passes, iters, scales)
+        refiner = REFINES[pipe.refine]
         done = {}
-        for k, ((i, a, b, a_wh, b_wh), (ga, gb), (pre, info)) in enumerate(zip(items, grays, plans)):
-            j = k * step
-            if i not in coarse:
+        for k, p in enumerate(pairs):
+            res = p.result
+            if res is None:
                 continue
-            res = coarse[i]
-            res.init = info
-            if refine == "ecc":
-                r = rf.refine_ecc(ga, gb, res.tgt_H_src, src_mask=res.mask)  # -mov: moving objects ignored
+            res.init = p.init
+            if refiner is not None:
+                r = refiner(p.src_gray, p.tgt_gray, res.tgt_H_src, src_mask=res.mask)  # -mov: moving objects ignored
                 res.tgt_H_src, res.refined, res.refine_status, res.refine_detail = (
                     r.tgt_H_src, r.refined, r.status, r.detail)
             back = None
-            if confidence == "full":
+            if full:
                 try:
-                    back = self._coarse(H[j + 1], None, None if pre is None else geo.invert(pre), b_wh, a_wh,
-                                        iters, scales).tgt_H_src
+                    back = self._coarse(H[k * step + 1], None, None if p.pre is None else geo.invert(p.pre), p.tgt_wh,
+                                        p.src_wh, iters, scales).tgt_H_src
                 except IHNError:
                     back = None  # an unusable backward estimate: the forward one is not trusted (score 0)
-            if confidence != "none":
-                res.confidence = conf.assess(ga, gb, res.tgt_H_src, confidence, src_H_tgt=back)
-            done[i] = res
+            if pipe.confidence != "none":
+                res.confidence = conf.assess(p.src_gray, p.tgt_gray, res.tgt_H_src, pipe.confidence, src_H_tgt=back)
+            done[p.index] = res
         return done
 
-    def align(self, src, tgt, *, iters: int | None = None, scales: int | None = None, init: str = "identity",
-              refine: str = "none", confidence: str = "none", passes: int = 1) -> AlignResult:
+    def align(self, src, tgt, *, iters: int | None = None, scales: int | None = None, init: str | None = None,
+              refine: str | None = None, confidence: str | None = None, passes: int | None = None) -> AlignResult:
         """Estimate ``tgt_H_src`` between two images.
 
         Args:
@@ -465,25 +486,23 @@ class Aligner:
                 gray ``(h, w)``, RGB ``(h, w, 3)`` or RGBA ``(h, w, 4)``.
             iters: iterations per scale (default: the aligner's).
             scales: how many of the model's scales to run (default: all).
-            init: ``identity`` (default), ``features`` or ``auto``.
-            refine: ``none`` (default) or ``ecc``.
-            confidence: ``none`` (default), ``fast`` or ``full``.
-            passes: network passes (default 1). Each further pass runs the network on the source
+            init: ``identity``, ``features`` or ``auto``.
+            passes: network passes, 1 to 8. Each further pass runs the network on the source
                 re-warped by the estimate so far and composes the answers (coarse to fine: for
                 motion beyond the training range); a pass that lowers the NCC is dropped.
-            The defaults are the network alone (what ``ihn compare`` and ``ihn bench`` measure);
-            ``ihn align`` defaults to ``refine="ecc"`` and ``confidence="fast"``.
+            refine: a mode of :data:`ihn_cli.pipeline.REFINES` (``none``, ``ecc``).
+            confidence: ``none``, ``fast`` or ``full``.
+            The steps not given are the aligner's ``pipeline``'s (by default
+            :data:`ihn_cli.pipeline.DEFAULT`: ``passes=2, refine="ecc", confidence="fast"``, as ``ihn align``).
         Raises:
             InputError for bad images or settings, EstimateError for a non-finite or degenerate estimate.
         """
         iters, scales = self._settings(iters, scales)
-        init, refine, confidence = self._options(init, refine, confidence)
-        passes = _check_passes(passes)
+        pipe = self._pipeline(init, passes, refine, confidence)
         a, b = _read(src, "source"), _read(tgt, "target")
         t0 = time.perf_counter()
         errors = []
-        done = self._run([(0, *self._prepare(a, b))], iters, scales, init, refine, confidence,
-                         lambda i, e: errors.append(e), passes=passes)
+        done = self._run([self._prepare(0, a, b)], iters, scales, pipe, lambda i, e: errors.append(e))
         if errors:
             raise errors[0]
         res = done[0]
@@ -491,8 +510,8 @@ class Aligner:
         return res
 
     def align_batch(self, pairs, *, iters: int | None = None, scales: int | None = None, batch_size: int = 16,
-                    on_error: str = "raise", init: str = "identity", refine: str = "none",
-                    confidence: str = "none", passes: int = 1) -> list:
+                    on_error: str = "raise", init: str | None = None, refine: str | None = None,
+                    confidence: str | None = None, passes: int | None = None) -> list:
         """Align many pairs, one network forward per chunk of ``batch_size`` pairs.
 
         Args:
@@ -509,8 +528,7 @@ class Aligner:
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise InputError("batch_size must be >= 1")
         iters, scales = self._settings(iters, scales)
-        init, refine, confidence = self._options(init, refine, confidence)
-        passes = _check_passes(passes)
+        pipe = self._pipeline(init, passes, refine, confidence)
         pairs = list(pairs)
         results: list = [None] * len(pairs)
 
@@ -533,12 +551,12 @@ class Aligner:
             prepared = []
             for i, s, t in loaded:
                 try:
-                    prepared.append((i, *self._prepare(s, t)))
+                    prepared.append(self._prepare(i, s, t))
                 except IHNError as e:
                     fail(i, e)
             if not prepared:
                 continue
-            done = self._run(prepared, iters, scales, init, refine, confidence, fail, passes=passes)
+            done = self._run(prepared, iters, scales, pipe, fail)
             for i, res in done.items():
                 results[i] = res
             per_pair = (time.perf_counter() - t0) * 1000.0 / len(prepared)

@@ -38,6 +38,7 @@ import numpy as np
 
 from . import geometry as geo
 from .photometric import gray_float, highpass, ncc
+from .pipeline import CONFIDENCES
 
 __all__ = [
     "MODES",
@@ -55,7 +56,7 @@ __all__ = [
 ]
 
 #: ``none``: no confidence; ``fast``: ncc only; ``full``: ncc and the forward-backward error.
-MODES = ("none", "fast", "full")
+MODES = CONFIDENCES
 #: Long side cap, px, of the grayscale copies ncc is computed on.
 NCC_MAX_SIDE = 512
 #: The high-pass filter's sigma, px of the 128 px frame.

@@ -11,6 +11,8 @@ import json
 
 import click
 
+from ..pipeline import CONFIDENCES, DEFAULT, INITS, MAX_PASSES, REFINES
+
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -30,13 +32,6 @@ __all__ = [
 
 # The model `ihn align` uses when neither --model nor --weights is given.
 DEFAULT_MODEL = "ihn-1s"
-# `ihn align`'s defaults around the network (the library's Aligner defaults to the network alone).
-# ECC refinement improved the corner error on every set measured in docs/refine.md.
-DEFAULT_INIT = "identity"
-# Two passes: on the 240 val pairs MACE 0.78 -> 0.45 px (network alone), 0.32 -> 0.12 px with ECC.
-DEFAULT_PASSES = 2
-DEFAULT_REFINE = "ecc"
-DEFAULT_CONFIDENCE = "fast"
 
 
 def model_options(f):
@@ -127,24 +122,24 @@ def estimate_options(f):
     f = click.option(
         "--confidence",
         "confidence",
-        type=click.Choice(["none", "fast", "full"]),
-        default=DEFAULT_CONFIDENCE,
+        type=click.Choice(list(CONFIDENCES)),
+        default=DEFAULT.confidence,
         show_default=True,
         help="Confidence of the answer: fast = photometric agreement (ncc); full = also the "
         "forward-backward error (aligns both ways in one batch: twice the network's work).",
     )(f)
     f = click.option(
         "--refine",
-        type=click.Choice(["none", "ecc"]),
-        default=DEFAULT_REFINE,
+        type=click.Choice(list(REFINES)),
+        default=DEFAULT.refine,
         show_default=True,
         help="ecc: refine the network's estimate with OpenCV's ECC at the images' own resolution "
         "(capped at 1024 px), kept only when it converges and improves the agreement.",
     )(f)
     f = click.option(
         "--passes",
-        type=click.IntRange(1, 8),
-        default=DEFAULT_PASSES,
+        type=click.IntRange(1, MAX_PASSES),
+        default=DEFAULT.passes,
         show_default=True,
         metavar="N",
         help="Network passes: each further pass aligns the source re-warped by the estimate so far "
@@ -152,8 +147,8 @@ def estimate_options(f):
     )(f)
     f = click.option(
         "--init",
-        type=click.Choice(["auto", "identity", "features"]),
-        default=DEFAULT_INIT,
+        type=click.Choice(list(INITS)),
+        default=DEFAULT.init,
         show_default=True,
         help="Start for large motion: features = pre-warp with a SIFT+RANSAC estimate; auto = only "
         "when that estimate is confident and beyond the network's training range.",

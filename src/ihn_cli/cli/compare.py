@@ -14,7 +14,9 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
 @click.command()
 @click.argument("data", required=False, type=click.Path(file_okay=False), metavar="[DIR]")
 @click.option("--methods", default=DEFAULT_METHODS, show_default=True,
-              help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac.")
+              help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac. "
+              "A model alone is the network alone (one pass); suffixes add steps: +p2 (passes), +ecc, "
+              "+features, +auto, or +default (what `ihn align` runs), e.g. ihn-1s+p2+ecc.")
 @click.option("--pairs-per-image", type=click.IntRange(1, 100_000), default=10, show_default=True, metavar="N",
               help="Synthetic pairs cut from each image of DIR.")
 @click.option("--seed", type=int, default=1234, show_default=True, metavar="S",
@@ -127,10 +129,11 @@ def _table(results: list, subtitle: str) -> None:
     console = Console(stderr=True)
     console.print(subtitle)
     t = Table(box=box.SIMPLE_HEAD, pad_edge=False)
-    for col in ("method", "MACE", "median", "p90", "<1px", "<3px", "failures", "ms/pair"):
-        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
+    for col in ("method", "pipeline", "MACE", "median", "p90", "<1px", "<3px", "failures", "ms/pair"):
+        left = col in ("method", "pipeline")
+        t.add_column(col, justify="left" if left else "right", no_wrap=left)
     for r in results:
-        t.add_row(r["label"], f"{r['mace']:.2f}", f"{r['median']:.2f}", f"{r['p90']:.2f}",
+        t.add_row(r["label"], r["pipeline"] or "-", f"{r['mace']:.2f}", f"{r['median']:.2f}", f"{r['p90']:.2f}",
                   f"{100 * r['under_1px']:.1f}%", f"{100 * r['under_3px']:.1f}%", f"{r['failures']}/{r['n']}",
                   f"{r['ms_per_pair']:.2f}")
     console.print(t)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -11,51 +11,69 @@ import cv2
 import numpy as np
 
 from ..errors import EstimateError, IHNError, InputError, ModelError
+from ..pipeline import DEFAULT, MAX_PASSES, NETWORK, REFINES, Pipeline
 from .baselines import BASELINE_LABELS, BASELINES
 from .metrics import corner_errors, summarize
 from .pairs import PairSet
 
-__all__ = ["METHOD_SUFFIXES", "Method", "resolve_method", "resolve_methods", "run_method", "evaluate_methods"]
+__all__ = ["BASE_PIPELINE", "METHOD_SUFFIXES", "Method", "resolve_method", "resolve_methods", "run_method", "evaluate_methods"]
 
 
 @dataclass
 class Method:
-    """A method to evaluate: an IHN aligner or a baseline function.
+    """A method to evaluate: an IHN aligner and the steps around it, or a baseline function.
 
     Attributes:
-        spec: as given (``ihn-1s``, ``ihn:PATH``, ``sift``, ``orb``, ``magsac``).
+        spec: as given (``ihn-1s``, ``ihn-1s+p2+ecc``, ``ihn:PATH``, ``sift``, ``orb``, ``magsac``).
         label: the name in tables and plots.
         aligner: the :class:`ihn_cli.api.Aligner` of an IHN method, else None.
         estimate: a baseline's function, else None.
-        options: keyword options of ``Aligner.align_batch`` (``refine``, ``init``, ``passes``) for IHN methods.
+        pipeline: what runs around the network (IHN methods; the confidence is never computed,
+            it does not change the answer), else None.
     """
 
     spec: str
     label: str
     aligner: object = None
     estimate: Callable | None = None
-    options: dict = field(default_factory=dict)
+    pipeline: Pipeline | None = None
 
     @property
     def kind(self) -> str:
         return "ihn" if self.aligner is not None else "baseline"
 
+    @property
+    def options(self) -> dict:
+        """Keyword options of ``Aligner.align_batch`` for the pipeline (``{}`` for a baseline)."""
+        return {} if self.pipeline is None else self.pipeline.as_dict()
 
-# IHN method suffixes: ``ihn-1s+ecc`` = the network then ECC refinement; ``+features`` = SIFT start.
-METHOD_SUFFIXES = {"ecc": {"refine": "ecc"}, "features": {"init": "features"}, "auto": {"init": "auto"},
-                   **{f"p{n}": {"passes": n} for n in range(2, 9)}}  # ``+p2``: two network passes
+
+#: What a bare model name runs in a comparison: the network alone (one pass).
+BASE_PIPELINE = NETWORK.with_(confidence="none")
+#: IHN method suffixes, applied left to right on :data:`BASE_PIPELINE`: ``+p2`` two network passes,
+#: ``+ecc`` (each refinement mode of :data:`ihn_cli.pipeline.REFINES`) refinement, ``+features`` /
+#: ``+auto`` the ``--init`` modes, ``+default`` what ``ihn align`` runs (:data:`ihn_cli.pipeline.DEFAULT`).
+METHOD_SUFFIXES = {
+    **{mode: {"refine": mode} for mode in REFINES if mode != "none"},
+    "features": {"init": "features"},
+    "auto": {"init": "auto"},
+    **{f"p{n}": {"passes": n} for n in range(1, MAX_PASSES + 1)},
+    "default": {k: v for k, v in DEFAULT.as_dict().items() if k != "confidence"},
+}
 
 
 def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: int | None = None) -> Method:
     """A method from its name: a baseline (``sift``, ``orb``, ``magsac``), a registered model
-    (``ihn-1s``, ... see ``ihn models``) or ``ihn:PATH`` (a weights file); an IHN method may end in
-    ``+ecc`` (refine with ECC), ``+features`` or ``+auto`` (the ``--init`` modes), ``+p2`` .. ``+p8``
-    (network passes), e.g. ``ihn-1s+ecc``, ``ihn-1s+p2+ecc``.
+    (``ihn-1s``, ... see ``ihn models``: the network alone) or ``ihn:PATH`` (a weights file); an IHN
+    method may end in suffixes (:data:`METHOD_SUFFIXES`): ``+ecc`` (refine with ECC), ``+features``
+    or ``+auto`` (the ``--init`` modes), ``+p2`` .. ``+p8`` (network passes), ``+default`` (``ihn
+    align``'s steps), e.g. ``ihn-1s+ecc``, ``ihn-1s+p2+ecc``.
 
     Raises:
         ModelError: an unknown name, or a registered model without trained weights.
         WeightsError: a bad weights file.
     """
+
     from ..api import Aligner
 
     spec = spec.strip()
@@ -68,15 +86,17 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
     if suffixes:
         method = resolve_method(base, device=device, precision=precision, iters=iters)
         if method.aligner is None:
-            raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto, +pN apply to IHN methods only")
-        options = {k: v for suffix in suffixes for k, v in METHOD_SUFFIXES[suffix].items()}
-        return Method(spec, f"{method.label}+{'+'.join(suffixes)}", aligner=method.aligner, options=options)
+            raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto, +pN, +default apply to IHN methods only")
+        pipeline = method.pipeline
+        for suffix in suffixes:
+            pipeline = pipeline.with_(**METHOD_SUFFIXES[suffix])
+        return Method(spec, f"{method.label}+{'+'.join(suffixes)}", aligner=method.aligner, pipeline=pipeline)
     if spec.startswith("ihn:"):
         path = spec[len("ihn:"):]
         if not path:
             raise ModelError("method 'ihn:' needs a weights file: ihn:PATH")
         aligner = Aligner.from_file(path, device=device, precision=precision, iters=iters)
-        return Method(spec, Path(path).stem, aligner=aligner)
+        return Method(spec, Path(path).stem, aligner=aligner, pipeline=BASE_PIPELINE)
     from ..weights import list_models
 
     if spec not in list_models():
@@ -87,7 +107,7 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
         if "no trained weights" not in e.message:
             raise
         raise ModelError(e.message, hint="train it with `ihn train`, or name a weights file: ihn:PATH") from None
-    return Method(spec, spec, aligner=aligner)
+    return Method(spec, spec, aligner=aligner, pipeline=BASE_PIPELINE)
 
 
 def _methods_hint() -> str:
@@ -119,7 +139,7 @@ def resolve_methods(text: str, **kw) -> list[Method]:
 def _estimate_once(method: Method, src, tgt, iters) -> None:
     try:
         if method.aligner is not None:
-            method.aligner.align_batch([(src, tgt)], iters=iters, on_error="return")
+            method.aligner.align_batch([(src, tgt)], iters=iters, on_error="return", **method.options)
         else:
             method.estimate(src, tgt)
     except cv2.error:
@@ -190,8 +210,9 @@ def evaluate_methods(methods: Sequence[Method], pairs: PairSet, *, iters: int | 
     Args:
         progress_factory: ``(method) -> callback(n_done)`` for a progress display, or None.
     Returns:
-        one dict per method: ``{"method", "label", "kind", **summarize(...), "ace": [per-pair ACE]}``
-        (plus ``"batch_size"`` and ``"iters"`` for IHN methods).
+        one dict per method: ``{"method", "label", "kind", "pipeline", **summarize(...), "ace":
+        [per-pair ACE]}`` (``pipeline``: :meth:`ihn_cli.pipeline.Pipeline.describe` of an IHN method,
+        None for a baseline; plus ``"batch_size"`` and ``"iters"`` for IHN methods).
     """
     out = []
     wh = pairs.src_wh
@@ -199,7 +220,8 @@ def evaluate_methods(methods: Sequence[Method], pairs: PairSet, *, iters: int | 
         cb = progress_factory(m) if progress_factory else None
         H, failed, seconds = run_method(m, pairs, iters=iters, batch_size=batch_size, progress=cb)
         ace = corner_errors(H, pairs.H_gt, wh)
-        rec = {"method": m.spec, "label": m.label, "kind": m.kind}
+        rec = {"method": m.spec, "label": m.label, "kind": m.kind,
+               "pipeline": None if m.pipeline is None else m.pipeline.describe()}
         rec.update(summarize(ace, int(failed.sum()), seconds))
         if m.aligner is not None:
             rec["batch_size"] = int(batch_size)

@@ -1,0 +1,92 @@
+"""The steps around the network, and their defaults: one place for the library and the CLI.
+
+A :class:`Pipeline` says what runs for one pair besides the network's first pass:
+
+* ``init``: ``identity`` (none), ``features`` (a SIFT + RANSAC estimate pre-warps the source; the
+  network aligns the pre-warped pair; the two are composed) or ``auto`` (features only when they
+  are confident and move a corner beyond most of the training range).
+* ``passes``: network passes; each further pass aligns the source re-warped by the estimate so
+  far and is kept only when it does not lower the photometric agreement.
+* ``refine``: a key of :data:`REFINES`, run on the network's answer at the images' own resolution.
+* ``confidence``: ``none``, ``fast`` (photometric agreement) or ``full`` (and the
+  forward-backward error); it scores the answer and never changes it.
+
+:data:`DEFAULT` is what :meth:`ihn_cli.api.Aligner.align` and ``ihn align`` run unless told
+otherwise: the most accurate answer the shipped models give (two passes and ECC), with a
+confidence. :data:`NETWORK` is the network alone, what ``ihn bench`` times.
+
+Nothing heavy is imported here (the CLI builds its options from it before any work).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from .errors import InputError
+
+__all__ = ["INITS", "REFINES", "CONFIDENCES", "MAX_PASSES", "Pipeline", "DEFAULT", "NETWORK"]
+
+INITS = ("identity", "features", "auto")
+CONFIDENCES = ("none", "fast", "full")
+MAX_PASSES = 8
+
+
+def _ecc(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
+    from .refine import refine_ecc
+
+    return refine_ecc(src_gray, tgt_gray, tgt_H_src, src_mask=src_mask)
+
+
+#: Refinement modes: name -> ``f(src_gray, tgt_gray, tgt_H_src, *, src_mask=None) ->``
+#: :class:`ihn_cli.refine.RefineResult` (images ``(h, w)`` float32 gray at their own size; the
+#: mask an -mov model's, at the source's size, or None), or None for no refinement.
+#: A new mode is one line here; ``ihn align --refine`` and ``ihn compare``'s suffixes follow.
+REFINES = {
+    "none": None,
+    "ecc": _ecc,
+}
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """What runs around the network for one pair (see the module's docstring)."""
+
+    init: str = "identity"
+    passes: int = 2
+    refine: str = "ecc"
+    confidence: str = "fast"
+
+    def __post_init__(self):
+        for value, choices, what in ((self.init, INITS, "init"), (self.refine, tuple(REFINES), "refine"),
+                                     (self.confidence, CONFIDENCES, "confidence")):
+            if value not in choices:
+                raise InputError(f"unknown {what} {value!r}", hint="use " + ", ".join(choices))
+        p = self.passes
+        if isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= MAX_PASSES:
+            if hasattr(p, "__index__") and not isinstance(p, bool) and 1 <= int(p) <= MAX_PASSES:
+                object.__setattr__(self, "passes", int(p))  # a numpy integer
+            else:
+                raise InputError(f"passes must be an integer from 1 to {MAX_PASSES}, not {p!r}")
+
+    def with_(self, **changes) -> "Pipeline":
+        """A copy with some steps changed; a value of None keeps this pipeline's."""
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def as_dict(self) -> dict:
+        """``{"init", "passes", "refine", "confidence"}``."""
+        return asdict(self)
+
+    def describe(self) -> str:
+        """What decides the answer, for tables: e.g. ``1 pass``, ``2 passes + ecc``,
+        ``features start + 1 pass``. (The confidence is left out: it does not change the answer.)"""
+        parts = [] if self.init == "identity" else [f"{self.init} start"]
+        parts.append("1 pass" if self.passes == 1 else f"{self.passes} passes")
+        if self.refine != "none":
+            parts.append(self.refine)
+        return " + ".join(parts)
+
+
+#: The best answer by default: two network passes, ECC refinement, a fast confidence score.
+DEFAULT = Pipeline()
+#: The network alone: one pass, nothing before or after it.
+NETWORK = Pipeline(init="identity", passes=1, refine="none", confidence="none")
