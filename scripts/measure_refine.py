@@ -631,10 +631,10 @@ with another job, differences of about 10 ms are within the noise (a negative di
 {decisions}
 """
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
+    from ihn_cli.imageio import atomic_write
+
+    with atomic_write(args.out, "w") as f:
         f.write(doc)
-    os.replace(tmp, args.out)
     print(doc)
 
 

@@ -13,16 +13,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from ihn_cli import weights as W  # noqa: E402
+from ihn_cli.imageio import atomic_write  # noqa: E402
 
 
 def main() -> None:
@@ -38,10 +37,8 @@ def main() -> None:
     _, info = W.load_weights(args.run_file)  # verifies the file loads (no code executed)
     stage = dict(info["meta"])
     dest = ROOT / "weights" / f"{args.name}.pt"
-    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{args.name}.", suffix=".tmp")
-    os.close(fd)
-    shutil.copyfile(args.run_file, tmp)
-    os.replace(tmp, dest)
+    with open(args.run_file, "rb") as src, atomic_write(dest, "wb") as f:
+        shutil.copyfileobj(src, f)
     sha = W.sha256_file(dest)
 
     old = W.read_registry()["models"].get(args.name, {})
