@@ -79,10 +79,14 @@ def _read_filestorage(text: str, p: Path) -> np.ndarray:
         if not fs.isOpened():
             raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file")
         found = {}
-        for key in fs.root().keys():
-            m = _node_matrix(fs.getNode(key))
-            if m is not None and m.shape == (3, 3):
-                found[key] = m
+        try:
+            root = fs.root()
+            for key in root.keys() if root.isMap() else []:  # an empty or scalar file has no keys
+                m = _node_matrix(fs.getNode(key))
+                if m is not None and m.shape == (3, 3):
+                    found[key] = m
+        except cv2.error:
+            raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file") from None
     finally:
         fs.release()
     if not found:

@@ -110,7 +110,7 @@ def read_lines(f, max_bytes: int, idle_s: float | None) -> Iterator:
         nl = buf.find(b"\n", pos)
         if nl >= 0:
             lineno += 1
-            if skipping:
+            if skipping or nl - pos > max_bytes:
                 yield lineno, None, skipped + nl - pos
                 skipping, skipped = False, 0
             else:
