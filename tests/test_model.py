@@ -8,6 +8,7 @@ from ihn_cli import geometry as geo
 from ihn_cli.model import PRESETS, build_model
 from ihn_cli.model.corr import BandCorrVolume, CorrVolume
 from ihn_cli.model.ihn import warp_by_H
+from oracles import band_regions_reference, lookup_reference
 
 
 def n_params(m):
@@ -124,7 +125,7 @@ def test_fast_lookup_equals_grid_sample_reference():
     fs, ft = torch.randn(2, 16, 16, 16), torch.randn(2, 16, 16, 16)
     corr = CorrVolume(fs, ft, radius=4)
     coords = torch.rand(2, 2, 16, 16) * 30 - 7  # partly outside the target
-    fast, ref = corr.lookup(coords), corr.lookup_reference(coords)
+    fast, ref = corr.lookup(coords), lookup_reference(corr, coords)
     assert fast.shape == ref.shape == (2, 162, 16, 16)
     assert torch.allclose(fast, ref, atol=1e-5)
 
@@ -144,7 +145,7 @@ def test_fast_lookup_gradient_equals_reference_gradient():
 
     def grads(fast):
         v = CorrVolume(fs, ft, radius=4)
-        look = v.lookup if fast else v.lookup_reference
+        look = v.lookup if fast else (lambda c: lookup_reference(v, c))
         loss = sum((look(c) * w).sum() * (k + 1) for k, c in enumerate(coords))
         return torch.autograd.grad(loss, [fs, ft])
 
@@ -175,9 +176,9 @@ def test_band_volume_equals_all_pairs_inside_the_band(shape):
 
 
 @pytest.mark.parametrize("shape,margin", [((2, 16, 24, 24), 16), ((1, 8, 20, 28), 16), ((3, 8, 13, 9), 8),
-                                          ((1, 8, 64, 64), 16)])
+                                          pytest.param((1, 8, 64, 64), 16, marks=pytest.mark.slow)])
 def test_band_levels_equal_the_reference_build(shape, margin):
-    from ihn_cli.model.corr import band_levels, band_regions_reference, pool2, ringed
+    from ihn_cli.model.corr import band_levels, pool2, ringed
 
     torch.manual_seed(5)
     fs, ft = torch.randn(*shape, requires_grad=True), torch.randn(*shape, requires_grad=True)
@@ -203,7 +204,7 @@ def test_band_levels_equal_the_reference_build(shape, margin):
 
 
 def test_band_volume_gradient_in_bf16_matches_the_reference_build():
-    from ihn_cli.model.corr import band_levels, band_regions_reference, pool2, ringed
+    from ihn_cli.model.corr import band_levels, pool2, ringed
 
     torch.manual_seed(7)
     fs, ft = torch.randn(2, 16, 16, 16, requires_grad=True), torch.randn(2, 16, 16, 16, requires_grad=True)

@@ -230,7 +230,7 @@ class _Pair:
 
 
 PASS_NCC_SIDE = 256  # the NCC that accepts or rejects a further pass is computed at this size
-CPU_CHUNK = 4  # pairs per network forward on a CPU (measured here: 60 pairs/s at 4, 54 at 16, 45 at 1)
+CPU_CHUNK = 4  # pairs per network forward on a CPU: more spill the caches (see Aligner._forward)
 
 
 class Aligner:

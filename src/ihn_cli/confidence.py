@@ -9,7 +9,7 @@ The measurements, and a score that combines them:
 * ``ncc_highpass``: the same on high-passed copies (each minus its Gaussian blur, sigma
   :data:`HIGHPASS_SIGMA_MODEL_PX` px of the network's 128 frame, scaled to the working size).
   Photographs are dominated by low frequencies, so the plain ncc stays high for estimates that
-  are several pixels off (median 0.6 at 8 px of 128 in docs/refine.md); without them it drops
+  are several pixels off; without them it drops
   to ~0 as soon as the images are misaligned, which is what separates right from wrong.
 * ``overlap``: the overlap's share of the target's area.
 * ``fb_error_px`` (mode ``full`` only): the forward-backward error. The pair is aligned both

@@ -86,7 +86,10 @@ class Pipeline:
         return " + ".join(parts)
 
 
-#: The best answer by default: two network passes, ECC refinement, a fast confidence score.
+#: The best answer by default. A second pass sees the source already close to the target, well
+#: inside the training range, and is dropped where it does not help; ECC then refines at the images'
+#: own resolution, finer than the network's 128 px frame, guarded the same way (docs/refine.md,
+#: docs/passes.md); the fast confidence costs little and says when not to trust the answer.
 DEFAULT = Pipeline()
 #: The network alone: one pass, nothing before or after it.
 NETWORK = Pipeline(init="identity", passes=1, refine="none", confidence="none")

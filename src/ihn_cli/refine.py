@@ -75,8 +75,8 @@ MIN_LEVEL_SIDE = 160
 #: ECC's termination: at most this many iterations per level, or a correlation gain below ECC_EPS.
 ECC_ITERS = 50
 ECC_EPS = 1e-6
-#: ECC's Gaussian pre-filter (kernel size, odd; 1 = none). OpenCV's default is 5; 1 measured better
-#: on every set of docs/refine.md (5 leaves a bias of about 0.1 px on 128 px pairs).
+#: ECC's Gaussian pre-filter (kernel size, odd; 1 = none). Not OpenCV's default of 5: the blur
+#: takes away the fine detail that sets the sub-pixel answer, most on small images (docs/refine.md).
 GAUSS_FILT_SIZE = 1
 #: Divergence guard: ECC may move a corner at most this far from the start, in px of the
 #: network's 128 px frame (scaled to the target's long side: 64 px on a 1024 px target).

@@ -2,8 +2,7 @@
 
 glibc serves allocations above its mmap threshold (a few MB after warm-up) with fresh ``mmap``
 pages and returns them on free, so every forward pass page-faults its correlation volume and
-feature maps in again. Keeping freed memory in the heap avoids that: measured here, ihn-1s bf16
-at batch 1 went from about 48 to 41 ms per pair (1 thread, docs/benchmarks.md). The cost is that
+feature maps in again. Keeping freed memory in the heap avoids that (docs/benchmarks.md). The cost is that
 the process keeps its peak memory until it exits, which suits a command-line run.
 """
 

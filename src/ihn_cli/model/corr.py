@@ -32,7 +32,7 @@ class CorrVolume:
         self.taps = taps(radius, feat_s.device)
 
     def lookup(self, coords: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-        """Sample both levels around ``coords`` (fast path; equal to :meth:`lookup_reference`).
+        """Sample both levels around ``coords`` (equal to ``grid_sample``'s bilinear sampling, tested).
 
         Args:
             coords: ``(B, 2, H, W)`` projected target positions ``x'`` (x, y) in feature pixels
@@ -47,33 +47,6 @@ class CorrVolume:
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
         pos = [(centre + 0.5) / 2**i - 0.5 for i in range(len(self.levels))]  # level i's pixel-centre frame
         return _write_windows(self.levels, pos, self.taps, self.shape, out)
-
-    def lookup_reference(self, coords: torch.Tensor) -> torch.Tensor:
-        """The same as :meth:`lookup` through ``grid_sample`` (slower; kept as the test oracle).
-
-        Args:
-            coords: ``(B, 2, H, W)`` projected target positions ``x'`` (x, y) in feature pixels
-                of the finest level, one per source position.
-        Returns:
-            ``(B, 2 * (2r+1)^2, H, W)`` correlation slices, finest level first.
-        """
-        B, H, W = self.shape
-        centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 1, 1, 2).float()
-        out = []
-        r = torch.arange(-self.radius, self.radius + 1, device=coords.device, dtype=torch.float32)
-        dy, dx = torch.meshgrid(r, r, indexing="ij")
-        offsets = torch.stack([dx, dy], dim=-1).view(1, r.numel(), r.numel(), 2)
-        for i, level in enumerate(self.levels):
-            corr = level.data.float()
-            h, w = level.h, level.w
-            # Pixel centre convention: level i has position (x + 0.5) / 2^i - 0.5.
-            pos = (centre + 0.5) / 2**i - 0.5 + offsets
-            gx = 2.0 * pos[..., 0] / max(w - 1, 1) - 1.0
-            gy = 2.0 * pos[..., 1] / max(h - 1, 1) - 1.0
-            grid = torch.stack([gx, gy], dim=-1)
-            s = F.grid_sample(corr, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            out.append(s.view(B, H, W, -1))
-        return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous()
 
 
 def taps(radius: int, device) -> torch.Tensor:
@@ -250,43 +223,13 @@ class BandCorrVolume:
         return _write_windows(self.levels, pos, self.taps, self.shape, out)
 
 
-def band_regions_reference(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
-    """``(B*H*W, 1, L, L)``, ``L = tile + 2 margin``: each source pixel's ReLU correlation with its tile's
-    target region (:class:`BandCorrVolume`), by one index_select and one batched GEMM (a matrix per source tile).
-    The test oracle of :func:`band_levels`, and the build used before it (~50 MB of copies per
-    1/2-scale pair and a slow backward)."""
-    B, D, H, W = feat_s.shape
-    T, m = tile, margin // tile  # the region is (2m+1) x (2m+1) target tiles around the source tile
-    Hp, Wp = -(-H // T) * T, -(-W // T) * T  # padded to whole tiles
-    ny, nx = Hp // T, Wp // T
-    L = T + 2 * margin
-    fs = F.pad(feat_s, (0, Wp - W, 0, Hp - H))
-    ft = F.pad(feat_t, (margin, Wp - W + margin, margin, Hp - H + margin))  # zeros beyond the image
-    # Tiles: (B, D, ny, T, nx, T) -> (B*ny*nx, T*T, D) source, (B, ny+2m, nx+2m, D, T*T) target.
-    fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B * ny * nx, T * T, D) * D**-0.5
-    ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5)
-    ft = ft.reshape(B, (ny + 2 * m) * (nx + 2 * m), D, T * T)
-    # Each source tile's (2m+1)^2 target tiles, picked by one index_select (its backward is one
-    # index_add, where slicing per offset would add up (2m+1)^2 full-size gradients).
-    gy, gx = torch.meshgrid(torch.arange(ny, device=fs.device), torch.arange(nx, device=fs.device), indexing="ij")
-    oa, ob = torch.meshgrid(torch.arange(2 * m + 1, device=fs.device), torch.arange(2 * m + 1, device=fs.device),
-                            indexing="ij")
-    pick = ((gy.reshape(-1, 1) + oa.reshape(1, -1)) * (nx + 2 * m) + gx.reshape(-1, 1) + ob.reshape(1, -1))
-    nb = ft.index_select(1, pick.reshape(-1)).view(B, ny * nx, (2 * m + 1) ** 2, D, T * T)
-    nb = nb.transpose(2, 3).reshape(B * ny * nx, D, (2 * m + 1) ** 2 * T * T)
-    corr = torch.relu(torch.bmm(fs, nb)).view(B * ny * nx, T * T, (2 * m + 1) ** 2, T * T)
-    # -> (B, ny, Ty, nx, Tx, L, L): one L x L region per source pixel, row-major pixel order.
-    corr = corr.view(B, ny, nx, T, T, 2 * m + 1, 2 * m + 1, T, T).permute(0, 1, 3, 2, 4, 5, 7, 6, 8)
-    corr = corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
-    return corr
-
-
 def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int):
     """Both levels of the band volume, ringed (:func:`ringed`), fp32: ``(B*H*W, 1, L+2, L+2)`` and
     ``(B*H*W, 1, L/2+2, L/2+2)``, ``L = tile + 2 margin``.
 
-    Level 0 equals ``ringed(band_regions_reference(...))`` and level 1 ``ringed(pool2(...))`` of it,
-    values and gradients (tests). For a tile offset ``(oa, ob)`` the target tile of source tile
+    Level 0 holds each source pixel's ReLU correlation with its tile's target region, ringed, and
+    level 1 the same pooled (:func:`pool2`) and ringed; values and gradients equal a direct build of
+    the regions (tests/oracles.py). For a tile offset ``(oa, ob)`` the target tile of source tile
     ``(gy, gx)`` is ``(gy+oa, gx+ob)``: in the row-major grid of target tiles, a fixed distance from
     the source tile's index once both grids have the same row length. So each offset is one batched
     GEMM over slices of the two tile arrays, with no copy of the regions; the price is that the
@@ -328,7 +271,7 @@ class _BandVolume(torch.autograd.Function):
         prod = fs.new_empty(B, k, k, J, TT, TT)  # (b, oa, ob, j, (sy, sx), (ty, tx))
         for b, oa, ob, o, n in _offsets(B, k, gw, J, ft.shape[1]):
             torch.bmm(fs[b, :n], ft[b, o : o + n].transpose(1, 2), out=prod[b, oa, ob, :n])
-        # Zero-filled whole: writing only the ring's sides measured slower (strided writes touch the same lines).
+        # Zero-filled whole: writing only the ring's sides is slower (strided writes touch the same cache lines).
         ring = torch.zeros(B, Hp, Wp, L + 2, L + 2, device=fs.device)
         # (b, oa, ob, gy, gx, sy, sx, ty, tx) -> (b, gy, sy, gx, sx, oa, ty, ob, tx), columns gx < nx:
         # one copy reorders and converts to fp32, straight into the ring's interior.

@@ -2,8 +2,7 @@
 
 ``F.conv2d`` on CPU hands oneDNN a plain weight tensor, which it reorders into its blocked layout
 on every call. For IHN's many small convolutions (the GMA's 16x16 .. 2x2 maps, six times per pair)
-that reorder is a large share of the call: measured in bf16, batch 1, 128 channels, 3x3,
-16x16 116 -> 69 us, 8x8 81 -> 54 us, 4x4 78 -> 37 us per call. :func:`pack_convolutions` reorders
+that reorder is a large share of the call (docs/benchmarks.md). :func:`pack_convolutions` reorders
 each weight once and calls oneDNN's convolution on it directly. Inference only (no autograd through
 the reordered weight); the results equal ``F.conv2d``'s (tested).
 """
