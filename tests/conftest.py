@@ -1,5 +1,11 @@
 """Shared fixtures."""
 
+import atexit
+import shutil
+import tempfile
+from pathlib import Path
+
+import hypothesis.configuration
 import pytest
 
 
@@ -13,3 +19,25 @@ def _cpu_without_native_bf16():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(precision, "cpu_bf16_flags", lambda: [])
         yield
+
+
+ROOT = Path(__file__).resolve().parent.parent
+# Made by the tools that run the tests, not by the tests.
+_TOOLING = {".pytest_cache", ".venv", "__pycache__", ".git"}
+# Taken when pytest loads this file, before any test module is collected.
+_BEFORE = {p.name for p in ROOT.iterdir()}
+
+# Hypothesis keeps caches in ./.hypothesis: a temporary folder instead, removed at exit.
+_HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="ihn-hypothesis-")
+atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, ignore_errors=True)
+hypothesis.configuration.set_hypothesis_home_dir(_HYPOTHESIS_HOME)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _leaves_nothing_in_the_clone():
+    """The tests write under ``tmp_path`` only: a new entry at the top of the repository (``runs/``
+    from a training run without ``--out``, an output image, ``.hypothesis/``) is an error."""
+    yield
+    new = sorted({p.name for p in ROOT.iterdir()} - _BEFORE - _TOOLING)
+    if new:
+        pytest.fail(f"the tests left {', '.join(new)} in {ROOT}", pytrace=False)

@@ -124,6 +124,7 @@ def test_resize_matches_opencv_pixels():
     np.testing.assert_allclose(centroid, (_scale(384, 256) @ [300, 60, 1])[:2], atol=0.05)
 
 
+@pytest.mark.slow
 def test_align_batch_equals_align(real_aligner):
     pairs = [(_img(200, 300, 1), _img(150, 400, 2)), (_img(128, 128, 3), _img(96, 160, 4)),
              (_img(300, 240, 5), _img(300, 240, 6))]
@@ -138,6 +139,7 @@ def test_align_batch_equals_align(real_aligner):
         assert b.elapsed_ms > 0
 
 
+@pytest.mark.slow
 def test_gray_rgba_uint16_and_paths(real_aligner, tmp_path):
     rgb = _img(120, 160, 7)
     tgt = _img(100, 140, 8)
@@ -179,6 +181,7 @@ def test_bad_inputs(real_aligner, tmp_path):
         real_aligner.align_batch([(good, good)], batch_size=0)
 
 
+@pytest.mark.slow
 def test_mask_at_source_size():
     torch.manual_seed(0)
     cfg = dict(PRESETS["ihn-mov-1s"])
@@ -195,6 +198,7 @@ def test_mask_at_source_size():
     assert Aligner(FixedH(), dict(PRESETS["ihn-1s"]), device="cpu").align(_img(64, 64, 1), _img(64, 64, 2)).mask is None
 
 
+@pytest.mark.slow
 def test_iters_respected(real_aligner):
     rec = Recorder(real_aligner.model)
     img = _img(64, 80, 3)
@@ -208,6 +212,7 @@ def test_iters_respected(real_aligner):
         Aligner(rec, real_aligner.config, device="cpu", iters=0)
 
 
+@pytest.mark.slow
 def test_two_scale_iters_and_scales():
     rec = Recorder(_real("ihn-2s"))
     al = Aligner(rec, dict(PRESETS["ihn-2s"]), device="cpu")
@@ -271,6 +276,7 @@ def test_to_dict_is_json():
     np.testing.assert_allclose(d["corners"], res.corners)
 
 
+@pytest.mark.slow
 def test_device_and_precision(real_aligner):
     if not torch.cuda.is_available():
         with pytest.raises(ModelError, match="CUDA was requested but is not available"):
@@ -286,6 +292,7 @@ def test_device_and_precision(real_aligner):
     assert np.abs(res.corners - ref.corners).max() < 1.0
 
 
+@pytest.mark.slow
 def test_from_file_and_from_pretrained(tmp_path, monkeypatch):
     d = tmp_path / "weights"
     d.mkdir()
@@ -303,9 +310,9 @@ def test_from_file_and_from_pretrained(tmp_path, monkeypatch):
     sha = W.save_weights(d / "ihn-1s.pt", model, PRESETS["ihn-1s"], "ihn-1s", {"steps": 3})
     W.register("ihn-1s", file="ihn-1s.pt", sha256=sha, config=PRESETS["ihn-1s"])
     img, img2 = _img(80, 120, 1), _img(90, 110, 2)
-    ref = Aligner(model, dict(PRESETS["ihn-1s"]), device="cpu").align(img, img2, iters=2).tgt_H_src
-    a = Aligner.from_pretrained("ihn-1s", device="cpu", iters=2)
-    b = Aligner.from_file(d / "ihn-1s.pt", device="cpu")
+    ref = Aligner(model, dict(PRESETS["ihn-1s"]), device="cpu", pipeline=NETWORK).align(img, img2, iters=2).tgt_H_src
+    a = Aligner.from_pretrained("ihn-1s", device="cpu", iters=2, pipeline=NETWORK)
+    b = Aligner.from_file(d / "ihn-1s.pt", device="cpu", pipeline=NETWORK)
     assert a.name == "ihn-1s" and a.info["sha256"] == sha and b.name == "ihn-1s" and b.info["meta"] == {"steps": 3}
     np.testing.assert_allclose(a.align(img, img2).tgt_H_src, ref, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(b.align(img, img2, iters=2).tgt_H_src, ref, rtol=1e-6, atol=1e-6)

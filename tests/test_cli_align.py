@@ -64,6 +64,7 @@ def test_json_record_fields_types_and_geometry(pair, weights):
     np.testing.assert_allclose(rec["corners"], cv2.perspectiveTransform(CORNERS, Hm)[0], rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_outputs_warped_overlay_and_mask(pair, weights):
     r = _align([*pair, "-o", "w.png", "--overlay", "o.jpg"], weights)
     assert r.exit_code == 0, r.stderr
@@ -83,6 +84,7 @@ def test_outputs_warped_overlay_and_mask(pair, weights):
     assert mask.shape == (H, W) and mask.dtype == np.uint8  # gray, in the source's frame
 
 
+@pytest.mark.slow
 def test_overlay_styles_are_the_library_pictures(pair, weights):
     from ihn_cli.render import render_overlay
 
@@ -145,6 +147,7 @@ def test_error_lines_and_exit_codes(pair, weights, args, code, line):
     assert r.stdout == ""
 
 
+@pytest.mark.slow
 def test_scales_and_iters(pair, weights):
     r = _align([*pair, "--scales", "1"], weights, key="2s")
     assert r.exit_code == 0, r.stderr
@@ -158,6 +161,7 @@ def test_scales_and_iters(pair, weights):
     assert r.exit_code == 2  # click's own usage error
 
 
+@pytest.mark.slow
 def test_stdin_source_gives_the_same_answer(pair, weights):
     by_path = json.loads(_align(pair, weights).stdout)
     with open("a.png", "rb") as f:
@@ -172,6 +176,7 @@ def test_stdin_source_gives_the_same_answer(pair, weights):
     assert "SRC and TGT cannot both be '-' (stdin)" in r.stderr
 
 
+@pytest.mark.slow
 def test_text_format(pair, weights):
     r = _align([*pair, "--format", "text", "-o", "w.png"], weights)
     assert r.exit_code == 0, r.stderr
@@ -195,6 +200,7 @@ def test_usage_errors(pair):
 # batch
 
 
+@pytest.mark.slow
 def test_batch_bad_line_in_the_middle(pair, weights):
     with open("pairs.tsv", "w") as f:
         f.write("a.png\tb.png\tw1.png\n# a comment\n\nb.png\tnope.png\nb.png\ta.png\n")
@@ -214,6 +220,7 @@ def test_batch_bad_line_in_the_middle(pair, weights):
         np.testing.assert_allclose(rec["homography"], single["homography"], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_batch_from_stdin_chunks_and_line_errors(pair, weights):
     text = "".join(
         [
@@ -252,6 +259,7 @@ def test_batch_from_stdin_chunks_and_line_errors(pair, weights):
             np.testing.assert_allclose(a["homography"], b["homography"], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_batch_all_good_exits_0_and_missing_batch_file(pair, weights):
     with open("pairs.tsv", "w") as f:
         f.write("a.png\tb.png\n")

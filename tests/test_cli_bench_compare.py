@@ -122,6 +122,7 @@ def test_compare_synthetic_json_and_plot(weights, image_dir, tmp_path):
     assert "pipeline" in r.stderr and "1 pass" in r.stderr and [m["pipeline"] for m in methods] == ["1 pass"] + [None] * 3
 
 
+@pytest.mark.slow
 def test_compare_moving_objects_and_pass_suffix(weights, image_dir):
     r = ihn(["compare", image_dir, "--methods", f"ihn:{weights}+p2,sift", "--pairs-per-image", 1, "--seed", 5,
              "--moving-objects", "--device", "cpu", "--json"])
@@ -135,6 +136,7 @@ def test_compare_moving_objects_and_pass_suffix(weights, image_dir):
     assert plain["methods"][0]["ace"] != rec["methods"][1]["ace"]  # SIFT saw different sources
 
 
+@pytest.mark.slow
 def test_compare_gt_list_full_resolution(weights, tmp_path):
     # A 320x240 pair with a known perspective change, cut from a larger texture; H as OpenCV XML.
     big = random_texture(400, 480, seed=9)

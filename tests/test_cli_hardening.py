@@ -165,6 +165,7 @@ def test_sigterm_during_a_write_leaves_no_temporary_file(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_batch_answers_a_slow_pipe_before_its_end(pair, weights):
     """A partial chunk is answered once the pipe has been quiet a moment: the first record comes
     back while the writer still holds the pipe open."""
@@ -186,6 +187,7 @@ def test_batch_answers_a_slow_pipe_before_its_end(pair, weights):
             p.kill()
 
 
+@pytest.mark.slow
 def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch):
     """A source bigger than the alignment ever uses reaches the aligner at refine.MAX_SIDE; the
     record's homography is in the full image's pixels (a 4x upscale of the same scene)."""

@@ -234,6 +234,7 @@ def _run_cli(args, quick: bool, tmp_path):
                           env=env, cwd=tmp_path)  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quick", [True, False])
 def test_align_through_the_entry_point_writes_everything_and_keeps_the_status(tmp_path, quick):
     a, b = make_pair(tmp_path)

@@ -87,6 +87,7 @@ def test_config_with_iters_0_is_a_weights_error(tmp_path):
     assert r.exit_code == 7
 
 
+@pytest.mark.slow
 def test_resume_without_a_checkpoint_is_refused(folder, tmp_path):
     for out in (tmp_path / "typo", tmp_path / "empty"):
         if out.name == "empty":

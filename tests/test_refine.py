@@ -172,6 +172,7 @@ class Constant(nn.Module):
         return {"H": self.H.expand(B, 3, 3).clone(), "disp": torch.zeros(B, 4, 2), "disps": [], "mask": None}
 
 
+@pytest.mark.slow
 def test_aligner_init_features_prewarps_and_composes():
     src = texture(S, S, seed=4)
     tgt = np.ascontiguousarray(np.rot90(src))

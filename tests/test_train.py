@@ -92,6 +92,7 @@ def _cfg(folder, out, **kw):
     return TrainConfig(**base)
 
 
+@pytest.mark.slow
 def test_a_few_steps_lower_the_loss(folder, tmp_path):
     torch.manual_seed(0)
     cfg = _cfg(folder, tmp_path / "run", steps=40, batch=4, lr=2e-3, pct_start=0.1, seed=3)
@@ -105,6 +106,7 @@ def test_a_few_steps_lower_the_loss(folder, tmp_path):
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_run(folder, tmp_path):
     full = Trainer(_cfg(folder, tmp_path / "a", steps=4))
     full.run()
@@ -143,6 +145,7 @@ TINY_ARGS = ["--iters", "2", "--rho", "8", "--precision", "fp32", "--arch", "dim
              "--arch", "image_size=64", "--threads", "1", "--log-every", "1"]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_end_identical_and_match_one_process(folder, tmp_path):
     """torchrun with 2 CPU processes (gloo) x batch 2 == 1 process x batch 4 on the same pairs."""
     import subprocess
@@ -181,7 +184,7 @@ def test_cli_train_skips_corrupt_file_and_exports(folder, tmp_path):
     assert res.exit_code == 0, res.output
     assert "wrote" in res.stderr and (out / "ihn-1s.pt").exists() and (out / "checkpoint.pt").exists()
     assert "corrupt.png" in (out / "train.log").read_text()
-    res = CliRunner().invoke(main, ["train", str(folder), "--arch", "depth=3"])
+    res = CliRunner().invoke(main, ["train", str(folder), "--arch", "depth=3", "--out", str(tmp_path / "refused")])
     assert res.exit_code == 2 and "expected KEY=VALUE" in res.stderr
 
 
@@ -205,6 +208,7 @@ def test_scale2_jitter_moves_only_the_training_start_of_scale_2():
         torch.testing.assert_close(m(src, tgt)["disp"], m(src, tgt, h1_jitter=4.0)["disp"])
 
 
+@pytest.mark.slow
 def test_scale2_jitter_trains_and_is_recorded(folder, tmp_path):
     cfg = _cfg(folder, tmp_path / "j", steps=2, model="ihn-2s", scale2_jitter=3.0)
     t = Trainer(cfg)
@@ -212,6 +216,7 @@ def test_scale2_jitter_trains_and_is_recorded(folder, tmp_path):
     assert t.provenance()["scale2_jitter"] == 3.0
 
 
+@pytest.mark.slow
 def test_freeze_scale1_keeps_the_scale1_path_and_trains_scale_2(folder, tmp_path):
     cfg = _cfg(folder, tmp_path / "f", steps=2, model="ihn-2s", scale2_jitter=2.0, freeze=["scale1"])
     t = Trainer(cfg)
@@ -234,6 +239,7 @@ def test_freeze_prefix_that_matches_nothing_is_refused(folder, tmp_path):
         Trainer(_cfg(folder, tmp_path / "g", steps=1, freeze=["est9."]))
 
 
+@pytest.mark.slow
 def test_resume_with_another_freeze_set_is_refused(folder, tmp_path):
     from ihn_cli.errors import ModelError
 
