@@ -61,9 +61,13 @@ install() {
             .venv/bin/pip install --quiet "torch==$TORCH_VERSION" --index-url "$TORCH_CPU_INDEX"
         fi
     fi
-    if ! .venv/bin/python -c 'import ihn_cli, pytest' 2>/dev/null; then
+    # (Re)install the package whenever pyproject.toml (its dependencies) changed since the last time.
+    local stamp
+    stamp="$(sha256sum pyproject.toml | cut -d' ' -f1)"
+    if [ "$(cat .venv/.ihn-pyproject 2>/dev/null)" != "$stamp" ] || ! .venv/bin/python -c 'import ihn_cli' 2>/dev/null; then
         echo "== installing ihn-cli (editable) and its test dependencies" >&2
         .venv/bin/pip install --quiet -e '.[test]'
+        echo "$stamp" > .venv/.ihn-pyproject
     fi
 }
 
