@@ -368,3 +368,25 @@ def test_default_pipeline_is_ihn_aligns():
         Pipeline(refine="fast")
     with pytest.raises(InputError, match="pipeline must be"):
         Aligner(net, dict(PRESETS["ihn-1s"]), device="cpu", pipeline={"passes": 1})
+
+
+def test_a_refine_mode_is_one_entry_of_the_registry(monkeypatch):
+    from ihn_cli import pipeline
+    from ihn_cli.refine import RefineResult
+
+    seen = []
+
+    def nudge(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
+        seen.append((src_gray.shape, tgt_gray.shape, src_mask))
+        H = geo.compose(np.array([[1, 0, 0.5], [0, 1, 0], [0, 0, 1]]), tgt_H_src)
+        return RefineResult(H, True, "ok", "moved half a pixel")
+
+    monkeypatch.setitem(pipeline.REFINES, "nudge", nudge)
+    al = Aligner(FixedH(np.eye(3)), dict(PRESETS["ihn-1s"]), device="cpu", pipeline=NETWORK)
+    res = al.align(_img(40, 60, 1), _img(50, 70, 2), refine="nudge")
+    assert seen == [((40, 60), (50, 70), None)] and res.refined and res.refine_status == "ok"
+    assert res.tgt_H_src[0, 2] == pytest.approx(0.5 + al.align(_img(40, 60, 1), _img(50, 70, 2)).tgt_H_src[0, 2])
+    assert Pipeline(refine="nudge").describe() == "2 passes + nudge"
+    assert NETWORK.describe() == "1 pass" and DEFAULT.describe() == "2 passes + ecc"
+    assert Pipeline(init="auto", passes=1, refine="none").describe() == "auto start + 1 pass"
+    assert DEFAULT.with_(passes=None, refine="none") == Pipeline(refine="none")  # None keeps a step

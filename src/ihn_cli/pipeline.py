@@ -20,6 +20,7 @@ Nothing heavy is imported here (the CLI builds its options from it before any wo
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import asdict, dataclass, replace
 
 from .errors import InputError
@@ -62,11 +63,9 @@ class Pipeline:
             if value not in choices:
                 raise InputError(f"unknown {what} {value!r}", hint="use " + ", ".join(choices))
         p = self.passes
-        if isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= MAX_PASSES:
-            if hasattr(p, "__index__") and not isinstance(p, bool) and 1 <= int(p) <= MAX_PASSES:
-                object.__setattr__(self, "passes", int(p))  # a numpy integer
-            else:
-                raise InputError(f"passes must be an integer from 1 to {MAX_PASSES}, not {p!r}")
+        if isinstance(p, bool) or not isinstance(p, numbers.Integral) or not 1 <= p <= MAX_PASSES:
+            raise InputError(f"passes must be an integer from 1 to {MAX_PASSES}, not {p!r}")
+        object.__setattr__(self, "passes", int(p))  # a numpy integer becomes a plain one
 
     def with_(self, **changes) -> "Pipeline":
         """A copy with some steps changed; a value of None keeps this pipeline's."""

@@ -34,7 +34,15 @@ from .baselines import (
     sift_magsac,
     sift_ransac,
 )
-from .methods import METHOD_SUFFIXES, Method, evaluate_methods, resolve_method, resolve_methods, run_method
+from .methods import (
+    BASE_PIPELINE,
+    METHOD_SUFFIXES,
+    Method,
+    evaluate_methods,
+    resolve_method,
+    resolve_methods,
+    run_method,
+)
 from .metrics import corner_errors, summarize
 from .pairs import PairSet, bench_images, random_texture, read_gt_list, synthetic_pairs
 from .plot import PALETTE, render_cdf, write_cdf_plot
@@ -52,6 +60,7 @@ __all__ = [
     "PairSet",
     "Method",
     "METHOD_SUFFIXES",
+    "BASE_PIPELINE",
     "corner_errors",
     "summarize",
     "sift_ransac",
