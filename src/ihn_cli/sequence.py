@@ -8,6 +8,21 @@ links are chained to the reference frame (:func:`chain_to_reference`):
 * reference ``middle``: the same after the middle frame, and ``ref_H_k = ref_H_{k+1} @ inv(prev_H_{k+1})``
   before it.
 
+Chained links add their errors up (drift). With ``anchor="keyframes"`` (the default) the chain
+only predicts: each frame is then refined directly against the reference frame, starting from
+the prediction, where the two overlap enough (:data:`MIN_ANCHOR_OVERLAP` of the anchor's area,
+the frame placed by the prediction), so that ``ref_H_k`` carries the error of one refinement,
+not of ``k`` links. With reference ``first``, a frame that overlaps the reference too little is
+refined against the latest *key frame* instead (a frame already placed; ``ref_H_k =
+ref_H_key @ key_H_k``); a frame becomes the key frame once it overlaps the previous key frame (or
+the reference) less than :data:`KEYFRAME_OVERLAP`. When no anchor overlaps enough, or the
+refinement fails, diverges or lowers the photometric agreement (:func:`ihn_cli.refine.refine_ecc`'s
+guard), the frame keeps the chain's prediction. Each record says which (``anchor``:
+``reference``, ``keyframe`` or ``chain``). The anchoring refinement is ECC at the frames' own
+resolution (capped as in :mod:`ihn_cli.refine`; with an -mov model, the link's mask of moving
+objects in the frame); it needs a refinement, so with ``refine="none"`` (or ``anchor="chain"``)
+every frame is chained.
+
 Each processed frame gives one record (a JSON-able dict, see :func:`run_sequence`); with a
 stabilised-output folder, each frame is also warped into the reference frame's pixels
 (``ref_H_k``, at the reference frame's size) and written there as ``NNNNNN.png`` (the frame's index),
@@ -32,11 +47,22 @@ import numpy as np
 from . import geometry as geo
 from .errors import IHNError, InputError, OutputError
 
-__all__ = ["VIDEO_EXTS", "REFERENCES", "Frame", "check_sequence", "read_frames", "chain_to_reference", "prepare_output_dir",
+__all__ = ["VIDEO_EXTS", "REFERENCES", "ANCHORS", "MIN_ANCHOR_OVERLAP", "KEYFRAME_OVERLAP", "ANCHOR_MAX_SHIFT_MODEL_PX",
+           "Frame", "check_sequence", "read_frames", "chain_to_reference", "overlap", "Anchors", "prepare_output_dir",
            "run_sequence"]
 
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".ogv")
 REFERENCES = ("first", "middle")
+#: ``keyframes``: refine each frame against the reference (or a key frame) where they overlap;
+#: ``chain``: the product of the links only.
+ANCHORS = ("keyframes", "chain")
+#: A frame is refined against an anchor frame when it covers at least this share of the anchor's area.
+MIN_ANCHOR_OVERLAP = 0.5
+#: A placed frame covering less than this share of the latest key frame (or the reference) becomes the key frame.
+KEYFRAME_OVERLAP = 0.8
+#: The anchoring refinement may move a corner at most this far from the chain's prediction, px of a
+#: 128 px frame (scaled to the anchor's long side): the prediction is off by about one link's error.
+ANCHOR_MAX_SHIFT_MODEL_PX = 2.0
 
 
 @dataclass
@@ -132,6 +158,84 @@ def chain_to_reference(prev_H: list, ref: int) -> list[np.ndarray]:
     return out
 
 
+def overlap(a_H_k, k_wh, a_wh) -> float:
+    """The share of the ``a_wh = (w, h)`` anchor frame's area that the ``k_wh`` frame covers when
+    placed by ``a_H_k`` (frame k's pixel -> the anchor's pixel); 0.0 for an improper homography."""
+    from .refine import is_proper
+
+    if not is_proper(a_H_k, *k_wh):
+        return 0.0
+    quad = geo.project(np.asarray(a_H_k, np.float64), geo.image_corners(k_wh[1], k_wh[0])).astype(np.float32)
+    box = geo.image_corners(a_wh[1], a_wh[0]).astype(np.float32)
+    area, _ = cv2.intersectConvexConvex(quad, box)
+    return float(max(area, 0.0) / ((a_wh[0] - 1) * (a_wh[1] - 1)))
+
+
+@dataclass
+class _Anchor:
+    index: int
+    gray: np.ndarray  # (h, w) float32 in [0, 1], full size
+    ref_H: np.ndarray  # this anchor's pixel -> the reference's pixel
+
+    @property
+    def wh(self) -> tuple[int, int]:
+        return int(self.gray.shape[1]), int(self.gray.shape[0])
+
+
+class Anchors:
+    """The reference frame and the latest key frame; places frames against them (see the module's docstring).
+
+    Args:
+        reference: the reference frame.
+        keyframes: whether key frames are made (else only the reference is an anchor).
+    """
+
+    def __init__(self, reference: Frame, keyframes: bool = True):
+        from .refine import gray_float
+
+        self._gray = lambda img: gray_float(img)[0]  # noqa: E731
+        self.reference = _Anchor(reference.index, self._gray(reference.image), np.eye(3))
+        self.key: _Anchor | None = None
+        self.keyframes = keyframes
+
+    def place(self, frame: Frame, ref_H_pred, src_mask=None) -> tuple[np.ndarray, dict]:
+        """``(ref_H_k, info)`` for ``frame`` from the chain's prediction ``ref_H_pred`` (``(3, 3)``).
+
+        ``info`` is ``{"anchor": "reference" | "keyframe" | "chain", "anchor_frame": index or None,
+        "anchor_status": ...}``: ``ok`` when refined against an anchor, else why not (``overlap``:
+        no anchor overlaps enough; or the refinement's ``failed``, ``diverged``, ``worse``).
+        """
+        from .refine import refine_ecc
+
+        gray = self._gray(frame.image)
+        k_wh = (int(gray.shape[1]), int(gray.shape[0]))
+        ref_H_pred = geo.normalize(np.asarray(ref_H_pred, np.float64))
+        status = "overlap"
+        ref_H, info = ref_H_pred, None
+        for a in [self.reference] + ([self.key] if self.key is not None else []):
+            a_H_k = geo.compose(geo.invert(a.ref_H), ref_H_pred)
+            if overlap(a_H_k, k_wh, a.wh) < MIN_ANCHOR_OVERLAP:
+                continue
+            r = refine_ecc(gray, a.gray, a_H_k, src_mask=src_mask,
+                           max_shift_px=ANCHOR_MAX_SHIFT_MODEL_PX * max(a.wh) / 128.0)
+            if r.refined:
+                ref_H = geo.compose(a.ref_H, r.tgt_H_src)
+                info = {"anchor": "reference" if a is self.reference else "keyframe", "anchor_frame": a.index,
+                        "anchor_status": "ok"}
+                break
+            status = r.status
+        if info is None:
+            info = {"anchor": "chain", "anchor_frame": None, "anchor_status": status}
+        if self.keyframes:
+            latest = self.key if self.key is not None else self.reference
+            cover = overlap(geo.compose(geo.invert(latest.ref_H), ref_H), k_wh, latest.wh)
+            # An anchored frame takes over before the key frame goes out of reach; a chained one
+            # only once nothing is left to anchor to.
+            if cover < (KEYFRAME_OVERLAP if info["anchor"] != "chain" else MIN_ANCHOR_OVERLAP):
+                self.key = _Anchor(frame.index, gray, ref_H)
+        return ref_H, info
+
+
 def prepare_output_dir(folder) -> Path:
     """Make sure the stabilised-output folder exists (created if missing; its parent must exist).
 
@@ -158,7 +262,11 @@ def _stabilize(frame: Frame, ref_H: np.ndarray, ref_wh, folder: Path) -> str:
     return str(path)
 
 
-def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, error) -> dict:
+_NO_ANCHOR = {"anchor": None, "anchor_frame": None, "anchor_status": None}  # the reference frame
+_CHAINED = {"anchor": "chain", "anchor_frame": None, "anchor_status": "off"}  # anchoring not asked for
+
+
+def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, error, anchor: dict) -> dict:
     h, w = frame.image.shape[:2]
     rec = {
         "frame": frame.index,
@@ -169,6 +277,7 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
         "previous": prev_index,
         "H_to_reference": np.asarray(ref_H, np.float64).tolist(),
         "H_to_previous": None if prev_H is None else np.asarray(prev_H, np.float64).tolist(),
+        **anchor,
         "confidence": None,
         "refined": None,
         "refine_status": None,
@@ -185,7 +294,7 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
 
 
 def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, stabilized=None,
-                 batch_size: int = 8, **align_kw) -> Iterator[dict]:
+                 batch_size: int = 8, anchor: str = "keyframes", **align_kw) -> Iterator[dict]:
     """Align the frames of ``path`` to the reference frame; yield one record per processed frame.
 
     Args:
@@ -195,37 +304,69 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
         every: process every N-th frame only.
         stabilized: a folder for the stabilised frames (see :func:`prepare_output_dir`), or None.
         batch_size: consecutive pairs sent through the network at once.
+        anchor: ``keyframes`` (refine each frame against the reference or a key frame where they
+            overlap, see the module's docstring; key frames with reference ``first`` only) or
+            ``chain`` (the links' product only).
         align_kw: ``iters``, ``scales``, ``init``, ``refine``, ``confidence`` for ``align_batch``.
     Yields:
         ``{"frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
-        "H_to_previous", "confidence", "refined", "refine_status", "elapsed_ms", "stabilized"}``
-        (plus ``"error"`` for a failed link), in frame order. The reference frame's
-        ``H_to_reference`` is the identity; the first frame has no previous one (null fields).
+        "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "refined",
+        "refine_status", "elapsed_ms", "stabilized"}`` (plus ``"error"`` for a failed link), in
+        frame order. The reference frame's ``H_to_reference`` is the identity; the first frame has
+        no previous one (null fields). ``confidence``, ``refined`` and ``refine_status`` are the
+        link's; ``anchor`` says how ``H_to_reference`` was found (null for the reference frame).
     """
     if reference not in REFERENCES:
         raise InputError(f"unknown reference {reference!r}", hint="use first or middle")
+    if anchor not in ANCHORS:
+        raise InputError(f"unknown anchor {anchor!r}", hint="use " + ", ".join(ANCHORS))
+    anchoring = anchor == "keyframes" and align_kw.get("refine", "none") != "none"
     every = _check_every(every)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise InputError("batch_size must be >= 1")
     out_dir = None if stabilized is None else prepare_output_dir(stabilized)
 
     if reference == "first":
-        yield from _run_first(aligner, path, every, out_dir, batch_size, align_kw)
+        yield from _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring)
         return
 
-    # middle: all the links first (no images kept), then the records, then the stabilised frames.
+    # middle: all the links first (no images kept), then the anchoring (a second reading), then
+    # the records, then the stabilised frames.
     links = list(_links(aligner, path, every, batch_size, align_kw))
     ref = len(links) // 2
-    chain = chain_to_reference([ln[2] if ln[2] is not None else np.eye(3) for ln in links], ref)
+    prev_Hs = [ln[2] if ln[2] is not None else np.eye(3) for ln in links]
+    chain = chain_to_reference(prev_Hs, ref)
+    infos = [dict(_NO_ANCHOR) if k == ref else dict(_CHAINED) for k in range(len(links))]
+    if anchoring:
+        chain, infos = _anchor_middle(path, every, ref, prev_Hs, chain)
     ref_frame = links[ref][0]
     ref_wh = (ref_frame.image.shape[1], ref_frame.image.shape[0])
     records = []
     for k, (frame, prev_index, prev_H, result, error) in enumerate(links):
-        records.append(_record(frame, ref_frame.index, prev_index, chain[k], prev_H, result, error))
+        records.append(_record(frame, ref_frame.index, prev_index, chain[k], prev_H, result, error, infos[k]))
     if out_dir is not None:
         for k, frame in enumerate(read_frames(path, every)):
             records[k]["stabilized"] = _stabilize(frame, chain[k], ref_wh, out_dir)
     yield from records
+
+
+def _anchor_middle(path, every, ref: int, prev_Hs: list, chain: list) -> tuple[list, list]:
+    """Reference ``middle``: each frame refined against the reference from the chain's prediction
+    (no key frames); a frame left on the chain is then chained from its neighbour towards the
+    reference, anchored or not. Returns ``(ref_H per frame, anchor info per frame)``."""
+    reference = next(f for k, f in enumerate(read_frames(path, every)) if k == ref)
+    anchors = Anchors(reference, keyframes=False)
+    out, infos = list(chain), [dict(_NO_ANCHOR) for _ in chain]
+    for k, frame in enumerate(read_frames(path, every)):
+        if k != ref:
+            out[k], infos[k] = anchors.place(frame, chain[k])
+    for k in range(ref + 1, len(out)):
+        if infos[k]["anchor"] == "chain":
+            out[k] = geo.compose(out[k - 1], prev_Hs[k])
+    for k in range(ref - 1, -1, -1):
+        if infos[k]["anchor"] == "chain":
+            out[k] = geo.compose(out[k + 1], geo.invert(prev_Hs[k + 1]))
+    return out, infos
 
 
 def _links(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
@@ -266,16 +407,23 @@ def _aligned(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
         prev = chunk[-1]
 
 
-def _run_first(aligner, path, every, out_dir, batch_size, align_kw) -> Iterator[dict]:
-    ref_H = None
+def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: bool) -> Iterator[dict]:
+    ref_H = anchors = None
     ref_index = ref_wh = None
     for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw):
+        info = dict(_NO_ANCHOR)
         if ref_H is None:  # the reference itself
             ref_H, ref_index = np.eye(3), frame.index
             ref_wh = (frame.image.shape[1], frame.image.shape[0])
+            anchors = Anchors(frame) if anchoring else None
         else:
+            # A failed link (None) predicts no motion; anchoring may still place the frame.
             ref_H = geo.compose(ref_H, prev_H if prev_H is not None else np.eye(3))
-        rec = _record(frame, ref_index, prev_index, ref_H, prev_H, result, error)
+            if anchors is not None:
+                ref_H, info = anchors.place(frame, ref_H, None if result is None else result.mask)
+            else:
+                info = dict(_CHAINED)
+        rec = _record(frame, ref_index, prev_index, ref_H, prev_H, result, error, info)
         if out_dir is not None:
             rec["stabilized"] = _stabilize(frame, ref_H, ref_wh, out_dir)
         yield rec

@@ -63,8 +63,11 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
               help="With --sequence: write every frame warped into the reference frame, as DIR/NNNNNN.png.")
 @click.option("--every", type=click.IntRange(1), default=1, show_default=True, metavar="N",
               help="With --sequence: use every N-th frame only.")
-def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, init, passes, refine,
-          confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every):
+@click.option("--anchor", type=click.Choice(["keyframes", "chain"]), default="keyframes", show_default=True,
+              help="With --sequence: keyframes = refine each frame against the reference (or the latest key "
+              "frame) where they overlap, so that errors do not add up; chain = the product of the links only.")
+def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, init, passes,
+          refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every, anchor):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -82,8 +85,10 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
     batch: that pair's "error").
 
     With --sequence DIR|VIDEO, consecutive frames are aligned and chained to the reference
-    frame; each frame's line has "H_to_reference" and "H_to_previous" (see the README), and the
-    speed is reported on stderr at the end.
+    frame, and each frame is refined directly against the reference (or the latest key frame)
+    where they overlap enough (--anchor keyframes); each frame's line has "H_to_reference",
+    "H_to_previous" and "anchor" (reference, keyframe or chain; see the README), and the speed is
+    reported on stderr at the end.
 
     \b
       ihn align a.jpg b.jpg -o a_in_b.png
@@ -105,11 +110,11 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
                 raise click.UsageError(f"{opt} cannot be used with --sequence")
         if fmt != "json":
             raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
-        _align_sequence(sequence, reference, stabilized, every, batch_size, model, weights, iters, scales, device,
-                        precision, estimate)
+        _align_sequence(sequence, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales,
+                        device, precision, estimate)
         return
     for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
-                                ("--every", every, 1)):
+                                ("--every", every, 1), ("--anchor", anchor, "keyframes")):
         if value != default:
             raise click.UsageError(f"{opt} needs --sequence")
 
@@ -299,7 +304,7 @@ def _batch_file_readable(batch: str) -> None:
 # sequence
 
 
-def _align_sequence(path, reference, stabilized, every, batch_size, model, weights, iters, scales, device,
+def _align_sequence(path, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales, device,
                     precision, estimate) -> None:
     """Run ``ihn align --sequence``: one NDJSON line per processed frame, the speed on stderr."""
     import time
@@ -313,7 +318,7 @@ def _align_sequence(path, reference, stabilized, every, batch_size, model, weigh
     t0 = time.perf_counter()
     frames = failed = 0
     for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,
-                            batch_size=batch_size, iters=iters, scales=scales, **estimate):
+                            batch_size=batch_size, anchor=anchor, iters=iters, scales=scales, **estimate):
         echo_json(rec)
         frames += 1
         failed += "error" in rec
