@@ -55,11 +55,14 @@ def track_result(path, truth, wh) -> dict:
     idx = [r["frame"] for r in recs]
     prev_H = [np.eye(3) if r["H_to_previous"] is None else np.asarray(r["H_to_previous"]) for r in recs]
     ref_H = [np.asarray(r["H_to_reference"]) for r in recs]
+    ref = next(k for k, r in enumerate(recs) if r["frame"] == r["reference"])
     res = score(path, idx, prev_H, ref_H, recs[0]["reference"], truth, wh)
-    anchors = [r.get("anchor") for r in recs[1:]]
-    if any(a is not None for a in anchors):
-        res["anchors"] = {a: anchors.count(a) for a in sorted(set(anchors), key=str)}
-    return res
+    anchors = [r.get("anchor") for k, r in enumerate(recs) if k != ref]
+    res["anchors"] = {a: anchors.count(a) for a in sorted(set(anchors), key=str)}
+    # The same links, chained only (what --anchor chain gives).
+    chained = score(path + " (its links chained)", idx, prev_H, chain_to_reference(prev_H, ref), recs[0]["reference"],
+                    truth, wh)
+    return [res, chained]
 
 
 def baseline_result(kind, frames, truth, wh) -> dict:
@@ -90,7 +93,7 @@ def main():
     args.seq, args.tracks = dirs[0], [p for p in args.paths if p != dirs[0]]
     truth = json.load(open(f"{args.seq}/truth.json"))
     wh = tuple(truth["size"]) if "size" in truth else next(iter(read_frames(args.seq))).image.shape[1::-1]
-    results = [track_result(t, truth, wh) for t in args.tracks]
+    results = [r for t in args.tracks for r in track_result(t, truth, wh)]
     kinds = [k for k in args.baselines.split(",") if k]
     if kinds:
         frames = list(read_frames(args.seq))

@@ -148,3 +148,24 @@ def assess(src_img, tgt_img, tgt_H_src, mode: str = "fast", src_H_tgt=None) -> C
     if fb is not None and not np.isfinite(fb):
         fb = None  # JSON has no infinity; the score (0) says it
     return Confidence(mode, score, value, value_hp, overlap, fb)
+
+
+#: The fine high-pass ncc works on gray copies of at most this long side, px ...
+FINE_MAX_SIDE = 1024
+#: ... high-passed with this sigma, px of those copies: it sees misalignment at the 1 px scale.
+FINE_SIGMA_PX = 1.0
+
+
+def ncc_fine(src_img, tgt_img, tgt_H_src) -> float:
+    """The ncc (:func:`ncc`) of high-passed gray copies (sigma :data:`FINE_SIGMA_PX`) at a long side
+    of at most :data:`FINE_MAX_SIDE` px: near 1 when the images agree to a pixel, falling fast with
+    misalignment beyond one (and lower on noisy or blurred images, whatever the alignment)."""
+    from .refine import gray_float
+
+    src_wh = (int(np.shape(src_img)[1]), int(np.shape(src_img)[0]))
+    tgt_wh = (int(np.shape(tgt_img)[1]), int(np.shape(tgt_img)[0]))
+    s, _ = gray_float(src_img, FINE_MAX_SIDE)
+    t, _ = gray_float(tgt_img, FINE_MAX_SIDE)
+    H = geo.resize_H(np.asarray(tgt_H_src, np.float64), src_wh, (s.shape[1], s.shape[0]), tgt_wh,
+                     (t.shape[1], t.shape[0]))
+    return ncc(highpass(s, FINE_SIGMA_PX), highpass(t, FINE_SIGMA_PX), H)[0]

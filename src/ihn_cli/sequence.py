@@ -205,7 +205,7 @@ class Anchors:
         "anchor_status": ...}``: ``ok`` when refined against an anchor, else why not (``overlap``:
         no anchor overlaps enough; or the refinement's ``failed``, ``diverged``, ``worse``).
         """
-        from .refine import refine_ecc
+        from .refine import MAX_SIDE, refine_ecc
 
         gray = self._gray(frame.image)
         k_wh = (int(gray.shape[1]), int(gray.shape[0]))
@@ -216,7 +216,9 @@ class Anchors:
             a_H_k = geo.compose(geo.invert(a.ref_H), ref_H_pred)
             if overlap(a_H_k, k_wh, a.wh) < MIN_ANCHOR_OVERLAP:
                 continue
-            r = refine_ecc(gray, a.gray, a_H_k, src_mask=src_mask,
+            # The prediction is about a link's error off: one level at the working size (coarser
+            # levels would only lose precision).
+            r = refine_ecc(gray, a.gray, a_H_k, src_mask=src_mask, min_level_side=MAX_SIDE,
                            max_shift_px=ANCHOR_MAX_SHIFT_MODEL_PX * max(a.wh) / 128.0)
             if r.refined:
                 ref_H = geo.compose(a.ref_H, r.tgt_H_src)
