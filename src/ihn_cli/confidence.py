@@ -160,7 +160,6 @@ def ncc_fine(src_img, tgt_img, tgt_H_src) -> float:
     """The ncc (:func:`ncc`) of high-passed gray copies (sigma :data:`FINE_SIGMA_PX`) at a long side
     of at most :data:`FINE_MAX_SIDE` px: near 1 when the images agree to a pixel, falling fast with
     misalignment beyond one (and lower on noisy or blurred images, whatever the alignment)."""
-    from .refine import gray_float
 
     src_wh = (int(np.shape(src_img)[1]), int(np.shape(src_img)[0]))
     tgt_wh = (int(np.shape(tgt_img)[1]), int(np.shape(tgt_img)[0]))

@@ -161,9 +161,7 @@ def chain_to_reference(prev_H: list, ref: int) -> list[np.ndarray]:
 def overlap(a_H_k, k_wh, a_wh) -> float:
     """The share of the ``a_wh = (w, h)`` anchor frame's area that the ``k_wh`` frame covers when
     placed by ``a_H_k`` (frame k's pixel -> the anchor's pixel); 0.0 for an improper homography."""
-    from .refine import is_proper
-
-    if not is_proper(a_H_k, *k_wh):
+    if not geo.is_proper(a_H_k, k_wh):
         return 0.0
     quad = geo.project(np.asarray(a_H_k, np.float64), geo.image_corners(k_wh[1], k_wh[0])).astype(np.float32)
     box = geo.image_corners(a_wh[1], a_wh[0]).astype(np.float32)
@@ -191,7 +189,7 @@ class Anchors:
     """
 
     def __init__(self, reference: Frame, keyframes: bool = True):
-        from .refine import gray_float
+        from .photometric import gray_float
 
         self._gray = lambda img: gray_float(img)[0]  # noqa: E731
         self.reference = _Anchor(reference.index, self._gray(reference.image), np.eye(3))
