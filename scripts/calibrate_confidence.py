@@ -1,18 +1,18 @@
 """Calibrate the confidence score: P(mean corner error < 1 px in the target's pixels) from its measurements.
 
-    OMP_NUM_THREADS=2 python scripts/calibrate_confidence.py --val DIR [--model ihn-1s] [--cache FILE]
+    OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val DIR [--model ihn-1s] [--cache FILE]
         [--out docs/confidence.md] [--plot docs/confidence_reliability.png]
 
 What it does, every figure in the output from this run:
 
 1. Pairs from the photos of ``--val``, three sets:
    * ``synthetic``: the ``ihn compare`` protocol (``evaluate.synthetic_pairs``: 320x240, 128x128
-     crops, rho 32, 10 pairs per photo, seed 1234);
-   * ``fullres``: each photo at its own size (3 pairs) and upscaled 2x (2 pairs), the source
+     crops, rho 32, seed 1234), the first 5 of its 10 pairs per photo;
+   * ``fullres``: each photo at its own size (2 pairs) and upscaled 2x (1 pair), the source
      warped by a homography moving the corners by up to 25 % of the image's size, independent
      gain / gamma on each side, sensor noise, an occasional blur, JPEG at quality 60-90, and on
      half the pairs one or two patches of another photo pasted on the source (moving objects);
-   * ``unrelated``: a photo and another photo (2 per photo, resized to its size).
+   * ``unrelated``: a photo and another photo (1 per photo, resized to its size).
 2. Every pair aligned twice with ``--model``: as ``ihn align`` does by default (two passes, ECC)
    and the network alone (one pass, no refinement), both with ``confidence="full"``; the answer's
    corner error (``evaluate.corner_errors``, target px) and the confidence measurements
@@ -92,7 +92,7 @@ def fullres_pairs(photos: list, rng) -> list:
     out = []
     for i, p in enumerate(photos):
         others = [q for j, q in enumerate(photos) if j != i]
-        for scale, n in ((1, 3), (2, 2)):
+        for scale, n in ((1, 2), (2, 1)):
             tgt0 = p if scale == 1 else cv2.resize(p, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
             h, w = tgt0.shape[:2]
             for _ in range(n):
@@ -102,7 +102,7 @@ def fullres_pairs(photos: list, rng) -> list:
                 if rng.random() < 0.5:
                     src = paste_objects(src, others, rng)
                 out.append(("fullres", i, degrade(src, rng), degrade(tgt0, rng), H))
-        for _ in range(2):  # unrelated: another photo as the source
+        for _ in range(1):  # unrelated: another photo as the source
             j = (i + 1 + rng.integers(len(photos) - 1)) % len(photos)
             h, w = p.shape[:2]
             src = cv2.resize(photos[j], (w, h), interpolation=cv2.INTER_AREA)
@@ -116,7 +116,8 @@ def all_pairs(val: str) -> list:
     photos = [data._read_rgb(f) for f in names]
     small, _ = data.load_folder(val)
     syn = synthetic_pairs(small, 10, 1234)
-    pairs = [("synthetic", k // 10, s, t, H) for k, (s, t, H) in enumerate(zip(syn.src, syn.tgt, syn.H_gt))]
+    pairs = [("synthetic", k // 10, s, t, H) for k, (s, t, H) in enumerate(zip(syn.src, syn.tgt, syn.H_gt))
+             if k % 10 < 5]
     return pairs + fullres_pairs(photos, rng)
 
 

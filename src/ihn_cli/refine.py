@@ -156,7 +156,7 @@ MIN_MASK_PIXELS = 64  # fewer valid pixels than this and the mask is ignored
 
 def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_level_side: int = MIN_LEVEL_SIDE,
                iters: int = ECC_ITERS, eps: float = ECC_EPS, gauss_filt_size: int = GAUSS_FILT_SIZE,
-               max_shift_px: float | None = None, src_mask=None) -> RefineResult:
+               max_shift_px: float | None = None, src_mask=None, ncc_tolerance: float = 0.0) -> RefineResult:
     """Refine ``tgt_H_src`` with ECC (``MOTION_HOMOGRAPHY``), coarse to fine, with a guard.
 
     Args:
@@ -171,6 +171,9 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
         src_mask: optional ``(h_s, w_s)`` inlier weights in [0, 1] at the source's size (an -mov
             model's mask): ECC then ignores the pixels under 0.5 (moving objects), seen through
             each level's start warp in the target's frame.
+        ncc_tolerance: the guard keeps the start only when the agreement goes down by more than
+            this (0 = any drop; a start already within a fraction of a pixel has the same ncc as
+            ECC's answer to 4 digits, and rounding then decides).
     Returns:
         a :class:`RefineResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
     """
@@ -218,7 +221,7 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
     s, t = blur(src_g), blur(tgt_g)
     before = ncc(s, t, geo.resize_H(H0, src_wh, _wh(s), tgt_wh, _wh(t)))[0]
     after = ncc(s, t, geo.resize_H(H, src_wh, _wh(s), tgt_wh, _wh(t)))[0]
-    if after < before:
+    if after < before - ncc_tolerance:
         return done(H0, False, "worse", f"agreement went down (ncc {before:.4f} -> {after:.4f})",
                     ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
     return done(H, True, "ok", f"ncc {before:.4f} -> {after:.4f}, corners moved up to {shift:.2f} px",

@@ -48,8 +48,8 @@ from . import geometry as geo
 from .errors import IHNError, InputError, OutputError
 
 __all__ = ["VIDEO_EXTS", "REFERENCES", "ANCHORS", "MIN_ANCHOR_OVERLAP", "KEYFRAME_OVERLAP", "ANCHOR_MAX_SHIFT_MODEL_PX",
-           "Frame", "check_sequence", "read_frames", "chain_to_reference", "overlap", "Anchors", "prepare_output_dir",
-           "run_sequence"]
+           "ANCHOR_NCC_TOLERANCE", "Frame", "check_sequence", "read_frames", "chain_to_reference", "overlap", "Anchors",
+           "prepare_output_dir", "run_sequence"]
 
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".ogv")
 REFERENCES = ("first", "middle")
@@ -63,6 +63,10 @@ KEYFRAME_OVERLAP = 0.8
 #: The anchoring refinement may move a corner at most this far from the chain's prediction, px of a
 #: 128 px frame (scaled to the anchor's long side): the prediction is off by about one link's error.
 ANCHOR_MAX_SHIFT_MODEL_PX = 2.0
+#: The anchoring refinement is kept unless it lowers the ncc by more than this: from a start a
+#: fraction of a pixel off, ECC's answer is closer to the truth while the ncc over the whole
+#: overlap (moving objects included) moves in the 5th digit, either way.
+ANCHOR_NCC_TOLERANCE = 5e-4
 
 
 @dataclass
@@ -217,7 +221,8 @@ class Anchors:
             # The prediction is about a link's error off: one level at the working size (coarser
             # levels would only lose precision).
             r = refine_ecc(gray, a.gray, a_H_k, src_mask=src_mask, min_level_side=MAX_SIDE,
-                           max_shift_px=ANCHOR_MAX_SHIFT_MODEL_PX * max(a.wh) / 128.0)
+                           max_shift_px=ANCHOR_MAX_SHIFT_MODEL_PX * max(a.wh) / 128.0,
+                           ncc_tolerance=ANCHOR_NCC_TOLERANCE)
             if r.refined:
                 ref_H = geo.compose(a.ref_H, r.tgt_H_src)
                 info = {"anchor": "reference" if a is self.reference else "keyframe", "anchor_frame": a.index,
