@@ -16,7 +16,7 @@ What it does, every figure in the output from this run:
 2. Every pair aligned twice with ``--model``: as ``ihn align`` does by default (two passes, ECC)
    and the network alone (one pass, no refinement), both with ``confidence="full"``; the answer's
    corner error (``evaluate.corner_errors``, target px) and the confidence measurements
-   (``ihn_cli.confidence.measure``) are recorded.
+   (``ihn_cli.confidence.assess``) are recorded.
 3. A logistic regression of ``error < 1 px`` on the measurements (``confidence.features``), one for
    ``fast`` mode and one for ``full`` (which adds the forward-backward error), fitted on the pairs
    of the photos with an even index (sorted by name) and reported on the pairs of the odd ones
@@ -125,12 +125,6 @@ def all_pairs(val: str) -> list:
 # measuring
 
 
-def shifted_fine(src, tgt, H) -> list[float]:
-    """``confidence.ncc_fine`` with the answer moved by 1 px (target pixels) left, right, up, down."""
-    return [conf.ncc_fine(src, tgt, geo.compose(np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]), H))
-            for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1))]
-
-
 def measure(aligner: Aligner, pairs: list, cache=None) -> list[dict]:
     rows = []
     t0 = time.perf_counter()
@@ -144,9 +138,7 @@ def measure(aligner: Aligner, pairs: list, cache=None) -> list[dict]:
             err = float(corner_errors(res.tgt_H_src, H, (src.shape[1], src.shape[0]))[0])
             c = res.confidence
             rows.append({"set": kind, "photo": photo, "config": cfg, "error": err, "refine_status": res.refine_status,
-                         "tgt_wh": [tgt.shape[1], tgt.shape[0]], **c.to_dict(),
-                         "ncc_fine": conf.ncc_fine(src, tgt, res.tgt_H_src),
-                         "ncc_fine_shifted": shifted_fine(src, tgt, res.tgt_H_src)})
+                         "tgt_wh": [tgt.shape[1], tgt.shape[0]], "tgt_H_src": res.tgt_H_src.tolist(), **c.to_dict()})
             if cache is not None:
                 cache.write(json.dumps(rows[-1]) + "\n")
                 cache.flush()
@@ -184,9 +176,10 @@ def rule(score, err, tau) -> dict:
 
 
 def choose_threshold(score, err, keep: float = 0.995) -> float:
-    """The highest threshold that keeps ``keep`` of the answers under 1 px (on the fit half)."""
+    """The highest threshold that keeps ``keep`` of the answers under 1 px (on the fit half),
+    rounded down to two decimals (the value one types)."""
     s = np.sort(score[err < 1.0])
-    return float(s[int(np.floor((1 - keep) * len(s)))])
+    return float(np.floor(s[int(np.floor((1 - keep) * len(s)))] * 100) / 100)
 
 
 def reliability(score, y, bins: int = 10) -> list:
@@ -257,25 +250,62 @@ def report(rows: list, args) -> None:
     err = np.array([r["error"] for r in rows])
     y = (err < 1.0).astype(np.float64)
     held = np.array([r["photo"] % 2 == 1 for r in rows])
-    lines = [f"Command: `{' '.join(shlex.quote(a) for a in sys.argv)}`", "",
-             f"{len(rows)} answers ({platform.processor() or platform.machine()}), model {args.model}.", ""]
+    sets = np.array([r["set"] for r in rows])
+    cpu = platform.processor() or platform.machine()
+    argv = [a for k, a in enumerate(sys.argv) if a != "--cache" and (k == 0 or sys.argv[k - 1] != "--cache")]
+    lines = ["# Confidence calibration", "", f"Command: `OMP_NUM_THREADS=1 python {' '.join(shlex.quote(a) for a in argv)}`",
+             "", "The score (`confidence.score` in every answer) estimates the probability that the answer's mean "
+             "corner error is under 1 px in the target's pixels; this measures how well it does on pairs of the "
+             "validation photos (nothing here trains the network; the calibration's few coefficients are fitted "
+             "on half of the photos' pairs and reported on the other half).", "",
+             f"{len(rows)} answers of model {args.model} ({cpu}); error = mean corner error in the target's pixels. "
+             "Fit: the pairs of the photos with an even index; held out: the odd ones.", ""]
+    lines.append("| set | answers | under 1 px | 1-3 px | over 3 px |")
+    lines.append("| --- | ---: | ---: | ---: | ---: |")
+    for name in ("synthetic", "fullres", "unrelated"):
+        e = err[sets == name]
+        lines.append(f"| {name} | {len(e)} | {(e < 1).sum()} | {((e >= 1) & (e <= 3)).sum()} | {(e > 3).sum()} |")
+    lines.append("")
+    curves, coefs = {}, {}
     for mode in ("fast", "full"):
-        X = np.array([conf.features(r, mode) for r in rows])
-        b = fit_logistic(X[~held], y[~held])
-        score = 1 / (1 + np.exp(-(np.c_[np.ones(len(X)), X] @ b)))
-        print(f"{mode}: coefficients {b.tolist()}")
+        usable = np.array([mode == "fast" or r["fb_error_px"] is not None for r in rows])
+        n_f = len(conf.FEATURES) + (mode == "full")
+        X = np.array([conf.features(r, mode) if u else [0.0] * n_f for r, u in zip(rows, usable)])
+        fit = ~held & usable
+        b = fit_logistic(X[fit], y[fit])
+        coefs[mode] = b
+        score = np.where(usable, 1 / (1 + np.exp(-(np.c_[np.ones(len(X)), X] @ b))), 0.0)
+        score[np.array([r["overlap"] < conf.MIN_OVERLAP for r in rows])] = 0.0
         tau = choose_threshold(score[~held], err[~held])
-        lines.append(f"## {mode}: coefficients {[round(v, 4) for v in b]}")
+        lines += [f"## `{mode}` mode", "",
+                  f"Coefficients (intercept, {', '.join(FEATURE_NAMES[:X.shape[1]])}): "
+                  f"`{tuple(round(float(v), 4) for v in b)}`", "",
+                  f"`--min-confidence {tau:.2f}` (chosen on the fit half: the highest threshold that keeps 99.5 % "
+                  "of its answers under 1 px, rounded down; the rule asks for >= 99 % of the answers under 1 px "
+                  "kept and >= 95 % of those worse than 3 px rejected):", "",
+                  "| pairs | kept under 1 px | rejected over 3 px | mean score / share under 1 px |",
+                  "| --- | --- | --- | --- |"]
         for part, m in (("fit half", ~held), ("held-out half", held), ("all", np.ones_like(held))):
             r = rule(score[m], err[m], tau)
-            lines.append(f"- {part}: threshold {tau:.3f} keeps {100 * r['kept_under_1px']:.1f} % of the "
-                         f"{r['n_under_1px']} answers under 1 px, rejects {100 * r['rejected_over_3px']:.1f} % of "
-                         f"the {r['n_over_3px']} worse than 3 px")
-        print("\n".join(lines[-3:]))
+            lines.append(f"| {part} | {100 * r['kept_under_1px']:.1f} % of {r['n_under_1px']} | "
+                         f"{100 * r['rejected_over_3px']:.1f} % of {r['n_over_3px']} | "
+                         f"{score[m].mean():.3f} / {y[m].mean():.3f} |")
+        lines += ["", "Reliability, held-out half (bin: answers, mean score, share under 1 px):", ""]
+        rel = reliability(score[held], y[held])
+        curves[f"{mode}, held out"] = rel
+        lines += [f"- {lo:.1f}-{hi:.1f}: {n}, {p:.3f}, {o:.3f}" for lo, hi, n, p, o in rel] + [""]
     print("\n".join(lines))
+    print("CALIBRATION = {" + ", ".join(f'"{m}": {tuple(round(float(v), 4) for v in b)}' for m, b in coefs.items())
+          + "}")
     if args.out:
-        with open(args.out, "w") as f:
+        with open(args.out + ".tmp", "w") as f:
             f.write("\n".join(lines) + "\n")
+        os.replace(args.out + ".tmp", args.out)
+    if args.plot:
+        draw_reliability(args.plot, curves)
+
+
+FEATURE_NAMES = [*conf.FEATURES, f"log({conf.FB_FLOOR_MODEL_PX} + fb in px of 128)"]
 
 
 if __name__ == "__main__":

@@ -392,7 +392,7 @@ def section_confidence_network(aligner, images, per_image, seed):
                 ace = np.inf if unrelated else geo.corner_error(res.tgt_H_src, H, S, S)
                 c = res.confidence
                 item = (c.ncc, c.ncc_highpass, -(c.fb_error_px if c.fb_error_px is not None else 1e9), c.score,
-                        conf.combine(c.ncc_highpass, c.overlap))
+                        conf.score(c.to_dict(), "fast"))
                 if ace < 2:
                     pos.append(item)
                 elif ace > 8:

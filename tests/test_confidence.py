@@ -55,25 +55,41 @@ def test_ncc_aligned_misaligned_unrelated_and_overlap():
     assert conf.ncc(flat, tgt, np.eye(3))[0] == 0.0
 
 
+def logistic(mode, f):
+    c = conf.CALIBRATION[mode]
+    return 1 / (1 + np.exp(-(c[0] + np.dot(c[1:], f))))
+
+
 def test_assess_and_score():
     src, tgt = pair_with(H_TRUE, H, W)
     good = conf.assess(src, tgt, H_TRUE, "fast")
+    off1 = conf.assess(src, tgt, H_TRUE @ T(1.5, -1.0), "fast")
     bad = conf.assess(src, tgt, H_TRUE @ T(6.0, -4.0), "fast")
+    other = conf.assess(texture(H, W, seed=9), tgt, H_TRUE, "fast")
     assert good.mode == "fast" and good.fb_error_px is None
-    assert good.score > 0.95 and bad.score < 0.5 and good.ncc_highpass > 0.9 and bad.ncc_highpass < 0.2
-    assert good.score == pytest.approx(1 - np.exp(-good.ncc_highpass / conf.NCC_SCALE))
+    assert good.score > 0.9 and bad.score < 0.1 and other.score < 0.1 and off1.score < good.score
+    assert good.ncc_highpass > 0.9 and bad.ncc_highpass < 0.2
+    # On the peak: moving the answer by a pixel lowers the fine ncc; a pixel or more off, it does not.
+    assert good.ncc_fine > 0.8 and good.ncc_fine_peak > 0.05 and bad.ncc_fine_peak < 0.05
+    assert good.ncc_fine_min <= good.ncc_fine and good.ncc_fine_peak_min <= good.ncc_fine_peak + 1e-12
+    m = {**good.to_dict(), "tgt_wh": (W, H)}
+    assert conf.features(m, "fast") == [good.ncc_highpass, good.ncc_fine_peak, good.ncc_fine_peak_min]
+    assert good.score == pytest.approx(logistic("fast", conf.features(m, "fast")))
     full = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE))
-    assert full.fb_error_px == pytest.approx(0.0, abs=1e-9) and full.score == pytest.approx(good.score)
-    # The forward-backward factor halves the score at FB_SCALE_MODEL_PX px of the 128 frame.
-    fb_px = conf.FB_SCALE_MODEL_PX * W / 128
-    half = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE) @ T(fb_px))
-    assert half.fb_error_px == pytest.approx(fb_px) and half.score == pytest.approx(good.score / 2)
+    assert full.fb_error_px == pytest.approx(0.0, abs=1e-9) and full.score > 0.9
+    f = conf.features({**full.to_dict(), "tgt_wh": (W, H)}, "full")
+    assert f[-1] == pytest.approx(np.log(conf.FB_FLOOR_MODEL_PX)) and full.score == pytest.approx(logistic("full", f))
+    # A backward estimate that disagrees by 5 px of the 128 frame lowers the score.
+    fb_px = 5.0 * W / 128
+    far = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE) @ T(fb_px))
+    assert far.fb_error_px == pytest.approx(fb_px) and far.score < full.score
     failed = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=None)
     assert failed.score == 0.0 and failed.fb_error_px is None
     assert conf.assess(src, tgt, H_TRUE, "none") is None
-    assert conf.combine(0.9, conf.MIN_OVERLAP / 2) == 0.0
+    assert conf.score({**m, "overlap": conf.MIN_OVERLAP / 2}, "fast") == 0.0
     d = json.loads(json.dumps(good.to_dict()))
-    assert list(d) == ["mode", "score", "ncc", "ncc_highpass", "overlap", "fb_error_px"]
+    assert list(d) == ["mode", "score", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak", "ncc_fine_min",
+                       "ncc_fine_peak_min", "overlap", "fb_error_px"]
 
 
 class TwoWay(nn.Module):
@@ -126,10 +142,9 @@ def pair(tmp_path, monkeypatch):
 
 
 def test_cli_min_confidence_exits_9_and_writes_nothing(pair, weights, tmp_path):
-    # The score never exceeds 1 - exp(-1 / NCC_SCALE) = 0.993, so a minimum of 0.999 always fails.
-    assert conf.combine(1.0, 1.0) < 0.999
+    # The tiny random-init network alone is pixels off: a minimum of 0.999 fails.
     r = ihn(["align", *pair, "--weights", weights, "--iters", 2, "-o", "w.png", "--overlay", "o.png",
-             "--min-confidence", "0.999"])
+             "--refine", "none", "--passes", "1", "--min-confidence", "0.999"])
     assert r.exit_code == 9
     assert re.fullmatch(r"Error: confidence \d\.\d{3} is below --min-confidence 0\.999 \(no output written\)\n",
                         r.stderr), r.stderr
@@ -163,7 +178,8 @@ def test_cli_json_has_the_new_fields(pair, weights):
 def test_cli_batch_low_confidence_is_that_pair_error(pair, weights, tmp_path):
     with open("pairs.tsv", "w") as f:
         f.write("a.png\tb.png\tw1.png\nb.png\ta.png\tw2.png\n")
-    r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights, "--iters", 2, "--min-confidence", "0.999"])
+    r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", "1",
+             "--min-confidence", "0.999"])
     assert r.exit_code == 1
     assert r.stderr == 'Error: 2 of 2 pairs failed (see their "error" fields)\n'
     recs = [json.loads(line) for line in r.stdout.splitlines()]

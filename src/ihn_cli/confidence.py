@@ -19,21 +19,30 @@ The measurements, and a score that combines them:
   (In :class:`ihn_cli.api.Aligner`, ``tgt_H_src`` is the answer, after ECC when it was refined,
   and ``src_H_tgt`` the network's backward estimate, not refined: ECC's cost is not doubled.)
 
-``score`` in [0, 1] (:func:`combine`): ``1 - exp(-max(ncc_highpass, 0) / NCC_SCALE)`` (0 when
-the overlap is below :data:`MIN_OVERLAP`), times, in ``full`` mode,
-``1 / (1 + (fb / FB_SCALE_MODEL_PX)^2)`` with ``fb`` the forward-backward error re-expressed in
-the network's 128 px frame. A score of 0.5 is a high-pass ncc of about 0.14 (and no
-forward-backward error). How well the score separates right from wrong answers, and what a
-threshold keeps, is measured in ``docs/refine.md``.
+* ``ncc_fine``: the ncc of high-passed copies at a long side of at most :data:`FINE_MAX_SIDE`
+  px, sigma :data:`FINE_SIGMA_PX` px: it sees misalignment at the scale of a pixel.
+* ``ncc_fine_peak``: ``ncc_fine`` minus the best ``ncc_fine`` of the answer moved by 1 px
+  (target pixels) left, right, up or down: positive when the answer sits on the agreement's peak,
+  at most about zero when it is a pixel or more off, whatever the images' noise or blur.
+
+``score`` in [0, 1] (:func:`score`) is the estimated probability that the answer's mean corner
+error is under 1 px in the target's pixels: a logistic function of :func:`features` (the
+high-pass, fine and peak ncc; in ``full`` mode also the log of the forward-backward error in px
+of the network's 128 frame) with the coefficients :data:`CALIBRATION`, fitted by
+``scripts/calibrate_confidence.py`` on validation pairs (128 x 128 pairs of the ``ihn compare``
+protocol, full-resolution pairs, unrelated pairs; docs/confidence.md measures how well it is
+calibrated and what ``--min-confidence`` keeps and rejects). An overlap under
+:data:`MIN_OVERLAP`, or in ``full`` mode a failed backward estimate, scores 0.
 
 A network that answers the identity for everything is perfectly forward-backward consistent;
-the ncc is what catches it, which is why the score multiplies the two.
+the ncc terms are what catch it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from . import geometry as geo
@@ -44,14 +53,19 @@ __all__ = [
     "MODES",
     "NCC_MAX_SIDE",
     "HIGHPASS_SIGMA_MODEL_PX",
-    "NCC_SCALE",
     "MIN_OVERLAP",
-    "FB_SCALE_MODEL_PX",
+    "FINE_MAX_SIDE",
+    "FINE_SIGMA_PX",
+    "FB_FLOOR_MODEL_PX",
+    "FEATURES",
+    "CALIBRATION",
     "Confidence",
     "ncc",
     "fb_error",
     "highpass",
-    "combine",
+    "fine_agreement",
+    "features",
+    "score",
     "assess",
 ]
 
@@ -61,12 +75,24 @@ MODES = CONFIDENCES
 NCC_MAX_SIDE = 512
 #: The high-pass filter's sigma, px of the 128 px frame.
 HIGHPASS_SIGMA_MODEL_PX = 4.0
-#: The high-pass ncc at which the photometric part of the score is 1 - 1/e (0.63).
-NCC_SCALE = 0.2
 #: Below this share of the target's area in the overlap, ncc is not trusted (score 0).
 MIN_OVERLAP = 0.05
-#: The forward-backward error, px of the 128 px frame, at which the score is halved.
-FB_SCALE_MODEL_PX = 5.0
+#: The fine high-pass ncc works on gray copies of at most this long side, px ...
+FINE_MAX_SIDE = 1024
+#: ... high-passed with this sigma, px of those copies.
+FINE_SIGMA_PX = 1.0
+# Fewer overlapping pixels than this and an ncc is undefined (0).
+_MIN_PIXELS = 16
+#: The forward-backward feature is ``log(FB_FLOOR_MODEL_PX + fb)``, fb in px of the 128 frame.
+FB_FLOOR_MODEL_PX = 0.05
+#: The measurements the score is a function of (and, in ``full`` mode, the forward-backward error).
+FEATURES = ("ncc_highpass", "ncc_fine_peak", "ncc_fine_peak_min")
+#: The score's logistic coefficients per mode, ``(intercept, *weights of features())``, fitted
+#: by ``scripts/calibrate_confidence.py`` (docs/confidence.md).
+CALIBRATION = {
+    "fast": (-9.3944, 11.017, 4.0012, 23.1947),
+    "full": (-7.8976, 8.499, 6.2189, 24.0842, -0.473),
+}
 
 
 @dataclass
@@ -78,6 +104,10 @@ class Confidence:
     ncc: float
     ncc_highpass: float
     overlap: float
+    ncc_fine: float
+    ncc_fine_peak: float
+    ncc_fine_min: float
+    ncc_fine_peak_min: float
     fb_error_px: float | None = None
 
     def to_dict(self) -> dict:
@@ -86,6 +116,10 @@ class Confidence:
             "score": float(self.score),
             "ncc": float(self.ncc),
             "ncc_highpass": float(self.ncc_highpass),
+            "ncc_fine": float(self.ncc_fine),
+            "ncc_fine_peak": float(self.ncc_fine_peak),
+            "ncc_fine_min": float(self.ncc_fine_min),
+            "ncc_fine_peak_min": float(self.ncc_fine_peak_min),
             "overlap": float(self.overlap),
             "fb_error_px": None if self.fb_error_px is None else float(self.fb_error_px),
         }
@@ -104,17 +138,30 @@ def fb_error(tgt_H_src, src_H_tgt, tgt_wh) -> float:
     return err if np.isfinite(err) else float("inf")
 
 
-def combine(ncc_highpass: float, overlap: float, fb_error_px: float | None = None, tgt_wh=None) -> float:
-    """The score in [0, 1] from the measurements (see the module's docstring)."""
-    if overlap < MIN_OVERLAP:
+def features(m: dict, mode: str) -> list[float]:
+    """The score's inputs, :data:`FEATURES` from ``m``, and in ``full`` mode
+    ``log(FB_FLOOR_MODEL_PX + fb)`` with ``fb`` the forward-backward error in px of the 128 frame.
+
+    ``m`` holds the measurements by name (as :meth:`Confidence.to_dict` gives them) and, for
+    ``full``, ``tgt_wh``; its ``fb_error_px`` must be finite there."""
+    f = [float(m[name]) for name in FEATURES]
+    if mode == "full":
+        fb_model = float(m["fb_error_px"]) * 128.0 / max(int(m["tgt_wh"][0]), int(m["tgt_wh"][1]))
+        f.append(float(np.log(FB_FLOOR_MODEL_PX + fb_model)))
+    return f
+
+
+def score(m: dict, mode: str) -> float:
+    """The calibrated score in [0, 1] of the measurements ``m`` (see :func:`features`): 0 when
+    the overlap is under :data:`MIN_OVERLAP` or, in ``full`` mode, the forward-backward error is
+    missing or not finite."""
+    if m["overlap"] < MIN_OVERLAP:
         return 0.0
-    score = 1.0 - float(np.exp(-max(float(ncc_highpass), 0.0) / NCC_SCALE))
-    if fb_error_px is not None:
-        if not np.isfinite(fb_error_px):
-            return 0.0
-        fb_model = fb_error_px * 128.0 / max(int(tgt_wh[0]), int(tgt_wh[1]))
-        score /= 1.0 + (fb_model / FB_SCALE_MODEL_PX) ** 2
-    return float(min(max(score, 0.0), 1.0))
+    if mode == "full" and (m["fb_error_px"] is None or not np.isfinite(m["fb_error_px"])):
+        return 0.0
+    c = CALIBRATION[mode]
+    z = c[0] + float(np.dot(c[1:], features(m, mode)))
+    return float(1.0 / (1.0 + np.exp(-z)))
 
 
 def assess(src_img, tgt_img, tgt_H_src, mode: str = "fast", src_H_tgt=None) -> Confidence | None:
@@ -141,30 +188,67 @@ def assess(src_img, tgt_img, tgt_H_src, mode: str = "fast", src_H_tgt=None) -> C
     sigma_s = HIGHPASS_SIGMA_MODEL_PX * max(s.shape) / 128.0
     sigma_t = HIGHPASS_SIGMA_MODEL_PX * max(t.shape) / 128.0
     value_hp, _ = ncc(highpass(s, sigma_s), highpass(t, sigma_t), H)
+    fine = fine_agreement(src_img, tgt_img, tgt_H_src)
     fb = None
-    if mode == "full":
-        fb = float("inf") if src_H_tgt is None else fb_error(tgt_H_src, src_H_tgt, tgt_wh)
-    score = combine(value_hp, overlap, fb, tgt_wh)
-    if fb is not None and not np.isfinite(fb):
-        fb = None  # JSON has no infinity; the score (0) says it
-    return Confidence(mode, score, value, value_hp, overlap, fb)
+    if mode == "full" and src_H_tgt is not None:
+        fb = fb_error(tgt_H_src, src_H_tgt, tgt_wh)
+        if not np.isfinite(fb):
+            fb = None  # JSON has no infinity; the score (0) says it
+    m = {"ncc_highpass": value_hp, **fine, "overlap": overlap, "fb_error_px": fb, "tgt_wh": tgt_wh}
+    return Confidence(mode, score(m, mode), value, value_hp, overlap, fine["ncc_fine"], fine["ncc_fine_peak"],
+                      fine["ncc_fine_min"], fine["ncc_fine_peak_min"], fb)
 
 
-#: The fine high-pass ncc works on gray copies of at most this long side, px ...
-FINE_MAX_SIDE = 1024
-#: ... high-passed with this sigma, px of those copies: it sees misalignment at the 1 px scale.
-FINE_SIGMA_PX = 1.0
+def fine_agreement(src_img, tgt_img, tgt_H_src) -> dict:
+    """The fine-scale agreement of an estimate (see the module's docstring): ``{"ncc_fine",
+    "ncc_fine_peak", "ncc_fine_min", "ncc_fine_peak_min"}``, the last two the smallest over the
+    target's four quadrants (those with at least 5 % of their pixels in the overlap; the
+    whole-image values when none has), so that a corner that is off shows even when the middle
+    agrees.
 
-
-def ncc_fine(src_img, tgt_img, tgt_H_src) -> float:
-    """The ncc (:func:`ncc`) of high-passed gray copies (sigma :data:`FINE_SIGMA_PX`) at a long side
-    of at most :data:`FINE_MAX_SIDE` px: near 1 when the images agree to a pixel, falling fast with
-    misalignment beyond one (and lower on noisy or blurred images, whatever the alignment)."""
-
+    Args:
+        src_img, tgt_img: the images (any layout ``to_rgb_float`` takes, or ``(h, w)`` float32 gray).
+        tgt_H_src: ``(3, 3)`` in the images' own pixels; the peak's 1 px moves are target pixels.
+    """
     src_wh = (int(np.shape(src_img)[1]), int(np.shape(src_img)[0]))
     tgt_wh = (int(np.shape(tgt_img)[1]), int(np.shape(tgt_img)[0]))
     s, _ = gray_float(src_img, FINE_MAX_SIDE)
     t, _ = gray_float(tgt_img, FINE_MAX_SIDE)
-    H = geo.resize_H(np.asarray(tgt_H_src, np.float64), src_wh, (s.shape[1], s.shape[0]), tgt_wh,
-                     (t.shape[1], t.shape[0]))
-    return ncc(highpass(s, FINE_SIGMA_PX), highpass(t, FINE_SIGMA_PX), H)[0]
+    hs, ht = highpass(s, FINE_SIGMA_PX), highpass(t, FINE_SIGMA_PX)
+    size = (t.shape[1], t.shape[0])
+    h, w = t.shape
+    blocks = [(slice(0, h), slice(0, w))] + [(slice(i * h // 2, (i + 1) * h // 2), slice(j * w // 2, (j + 1) * w // 2))
+                                             for i in range(2) for j in range(2)]
+
+    def at(H) -> list:
+        """The ncc on the whole overlap, then per quadrant (None: too little overlap)."""
+        Hw = geo.resize_H(H, src_wh, (s.shape[1], s.shape[0]), tgt_wh, size)
+        if not np.all(np.isfinite(Hw)):
+            return [0.0] + [None] * 4
+        warped = cv2.warpPerspective(hs, Hw, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        valid = cv2.warpPerspective(np.ones_like(hs), Hw, size, flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT) > 0.999
+        out = []
+        for k, sl in enumerate(blocks):
+            v = valid[sl]
+            n = int(v.sum())
+            if n < max(_MIN_PIXELS, 0.05 * v.size * (k > 0)):
+                out.append(0.0 if k == 0 else None)
+                continue
+            a = warped[sl][v].astype(np.float64)
+            b = ht[sl][v].astype(np.float64)
+            a -= a.mean()
+            b -= b.mean()
+            den = np.sqrt((a * a).sum() * (b * b).sum())
+            out.append(float((a * b).sum() / den) if np.isfinite(den) and den >= 1e-12 * n else 0.0)
+        return out
+
+    H = np.asarray(tgt_H_src, np.float64)
+    here = at(H)
+    moved = [at(np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]]) @ H)
+             for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+    peaks = [None if here[k] is None or any(m[k] is None for m in moved) else here[k] - max(m[k] for m in moved)
+             for k in range(5)]
+    quads = [k for k in range(1, 5) if peaks[k] is not None] or [0]
+    return {"ncc_fine": here[0], "ncc_fine_peak": peaks[0] if peaks[0] is not None else 0.0,
+            "ncc_fine_min": min(here[k] for k in quads), "ncc_fine_peak_min": min(peaks[k] for k in quads)}

@@ -64,9 +64,9 @@ KEYFRAME_OVERLAP = 0.8
 #: 128 px frame (scaled to the anchor's long side): the prediction is off by about one link's error.
 ANCHOR_MAX_SHIFT_MODEL_PX = 2.0
 #: The anchoring refinement is kept unless it lowers the ncc by more than this: from a start a
-#: fraction of a pixel off, ECC's answer is closer to the truth while the ncc over the whole
-#: overlap (moving objects included) moves in the 5th digit, either way.
-ANCHOR_NCC_TOLERANCE = 5e-4
+#: fraction of a pixel off, the ncc over the whole overlap (moving objects included) is no guide
+#: (it can be higher 0.2 px off than at the truth), while a wrong optimum costs far more.
+ANCHOR_NCC_TOLERANCE = 2e-3
 
 
 @dataclass
