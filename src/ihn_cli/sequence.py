@@ -325,7 +325,9 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
         raise InputError(f"unknown reference {reference!r}", hint="use first or middle")
     if anchor not in ANCHORS:
         raise InputError(f"unknown anchor {anchor!r}", hint="use " + ", ".join(ANCHORS))
-    anchoring = anchor == "keyframes" and align_kw.get("refine", "none") != "none"
+    # The refinement the links get: the one asked for, else the aligner's own.
+    refine = align_kw.get("refine") or getattr(getattr(aligner, "pipeline", None), "refine", "none")
+    anchoring = anchor == "keyframes" and refine != "none"
     every = _check_every(every)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise InputError("batch_size must be >= 1")
