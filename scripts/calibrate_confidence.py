@@ -13,8 +13,8 @@ What it does, every figure in the output from this run:
      gain / gamma on each side, sensor noise, an occasional blur, JPEG at quality 60-90, and on
      half the pairs one or two patches of another photo pasted on the source (moving objects);
    * ``unrelated``: a photo and another photo (1 per photo, resized to its size).
-2. Every pair aligned twice with ``--model``: as ``ihn align`` does by default (two passes, ECC)
-   and the network alone (one pass, no refinement), both with ``confidence="full"``; the answer's
+2. Every pair aligned twice with ``--model``: as ``ihn align`` does by default
+   (``ihn_cli.pipeline.DEFAULT``) and the network alone (one pass, no refinement), both with ``confidence="full"``; the answer's
    corner error (``evaluate.corner_errors``, target px) and the confidence measurements
    (``ihn_cli.confidence.assess``) are recorded.
 3. A logistic regression of ``error < 1 px`` on the measurements (``confidence.features``), one for
@@ -48,7 +48,8 @@ from ihn_cli import geometry as geo
 from ihn_cli.api import Aligner
 from ihn_cli.evaluate import corner_errors, synthetic_pairs
 
-CONFIGS = {"default": dict(passes=2, refine="ecc"), "network": dict(passes=1, refine="none")}
+# "default": the aligner's own steps (ihn_cli.pipeline.DEFAULT, what ihn align runs); "network": the network alone.
+CONFIGS = {"default": {}, "network": dict(passes=1, refine="none")}
 SEED = 0
 
 
