@@ -24,10 +24,10 @@ from ..pipeline import NETWORK
 from .baselines import BASELINE_LABELS, sift_ransac
 from .pairs import PairSet
 
+__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench"]
+
 # The network alone is what is timed, whatever the aligner's own pipeline.
 _NET = NETWORK.as_dict()
-
-__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench"]
 
 
 def _sync(device) -> None:
@@ -167,10 +167,10 @@ def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = N
               baseline: bool = True, split: bool = True) -> dict:
     """Time ``aligner`` on ``pairs`` (and SIFT+RANSAC on the same pairs).
 
-    Order: ``warmup`` untimed pairs; each pair in sequence through ``Aligner.align`` (batch 1, the network
-    alone (:data:`ihn_cli.pipeline.NETWORK`): resize, network, frame change); the stage split (:func:`stage_split`); with
-    ``batch_size`` > 1, ``Aligner.align_batch`` over the pairs (cycled to whole batches) after one
-    untimed batch; SIFT+RANSAC after its own warm-up.
+    Order: ``warmup`` untimed pairs; each pair in sequence through ``Aligner.align`` (batch 1, the
+    network alone, :data:`ihn_cli.pipeline.NETWORK`: resize, network, frame change); the stage split
+    (:func:`stage_split`); with ``batch_size`` > 1, ``Aligner.align_batch`` over the pairs (cycled
+    to whole batches) after one untimed batch; SIFT+RANSAC after its own warm-up.
 
     Returns:
         a JSON-able dict: ``latency_ms`` (mean, median, p90, min), ``fps`` (1000 / mean latency),
