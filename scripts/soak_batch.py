@@ -229,7 +229,7 @@ def main() -> int:
         rec = by_kind.get(kind)
         in_batch = "-" if rec is None else ("answer" if "homography" in rec else "error record")
         code, msg = singles.get(kind, (None, []))
-        text = (msg[-1] if msg else "").replace(str(ROOT), "…").replace("|", "\\|")
+        text = (msg[-1] if msg else "").replace(str(d), "DIR").replace("|", "\\|")
         text = text.replace(LONG_NAME, "000…")
         if len(text) > 110:
             text = text[:107] + "..."

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import subprocess
 import sys
 import textwrap
@@ -175,7 +176,10 @@ def test_batch_answers_a_slow_pipe_before_its_end(pair, weights):
     try:
         p.stdin.write(b"a.png\tb.png\n")
         p.stdin.flush()
-        first = p.stdout.readline()  # would block until stdin closes without the idle flush
+        # Without the idle flush nothing would come before stdin closes.
+        ready, _, _ = select.select([p.stdout], [], [], 120)
+        assert ready, "no record while the input pipe stays open"
+        first = p.stdout.readline()
         assert json.loads(first)["line"] == 1
         p.stdin.write(b"b.png\ta.png\n")
         p.stdin.close()

@@ -14,6 +14,9 @@ code  class                    when
 7     WeightsError             a missing, corrupt, tampered or mismatched weights file
 8     EstimateError            the network produced a non-finite or degenerate estimate
 9     LowConfidenceError       the estimate's confidence is below --min-confidence
+130   (Ctrl-C)                 interrupted; what was printed so far is whole lines
+141   (SIGPIPE)                the reader of stdout went away (``| head``)
+143   (SIGTERM)                terminated; temporary files removed, no partial output
 ====  =======================  ==============================================================
 """
 
