@@ -167,3 +167,13 @@ def test_train_warnings_reach_stderr_and_a_failed_run_leaves_nothing(folder, tmp
     r = ihn(["train", empty, "--out", out2, *TRAIN_ARGS])
     assert r.exit_code != 0 and r.stderr.startswith("Error: ")
     assert not out2.exists()
+
+
+def test_unwritable_export_fails_before_training(folder, tmp_path):
+    out = tmp_path / "run"
+    r = ihn(["train", folder, "--out", out, "--export", "/proc/ihn.pt", *TRAIN_ARGS])
+    assert r.exit_code == 4 and r.stderr.startswith("Error: cannot write '/proc/ihn.pt'")
+    assert not out.exists()  # no checkpoint, no train.log: nothing was trained
+    r = ihn(["train", folder, "--out", out, "--export", tmp_path / "new" / "dir" / "w.pt", *TRAIN_ARGS])
+    assert r.exit_code == 0, r.stderr
+    assert (tmp_path / "new" / "dir" / "w.pt").exists()

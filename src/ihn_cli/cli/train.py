@@ -98,8 +98,9 @@ def _train(data, pairs_b, val, model, steps, batch, lr, weight_decay, alpha, ite
         threads=threads, out_dir=out_dir, ckpt_every=ckpt_every, val_every=val_every, log_every=log_every,
         val_per_image=val_per_image, init=init, export=export, arch=_parse_arch(arch),
     )
-    trainer = Trainer(cfg, resume=resume or export_only)
     export = export or os.path.join(out_dir, f"{model}.pt")
+    _check_export(export)  # before hours of training, not after
+    trainer = Trainer(cfg, resume=resume or export_only)
     if not export_only:
         if main_rank:
             with _progress(trainer) as update:
@@ -113,6 +114,20 @@ def _train(data, pairs_b, val, model, steps, batch, lr, weight_decay, alpha, ite
     sha = trainer.export(export)
     if sha:
         click.echo(f"wrote {export} (sha256 {sha}) after {trainer.step} steps", err=True)
+
+
+def _check_export(path: str) -> None:
+    """OutputError unless the weights file could be written: its folder, or the nearest folder
+    above it that exists (``save_weights`` creates the missing ones), takes a new file."""
+    from pathlib import Path
+
+    from ..imageio import check_writable
+
+    p = Path(os.path.abspath(path))
+    parent = p.parent
+    while not os.path.lexists(parent) and parent != parent.parent:
+        parent = parent.parent
+    check_writable(parent / p.name)
 
 
 def _parse_arch(items) -> dict:
