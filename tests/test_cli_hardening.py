@@ -192,6 +192,29 @@ def test_batch_answers_a_slow_pipe_before_its_end(pair, weights):
 
 
 @pytest.mark.slow
+def test_real_sigint_in_batch_exits_130_after_whole_records(pair, weights):
+    import signal
+
+    p = subprocess.Popen([sys.executable, "-m", "ihn_cli", "align", "--weights", weights, "--iters", "2",
+                          "--refine", "none", "--passes", "1", "--batch", "-"],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        p.stdin.write(b"a.png\tb.png\n")
+        p.stdin.flush()
+        ready, _, _ = select.select([p.stdout], [], [], 120)
+        assert ready
+        first = p.stdout.readline()
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130
+    assert err == b"Error: interrupted\n"
+    assert json.loads(first)["line"] == 1 and out == b""
+
+
+@pytest.mark.slow
 def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch):
     """A source bigger than the alignment ever uses reaches the aligner at refine.MAX_SIDE; the
     record's homography is in the full image's pixels (a 4x upscale of the same scene)."""
