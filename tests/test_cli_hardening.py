@@ -136,6 +136,26 @@ def test_ctrl_c_in_batch_exits_130_with_valid_ndjson(pair, weights, monkeypatch)
     assert [rec["line"] for rec in recs] == [1]
 
 
+def test_a_chunk_is_bounded_by_its_pixels_as_well_as_its_pairs(pair, weights, monkeypatch):
+    from ihn_cli.cli import _batch
+
+    sizes = []
+    real = _batch._run_chunk
+
+    def count(aligner, chunk, *args):
+        sizes.append(len(chunk))
+        return real(aligner, chunk, *args)
+
+    monkeypatch.setattr(_batch, "_run_chunk", count)
+    monkeypatch.setattr(_batch, "CHUNK_BYTES", 2 * 64 * 48 * 3 * 2)  # two pairs of 64x48 RGB
+    text = "a.png\tb.png\n" * 5
+    r = ihn(["align", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", 1, "--batch", "-",
+             "--batch-size", 16], input=text)
+    assert r.exit_code == 0, r.stderr
+    assert sizes == [2, 2, 1]
+    assert [json.loads(x)["line"] for x in r.stdout.splitlines()] == [1, 2, 3, 4, 5]
+
+
 def _batch_cli(weights, text):
     return ihn(["align", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", 1,
                 "--batch", "-", "--batch-size", 1], input=text)
