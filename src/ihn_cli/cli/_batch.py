@@ -19,7 +19,8 @@ from typing import Iterator
 from ..errors import IHNError, InputError
 from ._options import check_image_output, echo_json
 
-__all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "run_batch", "read_lines", "parse_line"]
+__all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "IDLE", "run_batch", "open_batch",
+           "read_lines", "parse_line"]
 
 #: One line of a batch file.
 BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
@@ -41,7 +42,7 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
     ``write_outputs``, ``result_record`` and ``check_confidence`` are ``ihn align``'s own, so that
     a batch record is exactly the single-pair record plus its ``"line"``.
     """
-    f = _open_batch(batch)
+    f = open_batch(batch)
     total = failed = 0
     chunk, alignable, nbytes = [], 0, 0
 
@@ -75,7 +76,8 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
     return total, failed
 
 
-def _open_batch(batch: str):
+def open_batch(batch: str):
+    """The batch file as a binary stream (stdin's for ``-``). Raises InputError."""
     if batch == "-":
         return getattr(sys.stdin, "buffer", sys.stdin)
     try:
@@ -219,7 +221,8 @@ def _load(entry: dict) -> int:
 def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outputs, result_record,
                check_confidence) -> int:
     """Align and write one chunk of entries, print their records in order; return the failures."""
-    from .align import full_frame_result, image_wh
+    from ..imageio import image_size
+    from .align import full_frame_result
 
     todo = [e for e in chunk if "error" not in e]
     results = []
@@ -232,7 +235,7 @@ def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outpu
             e["error"] = str(result)
             continue
         try:
-            result = full_frame_result(result, image_wh(src), image_wh(tgt), *e["full_wh"])
+            result = full_frame_result(result, image_size(src), image_size(tgt), *e["full_wh"])
             check_confidence(result, min_confidence)
             if e["output"] is not None:
                 src = _full_image(e["source"], src, e["full_wh"][0])
@@ -254,12 +257,11 @@ def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outpu
 
 def _full_image(path: str, reduced, full_wh):
     """The image at full size for writing: read again when the working copy was reduced."""
-    from ..imageio import read_image
-    from .align import image_wh
+    from ..imageio import image_size, read_image
 
-    if image_wh(reduced) == tuple(full_wh):
+    if image_size(reduced) == tuple(full_wh):
         return reduced
     img = read_image(path)
-    if image_wh(img) != tuple(full_wh):  # the file changed since it was read
+    if image_size(img) != tuple(full_wh):  # the file changed since it was read
         raise InputError(f"'{path}' changed while the batch ran")
     return img

@@ -135,6 +135,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         raise click.UsageError("SRC and TGT cannot both be '-' (stdin)")
     # Bad output paths fail before any work is done.
     check_outputs({"-o": warped, "--overlay": overlay, "--mask": mask}, inputs=(src, tgt))
+    from ..imageio import image_size
 
     src_img, src_work, src_wh = _read_for_work(src, full=warped is not None or overlay is not None)
     tgt_img, tgt_work, tgt_wh = _read_for_work(tgt, full=overlay is not None)
@@ -146,7 +147,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         )
     result = aligner.align(src_work, tgt_work, iters=iters, scales=scales, **estimate)
     del src_work, tgt_work
-    result = full_frame_result(result, image_wh(src_img), image_wh(tgt_img), src_wh, tgt_wh)
+    result = full_frame_result(result, image_size(src_img), image_size(tgt_img), src_wh, tgt_wh)
     _check_confidence(result, min_confidence)
     outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask,
                              overlay_style=overlay_style or "falsecolor")
@@ -161,14 +162,14 @@ def _read_for_work(path: str, full: bool):
     """``(image, working_copy, full_wh)``: ``image`` at full size when ``full`` (an output needs it),
     else the working copy itself; the working copy has its long side at most ``refine.MAX_SIDE``
     (what the alignment uses at most), read at that size where the format allows."""
-    from ..imageio import read_image, read_image_reduced, reduce_image
+    from ..imageio import image_size, read_image, read_image_reduced, reduce_image
     from ..refine import MAX_SIDE
 
     if not full:
         work, wh = read_image_reduced(path, MAX_SIDE)
         return work, work, wh
     img = read_image(path)
-    return img, reduce_image(img, MAX_SIDE), image_wh(img)
+    return img, reduce_image(img, MAX_SIDE), image_size(img)
 
 
 def full_frame_result(result, src_work_wh, tgt_work_wh, src_wh, tgt_wh):
@@ -189,11 +190,6 @@ def full_frame_result(result, src_work_wh, tgt_work_wh, src_wh, tgt_wh):
     if conf is not None and conf.fb_error_px is not None:
         conf = dataclasses.replace(conf, fb_error_px=conf.fb_error_px * max(tgt_wh) / max(tgt_work_wh))
     return dataclasses.replace(result, tgt_H_src=H, src_wh=src_wh, tgt_wh=tgt_wh, confidence=conf)
-
-
-def image_wh(img) -> tuple[int, int]:
-    """``(w, h)`` of an ``(H, W[, C])`` array."""
-    return int(img.shape[1]), int(img.shape[0])
 
 
 def result_record(source: str, target: str, result, outputs: dict) -> dict:
@@ -295,9 +291,9 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
 
 
 def _batch_file_readable(batch: str) -> None:
-    from ._batch import _open_batch
+    from ._batch import open_batch
 
-    _open_batch(batch).close()
+    open_batch(batch).close()
 
 
 # ----------------------------------------------------------------------------------------------
