@@ -54,7 +54,9 @@ __all__ = [
     "read_registry",
     "list_models",
     "resolve",
+    "resolve_onnx",
     "register",
+    "register_onnx",
     "save_weights",
     "load_weights",
     "load_named",
@@ -241,6 +243,44 @@ def register(
             entry[key] = _plain(value, key)
         entry.setdefault(key, {} if key != "description" else "")
     reg["models"][name] = entry
+    _atomic_write_bytes(path, (json.dumps(reg, indent=2) + "\n").encode("utf-8"))
+    return entry
+
+
+def resolve_onnx(name: str):
+    """The exported ONNX graph of a registered model (see :mod:`ihn_cli.export`), or None.
+
+    The registry entry's ``onnx`` object names it: ``{"file", "sha256", "source_sha256", "iters"}``,
+    ``source_sha256`` being the sha256 of the weights file it was exported from. A graph whose
+    ``source_sha256`` is not the entry's current ``sha256`` is stale and not used (None).
+
+    Returns:
+        ``(path, onnx_entry)`` with the absolute ``Path``, or None where there is no usable graph.
+    Raises:
+        ModelError: the name is unknown.
+    """
+    models = list_models()
+    if name not in models:
+        raise ModelError(f"unknown model '{name}'", hint="known: " + ", ".join(models))
+    entry = models[name]
+    onnx = entry.get("onnx")
+    if not isinstance(onnx, dict) or not onnx.get("file") or onnx.get("source_sha256") != entry.get("sha256"):
+        return None
+    path = Path(onnx["file"])
+    if not path.is_absolute():
+        path = weights_dir() / path
+    return (path, dict(onnx)) if path.is_file() else None
+
+
+def register_onnx(name: str, *, file: str, sha256: str, source_sha256: str, iters: int) -> dict:
+    """Record a registered model's exported graph (``file`` relative to the weights folder) in its
+    entry's ``onnx`` object; the registry file is rewritten atomically. Returns the entry."""
+    path = registry_path()
+    reg = read_registry()
+    if name not in reg["models"]:
+        raise ModelError(f"unknown model '{name}'")
+    entry = reg["models"][name]
+    entry["onnx"] = {"file": file, "sha256": sha256, "source_sha256": source_sha256, "iters": int(iters)}
     _atomic_write_bytes(path, (json.dumps(reg, indent=2) + "\n").encode("utf-8"))
     return entry
 

@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("ihn_cli.cli.train:train", "Train IHN on a folder of images (synthetic homographies)."),
     "bench": ("ihn_cli.cli.bench:bench", "Measure IHN's speed here, next to SIFT+RANSAC on the same pairs."),
     "compare": ("ihn_cli.cli.compare:compare", "Compare IHN and SIFT/ORB/MAGSAC baselines: corner errors, plot."),
+    "export": ("ihn_cli.cli.export:export", "Export a model as one ONNX graph (for the onnx engine)."),
 }
 
 

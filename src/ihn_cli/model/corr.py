@@ -57,8 +57,11 @@ def taps(radius: int, device) -> torch.Tensor:
 def pool2(corr: torch.Tensor) -> torch.Tensor:
     """``(n, 1, h, w)`` -> ``(n, 1, h/2, w/2)``: 2x2 average (``avg_pool2d``'s maths, odd edges dropped).
 
-    Four strided sums: ~2x faster than ``avg_pool2d`` on these many tiny single-channel maps.
+    Four strided sums: ~2x faster than ``avg_pool2d`` on these many tiny single-channel maps
+    (an exported graph takes ``avg_pool2d``: one AveragePool op, where strided views are slice copies).
     """
+    if torch.compiler.is_exporting():
+        return F.avg_pool2d(corr, 2)
     h2, w2 = corr.shape[-2] // 2, corr.shape[-1] // 2
     c = corr[..., : 2 * h2, : 2 * w2]
     rows = c[..., 0::2, :] + c[..., 1::2, :]  # pairs of rows first: the second sum is half the size
@@ -148,11 +151,13 @@ class Level:
 
 
 def _write_windows(levels, positions, taps, shape, out):
-    """Every level's windows side by side in ``out`` ``(B, H, W, C)`` (new fp32 when None)."""
+    """Every level's windows side by side in ``out`` ``(B, H, W, C)`` (concatenated, fp32, when None:
+    no in-place writes, the form an exported graph takes)."""
     B, H, W = shape
     n, c = B * H * W, (taps.numel() - 1) ** 2
     if out is None:
-        out = torch.empty(B, H, W, len(levels) * c, device=positions[0].device)
+        wins = torch.cat([sample_windows(level, pos, taps) for level, pos in zip(levels, positions)], dim=1)
+        return wins.view(B, H, W, len(levels) * c).permute(0, 3, 1, 2)
     flat = out.view(n, out.shape[-1])
     for i, (level, pos) in enumerate(zip(levels, positions)):
         flat[:, i * c : (i + 1) * c] = sample_windows(level, pos, taps)
@@ -178,12 +183,16 @@ def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor) -> torch
     base = torch.floor(pos)
     frac = pos - base
     base = base.long() + 1  # the ring shifts the map by one pixel
-    xs = (base[:, 0:1] + taps).clamp_(0, level.w + 1)  # (n, k), off-map taps land on the zero ring
-    ys = (base[:, 1:2] + taps).clamp_(0, level.h + 1)
+    xs = (base[:, 0:1] + taps).clamp(0, level.w + 1)  # (n, k), off-map taps land on the zero ring
+    ys = (base[:, 1:2] + taps).clamp(0, level.h + 1)
     idx = (ys * (level.w + 2))[:, :, None] + xs[:, None, :]
     g = level.gather(idx.view(n, k * k)).view(n, k, k)
-    gx = torch.lerp(g[:, :, :-1], g[:, :, 1:], frac[:, 0, None, None])  # (n, k, k-1)
-    win = torch.lerp(gx[:, :-1], gx[:, 1:], frac[:, 1, None, None])  # (n, k-1, k-1)
+    fx, fy = frac[:, 0, None, None], frac[:, 1, None, None]
+    if torch.compiler.is_exporting():  # lerp exports as two blends and a Where; one blend is the same maths
+        gx = g[:, :, :-1] + (g[:, :, 1:] - g[:, :, :-1]) * fx
+        return (gx[:, :-1] + (gx[:, 1:] - gx[:, :-1]) * fy).reshape(n, (k - 1) ** 2)
+    gx = torch.lerp(g[:, :, :-1], g[:, :, 1:], fx)  # (n, k, k-1)
+    win = torch.lerp(gx[:, :-1], gx[:, 1:], fy)  # (n, k-1, k-1)
     return win.reshape(n, (k - 1) ** 2)
 
 
@@ -236,6 +245,11 @@ def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: i
     batch runs over every column of the padded target grid (``nx + 2m`` instead of ``nx``; the
     extra products are dropped). See :class:`_BandVolume`.
     """
+    if torch.compiler.is_exporting():
+        # An ONNX graph: the reference build (one Gather and one MatMul, batch-size agnostic; the
+        # per-pair loop of GEMMs below would fix the batch size in the graph).
+        regions = band_regions_reference(feat_s, feat_t, margin, tile)
+        return ringed(regions), ringed(pool2(regions))
     B, D, H, W = feat_s.shape
     T, m = tile, margin // tile
     Hp, Wp = -(-H // T) * T, -(-W // T) * T

@@ -22,7 +22,9 @@ class InstanceNorm(nn.Module):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.requires_grad and torch.is_grad_enabled():
+        # An exported graph takes instance_norm too: one InstanceNormalization op (group_norm
+        # exports as reshapes around it and a multiply-add by ones and zeros).
+        if (x.requires_grad and torch.is_grad_enabled()) or torch.compiler.is_exporting():
             return F.instance_norm(x, eps=1e-5)
         return F.group_norm(x, x.shape[1], eps=1e-5)
 
@@ -35,7 +37,8 @@ class MaxPool2x2(nn.Module):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if torch.is_grad_enabled() and x.requires_grad:
+        # An exported graph takes max_pool2d too: one MaxPool op, where the strided views are slice copies.
+        if (torch.is_grad_enabled() and x.requires_grad) or torch.compiler.is_exporting():
             return F.max_pool2d(x, 2)
         h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2
         x = x[..., :h, :w]

@@ -59,16 +59,23 @@ class Estimator(nn.Module):
         disps, mask = [], None
         dtype = self.gma.head.weight.dtype  # bf16 for a model cast with .bfloat16() (inference)
         ch = 2 * (2 * self.radius + 1) ** 2
+        exporting = torch.compiler.is_exporting()
         for _ in range(iters):
             disp = disp.detach()  # as in RAFT: each iteration learns its own step
-            # The GMA's input, (B, h, w, windows + flow), filled in place: no concatenation copy.
-            x = torch.empty(B, h, w, ch + 2, device=dev, dtype=dtype)
             with _no_autocast(dev.type):
                 H = geo.disp_to_H(disp, image_size, image_size)
                 proj = (geo.project(H, grid_img) - (s - 1) / 2) / s  # X', feature px
-                x[..., ch:] = (proj - grid).view(B, h, w, 2)  # homography flow
-                corr.lookup(proj.transpose(1, 2).reshape(B, 2, h, w), out=x)
-            delta, mask = self.gma(x.permute(0, 3, 1, 2))  # channels-last view
+                flow = (proj - grid).view(B, h, w, 2)  # homography flow
+                coords = proj.transpose(1, 2).reshape(B, 2, h, w)
+                if exporting:  # an ONNX graph: concatenated, no in-place writes (they become ScatterND)
+                    x = torch.cat([corr.lookup(coords), flow.permute(0, 3, 1, 2)], dim=1)
+                else:
+                    # The GMA's input, (B, h, w, windows + flow), filled in place: no concatenation copy.
+                    x = torch.empty(B, h, w, ch + 2, device=dev, dtype=dtype)
+                    x[..., ch:] = flow
+                    corr.lookup(coords, out=x)
+                    x = x.permute(0, 3, 1, 2)  # channels-last view
+            delta, mask = self.gma(x)
             disp = disp + delta.float()
             disps.append(disp)
         return disps, mask

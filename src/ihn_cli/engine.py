@@ -1,0 +1,154 @@
+"""Engines: what runs the network. The rest of the aligner (resizing, geometry, passes, init,
+refinement, confidence, warping) is numpy and OpenCV whichever engine runs it.
+
+An engine has ``name`` (``torch`` or ``onnx``), ``device`` (``cpu`` or ``cuda``), ``precision``
+and ``precision_reason``, ``iters`` and ``scales`` (the iterations and scales it runs by default
+and at most) and one method::
+
+    run(src, tgt, iters, scales) -> (H, mask)
+
+``src``, ``tgt``: ``(B, 3, S, S)`` float32 RGB in [0, 1]; ``H`` ``(B, 3, 3)`` float64
+``tgt_H_src`` in the S x S frame; ``mask`` ``(B, s, s)`` float32 (-mov models) or None.
+
+* :class:`OnnxEngine`: an exported graph (``ihn export``) in onnxruntime, fp32. This module
+  imports neither torch nor the model package; onnxruntime loads when the engine is made.
+* :class:`ihn_cli.torch_engine.TorchEngine`: the PyTorch model, fp32 or bf16, CPU or CUDA; the
+  reference, and the only one that can change the iterations or run fewer scales.
+
+:func:`choose` picks one for ``--engine auto|onnx|torch``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, ModelError
+
+__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "gpu_present", "choose", "CPU_CHUNK"]
+
+ENGINES = ("auto", "onnx", "torch")
+
+# Pairs per forward on a CPU: larger batches spill the caches and get slower per pair
+# (docs/benchmarks.md). A GPU takes the whole batch.
+CPU_CHUNK = 4
+
+
+def onnx_available() -> bool:
+    """Whether onnxruntime can be imported (without importing it)."""
+    import importlib.util
+
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+def gpu_present() -> bool:
+    """Whether an NVIDIA GPU appears to be here, without importing torch (the driver's proc file
+    on Linux); ``CUDA_VISIBLE_DEVICES`` set empty or to ``-1`` hides it."""
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
+        return False
+    return Path("/proc/driver/nvidia/version").exists()
+
+
+def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters_ok: bool = True) -> tuple[str, str]:
+    """``(engine, reason)``: which engine runs, for ``engine`` ``auto``, ``onnx`` or ``torch``.
+
+    ``auto`` takes onnx where it can do what is asked: onnxruntime is installed, the model has an
+    exported graph (``onnx_file``), the device is the CPU (``auto`` with no GPU here, or ``cpu``),
+    the precision is not bf16 asked for (onnxruntime's CPU provider computes in fp32) and the
+    iterations are the graph's (``iters_ok``); torch otherwise.
+
+    Raises:
+        InputError: an unknown engine.
+        ModelError: ``onnx`` asked for where it cannot run (no onnxruntime, no graph, CUDA, bf16,
+            other iterations), with the reason.
+    """
+    if engine not in ENGINES:
+        raise InputError(f"unknown engine {engine!r}", hint="use " + ", ".join(ENGINES))
+    if engine == "torch":
+        return "torch", "asked for"
+    dev = "auto" if device is None else str(device)
+    blockers = []
+    if not onnx_available():
+        blockers.append(("onnxruntime is not installed", "pip install onnxruntime"))
+    if onnx_file is None:
+        blockers.append(("the model has no exported ONNX graph", "export one with `ihn export`"))
+    if dev.startswith("cuda") or (dev == "auto" and engine == "auto" and gpu_present()):
+        blockers.append(("the onnx engine runs on the CPU", "use --device cpu"))
+    if precision == "bf16":
+        blockers.append(("the onnx engine computes in fp32", "use --precision auto or fp32"))
+    if not iters_ok:
+        blockers.append(("the ONNX graph runs the iterations it was exported with", "use --engine torch, "
+                         "or export a graph with those iterations (ihn export --iters K)"))
+    if engine == "onnx":
+        if blockers:
+            why, hint = blockers[0]
+            raise ModelError(f"--engine onnx: {why}", hint=hint)
+        return "onnx", "asked for"
+    if blockers:
+        return "torch", blockers[0][0]
+    return "onnx", "onnxruntime and the model's ONNX graph are here"
+
+
+class OnnxEngine:
+    """An exported graph (:mod:`ihn_cli.export`) in onnxruntime's CPU provider (fp32).
+
+    Args:
+        path: the ``.onnx`` file.
+        expected_sha256: if given, the file's sha256 must equal it.
+        threads: onnxruntime's intra-op threads (None: its default, one per physical core).
+    Raises:
+        ModelError: onnxruntime is missing, or the file is not an ihn-cli export.
+        WeightsError: the file's sha256 is not the expected one.
+    """
+
+    name = "onnx"
+    device = "cpu"
+    precision = "fp32"
+    precision_reason = "the onnx engine computes in fp32"
+
+    def __init__(self, path, *, expected_sha256: str | None = None, threads: int | None = None):
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise ModelError("the onnx engine needs onnxruntime", hint="pip install onnxruntime") from None
+        from .export import checked_metadata
+        from .errors import WeightsError
+        from .weights import sha256_file
+
+        self.path = Path(path)
+        if expected_sha256 is not None:
+            digest = sha256_file(self.path)
+            if digest != expected_sha256:
+                raise WeightsError(f"'{self.path}' does not match the registry's sha256",
+                                   hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = int(threads)
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ModelError(f"cannot load ONNX file '{self.path}': {first}") from None
+        self.meta = checked_metadata(self.session.get_modelmeta().custom_metadata_map, self.path)
+        self.config = self.meta["ihn_config"]
+        self.iters, self.scales = self.meta["ihn_iters"], self.meta["ihn_scales"]
+        self.outputs = [o.name for o in self.session.get_outputs()]
+
+    def run(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):
+        """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of CPU_CHUNK."""
+        if iters != self.iters or scales != self.scales:
+            raise InputError(f"the ONNX graph runs {self.iters} iterations and {self.scales} scale(s), "
+                             f"not {iters} and {scales}", hint="use --engine torch")
+        Hs, masks = [], []
+        for i in range(0, len(src), CPU_CHUNK):
+            feed = {"src": np.ascontiguousarray(src[i : i + CPU_CHUNK], np.float32),
+                    "tgt": np.ascontiguousarray(tgt[i : i + CPU_CHUNK], np.float32)}
+            out = dict(zip(self.outputs, self.session.run(self.outputs, feed)))
+            Hs.append(out["H"])
+            if "mask" in out:
+                masks.append(out["mask"][:, 0])
+        H = np.concatenate(Hs).astype(np.float64)
+        return H, (np.concatenate(masks) if masks else None)

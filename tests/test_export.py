@@ -1,0 +1,89 @@
+"""ONNX export: the exported graph's forward equals the torch path; ``ihn export`` writes a graph
+that onnxruntime runs with the torch model's answers, at any batch size."""
+
+from __future__ import annotations
+
+import json
+from unittest import mock
+
+import numpy as np
+import pytest
+import torch
+
+from cli_support import ihn, make_weights, tiny_config
+from ihn_cli.model import build_model
+
+
+def _moving(preset: str, seed: int = 0):
+    """A tiny random model whose heads are large enough that the iterations move the corners."""
+    torch.manual_seed(seed)
+    model = build_model(tiny_config(preset)).eval()
+    for est in (model.est1, model.est2):
+        if est is not None:
+            torch.nn.init.normal_(est.gma.head.weight, std=0.05)
+    return model
+
+
+@pytest.mark.parametrize("preset", ["ihn-1s", "ihn-2s", "ihn-mov-2s"])
+def test_the_exported_forward_equals_the_torch_path(preset):
+    # The branches taken while exporting (concatenation instead of in-place writes, max_pool2d,
+    # instance_norm, avg_pool2d, the blend without lerp, the reference band volume), run eagerly.
+    model = _moving(preset)
+    src, tgt = torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64)
+    with torch.inference_mode():
+        ref = model(src, tgt, iters=3)
+        with mock.patch("torch.compiler.is_exporting", return_value=True):
+            exp = model(src, tgt, iters=3)
+    assert ref["disp"].abs().max() > 0.2  # the iterations moved: the lookups were exercised
+    torch.testing.assert_close(exp["disp"], ref["disp"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(exp["H"], ref["H"], atol=1e-5, rtol=1e-5)
+    if ref["mask"] is not None:
+        torch.testing.assert_close(exp["mask"], ref["mask"], atol=1e-5, rtol=0)
+
+
+def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxscript")
+    from ihn_cli.engine import OnnxEngine
+    from ihn_cli.export import read_metadata
+    from ihn_cli.torch_engine import TorchEngine
+    from ihn_cli.weights import load_weights
+
+    # The largest graph kind (two scales, band volume, mask), one iteration to keep the export short.
+    torch.manual_seed(0)
+    weights = tmp_path / "w.pt"
+    sha = make_weights(weights, preset="ihn-mov-2s", name="tiny-mov-2s")
+    out = tmp_path / "m.onnx"
+    r = ihn(["export", "--weights", str(weights), "--iters", "1", "-o", str(out)])
+    assert r.exit_code == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["output"] == str(out) and rec["ihn_source_sha256"] == sha and rec["ihn_iters"] == "1"
+    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*.tmp"))
+    meta = read_metadata(out)
+    assert meta["ihn_name"] == "tiny-mov-2s" and meta["ihn_iters"] == 1 and meta["ihn_scales"] == 2
+    model, info = load_weights(weights)
+    assert meta["ihn_config"] == info["config"]
+
+    onnx_engine = OnnxEngine(out, expected_sha256=rec["sha256"])
+    torch_engine = TorchEngine(model, info["config"], device="cpu", precision="fp32")
+    rng = np.random.default_rng(0)
+    for batch in (1, 5):  # dynamic batch, and more than one chunk
+        src = rng.random((batch, 3, 64, 64), dtype=np.float32)
+        tgt = np.roll(src, 2, axis=3)
+        H_onnx, mask_onnx = onnx_engine.run(src, tgt, 1, 2)
+        H_torch, mask_torch = torch_engine.run(src, tgt, 1, 2)
+        np.testing.assert_allclose(H_onnx, H_torch, atol=1e-4, rtol=1e-4)
+        assert mask_onnx.shape == mask_torch.shape == (batch, 32, 32)
+        np.testing.assert_allclose(mask_onnx, mask_torch, atol=1e-4)
+
+
+def test_ihn_export_usage_errors(tmp_path):
+    weights = tmp_path / "w.pt"
+    make_weights(weights)
+    r = ihn(["export", "--weights", str(weights), "-o", str(tmp_path / "m.txt")])
+    assert (r.exit_code, r.stdout) == (2, "") and "must end in .onnx" in r.stderr
+    r = ihn(["export", "ihn-1s", "--weights", str(weights), "-o", str(tmp_path / "m.onnx")])
+    assert r.exit_code == 2 and "give the model once" in r.stderr
+    r = ihn(["export", "--weights", str(weights), "-o", str(tmp_path / "missing" / "m.onnx")])
+    assert (r.exit_code, r.stdout) == (4, "") and r.stderr.startswith("Error: ")
+    assert not (tmp_path / "missing").exists()
