@@ -262,7 +262,7 @@ def test_to_dict_is_json():
     res = al.align(_img(200, 300, 1), _img(400, 150, 2))
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
-                      "target_size", "device", "precision", "precision_reason", "init", "passes", "refined", "refine_status",
+                      "target_size", "device", "precision", "precision_reason", "engine", "init", "passes", "refined", "refine_status",
                       "confidence"}
     assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
     assert d["refined"] is False and d["refine_status"] == "off"

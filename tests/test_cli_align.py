@@ -11,7 +11,7 @@ from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
-    "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "init", "passes", "refined", "refine_status",
+    "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes", "refined", "refine_status",
     "confidence", "outputs",
 ]  # fmt: skip
 

@@ -15,7 +15,7 @@ from ihn_cli.evaluate import random_texture
 from ihn_cli.weights import registry_path
 
 BENCH_FIELDS = {
-    "model", "weights", "config", "device", "precision", "precision_reason", "threads", "iters", "pairs", "warmup", "pair_size",
+    "model", "weights", "config", "engine", "engine_reason", "device", "precision", "precision_reason", "threads", "iters", "pairs", "warmup", "pair_size",
     "pairs_from", "seed", "latency_ms", "fps", "split_ms", "batched", "peak_memory", "baseline", "ratio",
 }  # fmt: skip
 METHOD_FIELDS = ["method", "label", "kind", "pipeline", "n", "mace", "median", "p90", "under_1px", "under_3px", "failures",

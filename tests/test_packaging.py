@@ -25,7 +25,7 @@ def test_every_package_is_listed():
 def test_packaged_weights_map_onto_the_top_level_folder():
     cfg = _setuptools_config()
     assert cfg["package-dir"] == {"": "src", "ihn_cli._weights": "weights"}
-    assert cfg["package-data"]["ihn_cli._weights"] == ["registry.json", "*.pt"]
+    assert cfg["package-data"]["ihn_cli._weights"] == ["registry.json", "*.pt", "*.onnx"]
     assert (ROOT / "weights" / "registry.json").is_file()
 
 

@@ -20,7 +20,6 @@ converges and raises the photometric agreement) and a fast confidence score.
 
 from __future__ import annotations
 
-import copy
 import logging
 import time
 from dataclasses import dataclass, field
@@ -28,15 +27,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from . import confidence as conf
+from . import engine as eng
 from . import geometry as geo
 from . import precision as prec
 from . import refine as rf
 from .pipeline import CONFIDENCES, DEFAULT, INITS, NETWORK, REFINES, Pipeline
 from .errors import EstimateError, IHNError, InputError, ModelError
-from .model.packed import pack_convolutions
 from .photometric import ncc
 
 __all__ = ["AlignResult", "Aligner", "Pipeline", "INITS", "REFINES", "CONFIDENCES"]
@@ -60,6 +58,7 @@ class AlignResult:
         mask: ``(h, w)`` float32 inlier mask in [0, 1] at the source image's size (-mov models), else None.
         device, precision: where and how the network ran; precision_reason: why that precision
             (``auto`` resolves per device, see :mod:`ihn_cli.precision`).
+        engine: what ran the network, ``torch`` or ``onnx`` (see :mod:`ihn_cli.engine`).
         init: ``{"mode", "used", "inliers", "motion_px"}``: the init asked for, the one used
             (``identity`` or ``features``), the feature estimate's RANSAC inliers and its corner
             motion in px of the 128 frame (None where the features were not run or found nothing).
@@ -81,6 +80,7 @@ class AlignResult:
     device: str = "cpu"
     precision: str = "fp32"
     precision_reason: str = "asked for"
+    engine: str = "torch"
     init: dict = field(default_factory=lambda: _init_info("identity"))
     refined: bool = False
     refine_status: str = "off"
@@ -114,6 +114,7 @@ class AlignResult:
             "device": self.device,
             "precision": self.precision,
             "precision_reason": self.precision_reason,
+            "engine": self.engine,
             "init": dict(self.init),
             "passes": int(self.passes),
             "refined": bool(self.refined),
@@ -128,29 +129,6 @@ class AlignResult:
 
 def _init_info(mode: str) -> dict:
     return rf.choose_init(None, mode, (1, 1), (1, 1))[1]
-
-
-def _resolve_device(device) -> torch.device:
-    if device is None or str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise ModelError(f"unknown device '{device}'", hint="use auto, cpu or cuda") from e
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ModelError("CUDA was requested but is not available", hint="use --device cpu or auto")
-    if dev.type not in ("cpu", "cuda"):
-        raise ModelError(f"unsupported device '{device}'", hint="use auto, cpu or cuda")
-    return dev
-
-
-def _bf16_supported(dev: torch.device) -> bool:
-    if dev.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    try:  # private, but the only direct probe; without it assume the CPU can do it
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except Exception:
-        return True
 
 
 def _check_iters(iters) -> int:
@@ -230,17 +208,17 @@ class _Pair:
 
 
 PASS_NCC_SIDE = 256  # the NCC that accepts or rejects a further pass is computed at this size
-CPU_CHUNK = 4  # pairs per network forward on a CPU: more spill the caches (see Aligner._forward)
 
 
 class Aligner:
     """Aligns image pairs with an IHN model.
 
     Args:
-        model: a network with the ``ihn_cli.model`` interface.
+        model: a network with the ``ihn_cli.model`` interface (run by the torch engine), or an
+            engine (:class:`ihn_cli.engine.OnnxEngine`, :class:`ihn_cli.torch_engine.TorchEngine`).
         config: its ``build_model`` config (``image_size``, ``iters``, ``scales``, ``mov``, ...).
         name: the model's name, reported in results.
-        device: ``"auto"`` (CUDA if available, else CPU), ``"cpu"`` or ``"cuda"``.
+        device: ``"auto"`` (CUDA if available, else CPU), ``"cpu"`` or ``"cuda"`` (torch engine).
         precision: ``"auto"`` (bf16 where the device computes it natively, else fp32; see
             :mod:`ihn_cli.precision`), ``"fp32"`` or ``"bf16"`` (a bf16 copy of the weights, under
             autocast; falls back to fp32 with a logged warning where the device cannot do bf16 at all).
@@ -254,58 +232,102 @@ class Aligner:
                  iters: int | None = None, info: dict | None = None, pipeline: Pipeline = DEFAULT):
         if precision not in PRECISIONS:
             raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32 or bf16")
-        self.device = _resolve_device(device)
-        choice = prec.choose(precision, self.device.type, device_index=self.device.index)
-        precision = choice.precision
-        if precision == "bf16" and not _bf16_supported(self.device):
-            log.warning("bf16 is not supported on this %s; using fp32", self.device.type)
-            choice = prec.Choice("fp32", f"bf16 is not supported on this {self.device.type}")
-            precision = "fp32"
-        self.precision, self.precision_reason = precision, choice.reason
         self.config = dict(config)
+        if isinstance(model, eng.OnnxEngine):
+            if precision == "bf16":
+                raise ModelError("the onnx engine computes in fp32", hint="use --precision auto or fp32")
+            self.engine = model
+        else:
+            from .torch_engine import TorchEngine
+
+            self.engine = (model if isinstance(model, TorchEngine)
+                           else TorchEngine(model, self.config, device=device, precision=precision))
+        self.device, self.precision, self.precision_reason = (
+            self.engine.device, self.engine.precision, self.engine.precision_reason)
         self.name = name
         self.info = info or {}
         self.image_size = int(self.config.get("image_size", 128))
         self.max_scales = int(self.config.get("scales", 1))
-        self.iters = _check_iters(iters if iters is not None else self.config.get("iters", 6))
+        self.iters = _check_iters(iters if iters is not None else self.engine.iters)
         if not isinstance(pipeline, Pipeline):
             raise InputError(f"pipeline must be an ihn_cli.pipeline.Pipeline, not {type(pipeline).__name__}")
         self.pipeline = pipeline
-        if precision == "bf16":
-            # bf16 weights rather than autocast alone: autocast re-casts every convolution's fp32
-            # weights at every call, six times per estimator. A copy, so the caller's model is untouched.
-            model = copy.deepcopy(model).to(dtype=torch.bfloat16)
-        self.model = model.to(self.device).eval()
-        if precision == "bf16" and self.device.type == "cpu":
-            # oneDNN weights reordered once, not per call (model.packed). On the copy only; the fp32
-            # path stays plain PyTorch, the reference the bf16 path is measured against.
-            pack_convolutions(self.model)
+        self.engine_reason = "asked for"
+
+    @property
+    def model(self):
+        """The torch network (torch engine), else None."""
+        return getattr(self.engine, "model", None)
 
     @classmethod
     def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "auto",
-                        iters: int | None = None, pipeline: Pipeline = DEFAULT) -> "Aligner":
+                        iters: int | None = None, pipeline: Pipeline = DEFAULT, engine: str = "auto") -> "Aligner":
         """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
 
-        Raises ModelError for an unknown or untrained name, WeightsError for a bad file.
-        """
-        from .weights import load_named
+        ``engine``: ``auto`` (the onnx engine where onnxruntime and the model's exported graph are
+        here and it can do what is asked, see :func:`ihn_cli.engine.choose`; else torch), ``onnx`` or ``torch``.
+        The onnx engine never imports torch.
 
-        dev = _resolve_device(device)
-        model, info = load_named(name, device=dev)
-        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info,
-                   pipeline=pipeline)
+        Raises ModelError for an unknown or untrained name (or an engine that cannot run), WeightsError
+        for a bad file.
+        """
+        from .weights import resolve, resolve_onnx
+
+        _, entry = resolve(name)
+        graph = resolve_onnx(name)
+        iters_ok = iters is None or (graph is not None and int(iters) == int(graph[1].get("iters", -1)))
+        chosen, why = eng.choose(engine, device=device, precision=precision,
+                                 onnx_file=None if graph is None else graph[0], iters_ok=iters_ok)
+        if chosen == "onnx":
+            path, onnx_entry = graph
+            model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"))
+            info = {"name": name, "config": model.config, "path": str(path), "sha256": onnx_entry.get("sha256"),
+                    "meta": entry.get("provenance") or {}}
+        else:
+            from .torch_engine import resolve_device
+            from .weights import load_named
+
+            dev = resolve_device(device)
+            model, info = load_named(name, device=dev)
+            device = dev
+        aligner = cls(model, info["config"], name=name, device=device, precision=precision, iters=iters, info=info,
+                      pipeline=pipeline)
+        aligner.engine_reason = why
+        return aligner
 
     @classmethod
     def from_file(cls, path, *, device="auto", precision: str = "auto", iters: int | None = None,
-                  pipeline: Pipeline = DEFAULT) -> "Aligner":
-        """A weights file (e.g. the output of ``ihn train``). Raises WeightsError for a bad file."""
-        from .weights import load_weights
+                  pipeline: Pipeline = DEFAULT, engine: str = "auto") -> "Aligner":
+        """A weights file (e.g. the output of ``ihn train``), or an exported ``.onnx`` graph (``ihn export``).
 
-        dev = _resolve_device(device)
-        model, info = load_weights(path, device=dev)
+        A weights file runs on the torch engine (``engine`` ``auto`` or ``torch``), a graph on the
+        onnx engine (``auto`` or ``onnx``). Raises WeightsError for a bad file, ModelError for an
+        engine that cannot run it.
+        """
+        if str(path).lower().endswith(".onnx"):
+            if engine == "torch":
+                raise ModelError("an ONNX graph runs on the onnx engine", hint="use --engine auto or onnx")
+            eng.choose("onnx", device="cpu" if str(device) == "auto" else device, precision=precision,
+                       onnx_file=Path(path), iters_ok=True)  # raises where onnx cannot run
+            model = eng.OnnxEngine(path)
+            info = {"name": model.meta.get("ihn_name") or Path(path).stem, "config": model.config, "path": str(path),
+                    "sha256": None, "meta": {}}
+            why = "an ONNX graph"
+        else:
+            if engine == "onnx":
+                raise ModelError("--engine onnx needs an ONNX graph", hint="export one with `ihn export --weights FILE`")
+            eng.choose(engine, device=device, precision=precision, onnx_file=None)  # an unknown engine raises
+            from .torch_engine import resolve_device
+            from .weights import load_weights
+
+            device = resolve_device(device)
+            model, info = load_weights(path, device=device)
+            why = "a weights file" if engine == "auto" else "asked for"
         name = info.get("name") or Path(path).stem
-        return cls(model, info["config"], name=name, device=dev, precision=precision, iters=iters, info=info,
-                   pipeline=pipeline)
+        aligner = cls(model, info["config"], name=name, device=device, precision=precision, iters=iters, info=info,
+                      pipeline=pipeline)
+        aligner.engine_reason = why
+        return aligner
 
     # ------------------------------------------------------------------------------------------
 
@@ -316,6 +338,10 @@ class Aligner:
         elif (isinstance(scales, bool) or not isinstance(scales, (int, np.integer))
               or not 1 <= scales <= self.max_scales):
             raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
+        if self.engine.name == "onnx" and (iters, scales) != (self.engine.iters, self.engine.scales):
+            raise InputError(f"the ONNX graph of '{self.name}' runs {self.engine.iters} iterations and "
+                             f"{self.engine.scales} scale(s), not {iters} and {scales}",
+                             hint="use --engine torch, or export a graph with those settings (ihn export)")
         return iters, int(scales)
 
     def _pipeline(self, init, passes, refine, confidence) -> Pipeline:
@@ -326,29 +352,13 @@ class Aligner:
         """Two image arrays -> a :class:`_Pair` (RGB float32 in [0, 1]); bad arrays -> InputError."""
         return _Pair(i, _rgb(src, "source"), _rgb(tgt, "target"))
 
-    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
-        """``(h, w, 3)`` float32 RGB -> ``(3, S, S)`` tensor, the network's input."""
-        return torch.from_numpy(np.ascontiguousarray(_resize(rgb, self.image_size).transpose(2, 0, 1)))
+    def _tensor(self, rgb: np.ndarray) -> np.ndarray:
+        """``(h, w, 3)`` float32 RGB -> ``(3, S, S)`` float32, the network's input."""
+        return np.ascontiguousarray(_resize(rgb, self.image_size).transpose(2, 0, 1), np.float32)
 
-    def _forward(self, src: torch.Tensor, tgt: torch.Tensor, iters: int, scales: int):
-        """``(B, 3, S, S)`` x 2 -> (model-frame H ``(B, 3, 3)`` float64 numpy, mask ``(B, h, w)`` or None)."""
-        src = src.to(self.device, torch.float32)
-        tgt = tgt.to(self.device, torch.float32)
-        # On a CPU the network takes at most CPU_CHUNK pairs at a time: larger batches spill the
-        # caches and get slower per pair (docs/benchmarks.md). A GPU takes the whole batch.
-        step = CPU_CHUNK if self.device.type == "cpu" else len(src)
-        Hs, masks = [], []
-        with torch.inference_mode(), torch.autocast(
-            device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
-        ):
-            for i in range(0, len(src), step):
-                out = self.model(src[i : i + step], tgt[i : i + step], iters=iters, scales=scales)
-                Hs.append(out["H"].float().cpu())
-                if out.get("mask") is not None:
-                    masks.append(out["mask"].float().cpu())
-        H = torch.cat(Hs).numpy().astype(np.float64)
-        mask = torch.cat(masks).numpy()[:, 0] if masks else None
-        return H, mask
+    def _forward(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):
+        """``(B, 3, S, S)`` x 2 -> (model-frame H ``(B, 3, 3)`` float64, mask ``(B, h, w)`` or None), by the engine."""
+        return self.engine.run(src, tgt, iters, scales)
 
     def _result(self, H_model, mask, src_wh, tgt_wh, iters, scales, elapsed_ms) -> AlignResult:
         S = self.image_size
@@ -365,8 +375,8 @@ class Aligner:
             mask = np.clip(m, 0.0, 1.0).astype(np.float32)
         return AlignResult(
             tgt_H_src=H, src_wh=tuple(src_wh), tgt_wh=tuple(tgt_wh), model=self.name, iters=iters, scales=scales,
-            elapsed_ms=elapsed_ms, mask=mask, device=self.device.type, precision=self.precision,
-            precision_reason=self.precision_reason,
+            elapsed_ms=elapsed_ms, mask=mask, device=self.device, precision=self.precision,
+            precision_reason=self.precision_reason, engine=self.engine.name,
         )
 
     def _initial(self, a_gray: np.ndarray, b_gray: np.ndarray, mode: str):
@@ -404,7 +414,7 @@ class Aligner:
                 return
             srcs = [self._tensor(rf.prewarp(p.src, p.result.tgt_H_src, p.tgt_wh)) for p in live]
             tgts = [tgt_tensors[p.index] for p in live]  # the targets do not change between passes
-            H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
+            H, mask = self._forward(np.stack(srcs), np.stack(tgts), iters, scales)
             kept = []
             for k, p in enumerate(live):
                 try:
@@ -443,7 +453,7 @@ class Aligner:
             if full:  # the backward direction, in the same forward
                 srcs.append(self._tensor(p.tgt if p.pre is None else rf.prewarp(p.tgt, geo.invert(p.pre), p.src_wh)))
                 tgts.append(self._tensor(p.src))
-        H, mask = self._forward(torch.stack(srcs), torch.stack(tgts), iters, scales)
+        H, mask = self._forward(np.stack(srcs), np.stack(tgts), iters, scales)
         step = 2 if full else 1
         for k, p in enumerate(pairs):
             j = k * step
@@ -565,5 +575,6 @@ class Aligner:
         return results
 
     def __repr__(self) -> str:
-        return (f"Aligner(model={self.name!r}, device='{self.device.type}', precision='{self.precision}', "
+        return (f"Aligner(model={self.name!r}, engine='{self.engine.name}', device='{self.device}', "
+                f"precision='{self.precision}', "
                 f"iters={self.iters})")

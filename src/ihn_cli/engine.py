@@ -27,13 +27,22 @@ import numpy as np
 
 from .errors import InputError, ModelError
 
-__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "gpu_present", "choose", "CPU_CHUNK"]
+__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "gpu_present", "choose", "set_onnx_threads", "CPU_CHUNK"]
 
 ENGINES = ("auto", "onnx", "torch")
 
 # Pairs per forward on a CPU: larger batches spill the caches and get slower per pair
 # (docs/benchmarks.md). A GPU takes the whole batch.
 CPU_CHUNK = 4
+
+
+_onnx_threads: int | None = None
+
+
+def set_onnx_threads(threads: int | None) -> None:
+    """The intra-op threads of the onnx engines made from now on (None: onnxruntime's default)."""
+    global _onnx_threads
+    _onnx_threads = threads
 
 
 def onnx_available() -> bool:
@@ -97,7 +106,8 @@ class OnnxEngine:
     Args:
         path: the ``.onnx`` file.
         expected_sha256: if given, the file's sha256 must equal it.
-        threads: onnxruntime's intra-op threads (None: its default, one per physical core).
+        threads: onnxruntime's intra-op threads (None: :func:`set_onnx_threads`'s, else onnxruntime's
+            default, one per physical core).
     Raises:
         ModelError: onnxruntime is missing, or the file is not an ihn-cli export.
         WeightsError: the file's sha256 is not the expected one.
@@ -124,9 +134,12 @@ class OnnxEngine:
                 raise WeightsError(f"'{self.path}' does not match the registry's sha256",
                                    hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
         so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = int(threads)
+        self.threads = threads if threads is not None else _onnx_threads
+        if self.threads:
+            so.intra_op_num_threads = int(self.threads)
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # No busy-waiting between calls: the steps around the network (OpenCV) need those cores.
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types

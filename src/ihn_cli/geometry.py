@@ -17,7 +17,7 @@ Convention
   it: the horizon (``w = 0``) outside the image, the corners still clockwise, a non-zero area.
 
 Every function takes torch tensors or numpy arrays and answers in the same kind (except the
-validity check, numpy only). Batched
+validity check, numpy only); numpy in, float64 numpy out, without importing torch. Batched
 functions accept a leading batch dimension ``B`` (or none, for a single matrix).
 """
 
@@ -90,6 +90,8 @@ def dlt(src_pts, dst_pts):
         whatever the input dtype, since bf16 cannot solve an 8x8 system.
     """
     like_np = _is_np(src_pts)
+    if like_np and _is_np(dst_pts):
+        return _dlt_np(np.asarray(src_pts, np.float64), np.asarray(dst_pts, np.float64))
     torch = _torch()
     src = _as_torch(src_pts)
     dst = _as_torch(dst_pts)
@@ -115,6 +117,22 @@ def dlt(src_pts, dst_pts):
     return _back(H, like_np)
 
 
+def _dlt_np(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """:func:`dlt` in float64 numpy."""
+    single = src.ndim == 2
+    if single:
+        src, dst = src[None], dst[None]
+    x, y, u, v = src[..., 0], src[..., 1], dst[..., 0], dst[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    rows_u = np.stack([x, y, one, zero, zero, zero, -u * x, -u * y], axis=-1)
+    rows_v = np.stack([zero, zero, zero, x, y, one, -v * x, -v * y], axis=-1)
+    A = np.concatenate([rows_u, rows_v], axis=1)
+    b = np.concatenate([u, v], axis=1)
+    h = np.linalg.solve(A, b[..., None])[..., 0]
+    H = np.concatenate([h, np.ones_like(h[:, :1])], axis=1).reshape(-1, 3, 3)
+    return H[0] if single else H
+
+
 def disp_to_H(disp, h: int, w: int):
     """``tgt_H_src`` from the corner displacement of an ``h x w`` source frame.
 
@@ -124,6 +142,10 @@ def disp_to_H(disp, h: int, w: int):
         ``(B, 3, 3)`` (or ``(3, 3)``) homography.
     """
     like_np = _is_np(disp)
+    if like_np:
+        d = np.asarray(disp, np.float64)
+        c = image_corners(h, w)
+        return _dlt_np(np.broadcast_to(c, d.shape), c + d)
     d = _as_torch(disp)
     c = image_corners(h, w, like=d)
     c = c.expand_as(d) if d.dim() == 3 else c
@@ -172,6 +194,10 @@ def project(H, pts):
         the projected points, same shape as ``pts``.
     """
     like_np = _is_np(pts)
+    if like_np and _is_np(H):
+        H, p = np.asarray(H, np.float64), np.asarray(pts, np.float64)
+        ph = p @ np.swapaxes(H[..., :, :2], -1, -2) + H[..., None, :, 2]  # [p, 1] @ H^T
+        return ph[..., :2] / ph[..., 2:3]
     torch = _torch()
     H = _as_torch(H)
     p = _as_torch(pts).to(H.dtype)
@@ -184,6 +210,11 @@ def project(H, pts):
 def H_to_disp(H, h: int, w: int):
     """The corner displacement ``(B, 4, 2)`` of an ``h x w`` source frame under ``tgt_H_src``."""
     like_np = _is_np(H)
+    if like_np:
+        Hn = np.asarray(H, np.float64)
+        c = image_corners(h, w)
+        c = np.broadcast_to(c, (Hn.shape[0], 4, 2)) if Hn.ndim == 3 else c
+        return project(Hn, c) - c
     Ht = _as_torch(H)
     c = image_corners(h, w, like=Ht)
     c = c.expand(Ht.shape[0], 4, 2) if Ht.dim() == 3 else c
@@ -261,6 +292,11 @@ def corner_error(H_est, H_gt, h: int, w: int):
     Shapes ``(B, 3, 3)`` -> ``(B,)`` (or ``(3, 3)`` -> scalar). The mean of it over a set is the MACE.
     """
     like_np = _is_np(H_est) and _is_np(H_gt)
+    if like_np:
+        a, b = np.asarray(H_est, np.float64), np.asarray(H_gt, np.float64)
+        c = image_corners(h, w)
+        c = np.broadcast_to(c, (a.shape[0], 4, 2)) if a.ndim == 3 else c
+        return np.linalg.norm(project(a, c) - project(b, c), axis=-1).mean(axis=-1)
     torch = _torch()
     a, b = _as_torch(H_est), _as_torch(H_gt)
     a, b = a.to(torch.float64), b.to(torch.float64)

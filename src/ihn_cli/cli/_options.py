@@ -21,6 +21,7 @@ __all__ = [
     "scales_option",
     "device_option",
     "precision_option",
+    "engine_option",
     "aligner_options",
     "estimate_options",
     "load_aligner",
@@ -103,9 +104,21 @@ def precision_option(f):
     )(f)
 
 
+def engine_option(f):
+    return click.option(
+        "--engine",
+        type=click.Choice(["auto", "onnx", "torch"]),
+        default="auto",
+        show_default=True,
+        help="What runs the network: onnx = the model's exported graph in onnxruntime (fp32, CPU, starts "
+        "without torch); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters); auto = onnx where it "
+        "can do what is asked, else torch.",
+    )(f)
+
+
 def aligner_options(f):
-    """All the options that choose and configure the network: model, iters, scales, device, precision."""
-    for deco in (precision_option, device_option, scales_option, iters_option, model_options):
+    """All the options that choose and configure the network: model, iters, scales, device, precision, engine."""
+    for deco in (engine_option, precision_option, device_option, scales_option, iters_option, model_options):
         f = deco(f)
     return f
 
@@ -156,16 +169,19 @@ def estimate_options(f):
     return f
 
 
-def load_aligner(model: str | None, weights: str | None, device: str, precision: str, iters: int | None):
-    """An :class:`ihn_cli.api.Aligner` for ``--weights FILE`` or ``--model NAME`` (default model otherwise).
+def load_aligner(model: str | None, weights: str | None, device: str, precision: str, iters: int | None,
+                 engine: str = "auto"):
+    """An :class:`ihn_cli.api.Aligner` for ``--weights FILE`` (a weights file or an exported .onnx
+    graph) or ``--model NAME`` (default model otherwise), on ``engine``.
 
-    Raises ModelError (unknown or untrained name) or WeightsError (a bad file).
+    Raises ModelError (unknown or untrained name, an engine that cannot run) or WeightsError (a bad file).
     """
     from ..api import Aligner
 
     if weights is not None:
-        return Aligner.from_file(weights, device=device, precision=precision, iters=iters)
-    return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters)
+        return Aligner.from_file(weights, device=device, precision=precision, iters=iters, engine=engine)
+    return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters,
+                                   engine=engine)
 
 
 def check_image_output(path: str | None, inputs=()) -> None:

@@ -66,8 +66,9 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.option("--anchor", type=click.Choice(["keyframes", "chain"]), default="keyframes", show_default=True,
               help="With --sequence: keyframes = refine each frame against the reference (or the latest key "
               "frame) where they overlap, so that errors do not add up; chain = the product of the links only.")
-def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, init, passes,
-          refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every, anchor):
+def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
+          passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
+          anchor):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -111,7 +112,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
         _align_sequence(sequence, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales,
-                        device, precision, estimate)
+                        device, precision, engine, estimate)
         return
     for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
                                 ("--every", every, 1), ("--anchor", anchor, "keyframes")):
@@ -126,7 +127,8 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
                 raise click.UsageError(f"{opt} cannot be used with --batch (the OUTPUT column says where to write)")
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
-        _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, estimate, min_confidence)
+        _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
+                     min_confidence)
         return
 
     if src is None or tgt is None:
@@ -139,7 +141,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
 
     src_img, src_work, src_wh = _read_for_work(src, full=warped is not None or overlay is not None)
     tgt_img, tgt_work, tgt_wh = _read_for_work(tgt, full=overlay is not None)
-    aligner = load_aligner(model, weights, device, precision, iters)
+    aligner = load_aligner(model, weights, device, precision, iters, engine)
     if mask is not None and not aligner.config.get("mov"):
         raise ModelError(
             f"--mask needs a model with an inlier mask; '{aligner.name}' has none",
@@ -204,6 +206,7 @@ def result_record(source: str, target: str, result, outputs: dict) -> dict:
         "device": d["device"],
         "precision": d["precision"],
         "precision_reason": d["precision_reason"],
+        "engine": d["engine"],
         **{k: d[k] for k in ("init", "passes", "refined", "refine_status", "confidence")},
         "outputs": outputs,
     }
@@ -247,7 +250,7 @@ def _text_summary(r: dict) -> str:
         f"source      {r['source']}  ({sw}x{sh})",
         f"target      {r['target']}  ({tw}x{th})",
         f"model       {r['model']}, {r['iters']} iterations, {r['scales']} scale(s), "
-        f"{r['device']} {r['precision']}, {r['elapsed_ms']:.1f} ms",
+        f"{r['engine']} engine, {r['device']} {r['precision']}, {r['elapsed_ms']:.1f} ms",
     ]
     init = r["init"]
     if init["mode"] != "identity":
@@ -276,14 +279,14 @@ def _text_summary(r: dict) -> str:
 # batch
 
 
-def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, estimate,
+def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
                  min_confidence) -> None:
     """Run ``ihn align --batch`` (see ``_batch``): one NDJSON line per pair, exit 1 if any failed."""
     from ._batch import run_batch
 
     if batch != "-":
         _batch_file_readable(batch)  # a bad path fails before the model is loaded
-    aligner = load_aligner(model, weights, device, precision, iters)
+    aligner = load_aligner(model, weights, device, precision, iters, engine)
     total, failed = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
                               min_confidence, _write_outputs, result_record, _check_confidence)
     if failed:
@@ -301,7 +304,7 @@ def _batch_file_readable(batch: str) -> None:
 
 
 def _align_sequence(path, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales, device,
-                    precision, estimate) -> None:
+                    precision, engine, estimate) -> None:
     """Run ``ihn align --sequence``: one NDJSON line per processed frame, the speed on stderr."""
     import time
 
@@ -310,7 +313,7 @@ def _align_sequence(path, reference, stabilized, every, anchor, batch_size, mode
     check_sequence(path)  # bad paths fail before the model is loaded
     if stabilized is not None:
         prepare_output_dir(stabilized)
-    aligner = load_aligner(model, weights, device, precision, iters)
+    aligner = load_aligner(model, weights, device, precision, iters, engine)
     t0 = time.perf_counter()
     frames = failed = 0
     for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import device_option, echo_json, iters_option, model_options, precision_option
+from ._options import device_option, echo_json, engine_option, iters_option, model_options, precision_option
 
 __all__ = ["bench"]
 
@@ -25,11 +25,13 @@ __all__ = ["bench"]
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic pairs.")
 @device_option
 @precision_option
+@engine_option
 @click.option("--threads", type=click.IntRange(1, 1024), default=None, metavar="T",
-              help="CPU threads for torch and OpenCV [default: their own defaults].")
+              help="CPU threads for the engine (torch or onnxruntime) and OpenCV [default: their own defaults].")
 @click.option("--no-baseline", is_flag=True, help="Skip SIFT+RANSAC.")
 @click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
-def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, images, seed, device, precision, threads,
+def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, images, seed, device, precision, engine,
+          threads,
           no_baseline, as_json):
     """Measure IHN's speed on synthetic 128x128 pairs, and SIFT+RANSAC's on the same pairs.
 
@@ -45,16 +47,16 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
       ihn bench --model ihn-2s --device cuda --batch-size 32 --json
     """
     import cv2
-    import torch
 
     from .. import evaluate as E
 
     if random_init and weights is not None:
         raise click.UsageError("--random-init and --weights are mutually exclusive")
+    if random_init and engine == "onnx":
+        raise click.UsageError("--random-init runs the torch engine (an untrained network has no ONNX graph)")
     if threads is not None:
-        torch.set_num_threads(threads)
         cv2.setNumThreads(threads)
-    aligner, weights_desc = _load(model, weights, random_init, device, precision, iters)
+    aligner, weights_desc = _load(model, weights, random_init, device, precision, iters, engine, threads)
     src_images, origin = E.bench_images(images)
     per_image = -(-(n_pairs) // len(src_images))  # ceil
     pairs = E.synthetic_pairs(src_images, per_image, seed, limit=n_pairs)
@@ -65,10 +67,12 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         "model": aligner.name,
         "weights": weights_desc,
         "config": aligner.config,
-        "device": aligner.device.type,
+        "engine": aligner.engine.name,
+        "engine_reason": aligner.engine_reason,
+        "device": aligner.device,
         "precision": aligner.precision,
         "precision_reason": aligner.precision_reason,
-        "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()},
+        "threads": _threads(aligner, cv2),
         "iters": int(run_iters),
         "pairs": len(pairs),
         "warmup": int(warmup),
@@ -82,11 +86,30 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         echo_json(_rounded(record))
 
 
-def _load(model, weights, random_init, device, precision, iters):
+def _threads(aligner, cv2) -> dict:
+    """The threads each library runs with: ``{"torch", "onnxruntime", "opencv"}`` (None: not loaded, or its default)."""
+    torch_threads = None
+    if aligner.engine.name == "torch":
+        import torch
+
+        torch_threads = torch.get_num_threads()
+    return {"torch": torch_threads, "onnxruntime": getattr(aligner.engine, "threads", None),
+            "opencv": cv2.getNumThreads()}
+
+
+def _load(model, weights, random_init, device, precision, iters, engine, threads):
     """(aligner, how its weights were chosen: "random-init", the file, or "registry")."""
     from ..errors import ModelError
     from ._options import DEFAULT_MODEL, load_aligner
 
+    if threads is not None and engine != "onnx":
+        import torch  # the torch engine may run (auto falls back to it): its threads are set before it loads
+
+        torch.set_num_threads(threads)
+    if threads is not None:
+        from ..engine import set_onnx_threads
+
+        set_onnx_threads(threads)
     if random_init:
         import torch
 
@@ -101,7 +124,7 @@ def _load(model, weights, random_init, device, precision, iters):
         return Aligner(build_model(config), config, name=name, device=device, precision=precision,
                        iters=iters), "random-init"
     try:
-        aligner = load_aligner(model, weights, device, precision, iters)
+        aligner = load_aligner(model, weights, device, precision, iters, engine)
     except ModelError as e:
         if "no trained weights" in e.message:
             raise ModelError(e.message, hint=(e.hint or "") + "; or time an untrained network with --random-init")
@@ -127,8 +150,11 @@ def _table(r: dict) -> None:
 
     console = Console(stderr=True)
     th = r["threads"]
+    engine_threads = (f"torch {th['torch']}" if r["engine"] == "torch"
+                      else f"onnxruntime {th['onnxruntime'] or 'default'}")
     console.print(f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']}), {r['iters']} iterations")
-    console.print(f"{r['device']} {r['precision']} ({r['precision_reason']}), threads torch {th['torch']} / opencv {th['opencv']}; "
+    console.print(f"{r['engine']} engine ({r['engine_reason']}), {r['device']} {r['precision']} ({r['precision_reason']}), "
+                  f"threads {engine_threads} / opencv {th['opencv']}; "
                   f"{r['pairs']} pairs 128x128 from {r['pairs_from']} after {r['warmup']} warm-up")
     t = Table(title="one pair at a time", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for col in ("method", "fps", "median ms", "p90 ms", "min ms"):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import check_image_output, device_option, echo_json, iters_option, precision_option
+from ._options import check_image_output, device_option, echo_json, engine_option, iters_option, precision_option
 
 __all__ = ["compare"]
 
@@ -34,8 +34,10 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
               help="Pairs per network forward (ms per pair is then the batch's time shared).")
 @device_option
 @precision_option
+@engine_option
 @click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
-def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, plot, iters, batch_size, device, precision, as_json):
+def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, plot, iters, batch_size, device, precision, engine,
+            as_json):
     """Compare methods on the same pairs: MACE, median, p90, < 1 px, < 3 px, failures, ms per pair.
 
     The pairs are synthetic, made from the images in DIR with the paper's protocol (each
@@ -56,7 +58,7 @@ def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, 
                                else "give DIR (synthetic pairs) or --gt LIST (real pairs)")
     check_image_output(plot)
     # Methods first: a bad name fails before any pairs are made.
-    chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters)
+    chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters, engine=engine)
     if gt_list is not None:
         pairs = E.read_gt_list(gt_list)
         subtitle = f"{_n_pairs(len(pairs), 'real')} from {gt_list}, full resolution"
@@ -80,7 +82,8 @@ def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, 
             "data": data,
             "gt": gt_list,
             **pairs.info,
-            "device": ihn.device.type if ihn is not None else None,
+            "engine": ihn.engine.name if ihn is not None else None,
+            "device": ihn.device if ihn is not None else None,
             "precision": ihn.precision if ihn is not None else None,
             "precision_reason": ihn.precision_reason if ihn is not None else None,
             "methods": results,

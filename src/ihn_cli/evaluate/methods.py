@@ -62,7 +62,8 @@ METHOD_SUFFIXES = {
 }
 
 
-def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: int | None = None) -> Method:
+def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: int | None = None,
+                   engine: str = "auto") -> Method:
     """A method from its name: a baseline (``sift``, ``orb``, ``magsac``), a registered model
     (``ihn-1s``, ... see ``ihn models``: the network alone) or ``ihn:PATH`` (a weights file); an IHN
     method may end in suffixes (:data:`METHOD_SUFFIXES`): ``+ecc`` (refine with ECC), ``+features``
@@ -84,7 +85,7 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
         base, suffix = base.rsplit("+", 1)
         suffixes.insert(0, suffix)
     if suffixes:
-        method = resolve_method(base, device=device, precision=precision, iters=iters)
+        method = resolve_method(base, device=device, precision=precision, iters=iters, engine=engine)
         if method.aligner is None:
             raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto, +pN, +default apply to IHN methods only")
         pipeline = method.pipeline
@@ -95,14 +96,14 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
         path = spec[len("ihn:"):]
         if not path:
             raise ModelError("method 'ihn:' needs a weights file: ihn:PATH")
-        aligner = Aligner.from_file(path, device=device, precision=precision, iters=iters)
+        aligner = Aligner.from_file(path, device=device, precision=precision, iters=iters, engine=engine)
         return Method(spec, Path(path).stem, aligner=aligner, pipeline=BASE_PIPELINE)
     from ..weights import list_models
 
     if spec not in list_models():
         raise ModelError(f"unknown method '{spec}'", hint=_methods_hint())
     try:
-        aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters)
+        aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters, engine=engine)
     except ModelError as e:
         if "no trained weights" not in e.message:
             raise

@@ -31,9 +31,10 @@ _NET = NETWORK.as_dict()
 
 
 def _sync(device) -> None:
-    import torch
+    """Wait for a CUDA device's queued work; nothing on the CPU or for the onnx engine (``device`` None)."""
+    if device is not None and getattr(device, "type", str(device)).startswith("cuda"):
+        import torch
 
-    if getattr(device, "type", str(device)).startswith("cuda"):
         torch.cuda.synchronize(device)
 
 
@@ -108,7 +109,7 @@ def stage_split(aligner, pairs: PairSet, *, iters: int | None = None) -> dict:
     """
     import torch
 
-    dev = aligner.device
+    dev = aligner.engine.torch_device
     autocast = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=aligner.precision == "bf16")
     rows = {k: [] for k in ("encoder", "corr", "iters", "other", "total")}
     clock = _StageClock(aligner.model, dev)
@@ -144,19 +145,21 @@ def stage_split(aligner, pairs: PairSet, *, iters: int | None = None) -> dict:
 
 
 def reset_peak_memory(device) -> None:
-    """Start a new CUDA peak-memory count (nothing to do on CPU: RSS peaks cannot be reset)."""
-    import torch
+    """Start a new CUDA peak-memory count (nothing to do on CPU: RSS peaks cannot be reset).
 
-    if device.type == "cuda":
+    ``device``: a torch device, or None (the onnx engine: the CPU)."""
+    if device is not None and device.type == "cuda":
+        import torch
+
         torch.cuda.reset_peak_memory_stats(device)
 
 
 def peak_memory(device) -> dict:
     """``{"what", "mib"}``: CUDA's ``max_memory_allocated`` since the last reset on CUDA, else the
     process's peak resident set size (whole process lifetime, everything in it)."""
-    import torch
+    if device is not None and device.type == "cuda":
+        import torch
 
-    if device.type == "cuda":
         return {"what": "CUDA max memory allocated", "mib": torch.cuda.max_memory_allocated(device) / 2**20}
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss_bytes = rss if sys.platform == "darwin" else rss * 1024  # Linux reports KiB, macOS bytes
@@ -178,7 +181,7 @@ def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = N
         ``baseline`` (SIFT's ``latency_ms``, ``fps``, ``failures``) or None, ``ratio``
         (IHN fps / SIFT fps) or None.
     """
-    dev = aligner.device
+    dev = getattr(aligner.engine, "torch_device", None)  # None: the onnx engine, on the CPU
     items = list(zip(pairs.src, pairs.tgt))
     warm = [items[i % len(items)] for i in range(warmup)]
     reset_peak_memory(dev)
@@ -192,7 +195,8 @@ def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = N
     _time_each(align, warm, dev)
     lat = _time_each(align, items, dev)
     out = {"latency_ms": latency_stats(lat), "fps": 1000.0 / float(lat.mean())}
-    out["split_ms"] = stage_split(aligner, pairs, iters=iters) if split else None
+    # The split hooks the torch modules; the onnx engine's graph is one call (profile it with onnxruntime).
+    out["split_ms"] = stage_split(aligner, pairs, iters=iters) if split and aligner.model is not None else None
 
     out["batched"] = None
     if batch_size > 1:

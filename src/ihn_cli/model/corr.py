@@ -246,9 +246,7 @@ def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: i
     extra products are dropped). See :class:`_BandVolume`.
     """
     if torch.compiler.is_exporting():
-        # An ONNX graph: the reference build (one Gather and one MatMul, batch-size agnostic; the
-        # per-pair loop of GEMMs below would fix the batch size in the graph).
-        regions = band_regions_reference(feat_s, feat_t, margin, tile)
+        regions = _band_regions_graph(feat_s, feat_t, margin, tile)
         return ringed(regions), ringed(pool2(regions))
     B, D, H, W = feat_s.shape
     T, m = tile, margin // tile
@@ -264,6 +262,30 @@ def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: i
     ft = F.pad(feat_t.to(dtype), (margin, Wp - W + margin, margin, Hp - H + margin))
     ft = ft.view(B, D, ny + 2 * m, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, (ny + 2 * m) * gw, T * T, D)
     return _BandVolume.apply(fs.contiguous(), ft.contiguous(), (B, H, W, T, m, ny, nx))
+
+
+def _band_regions_graph(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
+    """``(B*H*W, 1, L, L)``: each source pixel's ReLU correlation with its tile's target region, the
+    interior of :func:`band_levels`' level 0, built the way an exported graph can: batch-size agnostic
+    (the per-pair loop of GEMMs in :class:`_BandVolume` would fix the batch size in the graph), one
+    Gather of each source tile's ``(2m+1)^2`` target tiles and one broadcast MatMul."""
+    B, D, H, W = feat_s.shape
+    T, m = tile, margin // tile
+    k, L = 2 * m + 1, tile + 2 * margin
+    Hp, Wp = -(-H // T) * T, -(-W // T) * T  # padded to whole tiles
+    ny, nx = Hp // T, Wp // T
+    fs = F.pad(feat_s * D**-0.5, (0, Wp - W, 0, Hp - H))
+    fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B, ny * nx, 1, T * T, D)
+    ft = F.pad(feat_t, (margin, Wp - W + margin, margin, Hp - H + margin))  # zeros beyond the image
+    ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5).reshape(B, -1, D, T * T)
+    gy, gx = torch.meshgrid(torch.arange(ny, device=fs.device), torch.arange(nx, device=fs.device), indexing="ij")
+    oa, ob = torch.meshgrid(torch.arange(k, device=fs.device), torch.arange(k, device=fs.device), indexing="ij")
+    pick = (gy.reshape(-1, 1) + oa.reshape(1, -1)) * (nx + 2 * m) + gx.reshape(-1, 1) + ob.reshape(1, -1)
+    nb = ft.index_select(1, pick.reshape(-1)).view(B, ny * nx, k * k, D, T * T)
+    corr = torch.relu(torch.matmul(fs, nb))  # (B, tiles, k*k, source px, target px)
+    # (b, gy, gx, oa, ob, sy, sx, ty, tx) -> (b, gy, sy, gx, sx, oa, ty, ob, tx): an L x L region per pixel.
+    corr = corr.view(B, ny, nx, k, k, T, T, T, T).permute(0, 1, 5, 2, 6, 3, 7, 4, 8)
+    return corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
 
 
 class _BandVolume(torch.autograd.Function):

@@ -1,0 +1,121 @@
+"""Engines: the choice of ``--engine auto|onnx|torch``, the onnx path without torch, the shipped
+graphs equal to their weights, the JSON records saying which engine ran."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli_support import ihn, make_pair, make_weights
+from ihn_cli import engine as eng
+from ihn_cli.errors import InputError, ModelError
+
+ROOT = Path(__file__).resolve().parent.parent
+VAL = Path("/work/shared/photos/val")
+
+
+@pytest.fixture
+def no_gpu(monkeypatch):
+    monkeypatch.setattr(eng, "gpu_present", lambda: False)
+
+
+def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(no_gpu, tmp_path, monkeypatch):
+    graph = tmp_path / "m.onnx"
+    ok = dict(device="auto", precision="auto", onnx_file=graph)
+    assert eng.choose("auto", **ok)[0] == "onnx"
+    assert eng.choose("torch", **ok) == ("torch", "asked for")
+    assert eng.choose("auto", **{**ok, "onnx_file": None}) == ("torch", "the model has no exported ONNX graph")
+    assert eng.choose("auto", **{**ok, "precision": "bf16"}) == ("torch", "the onnx engine computes in fp32")
+    assert eng.choose("auto", **{**ok, "device": "cuda"})[0] == "torch"
+    assert eng.choose("auto", **ok, iters_ok=False)[0] == "torch"
+    monkeypatch.setattr(eng, "gpu_present", lambda: True)
+    assert eng.choose("auto", **ok) == ("torch", "the onnx engine runs on the CPU")
+    assert eng.choose("auto", **{**ok, "device": "cpu"})[0] == "onnx"
+    monkeypatch.setattr(eng, "onnx_available", lambda: False)
+    assert eng.choose("auto", **{**ok, "device": "cpu"}) == ("torch", "onnxruntime is not installed")
+    with pytest.raises(ModelError, match="--engine onnx: onnxruntime is not installed"):
+        eng.choose("onnx", **ok)
+    with pytest.raises(InputError, match="unknown engine"):
+        eng.choose("tensorrt", **ok)
+
+
+def _shipped(name):
+    from ihn_cli.weights import resolve_onnx
+
+    graph = resolve_onnx(name)
+    if graph is None:
+        pytest.skip(f"no shipped ONNX graph for {name}")
+    return graph
+
+
+def test_align_on_the_onnx_engine_never_imports_torch(tmp_path):
+    _shipped("ihn-1s")
+    a, b = make_pair(tmp_path)
+    code = ("import sys; from ihn_cli.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
+            "sys.stderr.write('TORCH=%s EXIT=%s' % ('torch' in sys.modules, code))")
+    for args in (["--engine", "onnx", "-o", "w.png", "--overlay", "o.png"],
+                 ["--init", "auto", "--confidence", "full", "--refine", "ecc"]):  # auto picks onnx here
+        r = subprocess.run([sys.executable, "-c", code, "align", a, b, *args], capture_output=True, text=True,
+                           timeout=300, cwd=tmp_path, env=dict(os.environ, CUDA_VISIBLE_DEVICES=""))
+        assert r.stderr.endswith("TORCH=False EXIT=0"), r.stderr
+        assert json.loads(r.stdout)["engine"] == "onnx"
+
+
+def test_the_records_say_the_engine(tmp_path):
+    a, b = make_pair(tmp_path)
+    make_weights(tmp_path / "w.pt")
+    rec = json.loads(ihn(["align", a, b, "--weights", str(tmp_path / "w.pt")]).stdout)
+    assert rec["engine"] == "torch"  # a weights file runs on torch
+    r = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt"), "--engine", "onnx"])
+    assert (r.exit_code, r.stdout) == (6, "") and "--engine onnx needs an ONNX graph" in r.stderr
+    _shipped("ihn-1s")
+    rec = json.loads(ihn(["align", a, b, "--engine", "onnx", "--format", "json"]).stdout)
+    assert (rec["engine"], rec["precision"]) == ("onnx", "fp32")
+    r = ihn(["align", a, b, "--engine", "onnx", "--precision", "bf16"])
+    assert r.exit_code == 6 and "computes in fp32" in r.stderr
+    r = ihn(["align", a, b, "--engine", "onnx", "--iters", "3"])
+    assert r.exit_code == 6 and "iterations" in r.stderr
+    rec = json.loads(ihn(["align", a, b, "--iters", "3", "--passes", "1"]).stdout)
+    assert (rec["engine"], rec["iters"]) == ("torch", 3)  # auto: the graph runs 6 iterations, torch any
+
+
+def _val_pairs(n: int):
+    """A few 128 x 128 val pairs (the paper's protocol), or synthetic texture pairs without the photos."""
+    from ihn_cli.evaluate import synthetic_pairs
+
+    if VAL.is_dir():
+        from ihn_cli.data import load_folder
+
+        images, _ = load_folder(str(VAL))
+        pairs = synthetic_pairs(images[:n], 1, seed=1234)
+    else:
+        from cli_support import textured
+
+        pairs = synthetic_pairs([textured(i, 320, 240) for i in range(n)], 1, seed=1234)
+    return list(zip(pairs.src, pairs.tgt))
+
+
+@pytest.mark.parametrize("name", ["ihn-1s", "ihn-2s", "ihn-mov-1s", "ihn-mov-2s"])
+def test_each_shipped_graph_equals_its_weights(name):
+    from ihn_cli.api import Aligner
+    from ihn_cli.pipeline import NETWORK
+    from ihn_cli.weights import resolve
+
+    path, onnx_entry = _shipped(name)
+    _, entry = resolve(name)
+    assert onnx_entry["source_sha256"] == entry["sha256"]
+    onnx = Aligner.from_pretrained(name, engine="onnx", pipeline=NETWORK)
+    torch_ = Aligner.from_pretrained(name, engine="torch", device="cpu", precision="fp32", pipeline=NETWORK)
+    assert onnx.engine.meta["ihn_source_sha256"] == entry["sha256"]
+    pairs = _val_pairs(4)
+    for a, b in zip(onnx.align_batch(pairs), torch_.align_batch(pairs)):
+        assert np.abs(a.corners - b.corners).max() < 0.01  # px, in the 128 x 128 pairs
+        if b.mask is not None:
+            assert np.abs(a.mask - b.mask).max() < 0.01
