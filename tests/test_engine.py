@@ -54,6 +54,7 @@ def _shipped(name):
     return graph
 
 
+@pytest.mark.slow
 def test_align_on_the_onnx_engine_never_imports_torch(tmp_path):
     _shipped("ihn-1s")
     a, b = make_pair(tmp_path)
@@ -102,6 +103,7 @@ def _val_pairs(n: int):
     return list(zip(pairs.src, pairs.tgt))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ihn-1s", "ihn-2s", "ihn-mov-1s", "ihn-mov-2s"])
 def test_each_shipped_graph_equals_its_weights(name):
     from ihn_cli.api import Aligner

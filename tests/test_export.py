@@ -41,6 +41,7 @@ def test_the_exported_forward_equals_the_torch_path(preset):
         torch.testing.assert_close(exp["mask"], ref["mask"], atol=1e-5, rtol=0)
 
 
+@pytest.mark.slow
 def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxscript")
