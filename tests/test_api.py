@@ -262,8 +262,8 @@ def test_to_dict_is_json():
     res = al.align(_img(200, 300, 1), _img(400, 150, 2))
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
-                      "target_size", "device", "precision", "precision_reason", "engine", "init", "passes", "refined", "refine_status",
-                      "confidence"}
+                      "target_size", "device", "precision", "precision_reason", "engine", "init", "passes", "refined",
+                      "refine_status", "refine_detail", "refine_stats", "confidence"}
     assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
     assert d["refined"] is False and d["refine_status"] == "off"
     assert d["confidence"] is None  # the network alone

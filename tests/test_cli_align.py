@@ -11,8 +11,8 @@ from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
-    "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes", "refined", "refine_status",
-    "confidence", "outputs",
+    "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes",
+    "refined", "refine_status", "refine_detail", "refine_stats", "confidence", "outputs",
 ]  # fmt: skip
 
 

@@ -13,8 +13,9 @@ coordinates, as OpenCV).
 Around the network, the steps of a :class:`ihn_cli.pipeline.Pipeline` (``init``, ``passes``,
 ``refine``, ``confidence``; see :mod:`ihn_cli.pipeline`). An aligner runs
 :data:`ihn_cli.pipeline.DEFAULT` unless told otherwise, the same as ``ihn align``: two network
-passes, ECC refinement at the images' own resolution (capped at 1024 px, kept only when it
-converges and raises the photometric agreement) and a fast confidence score.
+passes, the full-resolution refinement (:mod:`ihn_cli.fullres`: patch shifts by subpixel NCC and
+one robust fit, coarse to fine up to the images' own resolution, kept only when it has enough
+support and raises the photometric agreement) and a fast confidence score.
 ``Aligner(..., pipeline=NETWORK)`` or ``align(..., passes=1, refine="none")`` gives the network alone.
 """
 
@@ -62,9 +63,12 @@ class AlignResult:
         init: ``{"mode", "used", "inliers", "motion_px"}``: the init asked for, the one used
             (``identity`` or ``features``), the feature estimate's RANSAC inliers and its corner
             motion in px of the 128 frame (None where the features were not run or found nothing).
-        refined: whether an ECC refinement was kept; refine_status: ``off`` (not asked), ``ok``,
-            ``failed``, ``diverged`` or ``worse`` (see :class:`ihn_cli.refine.RefineResult`);
-            refine_detail: one line on why.
+        refined: whether the refinement was kept; refine_status: ``off`` (not asked), ``ok``,
+            ``failed``, ``diverged`` or ``worse`` (see :class:`ihn_cli.refine.RefineResult` and
+            :class:`ihn_cli.fullres.FullresResult`); refine_detail: one line on why.
+        refine_stats: with ``refine="fullres"``, the evidence of its last level
+            (:meth:`ihn_cli.fullres.FullresResult.stats`: ``patches``, ``inliers``,
+            ``inlier_fraction``, ``residual_px``), else None.
         confidence: a :class:`ihn_cli.confidence.Confidence`, or None (``confidence="none"``).
         passes: network passes kept (1 = the network once; see ``Aligner.align(passes=...)``).
     """
@@ -85,6 +89,7 @@ class AlignResult:
     refined: bool = False
     refine_status: str = "off"
     refine_detail: str = field(default="", repr=False)
+    refine_stats: dict | None = field(default=None, repr=False)
     confidence: conf.Confidence | None = None
     passes: int = 1
 
@@ -119,6 +124,8 @@ class AlignResult:
             "passes": int(self.passes),
             "refined": bool(self.refined),
             "refine_status": self.refine_status,
+            "refine_detail": self.refine_detail,
+            "refine_stats": None if self.refine_stats is None else dict(self.refine_stats),
             "confidence": None if self.confidence is None else self.confidence.to_dict(),
         }
 
@@ -436,7 +443,7 @@ class Aligner:
         ``fail(index, error)`` instead.
         """
         full = pipe.confidence == "full"
-        # Grayscale copies at full size, for the steps around the network (features, ECC, confidence).
+        # Grayscale copies at full size, for the steps around the network (features, refinement, confidence).
         if pipe != NETWORK:
             for p in pairs:
                 p.src_gray = cv2.cvtColor(p.src, cv2.COLOR_RGB2GRAY)
@@ -475,6 +482,8 @@ class Aligner:
                 r = refiner(p.src_gray, p.tgt_gray, res.tgt_H_src, src_mask=res.mask)  # -mov: moving objects ignored
                 res.tgt_H_src, res.refined, res.refine_status, res.refine_detail = (
                     r.tgt_H_src, r.refined, r.status, r.detail)
+                stats = getattr(r, "stats", None)  # the full-resolution stage's evidence
+                res.refine_stats = stats() if stats is not None else None
             back = None
             if full:
                 try:
@@ -500,10 +509,10 @@ class Aligner:
             passes: network passes, 1 to 8. Each further pass runs the network on the source
                 re-warped by the estimate so far and composes the answers (coarse to fine: for
                 motion beyond the training range); a pass that lowers the NCC is dropped.
-            refine: a mode of :data:`ihn_cli.pipeline.REFINES` (``none``, ``ecc``).
+            refine: a mode of :data:`ihn_cli.pipeline.REFINES` (``none``, ``ecc``, ``fullres``).
             confidence: ``none``, ``fast`` or ``full``.
             The steps not given are the aligner's ``pipeline``'s (by default
-            :data:`ihn_cli.pipeline.DEFAULT`: ``passes=2, refine="ecc", confidence="fast"``, as ``ihn align``).
+            :data:`ihn_cli.pipeline.DEFAULT`: ``passes=2, refine="fullres", confidence="fast"``, as ``ihn align``).
         Raises:
             InputError for bad images or settings, EstimateError for a non-finite or degenerate estimate.
         """

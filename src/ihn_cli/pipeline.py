@@ -12,7 +12,8 @@ A :class:`Pipeline` says what runs for one pair besides the network's first pass
   forward-backward error); it scores the answer and never changes it.
 
 :data:`DEFAULT` is what :meth:`ihn_cli.api.Aligner.align` and ``ihn align`` run unless told
-otherwise: the most accurate answer the shipped models give (two passes and ECC), with a
+otherwise: the most accurate answer the shipped models give at the images' own resolution (two
+passes and the full-resolution refinement, :mod:`ihn_cli.fullres`), with a
 confidence. :data:`NETWORK` is the network alone, what ``ihn bench`` times.
 
 Nothing heavy is imported here (the CLI builds its options from it before any work).
@@ -38,13 +39,20 @@ def _ecc(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
     return refine_ecc(src_gray, tgt_gray, tgt_H_src, src_mask=src_mask)
 
 
+def _fullres(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
+    from .fullres import refine_or_restart
+
+    return refine_or_restart(src_gray, tgt_gray, tgt_H_src)  # things that moved are outliers: no mask needed
+
+
 #: Refinement modes: name -> ``f(src_gray, tgt_gray, tgt_H_src, *, src_mask=None) ->``
-#: :class:`ihn_cli.refine.RefineResult` (images ``(h, w)`` float32 gray at their own size; the
+#: :class:`ihn_cli.refine.RefineResult` or :class:`ihn_cli.fullres.FullresResult` (images ``(h, w)`` float32 gray at their own size; the
 #: mask an -mov model's, at the source's size, or None), or None for no refinement.
 #: A new mode is one line here; ``ihn align --refine`` and ``ihn compare``'s suffixes follow.
 REFINES = {
     "none": None,
     "ecc": _ecc,
+    "fullres": _fullres,
 }
 
 
@@ -54,7 +62,7 @@ class Pipeline:
 
     init: str = "identity"
     passes: int = 2
-    refine: str = "ecc"
+    refine: str = "fullres"
     confidence: str = "fast"
 
     def __post_init__(self):
@@ -86,9 +94,10 @@ class Pipeline:
 
 
 #: The best answer by default. A second pass sees the source already close to the target, well
-#: inside the training range, and is dropped where it does not help; ECC then refines at the images'
-#: own resolution, finer than the network's 128 px frame, guarded the same way (docs/refine.md,
-#: docs/passes.md); the fast confidence costs little and says when not to trust the answer.
+#: inside the training range, and is dropped where it does not help; the full-resolution refinement
+#: then takes it to the images' own pixels, with moving objects as outliers, guarded the same way
+#: (docs/passes.md, `ihn compare --protocol fullres`); the fast confidence costs little and says
+#: when not to trust the answer.
 DEFAULT = Pipeline()
 #: The network alone: one pass, nothing before or after it.
 NETWORK = Pipeline(init="identity", passes=1, refine="none", confidence="none")

@@ -146,8 +146,9 @@ def estimate_options(f):
         type=click.Choice(list(REFINES)),
         default=DEFAULT.refine,
         show_default=True,
-        help="ecc: refine the network's estimate with OpenCV's ECC at the images' own resolution "
-        "(capped at 1024 px), kept only when it converges and improves the agreement.",
+        help="fullres: refine the network's estimate at the images' own resolution (patch shifts by "
+        "subpixel NCC, one robust fit; things that moved are outliers); ecc: OpenCV's ECC (capped at "
+        "1024 px); either is kept only when it finds enough support and improves the agreement.",
     )(f)
     f = click.option(
         "--passes",

@@ -207,7 +207,8 @@ def result_record(source: str, target: str, result, outputs: dict) -> dict:
         "precision": d["precision"],
         "precision_reason": d["precision_reason"],
         "engine": d["engine"],
-        **{k: d[k] for k in ("init", "passes", "refined", "refine_status", "confidence")},
+        **{k: d[k] for k in ("init", "passes", "refined", "refine_status", "refine_detail", "refine_stats",
+                             "confidence")},
         "outputs": outputs,
     }
 

@@ -29,10 +29,12 @@ __all__ = ["bench"]
 @click.option("--threads", type=click.IntRange(1, 1024), default=None, metavar="T",
               help="CPU threads for the engine (torch or onnxruntime) and OpenCV [default: their own defaults].")
 @click.option("--no-baseline", is_flag=True, help="Skip SIFT+RANSAC.")
+@click.option("--size", "size", default=None, metavar="WxH", callback=lambda ctx, p, v: _parse_size(v),
+              help="Instead: time the full-resolution refinement (--refine fullres) on pairs of WxH px, "
+              "next to SIFT+RANSAC on the same pairs.")
 @click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
 def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, images, seed, device, precision, engine,
-          threads,
-          no_baseline, as_json):
+          threads, no_baseline, size, as_json):
     """Measure IHN's speed on synthetic 128x128 pairs, and SIFT+RANSAC's on the same pairs.
 
     After --warmup untimed pairs, each of --pairs pairs goes through the aligner one at a time
@@ -42,9 +44,14 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
     CPU, the CUDA allocator's peak on a GPU. The table goes to stderr; --json prints the figures
     on stdout.
 
+    With --size WxH, the full-resolution refinement instead: pairs of WxH px (the fullres
+    protocol of `ihn compare`, from the same images), the refinement timed on its own from the
+    network's answer, SIFT+RANSAC on the same pairs, interleaved; seconds per megapixel.
+
     \b
       ihn bench --random-init                     before trained weights exist
       ihn bench --model ihn-2s --device cuda --batch-size 32 --json
+      ihn bench --size 1280x800 --pairs 10
     """
     import cv2
 
@@ -58,6 +65,10 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         cv2.setNumThreads(threads)
     aligner, weights_desc = _load(model, weights, random_init, device, precision, iters, engine, threads)
     src_images, origin = E.bench_images(images)
+    if size is not None:
+        _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, warmup, seed, iters, no_baseline,
+                       as_json)
+        return
     per_image = -(-(n_pairs) // len(src_images))  # ceil
     pairs = E.synthetic_pairs(src_images, per_image, seed, limit=n_pairs)
     run_iters = iters if iters is not None else aligner.iters
@@ -95,6 +106,63 @@ def _threads(aligner, cv2) -> dict:
         torch_threads = torch.get_num_threads()
     return {"torch": torch_threads, "onnxruntime": getattr(aligner.engine, "threads", None),
             "opencv": cv2.getNumThreads()}
+
+
+def _parse_size(value):
+    """``"WxH"`` -> ``(w, h)``; None stays None."""
+    if value is None:
+        return None
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"'{value}' is not WxH, e.g. 1280x800") from None
+    if not (32 <= w <= 16384 and 32 <= h <= 16384):
+        raise click.BadParameter(f"'{value}': each side must be from 32 to 16384 px")
+    return w, h
+
+
+def _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, warmup, seed, iters, no_baseline,
+                   as_json):
+    import cv2
+
+    from .. import evaluate as E
+    from ..fullres_pairs import pairs_of_size
+
+    src, tgt, H_gt, names = pairs_of_size(src_images, n_pairs, seed, size)
+    pairs = E.PairSet(src, tgt, H_gt, names, {"protocol": "fullres"})
+    res = E.run_fullres_bench(aligner, pairs, warmup=min(warmup, 2), iters=iters, baseline=not no_baseline)
+    record = {"model": aligner.name, "weights": weights_desc, "device": aligner.device.type,
+              "threads": _threads(aligner, cv2),
+              "pairs": len(pairs), "pairs_from": origin, "seed": int(seed), "fullres": res}
+    _fullres_table(record)
+    if as_json:
+        echo_json(_rounded(record))
+
+
+def _fullres_table(r: dict) -> None:
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(stderr=True)
+    f = r["fullres"]
+    w, h = f["size"]
+    console.print(f"[bold]ihn bench --size[/]  {r['pairs']} pairs {w}x{h} ({f['megapixels']:.2f} Mpx) from "
+                  f"{r['pairs_from']}; start: {r['model']}; threads opencv {r['threads']['opencv']}")
+    t = Table(title="one pair at a time", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    for col in ("method", "median ms", "p90 ms", "min ms", "s / Mpx"):
+        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
+    lat = f["latency_ms"]
+    t.add_row("full-resolution refinement", f"{lat['median']:.1f}", f"{lat['p90']:.1f}", f"{lat['min']:.1f}",
+              f"{f['s_per_megapixel']:.3f}")
+    b = f["baseline"]
+    if b is not None:
+        bl = b["latency_ms"]
+        t.add_row(b["label"], f"{bl['median']:.1f}", f"{bl['p90']:.1f}", f"{bl['min']:.1f}",
+                  f"{bl['median'] / 1000.0 / f['megapixels']:.3f}")
+    console.print(t)
+    console.print(f"refinement kept on {f['refined']} of {r['pairs']} pairs"
+                  + ("" if f["ratio"] is None else f"; SIFT+RANSAC time / refinement time: {f['ratio']:.3g}"))
 
 
 def _load(model, weights, random_init, device, precision, iters, engine, threads):

@@ -9,14 +9,24 @@ from ._options import check_image_output, device_option, echo_json, engine_optio
 __all__ = ["compare"]
 
 DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
+# With --protocol fullres: `ihn align`'s default pipeline, the same network with ECC, and the baselines.
+DEFAULT_FULLRES_METHODS = "ihn-1s+default,ihn-1s+p2+ecc,sift,magsac"
 
 
 @click.command()
 @click.argument("data", required=False, type=click.Path(file_okay=False), metavar="[DIR]")
-@click.option("--methods", default=DEFAULT_METHODS, show_default=True,
+@click.option("--methods", default=None,
               help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac. "
               "A model alone is the network alone (one pass); suffixes add steps: +p2 (passes), +ecc, "
-              "+features, +auto, or +default (what `ihn align` runs), e.g. ihn-1s+p2+ecc.")
+              "+fullres, +features, +auto, or +default (what `ihn align` runs), e.g. ihn-1s+p2+fullres. "
+              f"[default: {DEFAULT_METHODS}; with --protocol fullres: {DEFAULT_FULLRES_METHODS}]")
+@click.option("--protocol", type=click.Choice(["synthetic", "fullres"]), default="synthetic", show_default=True,
+              help="Pairs from DIR: synthetic = the paper's 128x128 crops; fullres = pairs at the photos' own "
+              "resolution with corners moved up to 25 %, lighting, gamma, blur, noise, JPEG and pasted objects.")
+@click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=48, show_default=True, metavar="N",
+              help="With --protocol fullres: how many pairs (cycling through the photos).")
+@click.option("--upscale", type=click.FloatRange(1.0, 8.0), default=1.0, show_default=True, metavar="F",
+              help="With --protocol fullres: enlarge each photo by F first (a set of larger images).")
 @click.option("--pairs-per-image", type=click.IntRange(1, 100_000), default=10, show_default=True, metavar="N",
               help="Synthetic pairs cut from each image of DIR.")
 @click.option("--seed", type=int, default=1234, show_default=True, metavar="S",
@@ -36,19 +46,24 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
 @precision_option
 @engine_option
 @click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
-def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, plot, iters, batch_size, device, precision, engine,
-            as_json):
+def compare(data, methods, protocol, n_pairs, upscale, pairs_per_image, seed, rho, moving_objects, gt_list, plot, iters,
+            batch_size, device, precision, engine, as_json):
     """Compare methods on the same pairs: MACE, median, p90, < 1 px, < 3 px, failures, ms per pair.
 
     The pairs are synthetic, made from the images in DIR with the paper's protocol (each
     image resized to 320x240, a 128x128 crop, corners moved by up to --rho px, a fixed --seed),
-    or real pairs with ground truth (--gt LIST), scored at the images' full resolution.
+    or, with --protocol fullres, pairs at the photos' own resolution (see `ihn_cli.fullres_pairs`:
+    the target a crop of the photo, the source a region whose corners move by up to 25 % of the
+    size, with independent lighting, gamma, blur, noise and JPEG 60-90 on each side and 1-3
+    people-sized objects pasted on the source; --pairs, --upscale, --seed), or real pairs with
+    ground truth (--gt LIST), scored at the images' full resolution.
     H_FILE is OpenCV FileStorage XML/YAML, plain text (9 numbers, e.g. Oxford's H1to2p) or
     JSON (a "homography" field), and maps SRC pixels to TGT pixels. A failed estimate counts
     as the identity and as a failure. Errors are the average corner error (ACE) in target pixels.
 
     \b
       ihn compare my_photos/ --methods ihn-1s,ihn-2s,sift --plot cdf.png
+      ihn compare my_photos/ --protocol fullres --pairs 24
       ihn compare --gt pairs.tsv --methods ihn-2s,sift --json
     """
     from .. import evaluate as E
@@ -58,10 +73,18 @@ def compare(data, methods, pairs_per_image, seed, rho, moving_objects, gt_list, 
                                else "give DIR (synthetic pairs) or --gt LIST (real pairs)")
     check_image_output(plot)
     # Methods first: a bad name fails before any pairs are made.
+    if methods is None:
+        methods = DEFAULT_FULLRES_METHODS if protocol == "fullres" and gt_list is None else DEFAULT_METHODS
     chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters, engine=engine)
     if gt_list is not None:
         pairs = E.read_gt_list(gt_list)
         subtitle = f"{_n_pairs(len(pairs), 'real')} from {gt_list}, full resolution"
+    elif protocol == "fullres":
+        pairs = E.fullres_pair_set(data, n_pairs, seed, upscale=upscale)
+        sizes = sorted({s.shape[1::-1] for s in pairs.src}, key=lambda wh: wh[0] * wh[1])
+        subtitle = (f"{_n_pairs(len(pairs), 'full-resolution')} from {data}" + (f" upscaled {upscale:g}x" if upscale != 1
+                    else "") + f": {sizes[0][0]}x{sizes[0][1]} to {sizes[-1][0]}x{sizes[-1][1]}, corners moved up to "
+                    f"25 %, seed {seed}")
     else:
         from ..data import load_folder
 

@@ -10,7 +10,7 @@ One module per job; every public name is re-exported here (``ihn_cli.evaluate.X`
 
 * :mod:`.metrics`: the ACE of each pair and the summary of a set.
 * :mod:`.baselines`: SIFT/ORB + RANSAC, SIFT + MAGSAC++.
-* :mod:`.pairs`: synthetic pairs (the paper's protocol), real pairs from a list file.
+* :mod:`.pairs`: synthetic pairs (the paper's protocol), full-resolution pairs, real pairs from a list file.
 * :mod:`.methods`: methods by name (``ihn-1s+ecc``, ``sift``), run and scored on the same pairs.
 * :mod:`.timing`: latency, the network's stage split, peak memory (``ihn bench``).
 * :mod:`.plot`: the cumulative ACE plot.
@@ -44,9 +44,9 @@ from .methods import (
     run_method,
 )
 from .metrics import corner_errors, summarize
-from .pairs import PairSet, bench_images, random_texture, read_gt_list, synthetic_pairs
+from .pairs import PairSet, bench_images, fullres_pair_set, random_texture, read_gt_list, synthetic_pairs
 from .plot import PALETTE, render_cdf, write_cdf_plot
-from .timing import latency_stats, peak_memory, reset_peak_memory, run_bench, stage_split
+from .timing import latency_stats, peak_memory, reset_peak_memory, run_bench, run_fullres_bench, stage_split
 
 __all__ = [
     "RATIO",
@@ -69,6 +69,7 @@ __all__ = [
     "random_texture",
     "bench_images",
     "synthetic_pairs",
+    "fullres_pair_set",
     "read_homography",
     "read_gt_list",
     "resolve_method",
@@ -80,6 +81,7 @@ __all__ = [
     "peak_memory",
     "reset_peak_memory",
     "run_bench",
+    "run_fullres_bench",
     "PALETTE",
     "render_cdf",
     "write_cdf_plot",

@@ -1,5 +1,6 @@
-"""Pair sets with ground truth: synthetic pairs (the paper's protocol), real pairs from a list
-file, and the images ``ihn bench`` cuts its pairs from."""
+"""Pair sets with ground truth: synthetic pairs (the paper's protocol), full-resolution pairs
+(:mod:`ihn_cli.fullres_pairs`), real pairs from a list file, and the images ``ihn bench`` cuts its
+pairs from."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from .. import geometry as geo
 from ..errors import IHNError, InputError
 from ..homography_files import read_homography
 
-__all__ = ["PairSet", "random_texture", "bench_images", "synthetic_pairs", "read_gt_list"]
+__all__ = ["PairSet", "random_texture", "bench_images", "synthetic_pairs", "fullres_pair_set", "read_gt_list"]
 
 
 @dataclass
@@ -106,6 +107,34 @@ def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho:
     info = {"protocol": "synthetic", "rho": float(rho), "size": int(size), "pairs_per_image": int(per_image),
             "seed": int(seed), "images": len(images), "moving_objects": bool(moving_objects)}
     return PairSet([to_u8(s) for s in src], [to_u8(t) for t in tgt], H_gt, names, info)
+
+
+def fullres_pair_set(folder: str, n_pairs: int, seed: int, *, upscale: float = 1.0) -> PairSet:
+    """The ``fullres`` protocol (:func:`ihn_cli.fullres_pairs.fullres_pairs`): ``n_pairs`` pairs from
+    the photos of ``folder`` at their own size (enlarged by ``upscale``), seeded.
+
+    Raises:
+        InputError: no readable photo in ``folder``, or one too small for the protocol.
+    """
+    from .. import data
+    from ..fullres_pairs import fullres_pairs
+
+    photos = []
+    for path in data.list_images(folder):
+        try:
+            photos.append(data._read_rgb(path))
+        except IHNError:
+            continue  # an unreadable file: the others still make pairs
+    if not photos:
+        raise InputError(f"no readable images in '{folder}'")
+    small = [p.shape[1::-1] for p in photos if min(p.shape[:2]) * upscale < 48]
+    if small:
+        raise InputError(f"an image of {small[0][0]}x{small[0][1]} is too small for full-resolution pairs",
+                         hint="use photos at least 48 px on each side")
+    src, tgt, H_gt, names = fullres_pairs(photos, n_pairs, seed, upscale=upscale)
+    info = {"protocol": "fullres", "seed": int(seed), "upscale": float(upscale),
+            "images": len(photos)}
+    return PairSet(src, tgt, H_gt, names, info)
 
 
 def read_gt_list(list_file) -> PairSet:

@@ -24,10 +24,11 @@ from ..pipeline import NETWORK
 from .baselines import BASELINE_LABELS, sift_ransac
 from .pairs import PairSet
 
-__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench"]
 
 # The network alone is what is timed, whatever the aligner's own pipeline.
 _NET = NETWORK.as_dict()
+
+__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench", "run_fullres_bench"]
 
 
 def _sync(device) -> None:
@@ -223,4 +224,58 @@ def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = N
         out["baseline"] = {"method": "sift", "label": BASELINE_LABELS["sift"], "latency_ms": latency_stats(sl),
                            "fps": 1000.0 / float(sl.mean()), "failures": sum(r is None for r in results)}
         out["ratio"] = out["fps"] / out["baseline"]["fps"]
+    return out
+
+
+def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | None = None,
+                      baseline: bool = True) -> dict:
+    """Time the full-resolution refinement (:func:`ihn_cli.fullres.refine_fullres`) on ``pairs``, and
+    SIFT+RANSAC on the same pairs, interleaved pair by pair (so that a busy machine slows both alike).
+
+    The refinement starts from the network's answer (``aligner.align``, one pass, untimed) and is
+    timed on its own, gray conversion included, as ``Aligner.align(refine="fullres")`` runs it.
+
+    Returns:
+        a JSON-able dict: ``size`` ``[w, h]`` of the first pair, ``megapixels`` (its area / 1e6),
+        ``latency_ms``, ``s_per_megapixel`` (median), ``refined`` (pairs whose refinement was kept),
+        ``baseline`` (SIFT's ``latency_ms``, ``failures``) or None, ``ratio`` (SIFT's median time /
+        the refinement's) or None.
+    """
+    import cv2
+
+    from ..fullres import refine_fullres
+
+    def gray(img):
+        return cv2.cvtColor(np.ascontiguousarray(img, np.float32) / 255.0, cv2.COLOR_RGB2GRAY)
+
+    starts = []
+    for s, t in zip(pairs.src, pairs.tgt):
+        try:
+            starts.append(aligner.align(s, t, iters=iters, **_NET).tgt_H_src)
+        except EstimateError:
+            starts.append(np.eye(3))  # an untrained network: the refinement is still timed
+    items = list(zip(pairs.src, pairs.tgt, starts))
+    for k in range(warmup):
+        s, t, H = items[k % len(items)]
+        refine_fullres(gray(s), gray(t), H)
+        if baseline:
+            sift_ransac(s, t)
+    lat, sl, kept, failures = [], [], 0, 0
+    for s, t, H in items:
+        t0 = time.perf_counter()
+        kept += refine_fullres(gray(s), gray(t), H).refined
+        lat.append((time.perf_counter() - t0) * 1000.0)
+        if baseline:
+            t0 = time.perf_counter()
+            failures += sift_ransac(s, t) is None
+            sl.append((time.perf_counter() - t0) * 1000.0)
+    h, w = pairs.src[0].shape[:2]
+    mpx = w * h / 1e6
+    out = {"size": [int(w), int(h)], "megapixels": mpx, "latency_ms": latency_stats(lat),
+           "s_per_megapixel": float(np.median(lat)) / 1000.0 / mpx, "refined": int(kept),
+           "baseline": None, "ratio": None}
+    if baseline:
+        out["baseline"] = {"method": "sift", "label": BASELINE_LABELS["sift"], "latency_ms": latency_stats(sl),
+                           "failures": int(failures)}
+        out["ratio"] = float(np.median(sl)) / float(np.median(lat))
     return out

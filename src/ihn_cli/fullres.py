@@ -1,0 +1,453 @@
+"""Full-resolution refinement: patch shifts by subpixel NCC, one robust fit of the homography.
+
+The network sees both images at 128 x 128, so its answer is only as precise as that frame. This
+stage takes an estimate (the network's) to the precision of the images' own pixels, coarse to
+fine over a pyramid (1/4 -> 1/2 -> 1 of the working size, fewer levels for small images):
+
+1. the source is warped into the target's frame with the current estimate;
+2. a grid of ``PATCH x PATCH`` cells is laid over the target; the cells with the most
+   two-dimensional texture (the smaller eigenvalue of the structure tensor) are kept;
+3. each kept cell of the warped source is searched for in the target within ``+-radius`` px
+   (``cv2.matchTemplate``, ``TM_CCOEFF_NORMED``: insensitive to gain and offset, hence to lighting
+   and, locally, to gamma); the peak, refined to subpixel by a parabola through its neighbours,
+   is the cell's residual shift. A peak that is weak or on the window's edge drops the cell;
+4. the shifts become correspondences ``warped-frame centre -> centre + shift``, and ONE robust fit
+   (MAGSAC++, ``cv2.USAC_MAGSAC``) gives the residual homography ``D``; cells on things that moved
+   (people, cars) disagree with the rest and fall out as outliers; ``D`` is composed onto the
+   estimate. The finest level runs twice, with a smaller radius.
+
+:func:`refine_or_restart` (what ``--refine fullres`` runs) tries once more from a SIFT + RANSAC
+estimate when the stage refuses the given start.
+
+A guard keeps the starting estimate when the stage finds too few cells or inliers, gives a
+degenerate warp, moves a corner too far, or lowers the photometric agreement (NCC on the overlap
+at the working size); the result says which (``status``, ``detail``). The finest level's
+statistics (cells matched, inliers, their share, the inliers' residual) are in the result, as
+evidence of how well the answer is supported.
+
+Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
+target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .photometric import gray_float
+
+__all__ = [
+    "MAX_SIDE",
+    "PATCH",
+    "MAX_PATCHES",
+    "MIN_PATCH_NCC",
+    "MIN_INLIERS",
+    "MIN_INLIER_FRACTION",
+    "START_ERROR_MODEL_PX",
+    "FullresResult",
+    "level_factors",
+    "match_patches",
+    "refine_fullres",
+    "refine_or_restart",
+]
+
+log = logging.getLogger("ihn_cli")
+
+#: Largest long side, px, at which the stage works; bigger images are shrunk (area averaging).
+MAX_SIDE = 4096
+#: Side of the matched cells, px at each level.
+PATCH = 16
+#: At most this many cells per level (the most textured).
+MAX_PATCHES = 200
+#: Side of the cells at the levels coarser than the working size.
+COARSE_PATCH = 16
+#: Cells are chosen evenly from SPREAD x SPREAD regions of the image.
+SPREAD = 4
+#: A cell's NCC peak must reach this to count.
+MIN_PATCH_NCC = 0.6
+#: The coarsest level's long side stays at least this (and the pyramid has at most three levels).
+MIN_LEVEL_SIDE = 200
+#: The start's expected worst corner error, px of the network's 128 frame: the coarsest level's
+#: search radius covers it.
+START_ERROR_MODEL_PX = 4.0
+#: Search radius, px, at the levels after the coarsest, and at the finest level's second run.
+FINE_RADIUS = 3
+LAST_RADIUS = 2
+#: MAGSAC++'s threshold, px of the level.
+FIT_THRESHOLD_PX = 1.0
+#: The guard: at least this many inliers, and this share of the cells matched, at the finest level.
+MIN_INLIERS = 12
+MIN_INLIER_FRACTION = 0.3
+#: Divergence limit: a corner may move at most this far from the start, px of the 128 frame.
+MAX_SHIFT_MODEL_PX = 8.0
+WEIGHTED_FIT = True
+#: Light pre-filter against noise and JPEG blocks (Gaussian sigma, px of each level).
+PREFILTER_SIGMA = 0.8
+
+
+@dataclass
+class FullresResult:
+    """What :func:`refine_fullres` did.
+
+    Attributes:
+        tgt_H_src: ``(3, 3)`` float64, the refined estimate, or the start when it was not kept.
+        refined: whether the refined estimate was kept.
+        status: ``"ok"`` (kept); ``"failed"`` (too few textured cells, matches or inliers, or a
+            degenerate fit); ``"diverged"`` (a corner moved more than the limit); ``"worse"``
+            (the photometric agreement went down).
+        detail: one line that says why, for logs.
+        ncc_before, ncc_after: NCC on the overlap at the working size, at the start and at the
+            refined estimate (None where not computed).
+        shift_px: the largest corner move from the start, target pixels (None where not computed).
+        patches: cells matched at the last level run; inliers: those the fit kept;
+        inlier_fraction: ``inliers / patches``; residual_px: the inliers' RMS distance to the
+            fit, target pixels (None without a fit).
+        levels: pyramid levels run; elapsed_ms: wall time.
+        start: ``"given"`` (from the estimate passed in) or ``"features"`` (from a SIFT + RANSAC
+            estimate, after the given start was refused; see :func:`refine_or_restart`).
+    """
+
+    tgt_H_src: np.ndarray
+    refined: bool
+    status: str
+    detail: str
+    ncc_before: float | None = None
+    ncc_after: float | None = None
+    shift_px: float | None = None
+    patches: int = 0
+    inliers: int = 0
+    inlier_fraction: float = 0.0
+    residual_px: float | None = None
+    levels: int = 0
+    elapsed_ms: float = 0.0
+    start: str = "given"
+
+    def stats(self) -> dict:
+        """The finest level's evidence, JSON-able: patches, inliers, inlier_fraction, residual_px."""
+        return {"patches": int(self.patches), "inliers": int(self.inliers),
+                "inlier_fraction": float(self.inlier_fraction),
+                "residual_px": None if self.residual_px is None else float(self.residual_px)}
+
+
+def level_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE, max_levels: int = 3) -> list[float]:
+    """Pyramid scale factors, coarse to fine: halvings while the level's long side stays
+    >= ``min_level_side``, at most ``max_levels`` levels; always ends with 1.0."""
+    factors = [1.0]
+    while len(factors) < max_levels and long_side * factors[0] / 2 >= min_level_side:
+        factors.insert(0, factors[0] / 2)
+    return factors
+
+
+def _wh(a: np.ndarray) -> tuple[int, int]:
+    return int(a.shape[1]), int(a.shape[0])
+
+
+def _texture(tgt: np.ndarray, patch: int) -> np.ndarray:
+    """``(ny, nx)`` the smaller eigenvalue of the structure tensor summed over each ``patch``-cell of a
+    grid from ``tgt``'s top-left corner (how well the cell pins a 2-D shift); flat cells are 0."""
+    h, w = tgt.shape
+    ny, nx = h // patch, w // patch
+    gx = cv2.Sobel(tgt, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(tgt, cv2.CV_32F, 0, 1, ksize=3)
+
+    def cell_sum(a):
+        return a[: ny * patch, : nx * patch].reshape(ny, patch, nx, patch).sum(axis=(1, 3), dtype=np.float64)
+
+    sxx, syy, sxy = cell_sum(gx * gx), cell_sum(gy * gy), cell_sum(gx * gy)
+    lam_min = 0.5 * (sxx + syy) - np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy ** 2, 0.0))
+    if lam_min.size:
+        # Texture floor: a cell flatter than a small share of the image's best ones says nothing.
+        lam_min[lam_min <= 0.02 * np.percentile(lam_min, 90) + 1e-9] = 0.0
+    return lam_min
+
+
+def _cells(texture: np.ndarray, patch: int, radius: int, tgt_wh, src_wh, src_H_tgt, max_patches: int) -> np.ndarray:
+    """Top-left corners ``(K, 2)`` int (x, y) of the cells to match: textured, their search window
+    (``radius`` px around) inside the target, their four corners inside the source once mapped by
+    ``src_H_tgt``; at most ``max_patches``, spread over the image."""
+    ny, nx = texture.shape
+    iy, ix = np.nonzero(texture > 0)
+    x0, y0 = ix * patch, iy * patch
+    w, h = tgt_wh
+    ok = (x0 >= radius) & (y0 >= radius) & (x0 + patch + radius <= w) & (y0 + patch + radius <= h)
+    if ok.any():
+        quad = np.stack([np.c_[x0 + dx, y0 + dy] for dx in (0, patch - 1) for dy in (0, patch - 1)], axis=1)
+        with np.errstate(all="ignore"):
+            sq = geo.project(src_H_tgt, quad.reshape(-1, 2).astype(np.float64)).reshape(-1, 4, 2)
+        inside = np.all((sq[..., 0] >= 0) & (sq[..., 0] <= src_wh[0] - 1) & (sq[..., 1] >= 0)
+                        & (sq[..., 1] <= src_wh[1] - 1), axis=1)
+        ok &= inside
+    iy, ix = iy[ok], ix[ok]
+    lam = texture[iy, ix]
+    # Spread over the image: the cells are ranked within each of SPREAD x SPREAD regions, and the
+    # best of every region come first (a fit from one textured corner extrapolates badly).
+    region = (iy * SPREAD // max(ny, 1)) * SPREAD + ix * SPREAD // max(nx, 1)
+    by_texture = np.argsort(-lam, kind="stable")
+    rank = np.empty(len(iy), int)
+    for r in np.unique(region):
+        members = by_texture[region[by_texture] == r]
+        rank[members] = np.arange(len(members))
+    order = np.lexsort((-lam, rank))[:max_patches]
+    return np.stack([ix[order] * patch, iy[order] * patch], axis=1).astype(int)
+
+
+def _sample(src: np.ndarray, src_H_tgt, cells: np.ndarray, patch: int) -> np.ndarray:
+    """The source seen through ``src_H_tgt`` at each target cell: ``(K, patch, patch)`` float32
+    (bilinear; NaN outside the source). One ``cv2.remap`` for all the cells."""
+    if len(cells) == 0:
+        return np.zeros((0, patch, patch), np.float32)
+    yy, xx = np.mgrid[0:patch, 0:patch]
+    px = (cells[:, 0, None, None] + xx).reshape(-1)
+    py = (cells[:, 1, None, None] + yy).reshape(-1)
+    sp = geo.project(np.asarray(src_H_tgt, np.float64), np.c_[px, py].astype(np.float64)).astype(np.float32)
+    out = cv2.remap(src, sp[:, 0].reshape(-1, patch), sp[:, 1].reshape(-1, patch), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    return out.reshape(len(cells), patch, patch)
+
+
+def _vertex(a: float, b: float, c: float) -> float:
+    """The vertex of the parabola through ``(-1, a), (0, b), (1, c)``, clipped to +-0.5."""
+    den = a - 2.0 * b + c
+    return 0.0 if den >= 0 else min(max(0.5 * (a - c) / den, -0.5), 0.5)
+
+
+def match_patches(templates: np.ndarray, tgt: np.ndarray, cells: np.ndarray, radius: int,
+                  min_ncc: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each template (the source seen at a target cell through the current estimate) searched for
+    in ``tgt`` within ``+-radius`` px of its cell.
+
+    Args:
+        templates: ``(K, P, P)`` float32 (:func:`_sample`); a template with a NaN is skipped.
+        tgt: ``(h, w)`` float32.
+        cells: ``(K, 2)`` the cells' top-left corners (x, y); each search window must lie inside ``tgt``.
+    Returns:
+        ``(centres (M, 2), shifts (M, 2), weights (M,))`` float64 for the M cells with a clear
+        peak: the cell centre in the target, where the template is relative to it, and the
+        shift's precision (the peak's curvature over ``1 - peak``: sharp, strong peaks count more).
+    """
+    min_ncc = MIN_PATCH_NCC if min_ncc is None else min_ncc
+    centres, shifts, weights = [], [], []
+    n = 2 * radius + 1
+    for tpl, (x0, y0) in zip(templates, cells):
+        patch = tpl.shape[0]
+        if not np.isfinite(tpl[0, 0]) or not np.isfinite(tpl[-1, -1]) or not np.isfinite(tpl).all():
+            continue
+        win = tgt[y0 - radius : y0 + patch + radius, x0 - radius : x0 + patch + radius]
+        r = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+        _, peak, _, (px, py) = cv2.minMaxLoc(r)
+        if not np.isfinite(peak) or peak < min_ncc or px in (0, n - 1) or py in (0, n - 1):
+            continue
+        left, right, up, down, mid = (float(r[py, px - 1]), float(r[py, px + 1]), float(r[py - 1, px]),
+                                      float(r[py + 1, px]), float(peak))
+        curv = min(2 * mid - left - right, 2 * mid - up - down)
+        centres.append((x0 + 0.5 * (patch - 1), y0 + 0.5 * (patch - 1)))
+        shifts.append((px + _vertex(left, mid, right) - radius, py + _vertex(up, mid, down) - radius))
+        weights.append(max(curv, 0.0) / max(1.0 - mid, 1e-3))
+    if not centres:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+    return np.asarray(centres, np.float64), np.asarray(shifts, np.float64), np.asarray(weights, np.float64)
+
+
+def _weighted_fit(p: np.ndarray, q: np.ndarray, w: np.ndarray) -> np.ndarray | None:
+    """The homography ``q ~ D p`` minimising the weighted algebraic error (``(N, 2)`` points, ``(N,)``
+    weights, coordinates normalised first): ``(3, 3)`` or None when singular."""
+    mu, sc = p.mean(axis=0), np.sqrt(2.0) / max(float(np.mean(np.linalg.norm(p - p.mean(axis=0), axis=1))), 1e-9)
+    T = np.array([[sc, 0, -sc * mu[0]], [0, sc, -sc * mu[1]], [0, 0, 1.0]])
+    pn, qn = (p - mu) * sc, (q - mu) * sc
+    x, y, u, v = pn[:, 0], pn[:, 1], qn[:, 0], qn[:, 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    A = np.concatenate([np.stack([x, y, one, zero, zero, zero, -u * x, -u * y], 1),
+                        np.stack([zero, zero, zero, x, y, one, -v * x, -v * y], 1)])
+    b = np.concatenate([u, v])
+    sw = np.sqrt(np.concatenate([w, w]))
+    h, *_ = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)
+    Dn = np.append(h, 1.0).reshape(3, 3)
+    D = np.linalg.inv(T) @ Dn @ T
+    return geo.normalize(D) if np.all(np.isfinite(D)) else None
+
+
+def _fit(centres: np.ndarray, shifts: np.ndarray, weights: np.ndarray, threshold: float):
+    """The residual homography ``tgt_D_warped`` of the matches: MAGSAC++ separates inliers from
+    outliers, then a weighted least-squares fit on the inliers (weights: each shift's precision,
+    times a Cauchy weight of its residual). ``(D, inlier mask)`` or ``(None, None)``."""
+    if len(centres) < 4:
+        return None, None
+    targets = centres + shifts
+    D, inl = cv2.findHomography(centres, targets, cv2.USAC_MAGSAC, threshold, maxIters=1000, confidence=0.999)
+    if D is None or D.shape != (3, 3) or not np.all(np.isfinite(D)) or abs(D[2, 2]) < 1e-12:
+        return None, None
+    inl = inl.ravel().astype(bool)
+    if inl.sum() >= 8 and WEIGHTED_FIT:
+        p, q, w = centres[inl], targets[inl], weights[inl]
+        for _ in range(3):
+            res = np.linalg.norm(geo.project(D, p) - q, axis=1)
+            D_new = _weighted_fit(p, q, w / (1.0 + (res / (0.5 * threshold)) ** 2))
+            if D_new is None:
+                break
+            D = D_new
+    return geo.normalize(D), inl
+
+
+def _corner_shift(H_a, H_b, w: int, h: int) -> float:
+    c = geo.image_corners(h, w)
+    return float(np.max(np.linalg.norm(geo.project(H_a, c) - geo.project(H_b, c), axis=1)))
+
+
+def _prefilter(g: np.ndarray) -> np.ndarray:
+    return cv2.GaussianBlur(g, (0, 0), PREFILTER_SIGMA) if PREFILTER_SIGMA > 0 else g
+
+
+def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,
+                   max_patches: int | None = None, max_shift_px: float | None = None) -> FullresResult:
+    """Refine ``tgt_H_src`` at the images' own resolution (see the module's docstring), with a guard.
+
+    Args:
+        src_img, tgt_img: the images at their own size (any layout ``to_rgb_float`` takes, or
+            ``(h, w)`` float32 gray in [0, 1]).
+        tgt_H_src: ``(3, 3)`` the start, in the images' own pixels.
+        max_side: long-side cap of the working copies.
+        patch, max_patches: cell side (px at each level) and how many cells at most per level.
+        max_shift_px: the divergence limit, target pixels; None = :data:`MAX_SHIFT_MODEL_PX`
+            scaled from 128 to the target's long side.
+    Returns:
+        a :class:`FullresResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
+    """
+    t0 = time.perf_counter()
+    patch = PATCH if patch is None else int(patch)
+    max_patches = MAX_PATCHES if max_patches is None else int(max_patches)
+    H0 = geo.normalize(np.asarray(tgt_H_src, np.float64))
+    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
+    src_g, _ = gray_float(src_img, max_side)
+    tgt_g, _ = gray_float(tgt_img, max_side)
+    if max_shift_px is None:
+        max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
+    stats = {}
+
+    def done(H, refined, status, detail, **kw):
+        if not refined:
+            log.debug("full-resolution refinement not kept: %s", detail)
+        return FullresResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0,
+                             **stats, **kw)
+
+    factors = level_factors(max(src_g.shape + tgt_g.shape), MIN_LEVEL_SIDE)
+    runs = []  # (factor, radius)
+    for k, f in enumerate(factors):
+        if k == 0:
+            side = max(tgt_g.shape) * f
+            runs.append((f, max(FINE_RADIUS, int(np.ceil(START_ERROR_MODEL_PX * side / 128.0)))))
+        else:
+            runs.append((f, FINE_RADIUS))
+    runs.append((1.0, LAST_RADIUS))
+
+    H = H0
+    pyramid, textures = {}, {}
+    for k, (f, radius) in enumerate(runs):
+        if f not in pyramid:
+            s = src_g if f == 1.0 else cv2.resize(src_g, _scaled(src_g, f), interpolation=cv2.INTER_AREA)
+            t = tgt_g if f == 1.0 else cv2.resize(tgt_g, _scaled(tgt_g, f), interpolation=cv2.INTER_AREA)
+            pyramid[f] = (_prefilter(s), _prefilter(t))
+        s, t = pyramid[f]
+        last = k == len(runs) - 1
+        cell = patch if f == 1.0 else COARSE_PATCH
+        if f not in textures:
+            textures[f] = _texture(t, cell)
+        Hl = geo.resize_H(H, src_wh, _wh(s), tgt_wh, _wh(t))
+        src_H_tgt = geo.invert(Hl)
+        cells = _cells(textures[f], cell, radius, _wh(t), _wh(s), src_H_tgt, max_patches)
+        centres, shifts, weights = match_patches(_sample(s, src_H_tgt, cells, cell), t, cells, radius)
+        stats = {"patches": len(centres), "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
+        D, inl = _fit(centres, shifts, weights, FIT_THRESHOLD_PX)
+        n_in = 0 if D is None else int(inl.sum())
+        if D is not None:
+            res = np.linalg.norm(geo.project(D, centres[inl]) - (centres[inl] + shifts[inl]), axis=1)
+            stats.update(inliers=n_in, inlier_fraction=n_in / len(centres),
+                         residual_px=float(np.sqrt(np.mean(res ** 2))) * tgt_wh[0] / _wh(t)[0])
+        enough = D is not None and n_in >= MIN_INLIERS and n_in >= MIN_INLIER_FRACTION * len(centres)
+        if not enough:
+            if not last:
+                continue  # a coarse level without enough support: the finer ones may have it
+            why = ("too few matched cells" if D is None else f"too few inliers ({n_in} of {len(centres)} matched cells)")
+            return done(H0, False, "failed", f"{why} at 1/{round(1 / f)}; {len(cells)} textured cells in the overlap",
+                        levels=len(factors))
+        H_new = geo.resize_H(geo.compose(D, Hl), _wh(s), src_wh, _wh(t), tgt_wh)
+        if not geo.is_proper(H_new, src_wh):
+            if not last:
+                continue
+            return done(H0, False, "failed", "the fit gave a degenerate warp", levels=len(factors))
+        H = H_new
+        support = centres[inl]  # the last run is at the working size: its inlier cells, target pixels
+
+    shift = _corner_shift(H0, H, *src_wh)
+    if shift > max_shift_px:
+        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
+                    shift_px=shift, levels=len(factors))
+    # The guard's photometric check, where the static scene has texture: the inlier cells of the
+    # last run (things that moved are outliers there, so they cannot vote for a worse answer).
+    s, t = pyramid[1.0]
+    to_work = lambda H_: geo.resize_H(H_, src_wh, _wh(s), tgt_wh, _wh(t))  # noqa: E731
+    before, after = (cell_agreement(s, t, to_work(H_), support, patch) for H_ in (H0, H))
+    if after < before:
+        return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})",
+                    ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
+    return done(H, True, "ok", f"cell ncc {before:.4f} -> {after:.4f}, {stats['inliers']} of {stats['patches']} "
+                f"cells inliers, corners moved up to {shift:.2f} px", ncc_before=before, ncc_after=after,
+                shift_px=shift, levels=len(factors))
+
+
+def refine_or_restart(src_img, tgt_img, tgt_H_src, **kw) -> FullresResult:
+    """:func:`refine_fullres` from ``tgt_H_src``; when that is not kept (a start beyond the search
+    radius, typically a network answer many px off), once more from a SIFT + RANSAC estimate
+    (:func:`ihn_cli.refine.feature_init`) if that one is confident. The second answer is kept only
+    when the stage accepts it (same guard); otherwise the first result is returned, the given start
+    kept. ``kw`` as :func:`refine_fullres`."""
+    first = refine_fullres(src_img, tgt_img, tgt_H_src, **kw)
+    if first.refined:
+        return first
+    from .refine import feature_init
+
+    t0 = time.perf_counter()
+    est = feature_init(src_img, tgt_img)
+    if not est.confident:
+        first.detail += "; no confident feature start to retry from"
+        first.elapsed_ms += (time.perf_counter() - t0) * 1000.0
+        return first
+    second = refine_fullres(src_img, tgt_img, est.tgt_H_src, **kw)
+    elapsed = first.elapsed_ms + (time.perf_counter() - t0) * 1000.0
+    if not second.refined:
+        first.detail += f"; from the feature start too: {second.detail}"
+        first.elapsed_ms = elapsed
+        return first
+    second.start, second.elapsed_ms = "features", elapsed
+    second.detail = f"from the feature start ({first.detail}): {second.detail}"
+    return second
+
+
+def cell_agreement(src: np.ndarray, tgt: np.ndarray, tgt_H_src, centres: np.ndarray, patch: int) -> float:
+    """The mean NCC between ``src`` seen through ``tgt_H_src`` and ``tgt`` over the ``patch``-cells
+    centred at ``centres`` (``(K, 2)``, target pixels); a cell outside either image counts as 0."""
+    h, w = tgt.shape
+    if len(centres) == 0:
+        return 0.0
+    cells = np.round(np.asarray(centres) - 0.5 * (patch - 1)).astype(int)
+    a = _sample(src, geo.invert(np.asarray(tgt_H_src, np.float64)), cells, patch).reshape(len(cells), -1)
+    inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] + patch <= w) & (cells[:, 1] + patch <= h)
+    inside &= np.isfinite(a).all(axis=1)
+    if not inside.any():
+        return 0.0
+    b = np.stack([tgt[y : y + patch, x : x + patch].ravel() for x, y in cells[inside]]).astype(np.float64)
+    a = a[inside].astype(np.float64)
+    a -= a.mean(axis=1, keepdims=True)
+    b -= b.mean(axis=1, keepdims=True)
+    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+    values = np.where(den > 1e-12, (a * b).sum(axis=1) / np.maximum(den, 1e-300), 0.0)
+    return float(values.sum() / len(cells))
+
+
+def _scaled(g: np.ndarray, f: float) -> tuple[int, int]:
+    h, w = g.shape
+    return max(1, round(w * f)), max(1, round(h * f))

@@ -1,0 +1,181 @@
+"""The full-resolution refinement (ihn_cli.fullres): recovery, moving objects, refusal, the API's
+dispatch; and the full-resolution test pairs (ihn_cli.fullres_pairs)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from ihn_cli import fullres as fr
+from ihn_cli import fullres_pairs as fp
+from ihn_cli import geometry as geo
+
+from test_refine import moved, pair_with, texture
+
+W, H = 320, 240
+H_TRUE = geo.disp_to_H(np.array([[9.0, -6.0], [-10.0, 5.0], [7.0, 12.0], [-5.0, -8.0]]), H, W)
+
+
+def test_recovers_a_known_homography_to_subpixel_from_a_start_several_px_off():
+    src, tgt = pair_with(H_TRUE, H, W, seed=2)
+    for r in (3.0, 6.0):
+        start = moved(H_TRUE, r, W, H)
+        res = fr.refine_fullres(src, tgt, start)
+        assert res.refined and res.status == "ok", res.detail
+        assert geo.corner_error(res.tgt_H_src, H_TRUE, H, W) < 0.1
+        assert res.ncc_after > res.ncc_before
+        assert res.levels == len(fr.level_factors(W)) and res.inliers >= fr.MIN_INLIERS and res.inlier_fraction > 0.9
+        assert res.residual_px is not None and res.residual_px < 0.2
+        stats = res.stats()
+        assert set(stats) == {"patches", "inliers", "inlier_fraction", "residual_px"}
+
+
+def test_objects_pasted_on_the_source_are_outliers():
+    src, tgt = pair_with(H_TRUE, H, W, seed=4)
+    src = src.copy()
+    other = texture(H, W, seed=9)
+    # Two people-sized blocks of unrelated texture: they move with nothing in the target.
+    src[30:150, 40:90] = other[30:150, 40:90]
+    src[100:220, 220:270] = other[100:220, 220:270]
+    res = fr.refine_fullres(src, tgt, moved(H_TRUE, 4.0, W, H))
+    assert res.refined, res.detail
+    assert geo.corner_error(res.tgt_H_src, H_TRUE, H, W) < 0.15
+    assert res.inliers < res.patches  # the cells on the blocks were thrown out
+
+
+def test_unrelated_images_are_refused_and_the_start_kept():
+    src = texture(H, W, seed=5)
+    tgt = texture(H, W, seed=6)
+    start = moved(H_TRUE, 2.0, W, H)
+    res = fr.refine_fullres(src, tgt, start)
+    assert not res.refined and res.status == "failed" and "too few" in res.detail
+    np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(start))
+
+
+def test_a_flat_target_is_refused():
+    src, _ = pair_with(H_TRUE, H, W)
+    res = fr.refine_fullres(src, np.full((H, W, 3), 128, np.uint8), H_TRUE)
+    assert not res.refined and res.status == "failed" and res.patches == 0
+
+
+def test_the_divergence_limit_keeps_the_start():
+    src, tgt = pair_with(H_TRUE, H, W, seed=2)
+    start = moved(H_TRUE, 3.0, W, H)
+    res = fr.refine_fullres(src, tgt, start, max_shift_px=1.0)
+    assert not res.refined and res.status == "diverged"
+    np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(start))
+
+
+def test_level_factors():
+    assert fr.level_factors(160) == [1.0]
+    assert fr.level_factors(400) == [0.5, 1.0]
+    assert fr.level_factors(4000) == [0.25, 0.5, 1.0]
+
+
+def test_aligner_dispatches_fullres_and_reports_its_evidence():
+    import torch
+
+    from ihn_cli.api import Aligner
+    from ihn_cli.model import PRESETS, build_model
+
+    torch.manual_seed(0)
+    config = dict(PRESETS["ihn-1s"], iters=1)
+    aligner = Aligner(build_model(config), config, device="cpu")
+    src, tgt = pair_with(H_TRUE, H, W, seed=2)
+    res = aligner.align(src, tgt, refine="fullres")
+    assert res.refine_status in ("ok", "failed", "diverged", "worse")  # a random network: any verdict
+    assert res.refine_detail and set(res.refine_stats) == {"patches", "inliers", "inlier_fraction", "residual_px"}
+    d = res.to_dict()
+    assert d["refine_stats"] == res.refine_stats and d["refine_detail"] == res.refine_detail
+    off = aligner.align(src, tgt, refine="none")
+    assert off.refine_stats is None and off.refine_status == "off"
+
+
+def test_fullres_pairs_are_deterministic_and_their_ground_truth_holds():
+    photo = texture(300, 420, seed=7)
+    donor = texture(300, 420, seed=8)
+    a = fp.fullres_pairs([photo, donor], 3, seed=5)
+    b = fp.fullres_pairs([photo, donor], 3, seed=5)
+    for x, y in zip(a[0] + a[1], b[0] + b[1]):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a[2], b[2])
+    src, tgt, H_gt = a[0][0], a[1][0], a[2][0]
+    assert src.shape == tgt.shape == (200, 280, 3) and src.dtype == np.uint8
+    # Corners move by up to 25 % of the size; the truth maps the source onto the target.
+    disp = geo.project(H_gt, geo.image_corners(200, 280)) - geo.image_corners(200, 280)
+    assert np.all(np.abs(disp) <= [0.25 * 280 + 1, 0.25 * 200 + 1]) and np.abs(disp).max() > 5
+    warped = cv2.warpPerspective(src, H_gt, (280, 200)).astype(np.float32)
+    inside = cv2.warpPerspective(np.ones((200, 280), np.float32), H_gt, (280, 200)) > 0.999
+    g = lambda im: cv2.GaussianBlur(cv2.cvtColor(im.astype(np.float32), cv2.COLOR_RGB2GRAY), (0, 0), 2)  # noqa: E731
+    right = np.corrcoef(g(warped)[inside], g(tgt.astype(np.float32))[inside])[0, 1]
+    shifted = np.corrcoef(g(warped)[inside], np.roll(g(tgt.astype(np.float32)), 6, axis=1)[inside])[0, 1]
+    assert right > 0.5 and right > shifted + 0.1
+    big = fp.fullres_pairs([photo, donor], 1, seed=5, upscale=2.0)
+    assert big[0][0].shape == (400, 560, 3)
+
+
+def test_fullres_pairs_need_photos():
+    with pytest.raises(ValueError):
+        fp.fullres_pairs([], 1, seed=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# the CLI: ihn compare --protocol fullres, ihn bench --size
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    from ihn_cli.imageio import write_image
+
+    d = tmp_path_factory.mktemp("photos")
+    for k in range(2):
+        write_image(str(d / f"p{k}.png"), texture(150, 210, seed=20 + k))
+    return str(d)
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    from cli_support import make_weights
+
+    path = tmp_path_factory.mktemp("w") / "tiny.pt"
+    make_weights(path)
+    return str(path)
+
+
+def test_compare_fullres_protocol(photos, tiny_weights):
+    import json
+
+    from cli_support import ihn
+
+    r = ihn(["compare", photos, "--protocol", "fullres", "--pairs", 3, "--seed", 4,
+             "--methods", f"ihn:{tiny_weights}+fullres,sift", "--device", "cpu", "--json"])
+    assert r.exit_code == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["pairs"] == 3 and rec["protocol"] == "fullres" and rec["seed"] == 4 and rec["upscale"] == 1.0
+    assert [m["label"] for m in rec["methods"]] == ["tiny+fullres", "SIFT+RANSAC"]
+    assert all(m["n"] == 3 and len(m["ace"]) == 3 for m in rec["methods"])
+    assert " ".join(r.stderr.split()).startswith(f"3 full-resolution pairs from {photos}: 140x100 to 140x100, corners moved up to 25 %")
+    again = json.loads(ihn(["compare", photos, "--protocol", "fullres", "--pairs", 3, "--seed", 4,
+                            "--methods", "sift", "--json"]).stdout)
+    assert again["methods"][0]["ace"] == rec["methods"][1]["ace"]  # seeded: the same pairs
+    big = ihn(["compare", photos, "--protocol", "fullres", "--pairs", 1, "--upscale", 2, "--methods", "sift"])
+    assert big.exit_code == 0 and "upscaled 2x: 280x200 to 280x200" in " ".join(big.stderr.split())
+
+
+def test_bench_size_times_the_stage_next_to_sift(tiny_weights):
+    import json
+
+    from cli_support import ihn
+
+    r = ihn(["bench", "--weights", tiny_weights, "--size", "200x150", "--pairs", 2, "--warmup", 0, "--device", "cpu",
+             "--json"])
+    assert r.exit_code == 0, r.stderr
+    f = json.loads(r.stdout)["fullres"]
+    assert f["size"] == [200, 150] and f["megapixels"] == pytest.approx(0.03)
+    assert 0 < f["latency_ms"]["min"] <= f["latency_ms"]["median"]
+    assert f["s_per_megapixel"] == pytest.approx(f["latency_ms"]["median"] / 1000 / 0.03, rel=1e-3)
+    assert f["baseline"]["label"] == "SIFT+RANSAC" and f["ratio"] > 0
+    assert "full-resolution refinement" in r.stderr and "SIFT+RANSAC" in r.stderr
+    bad = ihn(["bench", "--size", "200by150", "--random-init"])
+    assert bad.exit_code == 2 and "'200by150' is not WxH" in bad.stderr
