@@ -342,7 +342,8 @@ def test_passes_compose_and_stop_when_the_agreement_drops():
 
 
 def test_default_pipeline_is_ihn_aligns():
-    # One set of defaults: a library user gets what `ihn align` runs (two passes, ECC, a confidence).
+    # One set of defaults: a library user gets what `ihn align` runs (two passes, the full-resolution
+    # refinement, a confidence).
     from ihn_cli.cli.align import align as align_command
     from ihn_cli.pipeline import REFINES
 
@@ -358,8 +359,9 @@ def test_default_pipeline_is_ihn_aligns():
     res = al.align(src, tgt)
     assert len(net.calls) == DEFAULT.passes and res.passes == 2
     assert res.refine_status != "off" and res.confidence is not None and res.confidence.mode == "fast"
-    # ECC finishes what two 2 px passes started: the 6 px shift.
-    np.testing.assert_allclose(res.tgt_H_src, [[1, 0, 6], [0, 1, 0], [0, 0, 1]], atol=0.05)
+    # The refinement finishes what two 2 px passes started: the 6 px shift (on an image this smooth
+    # the full-resolution stage's cells pin it to about 0.1 px).
+    np.testing.assert_allclose(res.tgt_H_src, [[1, 0, 6], [0, 1, 0], [0, 0, 1]], atol=0.2)
     # Steps given to align override the aligner's pipeline; the aligner's own can be set once.
     net.calls.clear()
     assert al.align(src, tgt, passes=1, refine="none").refine_status == "off" and len(net.calls) == 1
