@@ -390,6 +390,6 @@ def test_a_refine_mode_is_one_entry_of_the_registry(monkeypatch):
     assert seen == [((40, 60), (50, 70), None)] and res.refined and res.refine_status == "ok"
     assert res.tgt_H_src[0, 2] == pytest.approx(0.5 + al.align(_img(40, 60, 1), _img(50, 70, 2)).tgt_H_src[0, 2])
     assert Pipeline(refine="nudge").describe() == "2 passes + nudge"
-    assert NETWORK.describe() == "1 pass" and DEFAULT.describe() == "2 passes + ecc"
+    assert NETWORK.describe() == "1 pass" and DEFAULT.describe() == "2 passes + fullres"
     assert Pipeline(init="auto", passes=1, refine="none").describe() == "auto start + 1 pass"
     assert DEFAULT.with_(passes=None, refine="none") == Pipeline(refine="none")  # None keeps a step
