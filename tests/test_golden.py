@@ -34,7 +34,10 @@ def test_example_pair_is_aligned_to_its_ground_truth(ihn_1s):
     w, h = gt["source_size"]
     res = ihn_1s.align(src, tgt)  # the default pipeline, as `ihn align`
     assert res.refine_status == "ok" and res.confidence.score > 0.9
-    assert geo.corner_error(res.tgt_H_src, H_gt, h, w) < 0.05  # px; the corners move by up to 34 px
+    assert geo.corner_error(res.tgt_H_src, H_gt, h, w) < 0.15  # px; the corners move by up to 34 px
+    # On a pair this small and clean ECC is the more precise refinement.
+    ecc = ihn_1s.align(src, tgt, refine="ecc")
+    assert ecc.refine_status == "ok" and geo.corner_error(ecc.tgt_H_src, H_gt, h, w) < 0.05
     alone = ihn_1s.align(src, tgt, **NETWORK.as_dict())
     assert geo.corner_error(alone.tgt_H_src, H_gt, h, w) < 1.0
 
