@@ -131,8 +131,8 @@ def _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, war
     src, tgt, H_gt, names = pairs_of_size(src_images, n_pairs, seed, size)
     pairs = E.PairSet(src, tgt, H_gt, names, {"protocol": "fullres"})
     res = E.run_fullres_bench(aligner, pairs, warmup=min(warmup, 2), iters=iters, baseline=not no_baseline)
-    record = {"model": aligner.name, "weights": weights_desc, "device": aligner.device.type,
-              "threads": _threads(aligner, cv2),
+    record = {"model": aligner.name, "weights": weights_desc, "device": aligner.device,
+              "engine": aligner.engine.name, "threads": _threads(aligner, cv2),
               "pairs": len(pairs), "pairs_from": origin, "seed": int(seed), "fullres": res}
     _fullres_table(record)
     if as_json:
