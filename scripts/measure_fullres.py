@@ -84,7 +84,8 @@ def main() -> None:
         np.savez(a.cache, **cache)
     wh = [(s.shape[1], s.shape[0]) for s in src]
     print(f"{len(src)} fullres pairs from {a.val}, upscale {a.upscale:g}, seed {a.seed}; "
-          f"sizes {min(wh)}..{max(wh)}; model {a.model}, {a.passes} passes; CPU {platform.processor() or platform.machine()}")
+          f"sizes {min(wh)}..{max(wh)}; model {a.model}, {a.passes} passes; "
+          f"CPU {platform.processor() or platform.machine()}")
     print(f"{'method':<16}{'MACE':>8}{'median':>8}{'p90':>8}{'<1px':>7}{'<3px':>7}{'s/Mpx':>8}")
     errs = {k: E.corner_errors(np.stack(Hs), H_gt, wh) for k, Hs in est.items()}
     if a.verbose:

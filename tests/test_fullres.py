@@ -155,7 +155,8 @@ def test_compare_fullres_protocol(photos, tiny_weights):
     assert rec["pairs"] == 3 and rec["protocol"] == "fullres" and rec["seed"] == 4 and rec["upscale"] == 1.0
     assert [m["label"] for m in rec["methods"]] == ["tiny+fullres", "SIFT+RANSAC"]
     assert all(m["n"] == 3 and len(m["ace"]) == 3 for m in rec["methods"])
-    assert " ".join(r.stderr.split()).startswith(f"3 full-resolution pairs from {photos}: 140x100 to 140x100, corners moved up to 25 %")
+    head = f"3 full-resolution pairs from {photos}: 140x100 to 140x100, corners moved up to 25 %"
+    assert " ".join(r.stderr.split()).startswith(head)
     again = json.loads(ihn(["compare", photos, "--protocol", "fullres", "--pairs", 3, "--seed", 4,
                             "--methods", "sift", "--json"]).stdout)
     assert again["methods"][0]["ace"] == rec["methods"][1]["ace"]  # seeded: the same pairs

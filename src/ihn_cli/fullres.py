@@ -85,7 +85,6 @@ MIN_INLIERS = 12
 MIN_INLIER_FRACTION = 0.3
 #: Divergence limit: a corner may move at most this far from the start, px of the 128 frame.
 MAX_SHIFT_MODEL_PX = 8.0
-WEIGHTED_FIT = True
 #: Light pre-filter against noise and JPEG blocks (Gaussian sigma, px of each level).
 PREFILTER_SIGMA = 0.8
 
@@ -282,7 +281,7 @@ def _fit(centres: np.ndarray, shifts: np.ndarray, weights: np.ndarray, threshold
     if D is None or D.shape != (3, 3) or not np.all(np.isfinite(D)) or abs(D[2, 2]) < 1e-12:
         return None, None
     inl = inl.ravel().astype(bool)
-    if inl.sum() >= 8 and WEIGHTED_FIT:
+    if inl.sum() >= 8:
         p, q, w = centres[inl], targets[inl], weights[inl]
         for _ in range(3):
             res = np.linalg.norm(geo.project(D, p) - q, axis=1)
@@ -372,7 +371,8 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             if not last:
                 continue  # a coarse level without enough support: the finer ones may have it
             why = ("too few matched cells" if D is None else f"too few inliers ({n_in} of {len(centres)} matched cells)")
-            return done(H0, False, "failed", f"{why} at 1/{round(1 / f)}; {len(cells)} textured cells in the overlap",
+            return done(H0, False, "failed",
+                        f"{why} at 1/{round(1 / f)}; {len(cells)} textured cells in the overlap",
                         levels=len(factors))
         H_new = geo.resize_H(geo.compose(D, Hl), _wh(s), src_wh, _wh(t), tgt_wh)
         if not geo.is_proper(H_new, src_wh):

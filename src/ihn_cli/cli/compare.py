@@ -82,9 +82,10 @@ def compare(data, methods, protocol, n_pairs, upscale, pairs_per_image, seed, rh
     elif protocol == "fullres":
         pairs = E.fullres_pair_set(data, n_pairs, seed, upscale=upscale)
         sizes = sorted({s.shape[1::-1] for s in pairs.src}, key=lambda wh: wh[0] * wh[1])
-        subtitle = (f"{_n_pairs(len(pairs), 'full-resolution')} from {data}" + (f" upscaled {upscale:g}x" if upscale != 1
-                    else "") + f": {sizes[0][0]}x{sizes[0][1]} to {sizes[-1][0]}x{sizes[-1][1]}, corners moved up to "
-                    f"25 %, seed {seed}")
+        scaled = f" upscaled {upscale:g}x" if upscale != 1 else ""
+        (w0, h0), (w1, h1) = sizes[0], sizes[-1]
+        subtitle = (f"{_n_pairs(len(pairs), 'full-resolution')} from {data}{scaled}: {w0}x{h0} to {w1}x{h1}, "
+                    f"corners moved up to 25 %, seed {seed}")
     else:
         from ..data import load_folder
 
