@@ -1,6 +1,6 @@
 """The onnx and torch engines side by side on this CPU, interleaved (the machine may be shared).
 
-    python scripts/bench_engines.py [--rounds N] [--models ihn-1s,ihn-2s] [--process-runs N]
+    python scripts/bench_engines.py [--rounds N] [--models ihn-1s,ihn-2s] [--process-runs N] [--threads T]
 
 Prints, for each model and batch size (1 and 16), the network's steady-state time per pair on each
 engine at its best precision here (torch: --precision auto, onnx: fp32), medians over
@@ -9,7 +9,9 @@ by torch's FlopCounterMode) and the fraction of the compute floor each engine re
 pair / time per pair / the throughput of a 64-channel 3x3 convolution on 64x64 maps measured in
 the same run, in that engine's precision on torch); and the whole-process time of `ihn align` on
 the example pair with each engine (subprocesses, alternated). The CPU's model name and its
-bf16/AVX-512/AMX flags come first.
+bf16/AVX-512/AMX flags come first. With ``--threads 1`` each engine also reports its CPU time per
+pair (the process's, which at one thread is the work itself and little affected by other processes
+on a shared machine).
 """
 
 from __future__ import annotations
@@ -73,8 +75,16 @@ def gflop_per_pair(name: str) -> float:
     return fc.get_total_flops() / 1e9
 
 
-def steady(models, batches, rounds: int) -> None:
+def steady(models, batches, rounds: int, threads: int | None) -> None:
     from ihn_cli.api import Aligner
+
+    if threads:
+        import torch
+
+        from ihn_cli.engine import set_onnx_threads
+
+        torch.set_num_threads(threads)
+        set_onnx_threads(threads)
 
     for name in models:
         gflop = gflop_per_pair(name)
@@ -88,12 +98,14 @@ def steady(models, batches, rounds: int) -> None:
                 for _ in range(2):
                     al.engine.run(src, tgt, al.iters, al.max_scales)
             times = {k: [] for k in engines}
+            cpu = {k: [] for k in engines}
             floors = {"fp32": [], "bf16": []}
             for _ in range(rounds):
                 for k, al in engines.items():
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     al.engine.run(src, tgt, al.iters, al.max_scales)
                     times[k].append((time.perf_counter() - t0) * 1000.0 / B)
+                    cpu[k].append((time.process_time() - c0) * 1000.0 / B)
                 for p in floors:
                     floors[p].append(conv_gflops(p, 0.3))
             med = {k: statistics.median(v) for k, v in times.items()}
@@ -101,7 +113,8 @@ def steady(models, batches, rounds: int) -> None:
             parts = []
             for k, al in engines.items():
                 frac = gflop / (med[k] / 1000.0) / floor[al.precision]
-                parts.append(f"{k} {al.precision} {med[k]:.1f} ms/pair ({100 * frac:.0f} % of the {al.precision} floor)")
+                parts.append(f"{k} {al.precision} {med[k]:.1f} ms/pair (cpu {statistics.median(cpu[k]):.1f}; "
+                             f"{100 * frac:.0f} % of the {al.precision} floor)")
             print(f"{name} batch {B:2d}: " + "; ".join(parts) + f"; torch/onnx time {med['torch'] / med['onnx']:.2f}"
                   f"  [{gflop:.2f} GFLOP/pair; conv fp32 {floor['fp32']:.0f}, bf16 {floor['bf16']:.0f} GFLOP/s]",
                   flush=True)
@@ -130,12 +143,13 @@ def main() -> None:
     ap.add_argument("--models", default="ihn-1s,ihn-2s")
     ap.add_argument("--batches", default="1,16")
     ap.add_argument("--process-runs", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None, help="threads of both engines (default: their own)")
     args = ap.parse_args()
     print(cpu_line(), flush=True)
     if args.process_runs:
         whole_process(args.process_runs)
     if args.rounds:
-        steady(args.models.split(","), [int(b) for b in args.batches.split(",")], args.rounds)
+        steady(args.models.split(","), [int(b) for b in args.batches.split(",")], args.rounds, args.threads)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,15 @@ def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(no_gpu, tmp_path, mo
     assert eng.choose("auto", **{**ok, "precision": "bf16"}) == ("torch", "the onnx engine computes in fp32")
     assert eng.choose("auto", **{**ok, "device": "cuda"})[0] == "torch"
     assert eng.choose("auto", **ok, iters_ok=False)[0] == "torch"
+    # Many pairs on a CPU with native bf16: torch bf16 (faster per pair once loaded); a single pair: onnx.
+    from ihn_cli import precision
+
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
+    assert eng.choose("auto", **ok, many=True)[0] == "torch"
+    assert eng.choose("auto", **ok)[0] == "onnx"
+    assert eng.choose("auto", **{**ok, "precision": "fp32"}, many=True)[0] == "onnx"
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: [])
+    assert eng.choose("auto", **ok, many=True)[0] == "onnx"
     monkeypatch.setattr(eng, "gpu_present", lambda: True)
     assert eng.choose("auto", **ok) == ("torch", "the onnx engine runs on the CPU")
     assert eng.choose("auto", **{**ok, "device": "cpu"})[0] == "onnx"

@@ -268,12 +268,14 @@ class Aligner:
 
     @classmethod
     def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "auto",
-                        iters: int | None = None, pipeline: Pipeline = DEFAULT, engine: str = "auto") -> "Aligner":
+                        iters: int | None = None, pipeline: Pipeline = DEFAULT, engine: str = "auto",
+                        many: bool = False) -> "Aligner":
         """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
 
         ``engine``: ``auto`` (the onnx engine where onnxruntime and the model's exported graph are
         here and it can do what is asked, see :func:`ihn_cli.engine.choose`; else torch), ``onnx`` or ``torch``.
-        The onnx engine never imports torch.
+        ``many``: the aligner will align many pairs (a batch, a sequence), which ``auto`` weighs
+        (:func:`ihn_cli.engine.choose`). The onnx engine never imports torch.
 
         Raises ModelError for an unknown or untrained name (or an engine that cannot run), WeightsError
         for a bad file.
@@ -284,7 +286,7 @@ class Aligner:
         graph = resolve_onnx(name)
         iters_ok = iters is None or (graph is not None and int(iters) == int(graph[1].get("iters", -1)))
         chosen, why = eng.choose(engine, device=device, precision=precision,
-                                 onnx_file=None if graph is None else graph[0], iters_ok=iters_ok)
+                                 onnx_file=None if graph is None else graph[0], iters_ok=iters_ok, many=many)
         if chosen == "onnx":
             path, onnx_entry = graph
             model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"))

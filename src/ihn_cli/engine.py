@@ -60,13 +60,18 @@ def gpu_present() -> bool:
     return Path("/proc/driver/nvidia/version").exists()
 
 
-def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters_ok: bool = True) -> tuple[str, str]:
+def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters_ok: bool = True,
+           many: bool = False) -> tuple[str, str]:
     """``(engine, reason)``: which engine runs, for ``engine`` ``auto``, ``onnx`` or ``torch``.
 
     ``auto`` takes onnx where it can do what is asked: onnxruntime is installed, the model has an
     exported graph (``onnx_file``), the device is the CPU (``auto`` with no GPU here, or ``cpu``),
     the precision is not bf16 asked for (onnxruntime's CPU provider computes in fp32) and the
-    iterations are the graph's (``iters_ok``); torch otherwise.
+    iterations are the graph's (``iters_ok``); torch otherwise. One exception, by measurement:
+    for ``many`` pairs in one process (a batch, a sequence, a benchmark) on a CPU that computes
+    bf16 natively, torch in bf16 is faster per pair than onnxruntime in fp32 once loaded (its
+    ~1.5 s import is then shared by the pairs), so ``auto`` takes torch there
+    (docs/benchmarks.md); a single pair starts faster on onnx.
 
     Raises:
         InputError: an unknown engine.
@@ -97,6 +102,11 @@ def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters
         return "onnx", "asked for"
     if blockers:
         return "torch", blockers[0][0]
+    if many and precision == "auto" and not dev.startswith("cuda"):
+        from .precision import choose as choose_precision
+
+        if choose_precision("auto", "cpu").precision == "bf16":
+            return "torch", "many pairs on a CPU with native bf16: torch in bf16 is faster per pair"
     return "onnx", "onnxruntime and the model's ONNX graph are here"
 
 

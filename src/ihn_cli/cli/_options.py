@@ -171,9 +171,10 @@ def estimate_options(f):
 
 
 def load_aligner(model: str | None, weights: str | None, device: str, precision: str, iters: int | None,
-                 engine: str = "auto"):
+                 engine: str = "auto", many: bool = False):
     """An :class:`ihn_cli.api.Aligner` for ``--weights FILE`` (a weights file or an exported .onnx
-    graph) or ``--model NAME`` (default model otherwise), on ``engine``.
+    graph) or ``--model NAME`` (default model otherwise), on ``engine`` (``many``: for a batch, a
+    sequence or a benchmark, see :func:`ihn_cli.engine.choose`).
 
     Raises ModelError (unknown or untrained name, an engine that cannot run) or WeightsError (a bad file).
     """
@@ -182,7 +183,7 @@ def load_aligner(model: str | None, weights: str | None, device: str, precision:
     if weights is not None:
         return Aligner.from_file(weights, device=device, precision=precision, iters=iters, engine=engine)
     return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters,
-                                   engine=engine)
+                                   engine=engine, many=many)
 
 
 def check_image_output(path: str | None, inputs=()) -> None:

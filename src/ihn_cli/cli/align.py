@@ -287,7 +287,7 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
 
     if batch != "-":
         _batch_file_readable(batch)  # a bad path fails before the model is loaded
-    aligner = load_aligner(model, weights, device, precision, iters, engine)
+    aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
     total, failed = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
                               min_confidence, _write_outputs, result_record, _check_confidence)
     if failed:
@@ -314,7 +314,7 @@ def _align_sequence(path, reference, stabilized, every, anchor, batch_size, mode
     check_sequence(path)  # bad paths fail before the model is loaded
     if stabilized is not None:
         prepare_output_dir(stabilized)
-    aligner = load_aligner(model, weights, device, precision, iters, engine)
+    aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
     t0 = time.perf_counter()
     frames = failed = 0
     for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,

@@ -192,7 +192,7 @@ def _load(model, weights, random_init, device, precision, iters, engine, threads
         return Aligner(build_model(config), config, name=name, device=device, precision=precision,
                        iters=iters), "random-init"
     try:
-        aligner = load_aligner(model, weights, device, precision, iters, engine)
+        aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
     except ModelError as e:
         if "no trained weights" in e.message:
             raise ModelError(e.message, hint=(e.hint or "") + "; or time an untrained network with --random-init")

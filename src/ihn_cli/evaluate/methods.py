@@ -103,7 +103,8 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
     if spec not in list_models():
         raise ModelError(f"unknown method '{spec}'", hint=_methods_hint())
     try:
-        aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters, engine=engine)
+        aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters, engine=engine,
+                                          many=True)
     except ModelError as e:
         if "no trained weights" not in e.message:
             raise
