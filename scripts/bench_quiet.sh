@@ -15,29 +15,29 @@ fi
 echo "== machine"; lscpu | grep "Model name"; nproc; python -c "import torch; print('torch', torch.__version__)"
 echo "== training step"; python scripts/train_step_speed.py
 echo "== ihn --help x5"; for i in 1 2 3 4 5; do /usr/bin/time -f "%e s" ihn --help >/dev/null; done
-echo "== bench ihn-1s fp32 batch 16"; ihn bench --weights $W --iters 6 --pairs 50 --batch-size 16 --precision fp32 --json
-echo "== bench ihn-1s bf16 batch 16"; ihn bench --weights $W --iters 6 --pairs 50 --batch-size 16 --precision bf16 --json
-echo "== bench ihn-1s bf16 batch 4"; ihn bench --weights $W --iters 6 --pairs 50 --batch-size 4 --precision bf16 --json --no-baseline
-echo "== bench ihn-2s bf16 (shipped)"; ihn bench --model ihn-2s --iters 6 --pairs 30 --batch-size 16 --precision bf16 --json --no-baseline
+echo "== bench ihn-1s fp32 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision fp32 --json
+echo "== bench ihn-1s bf16 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision bf16 --json
+echo "== bench ihn-1s bf16 batch 4"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 4 --precision bf16 --json --no-baseline
+echo "== bench ihn-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-2s --iters 6 --pairs 30 --batch-size 16 --precision bf16 --json --no-baseline
 if [ -f weights/ihn-mov-2s.pt ]; then
-  echo "== bench ihn-mov-2s bf16 (shipped)"; ihn bench --model ihn-mov-2s --iters 6 --pairs 20 --precision bf16 --json --no-baseline
+  echo "== bench ihn-mov-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-mov-2s --iters 6 --pairs 20 --precision bf16 --json --no-baseline
 fi
 echo "== training step, ihn-2s shipped recipe"; python scripts/train_step_speed.py ihn-2s --bf16-only --freeze est1. --freeze encoder.unit2. --freeze encoder.proj_q. --jitter 4
 if [ -f "$MOV" ]; then
-  echo "== bench ihn-mov-1s bf16"; ihn bench --weights $MOV --iters 6 --pairs 30 --precision bf16 --json --no-baseline
+  echo "== bench ihn-mov-1s bf16"; ihn bench --engine torch --weights $MOV --iters 6 --pairs 30 --precision bf16 --json --no-baseline
 else
-  echo "== bench ihn-mov-1s bf16 random-init"; ihn bench --model ihn-mov-1s --random-init --iters 6 --pairs 30 --precision bf16 --json --no-baseline
+  echo "== bench ihn-mov-1s bf16 random-init"; ihn bench --engine torch --model ihn-mov-1s --random-init --iters 6 --pairs 30 --precision bf16 --json --no-baseline
 fi
 echo "== align example pair, process start to exit"
-for r in none ecc; do /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W --refine $r >/dev/null; done
-/usr/bin/time -f "%e s wall, %M KB peak RSS (defaults: --passes 2 --refine ecc)" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W >/dev/null
-/usr/bin/time -f "%e s wall, %M KB peak RSS (--model ihn-2s, defaults)" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --model ihn-2s >/dev/null
+for r in none ecc; do /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align --engine torch examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W --refine $r >/dev/null; done
+/usr/bin/time -f "%e s wall, %M KB peak RSS (--passes 2 --refine ecc)" ihn align --engine torch examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W --refine ecc >/dev/null
+/usr/bin/time -f "%e s wall, %M KB peak RSS (--model ihn-2s, --refine ecc)" ihn align --engine torch examples/coffee_src.jpg examples/coffee_tgt.jpg --model ihn-2s --refine ecc >/dev/null
 echo "== align example pair, defaults, quick exit vs interpreter teardown (IHN_NO_QUICK_EXIT=1), alternating"
 for i in 1 2 3 4; do
-  /usr/bin/time -f "%e s wall (quick exit)" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W >/dev/null
-  IHN_NO_QUICK_EXIT=1 /usr/bin/time -f "%e s wall (teardown)" ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W >/dev/null
+  /usr/bin/time -f "%e s wall (quick exit)" ihn align --engine torch examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W >/dev/null
+  IHN_NO_QUICK_EXIT=1 /usr/bin/time -f "%e s wall (teardown)" ihn align --engine torch examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W >/dev/null
   /usr/bin/time -f "%e s wall (python -c 'import torch')" python -c "import torch"
 done
-echo "== align 4000x3000 pair"; /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W --refine none >/dev/null
-/usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W -o /tmp/big_w.jpg >/dev/null
+echo "== align 4000x3000 pair"; /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align --engine torch /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W --refine none >/dev/null
+/usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align --engine torch /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W -o /tmp/big_w.jpg >/dev/null
 } > /tmp/quiet.txt 2>&1
