@@ -90,8 +90,8 @@ FEATURES = ("ncc_highpass", "ncc_fine_peak", "ncc_fine_peak_min")
 #: The score's logistic coefficients per mode, ``(intercept, *weights of features())``, fitted
 #: by ``scripts/calibrate_confidence.py`` (docs/confidence.md).
 CALIBRATION = {
-    "fast": (-9.3944, 11.017, 4.0012, 23.1947),
-    "full": (-7.8976, 8.499, 6.2189, 24.0842, -0.473),
+    "fast": (-8.3454, 9.9182, 4.1552, 24.2877),
+    "full": (-7.3803, 8.0932, 6.1163, 25.3986, -0.4307),
 }
 
 
