@@ -225,7 +225,11 @@ def test_real_sigint_in_batch_exits_130_after_whole_records(pair, weights):
         assert ready
         first = p.stdout.readline()
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
+        # stdin stays open until the process has ended: closing it first would race the signal
+        # with the end of input, which ends the batch normally.
+        p.wait(timeout=60)
+        out, err = p.stdout.read(), p.stderr.read()
+        p.stdin.close()
     finally:
         if p.poll() is None:
             p.kill()
