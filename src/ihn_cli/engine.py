@@ -151,14 +151,14 @@ class OnnxEngine:
         # No busy-waiting between calls: the steps around the network (OpenCV) need those cores.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
-            self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+            self.ort = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise ModelError(f"cannot load ONNX file '{self.path}': {first}") from None
-        self.meta = checked_metadata(self.session.get_modelmeta().custom_metadata_map, self.path)
+        self.meta = checked_metadata(self.ort.get_modelmeta().custom_metadata_map, self.path)
         self.config = self.meta["ihn_config"]
         self.iters, self.scales = self.meta["ihn_iters"], self.meta["ihn_scales"]
-        self.outputs = [o.name for o in self.session.get_outputs()]
+        self.outputs = [o.name for o in self.ort.get_outputs()]
 
     def run(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):
         """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of CPU_CHUNK."""
@@ -169,7 +169,7 @@ class OnnxEngine:
         for i in range(0, len(src), CPU_CHUNK):
             feed = {"src": np.ascontiguousarray(src[i : i + CPU_CHUNK], np.float32),
                     "tgt": np.ascontiguousarray(tgt[i : i + CPU_CHUNK], np.float32)}
-            out = dict(zip(self.outputs, self.session.run(self.outputs, feed)))
+            out = dict(zip(self.outputs, self.ort.run(self.outputs, feed)))
             Hs.append(out["H"])
             if "mask" in out:
                 masks.append(out["mask"][:, 0])

@@ -40,6 +40,7 @@ import numpy as np
 
 from . import geometry as geo
 from .photometric import gray_float
+from .refine import RefineResult
 
 __all__ = [
     "MAX_SIDE",
@@ -90,8 +91,8 @@ PREFILTER_SIGMA = 0.8
 
 
 @dataclass
-class FullresResult:
-    """What :func:`refine_fullres` did.
+class FullresResult(RefineResult):
+    """What :func:`refine_fullres` did: a :class:`ihn_cli.refine.RefineResult` with the fit's evidence.
 
     Attributes:
         tgt_H_src: ``(3, 3)`` float64, the refined estimate, or the start when it was not kept.
@@ -111,19 +112,10 @@ class FullresResult:
             estimate, after the given start was refused; see :func:`refine_or_restart`).
     """
 
-    tgt_H_src: np.ndarray
-    refined: bool
-    status: str
-    detail: str
-    ncc_before: float | None = None
-    ncc_after: float | None = None
-    shift_px: float | None = None
     patches: int = 0
     inliers: int = 0
     inlier_fraction: float = 0.0
     residual_px: float | None = None
-    levels: int = 0
-    elapsed_ms: float = 0.0
     start: str = "given"
 
     def stats(self) -> dict:
