@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
-from .errors import InputError, MatrixError
+from .errors import MatrixError
+from .textfiles import read_text
 
 __all__ = ["read_homography", "parse_matrix", "json_homography"]
 
@@ -43,14 +44,7 @@ def read_homography(path) -> np.ndarray:
     from .render import check_homography
 
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"ground-truth file not found: '{p}'") from None
-    except IsADirectoryError:
-        raise InputError(f"ground-truth file '{p}' is a directory") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read ground-truth file '{p}': {getattr(e, 'strerror', None) or e}") from None
+    text = read_text(p, "ground-truth file")
     ext = p.suffix.lower()
     head = text.lstrip()[:16]
     if ext in (".xml", ".yml", ".yaml") or head.startswith(("<?xml", "%YAML", "<opencv_storage")):

@@ -16,6 +16,7 @@ import stat
 import sys
 from typing import Iterator
 
+from .. import textfiles
 from ..errors import IHNError, InputError
 from ._options import check_image_output, echo_json
 
@@ -80,14 +81,7 @@ def open_batch(batch: str):
     """The batch file as a binary stream (stdin's for ``-``). Raises InputError."""
     if batch == "-":
         return getattr(sys.stdin, "buffer", sys.stdin)
-    try:
-        return open(batch, "rb")
-    except FileNotFoundError:
-        raise InputError(f"batch file not found: '{batch}'") from None
-    except IsADirectoryError:
-        raise InputError(f"batch file '{batch}' is a directory") from None
-    except (OSError, ValueError) as e:
-        raise InputError(f"cannot read batch file '{batch}': {getattr(e, 'strerror', None) or e}") from None
+    return textfiles.open_binary(batch, "batch file")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ import click
 import numpy as np
 
 from ..errors import InputError
+from ..textfiles import read_text
 from ._options import check_image_output
 
 __all__ = ["warp"]
@@ -69,10 +70,4 @@ def _parse_size(text: str):
 def _read_text(matrix: str) -> str:
     if matrix == "-":
         return sys.stdin.read()
-    try:
-        with open(matrix, encoding="utf-8") as f:
-            return f.read()
-    except FileNotFoundError:
-        raise InputError(f"matrix file not found: '{matrix}'") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read matrix '{matrix}': {getattr(e, 'strerror', None) or e}") from None
+    return read_text(matrix, "matrix file")

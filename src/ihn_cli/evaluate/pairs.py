@@ -13,6 +13,7 @@ import numpy as np
 from .. import geometry as geo
 from ..errors import IHNError, InputError
 from ..homography_files import read_homography
+from ..textfiles import read_text
 
 __all__ = ["PairSet", "random_texture", "bench_images", "synthetic_pairs", "fullres_pair_set", "read_gt_list"]
 
@@ -149,12 +150,7 @@ def read_gt_list(list_file) -> PairSet:
     from ..imageio import read_image
 
     lf = Path(list_file)
-    try:
-        lines = lf.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise InputError(f"ground-truth list not found: '{lf}'") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read ground-truth list '{lf}': {getattr(e, 'strerror', None) or e}") from None
+    lines = read_text(lf, "ground-truth list").splitlines()
     base = lf.parent
     src, tgt, Hs, names = [], [], [], []
     for lineno, raw in enumerate(lines, 1):
