@@ -1,30 +1,36 @@
-"""Calibrate the confidence score: P(mean corner error < 1 px in the target's pixels) from its measurements.
+"""Calibrate the confidence score: P(mean corner error < 1 px in the target's pixels) from its evidence.
 
-    OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val DIR [--model ihn-1s] [--cache FILE]
-        [--out docs/confidence.md] [--plot docs/confidence_reliability.png]
+    OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val DIR --write [--model ihn-1s]
+        [--cache FILE]
 
-What it does, every figure in the output from this run:
+What it does, every figure in its output from this run:
 
 1. Pairs from the photos of ``--val``, three sets:
-   * ``synthetic``: the ``ihn compare`` protocol (``evaluate.synthetic_pairs``: 320x240, 128x128
-     crops, rho 32, seed 1234), the first 5 of its 10 pairs per photo;
-   * ``fullres``: each photo at its own size (2 pairs) and upscaled 2x (1 pair), the source
-     warped by a homography moving the corners by up to 25 % of the image's size, independent
-     gain / gamma on each side, sensor noise, an occasional blur, JPEG at quality 60-90, and on
-     half the pairs one or two patches of another photo pasted on the source (moving objects);
-   * ``unrelated``: a photo and another photo (1 per photo, resized to its size).
+   * ``synthetic``: the ``ihn compare`` protocol (``evaluate.synthetic_pairs``: 320x240 photos,
+     128x128 crops, rho 32, seed 1234), 10 pairs per photo;
+   * ``fullres``: the ``ihn compare --protocol fullres`` pairs (``ihn_cli.fullres_pairs``:
+     crops at the photo's own resolution, corners moved by up to 25 %, lighting, gamma, blur,
+     noise, JPEG, people-sized objects pasted on the source), 3 per photo, and 1 per photo of the
+     photos upscaled 2x;
+   * ``unrelated``: the target of a ``fullres`` pair and the source of another photo's pair
+     (resized to the target's size), 1 per photo.
 2. Every pair aligned twice with ``--model``: as ``ihn align`` does by default
-   (``ihn_cli.pipeline.DEFAULT``) and the network alone (one pass, no refinement), both with ``confidence="full"``; the answer's
-   corner error (``evaluate.corner_errors``, target px) and the confidence measurements
-   (``ihn_cli.confidence.assess``) are recorded.
-3. A logistic regression of ``error < 1 px`` on the measurements (``confidence.features``), one for
-   ``fast`` mode and one for ``full`` (which adds the forward-backward error), fitted on the pairs
-   of the photos with an even index (sorted by name) and reported on the pairs of the odd ones
-   (held out) and on all; a reliability diagram of the held-out pairs; the ``--min-confidence``
-   rule (reject >= 95 % of the answers worse than 3 px, keep >= 99 % of those under 1 px) at the
-   threshold chosen on the fit half.
+   (``ihn_cli.pipeline.DEFAULT``) and the network alone (one pass, no refinement); the answer's
+   corner error (``evaluate.corner_errors``, target px), what the refinement said
+   (``refine_status``, ``refine_stats``) and every confidence measurement
+   (``confidence.measure``, the fine-scale ones included, and the forward-backward error).
+3. For each kind of evidence (``confidence.evidence_of``), a logistic regression of
+   ``error < 1 px`` on ``confidence.features`` (a small ridge; a weight whose sign contradicts
+   the feature's meaning is held at 0, so that the score is monotone in the evidence). Reported:
+   in sample (fitted and scored on all the pairs) and cross-validated by photo (6 folds; every
+   crop of a photo in the same fold; each pair scored by coefficients, and a threshold, fitted
+   without its photo); a reliability diagram of the cross-validated scores; the ``--min-confidence``
+   rule (keep >= 99 % of the answers under 1 px, reject >= 95 % of those worse than 3 px); what
+   other measurements would add (cross-validated log-loss); the score's cost on a 1024x768 pair.
 
-The coefficients it prints are the ones ``ihn_cli.confidence`` holds. No network is trained here.
+``--write`` puts the coefficients into ``src/ihn_cli/confidence.py`` (``CALIBRATION``), the
+report into ``docs/confidence.md`` and the diagram into ``docs/confidence_reliability.png``.
+No network is trained here.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import shlex
 import sys
 import time
@@ -44,92 +51,67 @@ cv2.setNumThreads(1)  # the pairs are measured one at a time; OpenCV's threads o
 
 from ihn_cli import confidence as conf
 from ihn_cli import data
-from ihn_cli import geometry as geo
 from ihn_cli.api import Aligner
 from ihn_cli.evaluate import corner_errors, synthetic_pairs
+from ihn_cli.fullres_pairs import fullres_pairs, pairs_of_size
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONF_PY = os.path.join(ROOT, "src", "ihn_cli", "confidence.py")
+DOC = os.path.join(ROOT, "docs", "confidence.md")
+PLOT = os.path.join(ROOT, "docs", "confidence_reliability.png")
 
 # "default": the aligner's own steps (ihn_cli.pipeline.DEFAULT, what ihn align runs); "network": the network alone.
 CONFIGS = {"default": {}, "network": dict(passes=1, refine="none")}
-SEED = 0
+SYNTHETIC_PER_PHOTO, SYNTHETIC_SEED = 10, 1234
+FULLRES_PER_PHOTO, UPSCALED_PER_PHOTO, FULLRES_SEED = 3, 1, 7
+FOLDS, FOLD_SEED = 6, 0
+RIDGE = 0.1
+#: The rule: keep >= KEEP of the answers under 1 px, reject >= REJECT of those worse than 3 px.
+KEEP, REJECT = 0.99, 0.95
+#: The threshold is chosen to keep this share of the fit pairs' answers under 1 px (a margin over KEEP).
+KEEP_CHOOSE = 0.997
+#: The sign each feature's weight must have (the score rises with the evidence of a good answer).
+SIGNS = {"fullres": (1, -1, 1, 1), "photometric": (1, 1, 1)}
 
 
 # ----------------------------------------------------------------------------------------------
 # pairs: (set, photo index, src RGB uint8, tgt, tgt_H_src)
 
 
-def random_H(w: int, h: int, frac: float, rng) -> np.ndarray:
-    """``tgt_H_src`` moving each of the ``w x h`` source's corners by up to ``frac`` of the size."""
-    c = geo.image_corners(h, w)
-    return geo.dlt(c, c + rng.uniform(-frac, frac, (4, 2)) * [w, h])
-
-
-def degrade(img: np.ndarray, rng) -> np.ndarray:
-    """Gain, gamma, noise, an occasional blur and JPEG (quality 60-90): RGB uint8 -> RGB uint8."""
-    f = img.astype(np.float32) / 255.0
-    f = np.clip(f * rng.uniform(0.75, 1.25), 0, 1) ** rng.uniform(0.75, 1.35)
-    if rng.random() < 0.3:
-        f = cv2.GaussianBlur(f, (0, 0), rng.uniform(0.5, 1.5))
-    f = f + rng.normal(0, rng.uniform(0, 4) / 255.0, f.shape)
-    u8 = np.clip(np.round(f * 255), 0, 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", u8[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(60, 91))])
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
-
-
-def paste_objects(img: np.ndarray, others: list, rng) -> np.ndarray:
-    """One or two patches of other photos (10-25 % of the size) pasted on ``img``."""
-    out = img.copy()
-    h, w = img.shape[:2]
-    for _ in range(rng.integers(1, 3)):
-        o = others[rng.integers(len(others))]
-        ph, pw = int(h * rng.uniform(0.1, 0.25)), int(w * rng.uniform(0.1, 0.25))
-        y, x = rng.integers(0, max(1, o.shape[0] - ph)), rng.integers(0, max(1, o.shape[1] - pw))
-        patch = cv2.resize(o[y:y + ph, x:x + pw], (pw, ph))
-        y, x = rng.integers(0, h - ph), rng.integers(0, w - pw)
-        out[y:y + ph, x:x + pw] = patch
-    return out
-
-
-def fullres_pairs(photos: list, rng) -> list:
-    out = []
-    for i, p in enumerate(photos):
-        others = [q for j, q in enumerate(photos) if j != i]
-        for scale, n in ((1, 2), (2, 1)):
-            tgt0 = p if scale == 1 else cv2.resize(p, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
-            h, w = tgt0.shape[:2]
-            for _ in range(n):
-                H = random_H(w, h, rng.uniform(0.02, 0.25), rng)
-                src = cv2.warpPerspective(tgt0, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                          borderMode=cv2.BORDER_REFLECT)
-                if rng.random() < 0.5:
-                    src = paste_objects(src, others, rng)
-                out.append(("fullres", i, degrade(src, rng), degrade(tgt0, rng), H))
-        for _ in range(1):  # unrelated: another photo as the source
-            j = (i + 1 + rng.integers(len(photos) - 1)) % len(photos)
-            h, w = p.shape[:2]
-            src = cv2.resize(photos[j], (w, h), interpolation=cv2.INTER_AREA)
-            out.append(("unrelated", i, degrade(src, rng), degrade(p, rng), random_H(w, h, 0.1, rng)))
-    return out
+def photo_of(name: str) -> int:
+    """The photo index in a ``fullres_pairs`` name, ``"photo I pair J"``."""
+    return int(name.split()[1])
 
 
 def all_pairs(val: str) -> list:
-    rng = np.random.default_rng(SEED)
-    names = data.list_images(val)
-    photos = [data._read_rgb(f) for f in names]
+    photos = [data._read_rgb(f) for f in data.list_images(val)]
     small, _ = data.load_folder(val)
-    syn = synthetic_pairs(small, 10, 1234)
-    pairs = [("synthetic", k // 10, s, t, H) for k, (s, t, H) in enumerate(zip(syn.src, syn.tgt, syn.H_gt))
-             if k % 10 < 5]
-    return pairs + fullres_pairs(photos, rng)
+    syn = synthetic_pairs(small, SYNTHETIC_PER_PHOTO, SYNTHETIC_SEED)
+    pairs = [("synthetic", k // SYNTHETIC_PER_PHOTO, s, t, H)
+             for k, (s, t, H) in enumerate(zip(syn.src, syn.tgt, syn.H_gt))]
+    n = len(photos)
+    src, tgt, Hs, names = fullres_pairs(photos, FULLRES_PER_PHOTO * n, FULLRES_SEED)
+    pairs += [("fullres", photo_of(nm), s, t, H) for s, t, H, nm in zip(src, tgt, Hs, names)]
+    up = fullres_pairs(photos, UPSCALED_PER_PHOTO * n, FULLRES_SEED + 1, upscale=2.0)
+    pairs += [("fullres", photo_of(nm), s, t, H) for s, t, H, nm in zip(*up)]
+    # Unrelated: each photo's first target with the next photo's first source (the first n pairs
+    # are n different photos, in a seeded order).
+    for k in range(n):
+        t, other = tgt[k], src[(k + 1) % n]
+        s = cv2.resize(other, (t.shape[1], t.shape[0]), interpolation=cv2.INTER_AREA)
+        pairs.append(("unrelated", photo_of(names[k]), s, t, Hs[k]))
+    return pairs
 
 
 # ----------------------------------------------------------------------------------------------
 # measuring
 
 
-def measure(aligner: Aligner, pairs: list, cache=None) -> list[dict]:
+def measure(aligner: Aligner, pairs: list, cache) -> list[dict]:
     rows = []
     t0 = time.perf_counter()
     for n, (kind, photo, src, tgt, H) in enumerate(pairs):
+        src_gray, tgt_gray = cv2.cvtColor(src, cv2.COLOR_RGB2GRAY), cv2.cvtColor(tgt, cv2.COLOR_RGB2GRAY)
         for cfg, kw in CONFIGS.items():
             try:
                 res = aligner.align(src, tgt, confidence="full", **kw)
@@ -137,27 +119,53 @@ def measure(aligner: Aligner, pairs: list, cache=None) -> list[dict]:
                 print(f"pair {n} ({kind}) {cfg}: {e}", file=sys.stderr)
                 continue
             err = float(corner_errors(res.tgt_H_src, H, (src.shape[1], src.shape[0]))[0])
-            c = res.confidence
-            rows.append({"set": kind, "photo": photo, "config": cfg, "error": err, "refine_status": res.refine_status,
-                         "tgt_wh": [tgt.shape[1], tgt.shape[0]], "tgt_H_src": res.tgt_H_src.tolist(), **c.to_dict()})
-            if cache is not None:
-                cache.write(json.dumps(rows[-1]) + "\n")
-                cache.flush()
+            m = conf.measure(src_gray, tgt_gray, res.tgt_H_src, fine=True)  # every measurement, whatever the evidence
+            m["fb_error_px"] = res.confidence.fb_error_px
+            rows.append({"set": kind, "photo": photo, "config": cfg, "error": err,
+                         "tgt_wh": [tgt.shape[1], tgt.shape[0]],
+                         "refine_status": res.refine_status, "refine_stats": res.refine_stats, **m})
+            cache.write(json.dumps(rows[-1]) + "\n")
+            cache.flush()
         if n % 50 == 0:
             print(f"{n}/{len(pairs)} pairs, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return rows
+
+
+def evidence(r: dict) -> str:
+    return conf.evidence_of(None if r["refine_stats"] is None else {"status": r["refine_status"], **r["refine_stats"]})
+
+
+def inputs(r: dict) -> dict:
+    """A row as ``confidence.features`` reads it."""
+    return {**(r["refine_stats"] or {}), **r}
+
+
+# Measurements that the score does not use, tried as one more feature (cross-validated log-loss).
+def _log_fb(r):
+    return None if r["fb_error_px"] is None else float(np.log(0.05 + r["fb_error_px"] * 128.0 / max(r["tgt_wh"])))
+
+
+CANDIDATES = {
+    "log(0.05 + fb in px of 128)": _log_fb,
+    "ncc": lambda r: r["ncc"],
+    "ncc_fine": lambda r: r["ncc_fine"],
+    "ncc_fine_min": lambda r: r["ncc_fine_min"],
+    "ncc_fine_peak (fullres evidence)": lambda r: r["ncc_fine_peak"] if evidence(r) == "fullres" else None,
+    "ncc_fine_peak_min (fullres evidence)": lambda r: r["ncc_fine_peak_min"] if evidence(r) == "fullres" else None,
+}
 
 
 # ----------------------------------------------------------------------------------------------
 # fitting
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, ridge: float = 1e-3, steps: int = 100) -> np.ndarray:
-    """Newton's method on the log-likelihood with a small ridge (the intercept not penalised)."""
+def fit_logistic(X: np.ndarray, y: np.ndarray, ridge: float = RIDGE, steps: int = 100) -> np.ndarray:
+    """Newton's method on the log-likelihood with a small ridge (the intercept's much smaller: it
+    only keeps the fit finite when every answer of a fold is on one side)."""
     A = np.c_[np.ones(len(X)), X]
     b = np.zeros(A.shape[1])
     R = ridge * np.eye(A.shape[1])
-    R[0, 0] = 0
+    R[0, 0] = 1e-3
     for _ in range(steps):
         p = 1 / (1 + np.exp(-A @ b))
         g = A.T @ (p - y) + R @ b
@@ -169,18 +177,55 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, ridge: float = 1e-3, steps: int =
     return b
 
 
+def fit_signed(X: np.ndarray, y: np.ndarray, signs) -> np.ndarray:
+    """:func:`fit_logistic` with each weight's sign as ``signs`` says: a weight of the wrong sign
+    is held at 0 and the rest refitted, until none is."""
+    free = np.ones(X.shape[1], bool)
+    while True:
+        b = np.zeros(X.shape[1] + 1)
+        b[np.r_[True, free]] = fit_logistic(X[:, free], y)
+        wrong = free & (b[1:] * np.asarray(signs) < 0)
+        if not wrong.any():
+            return b
+        free &= ~wrong
+
+
+def predict(b: np.ndarray, X: np.ndarray) -> np.ndarray:
+    return 1 / (1 + np.exp(-(b[0] + X @ b[1:])))
+
+
+def log_loss(p, y) -> float:
+    p = np.clip(p, 1e-6, 1 - 1e-6)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+
+def fit_all(X: list, kinds: np.ndarray, y: np.ndarray, use: np.ndarray, signed: bool = True) -> dict:
+    """Coefficients per kind of evidence, fitted on the rows ``use``."""
+    out = {}
+    for e in conf.EVIDENCE:
+        m = use & (kinds == e)
+        Xe = np.array([x for x, k in zip(X, m) if k])
+        out[e] = fit_signed(Xe, y[m], SIGNS[e]) if signed else fit_logistic(Xe, y[m])
+    return out
+
+
+def score_all(coefs: dict, X: list, kinds: np.ndarray, overlap_ok: np.ndarray) -> np.ndarray:
+    """Every row's score (0 where the overlap is too small, as ``confidence.score``)."""
+    s = np.array([predict(coefs[k], np.asarray(x, np.float64)[None])[0] for x, k in zip(X, kinds)])
+    return np.where(overlap_ok, s, 0.0)
+
+
+def choose_threshold(score, err) -> float:
+    """The highest threshold that keeps :data:`KEEP_CHOOSE` of the answers under 1 px, rounded
+    down to two decimals (the value one types)."""
+    s = np.sort(score[err < 1.0])
+    return float(np.floor(s[int(np.floor((1 - KEEP_CHOOSE) * len(s)))] * 100) / 100)
+
+
 def rule(score, err, tau) -> dict:
     good, bad = err < 1.0, err > 3.0
-    return {"threshold": float(tau), "kept_under_1px": float(np.mean(score[good] >= tau)),
-            "rejected_over_3px": float(np.mean(score[bad] < tau)), "n_under_1px": int(good.sum()),
-            "n_over_3px": int(bad.sum())}
-
-
-def choose_threshold(score, err, keep: float = 0.995) -> float:
-    """The highest threshold that keeps ``keep`` of the answers under 1 px (on the fit half),
-    rounded down to two decimals (the value one types)."""
-    s = np.sort(score[err < 1.0])
-    return float(np.floor(s[int(np.floor((1 - keep) * len(s)))] * 100) / 100)
+    return {"kept": int((score[good] >= tau).sum()), "n_good": int(good.sum()),
+            "rejected": int((score[bad] < tau).sum()), "n_bad": int(bad.sum())}
 
 
 def reliability(score, y, bins: int = 10) -> list:
@@ -195,7 +240,7 @@ def reliability(score, y, bins: int = 10) -> list:
 
 def draw_reliability(path: str, curves: dict) -> None:
     """A reliability diagram (predicted probability vs observed frequency, per bin) as a PNG."""
-    W, H, L, B, T, Rm = 900, 760, 90, 80, 50, 230
+    W, H, L, B, T, Rm = 900, 760, 90, 80, 50, 250
     img = np.full((H, W, 3), 255, np.uint8)
     pw, ph = W - L - Rm, H - B - T
     X = lambda v: int(L + v * pw)  # noqa: E731
@@ -209,22 +254,187 @@ def draw_reliability(path: str, curves: dict) -> None:
     cv2.rectangle(img, (X(0), Y(1)), (X(1), Y(0)), (80, 80, 80), 1)
     cv2.line(img, (X(0), Y(0)), (X(1), Y(1)), (150, 150, 150), 1, cv2.LINE_AA)
     colors = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214)]
-    for (name, rows), col in zip(curves.items(), colors):
+    for k, ((name, rows), col) in enumerate(zip(curves.items(), colors)):
         pts = [(X(p), Y(o)) for _, _, n, p, o in rows]
         for a, b in zip(pts[:-1], pts[1:]):
             cv2.line(img, a, b, col, 2, cv2.LINE_AA)
         for (x, y), (_, _, n, _, _) in zip(pts, rows):
             cv2.circle(img, (x, y), int(3 + 2 * np.log10(n + 1)), col, -1, cv2.LINE_AA)
-        k = list(curves).index(name)
         cv2.line(img, (W - Rm + 15, T + 20 + 24 * k), (W - Rm + 40, T + 20 + 24 * k), col, 3)
         cv2.putText(img, name, (W - Rm + 48, T + 25 + 24 * k), font, 0.5, (40, 40, 40), 1, cv2.LINE_AA)
     cv2.putText(img, "confidence score (predicted P(error < 1 px))", (L + 80, H - 25), font, 0.6, (30, 30, 30), 1,
                 cv2.LINE_AA)
-    cv2.putText(img, "observed share under 1 px", (10, T - 20), font, 0.6, (30, 30, 30), 1, cv2.LINE_AA)
-    cv2.putText(img, "dot size: pairs in the bin", (W - Rm + 15, T + 130), font, 0.45, (90, 90, 90), 1, cv2.LINE_AA)
+    cv2.putText(img, "observed share under 1 px (cross-validated scores)", (10, T - 20), font, 0.6, (30, 30, 30), 1,
+                cv2.LINE_AA)
+    cv2.putText(img, "dot size: answers in the bin", (W - Rm + 15, T + 130), font, 0.45, (90, 90, 90), 1, cv2.LINE_AA)
     tmp = path + ".tmp.png"
     cv2.imwrite(tmp, img)
     os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# cost
+
+
+def cost(photos_dir: str, repeats: int = 15) -> dict:
+    """Median ms of ``confidence.assess`` (mode ``fast``) on a 1024x768 pair, per kind of
+    evidence (the full-resolution refinement's statistics given, or not), interleaved."""
+    photos = [data._read_rgb(f) for f in data.list_images(photos_dir)]
+    src, tgt, Hs, _ = pairs_of_size(photos, 1, FULLRES_SEED, (1024, 768))
+    s, t = cv2.cvtColor(src[0], cv2.COLOR_RGB2GRAY), cv2.cvtColor(tgt[0], cv2.COLOR_RGB2GRAY)
+    refine = {"status": "ok", "patches": 200, "inliers": 200, "inlier_fraction": 1.0, "residual_px": 0.1}
+    times = {"fullres": [], "photometric": []}
+    for _ in range(repeats):
+        for e, ref in (("fullres", refine), ("photometric", None)):
+            t0 = time.perf_counter()
+            conf.assess(s, t, Hs[0], "fast", refine=ref)
+            times[e].append(1000 * (time.perf_counter() - t0))
+    return {"size": f"{t.shape[1]}x{t.shape[0]}", **{e: float(np.median(v)) for e, v in times.items()}}
+
+
+def cpu_name() -> str:
+    """The CPU's model name and the vector flags that matter here (Linux), else the machine type."""
+    try:
+        info = open("/proc/cpuinfo").read()
+    except OSError:
+        return platform.processor() or platform.machine()
+    model = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
+    flags = set((re.search(r"^flags\s*:\s*(.+)$", info, re.M) or [None, ""])[1].split())
+    have = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"{model.group(1).strip() if model else platform.machine()}, flags {' '.join(have) or 'none of avx2/avx512'}"
+
+
+# ----------------------------------------------------------------------------------------------
+# the report
+
+
+def pct(a: int, n: int) -> str:
+    return f"{100 * a / n:.1f} % of {n}" if n else "-"
+
+
+def report(rows: list, args) -> tuple[list, dict, dict]:
+    err = np.array([r["error"] for r in rows])
+    y = (err < 1.0).astype(np.float64)
+    kinds = np.array([evidence(r) for r in rows])
+    X = [conf.features(inputs(r), k) for r, k in zip(rows, kinds)]
+    overlap_ok = np.array([r["overlap"] >= conf.MIN_OVERLAP for r in rows])
+    sets = np.array([r["set"] for r in rows])
+    configs = np.array([r["config"] for r in rows])
+    photos = sorted({r["photo"] for r in rows})
+    order = np.random.default_rng(FOLD_SEED).permutation(len(photos))
+    fold_of = {p: int(order[i]) % FOLDS for i, p in enumerate(photos)}
+    fold = np.array([fold_of[r["photo"]] for r in rows])
+    everything = np.ones(len(rows), bool)
+
+    coefs = fit_all(X, kinds, y, everything)
+    in_sample = score_all(coefs, X, kinds, overlap_ok)
+    tau = choose_threshold(in_sample, err)
+    cv, cv_tau = np.zeros(len(rows)), np.zeros(len(rows))
+    for f in range(FOLDS):
+        s = score_all(fit_all(X, kinds, y, fold != f), X, kinds, overlap_ok)
+        cv[fold == f] = s[fold == f]
+        cv_tau[fold == f] = choose_threshold(s[fold != f], err[fold != f])
+    cv_kept = cv >= cv_tau  # each answer judged by a threshold chosen without its photo
+
+    cpu = cpu_name()
+    cmd = "OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val VAL --write"
+    L = ["# Confidence calibration", "",
+         "Regenerate this page, the diagram and the coefficients in `src/ihn_cli/confidence.py`:", "",
+         f"    {cmd}", "",
+         "(VAL: the validation photos; every figure below is from that run.) The score "
+         "(`confidence.score` in every answer) is the estimated probability that the answer's mean corner "
+         "error is under 1 px in the target's pixels, a logistic function of the answer's evidence: "
+         "`fullres` when the full-resolution refinement kept its answer (its own statistics, nearly free), "
+         "`photometric` otherwise (the images' agreement under the answer, measured for the score). Nothing "
+         "here trains the network; the few coefficients are fitted on the pairs below.", "",
+         f"{len(rows)} answers of model {args.model} on {len(photos)} photos, each pair aligned as `ihn align` "
+         "does by default and by the network alone (`--passes 1 --refine none`); error = mean corner error in "
+         "the target's pixels.", "",
+         "| set | answers of | answers | under 1 px | 1-3 px | over 3 px | fullres evidence |",
+         "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for name in ("synthetic", "fullres", "unrelated"):
+        for cfg in CONFIGS:
+            m = (sets == name) & (configs == cfg)
+            e = err[m]
+            L.append(f"| {name} | {cfg} | {m.sum()} | {(e < 1).sum()} | {((e >= 1) & (e <= 3)).sum()} | "
+                     f"{(e > 3).sum()} | {(kinds[m] == 'fullres').sum()} |")
+    L += ["", "## Coefficients", "",
+          f"Logistic regression per kind of evidence (ridge {RIDGE}; a weight whose sign would contradict its "
+          "feature is held at 0), fitted on all the answers:", "",
+          "| evidence | answers (under 1 px) | intercept, weights | features |", "| --- | --- | --- | --- |"]
+    for e in conf.EVIDENCE:
+        m = kinds == e
+        L.append(f"| {e} | {m.sum()} ({int(y[m].sum())}) | `{tuple(round(float(v), 4) for v in coefs[e])}` | "
+                 f"{', '.join(conf.FEATURES[e])} |")
+    L += ["", "## The `--min-confidence` rule", "",
+          f"`--min-confidence {tau:.2f}`: the highest threshold that keeps {100 * KEEP_CHOOSE:.1f} % of the "
+          f"answers under 1 px, rounded down. The rule asks for >= {100 * KEEP:.0f} % of the answers under 1 px "
+          f"kept and >= {100 * REJECT:.0f} % of those worse than 3 px rejected. In sample: the coefficients and "
+          f"the threshold from all the answers. Cross-validated: {FOLDS} folds by photo (all the crops of a "
+          "photo in one fold); each answer scored by coefficients fitted on the other folds, and judged by the "
+          "threshold chosen, by the same rule, on them.", "",
+          "| answers | scores | kept under 1 px | rejected over 3 px | holds |", "| --- | --- | --- | --- | --- |"]
+    figures = {"tau": tau}
+    for part, m in (("all", everything), ("default", configs == "default"), ("network alone", configs == "network")):
+        for how, s, t in (("in sample", in_sample, np.full(len(rows), tau)), ("cross-validated", cv, cv_tau)):
+            good, bad = m & (err < 1), m & (err > 3)
+            kept, rej = int((s >= t)[good].sum()), int((s < t)[bad].sum())
+            holds = kept >= KEEP * good.sum() and rej >= REJECT * bad.sum()
+            L.append(f"| {part} | {how} | {pct(kept, good.sum())} | {pct(rej, bad.sum())} | "
+                     f"{'yes' if holds else 'no'} |")
+            figures[(part, how)] = (kept, int(good.sum()), rej, int(bad.sum()), holds)
+    L += ["", f"Log-loss of the score: {log_loss(in_sample, y):.3f} in sample, {log_loss(cv, y):.3f} cross-validated "
+          f"(mean score {cv.mean():.3f}, share under 1 px {y.mean():.3f}).", "",
+          "Reliability of the cross-validated scores (bin: answers, mean score, share under 1 px); the diagram: "
+          "[confidence_reliability.png](confidence_reliability.png).", ""]
+    curves = {"all answers": reliability(cv, y)}
+    for e in conf.EVIDENCE:
+        curves[f"{e} evidence"] = reliability(cv[kinds == e], y[kinds == e])
+    L += [f"- {lo:.1f}-{hi:.1f}: {n}, {p:.3f}, {o:.3f}" for lo, hi, n, p, o in curves["all answers"]]
+    L += ["", "Answers that the cross-validated rule got wrong (kept though worse than 3 px, or rejected though "
+          "under 1 px):", ""]
+    wrong = [k for k in range(len(rows)) if (err[k] > 3 and cv_kept[k]) or (err[k] < 1 and not cv_kept[k])]
+    L += [f"- {rows[k]['set']}, photo {rows[k]['photo']}, {rows[k]['config']}: error {err[k]:.2f} px, "
+          f"{kinds[k]} evidence, score {cv[k]:.3f} (threshold {cv_tau[k]:.2f})" for k in wrong] or ["- none"]
+    L += ["", "## What other measurements would add", "",
+          "Each measurement below added as one more feature (to the evidence it is measured for), "
+          "cross-validated log-loss, lower is better:", ""]
+    base = np.zeros(len(rows))
+    for f in range(FOLDS):
+        s = score_all(fit_all(X, kinds, y, fold != f, signed=False), X, kinds, overlap_ok)
+        base[fold == f] = s[fold == f]
+    L.append(f"- none (the score's features, fitted without the sign rule): {log_loss(base, y):.3f}")
+    for name, fn in CANDIDATES.items():
+        extra = [fn(r) for r in rows]
+        # The feature joins the evidence for which it is measured on every answer.
+        joins = {e: all(v is not None for v, k in zip(extra, kinds) if k == e) for e in conf.EVIDENCE}
+        X2 = [list(x) + [v] if joins[k] else list(x) for x, v, k in zip(X, extra, kinds)]
+        s2 = np.zeros(len(rows))
+        for f in range(FOLDS):
+            s = score_all(fit_all(X2, kinds, y, fold != f, signed=False), X2, kinds, overlap_ok)
+            s2[fold == f] = s[fold == f]
+        L.append(f"- {name} ({', '.join(e for e, j in joins.items() if j) or 'none'}): {log_loss(s2, y):.3f}")
+    c = cost(args.val)
+    L += ["", "## Cost", "",
+          f"`confidence.assess` on a {c['size']} pair (`--confidence fast`, median of 15, {cpu}, one thread): "
+          f"{c['fullres']:.1f} ms with `fullres` evidence, {c['photometric']:.1f} ms with `photometric` evidence "
+          "(the fine-scale peak: five warps at up to 1024 px). `--confidence full` adds the backward direction "
+          "to the network's batch (a second network direction per pair) and reports `fb_error_px`; it does not "
+          "change the score.", ""]
+    return L, coefs, curves
+
+
+def write_coefficients(coefs: dict) -> None:
+    """``CALIBRATION = {...}`` in src/ihn_cli/confidence.py replaced by ``coefs``."""
+    text = open(CONF_PY).read()
+    body = "CALIBRATION = {\n" + "".join(f'    "{e}": {tuple(round(float(v), 4) for v in coefs[e])},\n'
+                                         for e in conf.EVIDENCE) + "}"
+    new, n = re.subn(r"CALIBRATION = \{\n(?:    .*\n)*\}", body, text)
+    if n != 1:
+        raise SystemExit("CALIBRATION block not found in " + CONF_PY)
+    with open(CONF_PY + ".tmp", "w") as f:
+        f.write(new)
+    os.replace(CONF_PY + ".tmp", CONF_PY)
 
 
 def main():
@@ -232,8 +442,7 @@ def main():
     ap.add_argument("--val", required=True)
     ap.add_argument("--model", default="ihn-1s")
     ap.add_argument("--cache", default=None, help="measurements as JSON lines (read when it exists, else written)")
-    ap.add_argument("--out", default=None, help="a Markdown report (default: stdout only)")
-    ap.add_argument("--plot", default=None, help="the reliability diagram, PNG")
+    ap.add_argument("--write", action="store_true", help="write the coefficients, docs/confidence.md and the diagram")
     args = ap.parse_args()
     if args.cache and os.path.exists(args.cache):
         rows = [json.loads(line) for line in open(args.cache)]
@@ -244,69 +453,16 @@ def main():
             rows = measure(aligner, pairs, f)
         if args.cache:
             os.replace(args.cache + ".part", args.cache)
-    report(rows, args)
-
-
-def report(rows: list, args) -> None:
-    err = np.array([r["error"] for r in rows])
-    y = (err < 1.0).astype(np.float64)
-    held = np.array([r["photo"] % 2 == 1 for r in rows])
-    sets = np.array([r["set"] for r in rows])
-    cpu = platform.processor() or platform.machine()
-    argv = [a for k, a in enumerate(sys.argv) if a != "--cache" and (k == 0 or sys.argv[k - 1] != "--cache")]
-    lines = ["# Confidence calibration", "", f"Command: `OMP_NUM_THREADS=1 python {' '.join(shlex.quote(a) for a in argv)}`",
-             "", "The score (`confidence.score` in every answer) estimates the probability that the answer's mean "
-             "corner error is under 1 px in the target's pixels; this measures how well it does on pairs of the "
-             "validation photos (nothing here trains the network; the calibration's few coefficients are fitted "
-             "on half of the photos' pairs and reported on the other half).", "",
-             f"{len(rows)} answers of model {args.model} ({cpu}); error = mean corner error in the target's pixels. "
-             "Fit: the pairs of the photos with an even index; held out: the odd ones.", ""]
-    lines.append("| set | answers | under 1 px | 1-3 px | over 3 px |")
-    lines.append("| --- | ---: | ---: | ---: | ---: |")
-    for name in ("synthetic", "fullres", "unrelated"):
-        e = err[sets == name]
-        lines.append(f"| {name} | {len(e)} | {(e < 1).sum()} | {((e >= 1) & (e <= 3)).sum()} | {(e > 3).sum()} |")
-    lines.append("")
-    curves, coefs = {}, {}
-    for mode in ("fast", "full"):
-        usable = np.array([mode == "fast" or r["fb_error_px"] is not None for r in rows])
-        n_f = len(conf.FEATURES) + (mode == "full")
-        X = np.array([conf.features(r, mode) if u else [0.0] * n_f for r, u in zip(rows, usable)])
-        fit = ~held & usable
-        b = fit_logistic(X[fit], y[fit])
-        coefs[mode] = b
-        score = np.where(usable, 1 / (1 + np.exp(-(np.c_[np.ones(len(X)), X] @ b))), 0.0)
-        score[np.array([r["overlap"] < conf.MIN_OVERLAP for r in rows])] = 0.0
-        tau = choose_threshold(score[~held], err[~held])
-        lines += [f"## `{mode}` mode", "",
-                  f"Coefficients (intercept, {', '.join(FEATURE_NAMES[:X.shape[1]])}): "
-                  f"`{tuple(round(float(v), 4) for v in b)}`", "",
-                  f"`--min-confidence {tau:.2f}` (chosen on the fit half: the highest threshold that keeps 99.5 % "
-                  "of its answers under 1 px, rounded down; the rule asks for >= 99 % of the answers under 1 px "
-                  "kept and >= 95 % of those worse than 3 px rejected):", "",
-                  "| pairs | kept under 1 px | rejected over 3 px | mean score / share under 1 px |",
-                  "| --- | --- | --- | --- |"]
-        for part, m in (("fit half", ~held), ("held-out half", held), ("all", np.ones_like(held))):
-            r = rule(score[m], err[m], tau)
-            lines.append(f"| {part} | {100 * r['kept_under_1px']:.1f} % of {r['n_under_1px']} | "
-                         f"{100 * r['rejected_over_3px']:.1f} % of {r['n_over_3px']} | "
-                         f"{score[m].mean():.3f} / {y[m].mean():.3f} |")
-        lines += ["", "Reliability, held-out half (bin: answers, mean score, share under 1 px):", ""]
-        rel = reliability(score[held], y[held])
-        curves[f"{mode}, held out"] = rel
-        lines += [f"- {lo:.1f}-{hi:.1f}: {n}, {p:.3f}, {o:.3f}" for lo, hi, n, p, o in rel] + [""]
+    lines, coefs, curves = report(rows, args)
     print("\n".join(lines))
-    print("CALIBRATION = {" + ", ".join(f'"{m}": {tuple(round(float(v), 4) for v in b)}' for m, b in coefs.items())
+    print("CALIBRATION = {" + ", ".join(f'"{e}": {tuple(round(float(v), 4) for v in b)}' for e, b in coefs.items())
           + "}")
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
+    if args.write:
+        write_coefficients(coefs)
+        with open(DOC + ".tmp", "w") as f:
             f.write("\n".join(lines) + "\n")
-        os.replace(args.out + ".tmp", args.out)
-    if args.plot:
-        draw_reliability(args.plot, curves)
-
-
-FEATURE_NAMES = [*conf.FEATURES, f"log({conf.FB_FLOOR_MODEL_PX} + fb in px of 128)"]
+        os.replace(DOC + ".tmp", DOC)
+        draw_reliability(PLOT, curves)
 
 
 if __name__ == "__main__":

@@ -391,8 +391,7 @@ def section_confidence_network(aligner, images, per_image, seed):
                     continue  # a degenerate answer is refused before any score
                 ace = np.inf if unrelated else geo.corner_error(res.tgt_H_src, H, S, S)
                 c = res.confidence
-                item = (c.ncc, c.ncc_highpass, -(c.fb_error_px if c.fb_error_px is not None else 1e9), c.score,
-                        conf.score(c.to_dict(), "fast"))
+                item = (c.ncc, c.ncc_highpass, -(c.fb_error_px if c.fb_error_px is not None else 1e9), c.score)
                 if ace < 2:
                     pos.append(item)
                 elif ace > 8:
@@ -401,8 +400,7 @@ def section_confidence_network(aligner, images, per_image, seed):
                     n_mid += 1
     rows = []
     if pos and neg:
-        for j, label in enumerate(("ncc", "ncc_highpass", "forward-backward error (lower = better)",
-                                   "score, --confidence full", "score, --confidence fast")):
+        for j, label in enumerate(("ncc", "ncc_highpass", "forward-backward error (lower = better)", "score")):
             rows.append([label, fmt(auc([p[j] for p in pos], [q[j] for q in neg]), 3)])
     note = f"{len(pos)} correct (< 2 px), {len(neg)} wrong (> 8 px or unrelated), {n_mid} in between left out"
     return note, table(["measure", "AUC"], rows) if rows else "(not enough correct and wrong answers)"

@@ -268,8 +268,8 @@ def test_to_dict_is_json():
     assert d["refined"] is False and d["refine_status"] == "off"
     assert d["confidence"] is None  # the network alone
     d = al.align(_img(200, 300, 1), _img(400, 150, 2), confidence="full").to_dict()
-    assert set(d["confidence"]) == {"mode", "score", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak", "ncc_fine_min",
-                                    "ncc_fine_peak_min", "overlap", "fb_error_px"}
+    assert set(d["confidence"]) == {"mode", "score", "evidence", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak",
+                                    "ncc_fine_min", "ncc_fine_peak_min", "overlap", "fb_error_px"}
     assert d["confidence"]["mode"] == "full" and isinstance(d["confidence"]["fb_error_px"], float)
     assert d["source_size"] == [300, 200] and d["target_size"] == [150, 400]
     assert d["model"] == "fake" and d["device"] == "cpu" and d["precision"] == "fp32" and d["iters"] == 6

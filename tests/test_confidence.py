@@ -1,4 +1,4 @@
-"""Confidence: forward-backward error, ncc and overlap, the score, the Aligner's modes, --min-confidence."""
+"""Confidence: forward-backward error, ncc, overlap, the evidence and its score, the Aligner's modes, --min-confidence."""
 
 from __future__ import annotations
 
@@ -55,41 +55,85 @@ def test_ncc_aligned_misaligned_unrelated_and_overlap():
     assert conf.ncc(flat, tgt, np.eye(3))[0] == 0.0
 
 
-def logistic(mode, f):
-    c = conf.CALIBRATION[mode]
+def logistic(evidence, f):
+    c = conf.CALIBRATION[evidence]
     return 1 / (1 + np.exp(-(c[0] + np.dot(c[1:], f))))
 
 
-def test_assess_and_score():
+# The evidence of a well supported full-resolution answer, as the refinement reports it.
+SUPPORTED = {"status": "ok", "patches": 60, "inliers": 58, "inlier_fraction": 58 / 60, "residual_px": 0.08}
+
+
+def test_assess_photometric_evidence():
     src, tgt = pair_with(H_TRUE, H, W)
     good = conf.assess(src, tgt, H_TRUE, "fast")
     off1 = conf.assess(src, tgt, H_TRUE @ T(1.5, -1.0), "fast")
     bad = conf.assess(src, tgt, H_TRUE @ T(6.0, -4.0), "fast")
     other = conf.assess(texture(H, W, seed=9), tgt, H_TRUE, "fast")
-    assert good.mode == "fast" and good.fb_error_px is None
+    assert good.mode == "fast" and good.evidence == "photometric" and good.fb_error_px is None
     assert good.score > 0.9 and bad.score < 0.1 and other.score < 0.1 and off1.score < good.score
     assert good.ncc_highpass > 0.9 and bad.ncc_highpass < 0.2
     # On the peak: moving the answer by a pixel lowers the fine ncc; a pixel or more off, it does not.
     assert good.ncc_fine > 0.8 and good.ncc_fine_peak > 0.05 and bad.ncc_fine_peak < 0.05
     assert good.ncc_fine_min <= good.ncc_fine and good.ncc_fine_peak_min <= good.ncc_fine_peak + 1e-12
-    m = {**good.to_dict(), "tgt_wh": (W, H)}
-    assert conf.features(m, "fast") == [good.ncc_highpass, good.ncc_fine_peak, good.ncc_fine_peak_min]
-    assert good.score == pytest.approx(logistic("fast", conf.features(m, "fast")))
-    full = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE))
-    assert full.fb_error_px == pytest.approx(0.0, abs=1e-9) and full.score > 0.9
-    f = conf.features({**full.to_dict(), "tgt_wh": (W, H)}, "full")
-    assert f[-1] == pytest.approx(np.log(conf.FB_FLOOR_MODEL_PX)) and full.score == pytest.approx(logistic("full", f))
-    # A backward estimate that disagrees by 5 px of the 128 frame lowers the score.
-    fb_px = 5.0 * W / 128
-    far = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE) @ T(fb_px))
-    assert far.fb_error_px == pytest.approx(fb_px) and far.score < full.score
-    failed = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=None)
-    assert failed.score == 0.0 and failed.fb_error_px is None
+    m = good.to_dict()
+    assert conf.features(m, "photometric") == [good.ncc_highpass, good.ncc_fine_peak, good.ncc_fine_peak_min]
+    assert good.score == pytest.approx(logistic("photometric", conf.features(m, "photometric")))
+    assert conf.score({**m, "overlap": conf.MIN_OVERLAP / 2}, "photometric") == 0.0
+    # A refinement that was refused leaves the earlier answer: its statistics are not evidence for it.
+    refused = conf.assess(src, tgt, H_TRUE @ T(6.0, -4.0), "fast", refine={**SUPPORTED, "status": "worse"})
+    assert refused.evidence == "photometric" and refused.score == pytest.approx(bad.score)
     assert conf.assess(src, tgt, H_TRUE, "none") is None
-    assert conf.score({**m, "overlap": conf.MIN_OVERLAP / 2}, "fast") == 0.0
     d = json.loads(json.dumps(good.to_dict()))
-    assert list(d) == ["mode", "score", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak", "ncc_fine_min",
+    assert list(d) == ["mode", "score", "evidence", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak", "ncc_fine_min",
                        "ncc_fine_peak_min", "overlap", "fb_error_px"]
+
+
+def test_assess_fullres_evidence_measures_only_what_it_scores():
+    src, tgt = pair_with(H_TRUE, H, W)
+    c = conf.assess(src, tgt, H_TRUE, "fast", refine=SUPPORTED)
+    assert c.evidence == "fullres" and c.score > 0.9
+    assert c.ncc_fine is None and c.ncc_fine_peak is None and c.ncc_fine_peak_min is None  # not needed: not computed
+    assert c.score == pytest.approx(logistic("fullres", conf.features({**SUPPORTED, **c.to_dict()}, "fullres")))
+    # The forward-backward error is reported in full mode, and does not change the score.
+    full = conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=geo.invert(H_TRUE) @ T(2.0), refine=SUPPORTED)
+    assert full.fb_error_px == pytest.approx(2.0, abs=1e-6) and full.score == pytest.approx(c.score)
+    assert conf.assess(src, tgt, H_TRUE, "full", src_H_tgt=None, refine=SUPPORTED).fb_error_px is None
+
+
+@pytest.mark.parametrize("evidence", conf.EVIDENCE)
+def test_score_is_monotone_in_the_evidence(evidence):
+    """Each feature moved towards a better answer never lowers the score (the shipped coefficients)."""
+    if evidence == "fullres":
+        base = {"ncc_highpass": 0.6, "overlap": 0.9, **SUPPORTED, "residual_px": 0.4, "inlier_fraction": 0.6,
+                "inliers": 20}
+        better = {"ncc_highpass": 0.95, "residual_px": 0.05, "inlier_fraction": 1.0, "inliers": 150}
+    else:
+        base = {"ncc_highpass": 0.5, "ncc_fine_peak": 0.0, "ncc_fine_peak_min": -0.05, "overlap": 0.9}
+        better = {"ncc_highpass": 0.95, "ncc_fine_peak": 0.3, "ncc_fine_peak_min": 0.2}
+    for name, target in better.items():
+        steps = np.linspace(base[name], target, 6)
+        scores = [conf.score({**base, name: v}, evidence) for v in steps]
+        assert all(b >= a for a, b in zip(scores, scores[1:])), (name, scores)
+    assert conf.score({**base, **better}, evidence) > conf.score(base, evidence)
+
+
+def test_refinement_and_confidence_on_a_subpixel_and_an_unrelated_pair():
+    """The stage's own statistics as evidence: a correct subpixel answer scores high, unrelated images low."""
+    from ihn_cli import fullres as fr
+    from test_refine import moved
+
+    Wf, Hf = 320, 240
+    Hf_true = geo.disp_to_H(np.array([[9.0, -6.0], [-10.0, 5.0], [7.0, 12.0], [-5.0, -8.0]]), Hf, Wf)
+    src, tgt = pair_with(Hf_true, Hf, Wf, seed=2)
+    res = fr.refine_fullres(src, tgt, moved(Hf_true, 3.0, Wf, Hf))
+    assert res.status == "ok" and geo.corner_error(res.tgt_H_src, Hf_true, Hf, Wf) < 0.2
+    good = conf.assess(src, tgt, res.tgt_H_src, refine={"status": res.status, **res.stats()})
+    assert good.evidence == "fullres" and good.score > 0.9
+    other = texture(Hf, Wf, seed=6)
+    res = fr.refine_fullres(src, other, moved(Hf_true, 2.0, Wf, Hf))
+    bad = conf.assess(src, other, res.tgt_H_src, refine={"status": res.status, **res.stats()})
+    assert res.status != "ok" and bad.evidence == "photometric" and bad.score < 0.05
 
 
 class TwoWay(nn.Module):

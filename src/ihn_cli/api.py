@@ -494,7 +494,9 @@ class Aligner:
                 except IHNError:
                     back = None  # an unusable backward estimate: the forward one is not trusted (score 0)
             if pipe.confidence != "none":
-                res.confidence = conf.assess(p.src_gray, p.tgt_gray, res.tgt_H_src, pipe.confidence, src_H_tgt=back)
+                evidence = None if res.refine_stats is None else {"status": res.refine_status, **res.refine_stats}
+                res.confidence = conf.assess(p.src_gray, p.tgt_gray, res.tgt_H_src, pipe.confidence, src_H_tgt=back,
+                                             refine=evidence)
             done[p.index] = res
         return done
 
