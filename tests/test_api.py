@@ -379,8 +379,11 @@ def test_a_refine_mode_is_one_entry_of_the_registry(monkeypatch):
 
     seen = []
 
-    def nudge(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
+    def nudge(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
         seen.append((src_gray.shape, tgt_gray.shape, src_mask))
+        # One more network pass from an estimate (an identity network here): the estimate itself.
+        start = geo.compose(np.array([[1, 0, 3.0], [0, 1, -2.0], [0, 0, 1]]), tgt_H_src)
+        np.testing.assert_allclose(network(start), geo.normalize(start), atol=1e-9)
         H = geo.compose(np.array([[1, 0, 0.5], [0, 1, 0], [0, 0, 1]]), tgt_H_src)
         return RefineResult(H, True, "ok", "moved half a pixel")
 

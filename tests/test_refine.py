@@ -184,10 +184,10 @@ def test_aligner_init_features_prewarps_and_composes():
     assert al.align(src, tgt, init="identity").init == {"mode": "identity", "used": "identity", "inliers": None,
                                                       "motion_px": None}
     # With the identity start the same network is 127 px off; the default refinement, refused that
-    # start, starts again from SIFT.
+    # start, starts again from SIFT (and the other retry starts).
     assert geo.corner_error(al.align(src, tgt, refine="none").tgt_H_src, ROT90, S, S) > 100
     res = al.align(src, tgt)
-    assert res.refined and res.refine_detail.startswith("from the feature start")
+    assert res.refined and res.refine_detail.startswith("from the features")
     assert geo.corner_error(res.tgt_H_src, ROT90, S, S) < 0.5
     # Refinement on top, and auto on a small motion keeps the identity.
     res = al.align(src, tgt, init="auto", refine="ecc")

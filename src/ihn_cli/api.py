@@ -438,6 +438,15 @@ class Aligner:
                     kept.append(p)
             live = kept
 
+    def _pass_from(self, p: "_Pair", tgt_H_src, tgt_tensor: np.ndarray, iters, scales) -> np.ndarray | None:
+        """One network pass on ``p``'s source pre-warped by ``tgt_H_src``, composed with it (images'
+        own pixels): a start the refinement may try. None where the answer is degenerate."""
+        H, _ = self._forward(self._tensor(rf.prewarp(p.src, tgt_H_src, p.tgt_wh))[None], tgt_tensor[None], iters, scales)
+        try:
+            return self._coarse(H[0], None, tgt_H_src, p.src_wh, p.tgt_wh, iters, scales).tgt_H_src
+        except IHNError:
+            return None
+
     def _run(self, pairs: list, iters, scales, pipe: Pipeline, fail) -> dict:
         """Align prepared pairs (one network forward per pass) with the steps of ``pipe``.
 
@@ -481,7 +490,8 @@ class Aligner:
                 continue
             res.init = p.init
             if refiner is not None:
-                r = refiner(p.src_gray, p.tgt_gray, res.tgt_H_src, src_mask=res.mask)  # -mov: moving objects ignored
+                r = refiner(p.src_gray, p.tgt_gray, res.tgt_H_src, src_mask=res.mask,  # -mov: moving objects ignored
+                            network=lambda H_, p=p: self._pass_from(p, H_, tgt_tensors[p.index], iters, scales))
                 res.tgt_H_src, res.refined, res.refine_status, res.refine_detail = (
                     r.tgt_H_src, r.refined, r.status, r.detail)
                 stats = getattr(r, "stats", None)  # the full-resolution stage's evidence

@@ -31,8 +31,10 @@ __all__ = [
     "fit_homography",
 ]
 
-#: Detectors: SIFT (OpenCV's defaults, L2 matching) and ORB (Hamming matching).
-KINDS = ("sift", "orb")
+#: Detectors: SIFT (OpenCV's defaults, L2 matching), ORB (Hamming matching) and ``sift-dense``:
+#: SIFT keeping the weaker extrema too (contrast threshold :data:`DENSE_CONTRAST`, OpenCV's default
+#: 0.04), for blurred, low-contrast or small images where the default finds too few.
+KINDS = ("sift", "orb", "sift-dense")
 #: Robust fits: ``cv2.findHomography``'s method.
 FITS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
 
@@ -45,6 +47,7 @@ RANSAC_MAX_ITERS = 2000
 RANSAC_CONFIDENCE = 0.995
 ORB_FEATURES = 2000  # keypoints per image (OpenCV's default: 500)
 MIN_MATCHES = 4  # a homography needs 4 correspondences
+DENSE_CONTRAST = 0.02
 
 
 def to_gray8(img) -> np.ndarray:
@@ -61,11 +64,14 @@ def _detector(kind: str):
         return cv2.SIFT_create(), cv2.NORM_L2
     if kind == "orb":
         return cv2.ORB_create(nfeatures=ORB_FEATURES), cv2.NORM_HAMMING
+    if kind == "sift-dense":
+        return cv2.SIFT_create(contrastThreshold=DENSE_CONTRAST), cv2.NORM_L2
     raise ValueError(f"unknown feature kind {kind!r} (sift or orb)")
 
 
-def match(src_gray, tgt_gray, kind: str = "sift"):
-    """Ratio-test matches between two ``(h, w)`` uint8 gray images.
+def match(src_gray, tgt_gray, kind: str = "sift", ratio: float = RATIO):
+    """Ratio-test matches between two ``(h, w)`` uint8 gray images (``kind`` one of :data:`KINDS`;
+    a match is kept when its distance is below ``ratio`` times the second best's).
 
     Returns:
         ``(src_pts (M, 2), tgt_pts (M, 2))`` float32 pixel positions, M >= 4, or None when fewer
@@ -77,7 +83,7 @@ def match(src_gray, tgt_gray, kind: str = "sift"):
     if des_s is None or des_t is None or len(kp_s) < MIN_MATCHES or len(kp_t) < 2:
         return None
     knn = cv2.BFMatcher(norm).knnMatch(des_s, des_t, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
     if len(good) < MIN_MATCHES:
         return None
     src_pts = np.float32([kp_s[m.queryIdx].pt for m in good])

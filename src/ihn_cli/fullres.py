@@ -79,6 +79,19 @@ START_ERROR_MODEL_PX = 4.0
 #: Search radius, px, at the levels after the coarsest, and at the finest level's second run.
 FINE_RADIUS = 3
 LAST_RADIUS = 2
+#: The finest level runs again (at most MAX_EXTRA_RUNS times) while its last update moved a corner
+#: by more than CONVERGED_PX px of the working size.
+CONVERGED_PX = 0.05
+MAX_EXTRA_RUNS = 4
+#: refine_or_restart: the first answer stands when it keeps at least this share of its cells as
+#: inliers; otherwise the retries search START/SHIFT px of the 128 frame, and the denser feature
+#: start uses this ratio test.
+SURE_INLIER_FRACTION = 0.5
+RETRY_START_ERROR_MODEL_PX = 8.0
+RETRY_MAX_SHIFT_MODEL_PX = 32.0
+RETRY_RATIO = 0.85
+#: The denser feature start enlarges a small image by at most this factor.
+DENSE_MAX_ENLARGE = 2.0
 #: MAGSAC++'s threshold, px of the level.
 FIT_THRESHOLD_PX = 1.0
 #: The guard: at least this many inliers, and this share of the cells matched, at the finest level.
@@ -160,13 +173,13 @@ def _texture(tgt: np.ndarray, patch: int) -> np.ndarray:
 def _cells(texture: np.ndarray, patch: int, radius: int, tgt_wh, src_wh, src_H_tgt, max_patches: int) -> np.ndarray:
     """Top-left corners ``(K, 2)`` int (x, y) of the cells to match: textured, their search window
     (``radius`` px around) inside the target, their four corners inside the source once mapped by
-    ``src_H_tgt``; at most ``max_patches``, spread over the image."""
+    ``src_H_tgt`` (not checked when it is None); at most ``max_patches``, spread over the image."""
     ny, nx = texture.shape
     iy, ix = np.nonzero(texture > 0)
     x0, y0 = ix * patch, iy * patch
     w, h = tgt_wh
     ok = (x0 >= radius) & (y0 >= radius) & (x0 + patch + radius <= w) & (y0 + patch + radius <= h)
-    if ok.any():
+    if ok.any() and src_H_tgt is not None:
         quad = np.stack([np.c_[x0 + dx, y0 + dy] for dx in (0, patch - 1) for dy in (0, patch - 1)], axis=1)
         with np.errstate(all="ignore"):
             sq = geo.project(src_H_tgt, quad.reshape(-1, 2).astype(np.float64)).reshape(-1, 4, 2)
@@ -294,7 +307,8 @@ def _prefilter(g: np.ndarray) -> np.ndarray:
 
 
 def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,
-                   max_patches: int | None = None, max_shift_px: float | None = None) -> FullresResult:
+                   max_patches: int | None = None, max_shift_px: float | None = None,
+                   start_error_px: float | None = None) -> FullresResult:
     """Refine ``tgt_H_src`` at the images' own resolution (see the module's docstring), with a guard.
 
     Args:
@@ -305,6 +319,8 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
         patch, max_patches: cell side (px at each level) and how many cells at most per level.
         max_shift_px: the divergence limit, target pixels; None = :data:`MAX_SHIFT_MODEL_PX`
             scaled from 128 to the target's long side.
+        start_error_px: the start's expected worst corner error, px of the network's 128 frame,
+            which the coarsest level's search covers; None = :data:`START_ERROR_MODEL_PX`.
     Returns:
         a :class:`FullresResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
     """
@@ -317,6 +333,7 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
     tgt_g, _ = gray_float(tgt_img, max_side)
     if max_shift_px is None:
         max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
+    start_error_px = START_ERROR_MODEL_PX if start_error_px is None else float(start_error_px)
     stats = {}
 
     def done(H, refined, status, detail, **kw):
@@ -325,25 +342,30 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
         return FullresResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0,
                              **stats, **kw)
 
+    if not geo.is_proper(H0, src_wh):
+        return done(H0, False, "failed", "the start is not a usable homography")
     factors = level_factors(max(src_g.shape + tgt_g.shape), MIN_LEVEL_SIDE)
     runs = []  # (factor, radius)
     for k, f in enumerate(factors):
         if k == 0:
             side = max(tgt_g.shape) * f
-            runs.append((f, max(FINE_RADIUS, int(np.ceil(START_ERROR_MODEL_PX * side / 128.0)))))
+            runs.append((f, max(FINE_RADIUS, int(np.ceil(start_error_px * side / 128.0)))))
         else:
             runs.append((f, FINE_RADIUS))
     runs.append((1.0, LAST_RADIUS))
 
     H = H0
     pyramid, textures = {}, {}
-    for k, (f, radius) in enumerate(runs):
+    k, extra = 0, 0
+    while k < len(runs):
+        f, radius = runs[k]
         if f not in pyramid:
             s = src_g if f == 1.0 else cv2.resize(src_g, _scaled(src_g, f), interpolation=cv2.INTER_AREA)
             t = tgt_g if f == 1.0 else cv2.resize(tgt_g, _scaled(tgt_g, f), interpolation=cv2.INTER_AREA)
             pyramid[f] = (_prefilter(s), _prefilter(t))
         s, t = pyramid[f]
         last = k == len(runs) - 1
+        k += 1
         cell = patch if f == 1.0 else COARSE_PATCH
         if f not in textures:
             textures[f] = _texture(t, cell)
@@ -359,6 +381,9 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             stats.update(inliers=n_in, inlier_fraction=n_in / len(centres),
                          residual_px=float(np.sqrt(np.mean(res ** 2))) * tgt_wh[0] / _wh(t)[0])
         enough = D is not None and n_in >= MIN_INLIERS and n_in >= MIN_INLIER_FRACTION * len(centres)
+        if extra and not enough:
+            stats = kept_stats
+            break  # a further run at the working size lost its support: the run before it stands
         if not enough:
             if not last:
                 continue  # a coarse level without enough support: the finer ones may have it
@@ -368,11 +393,20 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
                         levels=len(factors))
         H_new = geo.resize_H(geo.compose(D, Hl), _wh(s), src_wh, _wh(t), tgt_wh)
         if not geo.is_proper(H_new, src_wh):
+            if extra:
+                stats = kept_stats
+                break
             if not last:
                 continue
             return done(H0, False, "failed", "the fit gave a degenerate warp", levels=len(factors))
+        step = _corner_shift(H, H_new, *src_wh)
         H = H_new
-        support = centres[inl]  # the last run is at the working size: its inlier cells, target pixels
+        support, kept_stats = centres[inl], dict(stats)  # the last run is at the working size: target pixels
+        # The finest level runs again while its update still moves a corner: NCC's subpixel peak is
+        # least biased near a zero shift, so the answer converges where the residual shifts vanish.
+        if last and step > CONVERGED_PX * tgt_wh[0] / _wh(t)[0] and extra < MAX_EXTRA_RUNS:
+            runs.append((1.0, LAST_RADIUS))
+            extra += 1
 
     shift = _corner_shift(H0, H, *src_wh)
     if shift > max_shift_px:
@@ -391,32 +425,96 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
                 shift_px=shift, levels=len(factors))
 
 
-def refine_or_restart(src_img, tgt_img, tgt_H_src, **kw) -> FullresResult:
-    """:func:`refine_fullres` from ``tgt_H_src``; when that is not kept (a start beyond the search
-    radius, typically a network answer many px off), once more from a SIFT + RANSAC estimate
-    (:func:`ihn_cli.refine.feature_init`) if that one is confident. The second answer is kept only
-    when the stage accepts it (same guard); otherwise the first result is returned, the given start
-    kept. ``kw`` as :func:`refine_fullres`."""
+def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> FullresResult:
+    """:func:`refine_fullres` from ``tgt_H_src``, and from other starts when that answer is doubtful.
+
+    The answer from ``tgt_H_src`` stands when the stage keeps it with most of its cells inliers
+    (:data:`SURE_INLIER_FRACTION`). Otherwise the stage runs again from several starts with a wider
+    search (:data:`RETRY_START_ERROR_MODEL_PX`) and divergence limit
+    (:data:`RETRY_MAX_SHIFT_MODEL_PX`): the given start, SIFT + RANSAC
+    (:func:`ihn_cli.refine.feature_init`), denser SIFT + MAGSAC++ (:func:`dense_feature_start`),
+    and, with ``network``, each of these feature starts after one network pass. Every answer the
+    stage keeps is scored by :func:`agreement` on one fixed set of target cells, and the best is
+    returned (``start`` says which: ``given``, ``given-wide``, ``features``, ``features-dense``,
+    ``features+network``, ``features-dense+network``); when none is kept, the first result, with
+    the given start.
+
+    Args:
+        network: None, or ``f(tgt_H_src) -> tgt_H_src or None``: the network's answer on the source
+            pre-warped by an estimate, composed with it (images' own pixels).
+        kw: as :func:`refine_fullres` (a ``max_shift_px`` or ``start_error_px`` given is used for
+            every run).
+    """
     first = refine_fullres(src_img, tgt_img, tgt_H_src, **kw)
-    if first.refined:
+    if first.refined and first.inlier_fraction >= SURE_INLIER_FRACTION:
         return first
     from .refine import feature_init
 
     t0 = time.perf_counter()
-    est = feature_init(src_img, tgt_img)
-    if not est.confident:
-        first.detail += "; no confident feature start to retry from"
-        first.elapsed_ms += (time.perf_counter() - t0) * 1000.0
-        return first
-    second = refine_fullres(src_img, tgt_img, est.tgt_H_src, **kw)
+    src_g, _ = gray_float(src_img, kw.get("max_side", MAX_SIDE))
+    tgt_g, _ = gray_float(tgt_img, kw.get("max_side", MAX_SIDE))
+    long_side = max(_wh(np.asarray(tgt_img)))
+    wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * long_side / 128.0,
+            "start_error_px": RETRY_START_ERROR_MODEL_PX, **kw}
+    starts = [("given-wide", tgt_H_src), ("features", feature_init(src_img, tgt_img).tgt_H_src),
+              ("features-dense", dense_feature_start(src_img, tgt_img))]
+    if network is not None:
+        starts += [(f"{name}+network", network(H)) for name, H in starts[1:] if H is not None]
+    kept = [("given", first)] if first.refined else []
+    tried = []
+    for name, H in starts:
+        if H is None:
+            tried.append(f"{name}: no estimate")
+            continue
+        r = refine_fullres(src_img, tgt_img, H, **wide)
+        if r.refined:
+            kept.append((name, r))
+        else:
+            tried.append(f"{name}: {r.detail}")
     elapsed = first.elapsed_ms + (time.perf_counter() - t0) * 1000.0
-    if not second.refined:
-        first.detail += f"; from the feature start too: {second.detail}"
+    if not kept:
+        first.detail += "; from the other starts too: " + "; ".join(tried)
         first.elapsed_ms = elapsed
         return first
-    second.start, second.elapsed_ms = "features", elapsed
-    second.detail = f"from the feature start ({first.detail}): {second.detail}"
-    return second
+    scores = [agreement(src_g, tgt_g, geo.resize_H(r.tgt_H_src, _wh(np.asarray(src_img)), _wh(src_g),
+                                                   _wh(np.asarray(tgt_img)), _wh(tgt_g))) for _, r in kept]
+    best = int(np.argmax(scores))
+    name, r = kept[best]
+    r.start, r.elapsed_ms = name, elapsed
+    others = ", ".join(f"{n} {sc:.4f}" for (n, _), sc in zip(kept, scores) if n != name)
+    r.detail = (f"from the {name} start (agreement {scores[best]:.4f}" + (f"; {others}" if others else "")
+                + f"): {r.detail}")
+    return r
+
+
+def dense_feature_start(src_img, tgt_img, max_side: int = 1024) -> np.ndarray | None:
+    """A start for hard pairs: ``sift-dense`` features (:mod:`ihn_cli.features`), the looser ratio
+    :data:`RETRY_RATIO`, MAGSAC++, on 8-bit gray copies scaled to a long side of ``max_side``, small
+    images enlarged by at most :data:`DENSE_MAX_ENLARGE` (SIFT finds few keypoints on them). ``tgt_H_src`` in the images' own pixels, or None."""
+    from . import features as F
+
+    def working(img):
+        g, _ = gray_float(img)
+        f = min(max_side / max(g.shape), DENSE_MAX_ENLARGE)
+        g = cv2.resize(g, _scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
+        return np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)
+
+    s8, t8 = working(src_img), working(tgt_img)
+    W, _ = F.fit_homography(F.match(s8, t8, "sift-dense", RETRY_RATIO), _wh(s8), "magsac")
+    if W is None:
+        return None
+    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
+    return geo.resize_H(W, _wh(s8), src_wh, _wh(t8), tgt_wh)
+
+
+def agreement(src: np.ndarray, tgt: np.ndarray, tgt_H_src, patch: int = PATCH, max_cells: int = MAX_PATCHES) -> float:
+    """How well ``tgt_H_src`` explains the pair, comparable between estimates: the mean NCC
+    (:func:`cell_agreement`, prefiltered) over one fixed set of cells, the target's most textured
+    (at most ``max_cells``, spread), whatever the estimate; a cell that the estimate maps outside the
+    source counts as 0. ``src``, ``tgt``: ``(h, w)`` float32 gray, the frame of ``tgt_H_src``."""
+    s, t = _prefilter(src), _prefilter(tgt)
+    cells = _cells(_texture(t, patch), patch, 0, _wh(t), _wh(s), None, max_cells)
+    return cell_agreement(s, t, tgt_H_src, cells + 0.5 * (patch - 1), patch)
 
 
 def cell_agreement(src: np.ndarray, tgt: np.ndarray, tgt_H_src, centres: np.ndarray, patch: int) -> float:

@@ -33,21 +33,24 @@ CONFIDENCES = ("none", "fast", "full")
 MAX_PASSES = 8
 
 
-def _ecc(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
+def _ecc(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
     from .refine import refine_ecc
 
     return refine_ecc(src_gray, tgt_gray, tgt_H_src, src_mask=src_mask)
 
 
-def _fullres(src_gray, tgt_gray, tgt_H_src, *, src_mask=None):
+def _fullres(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
     from .fullres import refine_or_restart
 
-    return refine_or_restart(src_gray, tgt_gray, tgt_H_src)  # things that moved are outliers: no mask needed
+    # Things that moved are outliers: no mask needed. The network is one of the retries' starts.
+    return refine_or_restart(src_gray, tgt_gray, tgt_H_src, network=network)
 
 
-#: Refinement modes: name -> ``f(src_gray, tgt_gray, tgt_H_src, *, src_mask=None) ->``
-#: :class:`ihn_cli.refine.RefineResult` or :class:`ihn_cli.fullres.FullresResult` (images ``(h, w)`` float32 gray at their own size; the
-#: mask an -mov model's, at the source's size, or None), or None for no refinement.
+#: Refinement modes: name -> ``f(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None) ->``
+#: :class:`ihn_cli.refine.RefineResult` or :class:`ihn_cli.fullres.FullresResult` (images ``(h, w)``
+#: float32 gray at their own size; the mask an -mov model's, at the source's size, or None;
+#: ``network(tgt_H_src) -> tgt_H_src or None`` one more network pass from an estimate, or None),
+#: or None for no refinement.
 #: A new mode is one line here; ``ihn align --refine`` and ``ihn compare``'s suffixes follow.
 REFINES = {
     "none": None,
