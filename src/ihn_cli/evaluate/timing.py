@@ -229,11 +229,12 @@ def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = N
 
 def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | None = None,
                       baseline: bool = True) -> dict:
-    """Time the full-resolution refinement (:func:`ihn_cli.fullres.refine_fullres`) on ``pairs``, and
-    SIFT+RANSAC on the same pairs, interleaved pair by pair (so that a busy machine slows both alike).
+    """Time the full-resolution refinement (:func:`ihn_cli.fullres.refine_or_restart`) on ``pairs``,
+    and SIFT+RANSAC on the same pairs, interleaved pair by pair (so that a busy machine slows both alike).
 
     The refinement starts from the network's answer (``aligner.align``, one pass, untimed) and is
-    timed on its own, gray conversion included, as ``Aligner.align(refine="fullres")`` runs it.
+    timed on its own, gray conversion included, as ``Aligner.align(refine="fullres")`` runs it: its
+    retries where the first answer is doubtful, their network passes included.
 
     Returns:
         a JSON-able dict: ``size`` ``[w, h]`` of the first pair, ``megapixels`` (its area / 1e6),
@@ -243,10 +244,22 @@ def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | 
     """
     import cv2
 
-    from ..fullres import refine_fullres
+    from .. import geometry as geo
+    from ..fullres import refine_or_restart
+    from ..refine import prewarp
 
     def gray(img):
         return cv2.cvtColor(np.ascontiguousarray(img, np.float32) / 255.0, cv2.COLOR_RGB2GRAY)
+
+    def refine(s, t, H):
+        def network(H_):  # one network pass from an estimate, as the aligner gives the refinement
+            try:
+                H_net = aligner.align(prewarp(s, H_, (t.shape[1], t.shape[0])), t, iters=iters, **_NET).tgt_H_src
+            except EstimateError:
+                return None
+            return geo.compose(H_net, H_)
+
+        return refine_or_restart(gray(s), gray(t), H, network=network)
 
     starts = []
     for s, t in zip(pairs.src, pairs.tgt):
@@ -257,13 +270,13 @@ def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | 
     items = list(zip(pairs.src, pairs.tgt, starts))
     for k in range(warmup):
         s, t, H = items[k % len(items)]
-        refine_fullres(gray(s), gray(t), H)
+        refine(s, t, H)
         if baseline:
             sift_ransac(s, t)
     lat, sl, kept, failures = [], [], 0, 0
     for s, t, H in items:
         t0 = time.perf_counter()
-        kept += refine_fullres(gray(s), gray(t), H).refined
+        kept += refine(s, t, H).refined
         lat.append((time.perf_counter() - t0) * 1000.0)
         if baseline:
             t0 = time.perf_counter()
