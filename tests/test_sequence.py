@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -167,7 +168,7 @@ def test_cli_sequence(frames_dir, tmp_path):
     assert [rec["frame"] for rec in recs] == [0, 2, 4] and [rec["previous"] for rec in recs] == [None, 0, 2]
     assert list(recs[1]) == ["frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
                              "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "refined",
-                             "refine_status", "elapsed_ms", "stabilized"]
+                             "refine_status", "elapsed_ms", "engine", "stabilized"]
     assert recs[0]["anchor"] is None and {rec["anchor"] for rec in recs[1:]} <= {"reference", "chain"}
     assert recs[1]["size"] == [FW, FH] and recs[1]["confidence"]["mode"] == "full"
     assert sorted(p.name for p in out.iterdir()) == ["000000.png", "000002.png", "000004.png"]
@@ -201,6 +202,8 @@ class BiasedLinks:
     """A stand-in for an Aligner whose every link is the truth moved by ``bias`` px in x (frame
     pixels): chaining those links drifts by ``bias`` px per link."""
 
+    engine = SimpleNamespace(name="biased")
+
     def __init__(self, truth_links, bias: float):
         self.truth, self.bias, self.calls = truth_links, bias, 0
 
@@ -216,12 +219,17 @@ class BiasedLinks:
         return out
 
 
+# Larger frames than above: the full-resolution refinement's fit needs some dozens of 16 px cells.
+AW, AH = 192, 160
+
+
 def write_frames(d, big_H_frames, seed=6, noise=0.0):
-    """One frame per ``big_H_frame`` cut from a texture (plus Gaussian noise), as PNG; returns ``prev_H_k``."""
-    big = texture(240, 360, seed=seed)
+    """One ``AW x AH`` frame per ``big_H_frame`` cut from a texture (plus Gaussian noise), as PNG;
+    returns ``prev_H_k``."""
+    big = texture(360, 600, seed=seed)
     rng = np.random.default_rng(seed)
     for k, H in enumerate(big_H_frames):
-        f = cv2.warpPerspective(big, H, (FW, FH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP).astype(np.float32)
+        f = cv2.warpPerspective(big, H, (AW, AH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP).astype(np.float32)
         f = np.clip(np.round(f + rng.normal(0, noise, f.shape)), 0, 255).astype(np.uint8)
         cv2.imwrite(str(d / f"f{k:03d}.png"), f[:, :, ::-1])
     return [None] + [geo.compose(np.linalg.inv(big_H_frames[k - 1]), big_H_frames[k]) for k in range(1, len(big_H_frames))]
@@ -230,19 +238,20 @@ def write_frames(d, big_H_frames, seed=6, noise=0.0):
 def chain_error(recs, big_H_frames):
     ref = recs[0]["reference"]
     return [geo.corner_error(np.array(r["H_to_reference"]), geo.compose(np.linalg.inv(big_H_frames[ref]),
-                                                                        big_H_frames[r["frame"]]), FH, FW)
+                                                                        big_H_frames[r["frame"]]), AH, AW)
             for r in recs]
 
 
-def test_fixed_camera_drift_stays_bounded_with_anchoring(tmp_path):
+@pytest.mark.parametrize("refine", sq.ANCHOR_REFINES)
+def test_fixed_camera_drift_stays_bounded_with_anchoring(tmp_path, refine):
     n = 12
     still = [np.array([[1, 0, 100], [0, 1, 80], [0, 0, 1.0]])] * n
     truth = write_frames(tmp_path, still, noise=2.0)
-    chained = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, anchor="chain", refine="ecc"))
+    chained = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, anchor="chain", refine=refine))
     e = chain_error(chained, still)
     assert e[-1] == pytest.approx(0.3 * (n - 1), rel=0.02)  # the links' errors add up
     assert {r["anchor"] for r in chained[1:]} == {"chain"} and chained[1]["anchor_status"] == "off"
-    recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="ecc"))
+    recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine=refine))
     assert max(chain_error(recs, still)) < 0.1
     assert recs[0]["anchor"] is None
     assert all(r["anchor"] == "reference" and r["anchor_frame"] == 0 and r["anchor_status"] == "ok" for r in recs[1:])
@@ -254,13 +263,15 @@ def test_fixed_camera_drift_stays_bounded_with_anchoring(tmp_path):
     np.testing.assert_allclose(plain[-1]["H_to_reference"], chained[-1]["H_to_reference"], atol=1e-12)
 
 
-def test_key_frames_take_over_when_the_reference_is_out_of_reach(tmp_path):
-    n = 14  # 9 px per frame: frame 6 onwards overlaps frame 0 by less than half
-    pans = [np.array([[1, 0, 60 + 9.0 * k], [0, 1, 80 + 1.0 * k], [0, 0, 1.0]]) for k in range(n)]
+@pytest.mark.parametrize("refine", sq.ANCHOR_REFINES)
+def test_key_frames_take_over_when_the_reference_is_out_of_reach(tmp_path, refine):
+    n = 14  # 18 px per frame: frame 6 onwards overlaps frame 0 by less than half
+    pans = [np.array([[1, 0, 60 + 18.0 * k], [0, 1, 80 + 1.0 * k], [0, 0, 1.0]]) for k in range(n)]
     truth = write_frames(tmp_path, pans)
-    recs = list(sq.run_sequence(BiasedLinks(truth, 0.2), tmp_path, refine="ecc"))
+    recs = list(sq.run_sequence(BiasedLinks(truth, 0.2), tmp_path, refine=refine))
     e = chain_error(recs, pans)
-    assert max(e) < 0.1, e  # chained, the last frame would be 2.6 px off
+    # Chained, the last frame would be 2.6 px off; each key frame passes its own error on.
+    assert max(e) < 0.25, e
     kinds = [r["anchor"] for r in recs[1:]]
     assert kinds[0] == "reference" and kinds[-1] == "keyframe" and "chain" not in kinds
     keys = [r["anchor_frame"] for r in recs[1:] if r["anchor"] == "keyframe"]
@@ -268,25 +279,27 @@ def test_key_frames_take_over_when_the_reference_is_out_of_reach(tmp_path):
                                                                               if r["anchor"] == "keyframe"]))
     for r in recs[1:]:  # every anchor overlapped the frame enough, as placed
         a_H_k = geo.compose(np.linalg.inv(recs[r["anchor_frame"]]["H_to_reference"]), r["H_to_reference"])
-        assert sq.overlap(a_H_k, (FW, FH), (FW, FH)) >= sq.MIN_ANCHOR_OVERLAP
+        assert sq.overlap(a_H_k, (AW, AH), (AW, AH)) >= sq.MIN_ANCHOR_OVERLAP
 
 
-def test_a_frame_that_does_not_match_stays_on_the_chain(tmp_path):
+@pytest.mark.parametrize("refine", sq.ANCHOR_REFINES)
+def test_a_frame_that_does_not_match_stays_on_the_chain(tmp_path, refine):
     n = 8
     still = [np.array([[1, 0, 100], [0, 1, 80], [0, 0, 1.0]])] * n
     truth = write_frames(tmp_path, still)
-    cv2.imwrite(str(tmp_path / "f004.png"), texture(FH, FW, seed=99))  # an unrelated frame
-    recs = list(sq.run_sequence(BiasedLinks(truth, 0.2), tmp_path, refine="ecc"))
+    cv2.imwrite(str(tmp_path / "f004.png"), texture(AH, AW, seed=99))  # an unrelated frame
+    recs = list(sq.run_sequence(BiasedLinks(truth, 0.2), tmp_path, refine=refine))
     assert recs[4]["anchor"] == "chain" and recs[4]["anchor_status"] in ("failed", "diverged", "worse")
     assert all(recs[k]["anchor"] == "reference" for k in (1, 2, 3, 5, 6, 7))
     assert max(chain_error(recs[5:], still)) < 0.1  # the frames after it are placed again
 
 
-def test_middle_reference_anchoring(tmp_path):
+@pytest.mark.parametrize("refine", sq.ANCHOR_REFINES)
+def test_middle_reference_anchoring(tmp_path, refine):
     n = 9
     pans = [np.array([[1, 0, 100 + 3.0 * k], [0, 1, 80 - 1.0 * k], [0, 0, 1.0]]) for k in range(n)]
     truth = write_frames(tmp_path, pans)
-    recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, reference="middle", refine="ecc"))
+    recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, reference="middle", refine=refine))
     assert recs[n // 2]["anchor"] is None and recs[0]["reference"] == n // 2
     assert all(r["anchor"] == "reference" for k, r in enumerate(recs) if k != n // 2)
     assert max(chain_error(recs, pans)) < 0.1

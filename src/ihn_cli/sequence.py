@@ -16,11 +16,14 @@ not of ``k`` links. With reference ``first``, a frame that overlaps the referenc
 refined against the latest *key frame* instead (a frame already placed; ``ref_H_k =
 ref_H_key @ key_H_k``); a frame becomes the key frame once it overlaps the previous key frame (or
 the reference) less than :data:`KEYFRAME_OVERLAP`. When no anchor overlaps enough, or the
-refinement fails, diverges or lowers the photometric agreement (:func:`ihn_cli.refine.refine_ecc`'s
-guard), the frame keeps the chain's prediction. Each record says which (``anchor``:
-``reference``, ``keyframe`` or ``chain``). The anchoring refinement is ECC at the frames' own
-resolution (capped as in :mod:`ihn_cli.refine`; with an -mov model, the link's mask of moving
-objects in the frame); it needs a refinement, so with ``refine="none"`` (or ``anchor="chain"``)
+refinement fails, diverges or lowers the photometric agreement (the refinement's guard), the
+frame keeps the chain's prediction. Each record says which (``anchor``: ``reference``,
+``keyframe`` or ``chain``). The anchoring refinement is the links' own kind (:data:`ANCHOR_REFINES`):
+with ``fullres`` (the default pipeline's) :func:`ihn_cli.fullres.refine_fullres`, whose robust fit
+leaves out the cells on moving objects; with ``ecc``, ECC at the frames' own resolution, one
+level (capped as in :mod:`ihn_cli.refine`; with an -mov model, the link's mask of moving objects
+in the frame). Either may move a corner at most :data:`ANCHOR_MAX_SHIFT_MODEL_PX` from the
+prediction. Anchoring needs a refinement, so with ``refine="none"`` (or ``anchor="chain"``)
 every frame is chained.
 
 Each processed frame gives one record (a JSON-able dict, see :func:`run_sequence`); with a
@@ -47,7 +50,7 @@ import numpy as np
 from . import geometry as geo
 from .errors import IHNError, InputError, OutputError
 
-__all__ = ["VIDEO_EXTS", "REFERENCES", "ANCHORS", "MIN_ANCHOR_OVERLAP", "KEYFRAME_OVERLAP", "ANCHOR_MAX_SHIFT_MODEL_PX",
+__all__ = ["VIDEO_EXTS", "REFERENCES", "ANCHORS", "ANCHOR_REFINES", "MIN_ANCHOR_OVERLAP", "KEYFRAME_OVERLAP", "ANCHOR_MAX_SHIFT_MODEL_PX",
            "ANCHOR_NCC_TOLERANCE", "Frame", "check_sequence", "read_frames", "chain_to_reference", "overlap", "Anchors",
            "prepare_output_dir", "run_sequence"]
 
@@ -56,6 +59,8 @@ REFERENCES = ("first", "middle")
 #: ``keyframes``: refine each frame against the reference (or a key frame) where they overlap;
 #: ``chain``: the product of the links only.
 ANCHORS = ("keyframes", "chain")
+#: The refinements that can anchor a frame (the links' ``refine``; ``none`` chains every frame).
+ANCHOR_REFINES = ("fullres", "ecc")
 #: A frame is refined against an anchor frame when it covers at least this share of the anchor's area.
 MIN_ANCHOR_OVERLAP = 0.5
 #: A placed frame covering less than this share of the latest key frame (or the reference) becomes the key frame.
@@ -63,7 +68,7 @@ KEYFRAME_OVERLAP = 0.8
 #: The anchoring refinement may move a corner at most this far from the chain's prediction, px of a
 #: 128 px frame (scaled to the anchor's long side): the prediction is off by about one link's error.
 ANCHOR_MAX_SHIFT_MODEL_PX = 2.0
-#: The anchoring refinement is kept unless it lowers the ncc by more than this: from a start a
+#: The ECC anchoring refinement is kept unless it lowers the ncc by more than this: from a start a
 #: fraction of a pixel off, the ncc over the whole overlap (moving objects included) is no guide
 #: (it can be higher 0.2 px off than at the truth), while a wrong optimum costs far more.
 ANCHOR_NCC_TOLERANCE = 2e-3
@@ -190,15 +195,33 @@ class Anchors:
     Args:
         reference: the reference frame.
         keyframes: whether key frames are made (else only the reference is an anchor).
+        refine: the anchoring refinement, one of :data:`ANCHOR_REFINES`.
     """
 
-    def __init__(self, reference: Frame, keyframes: bool = True):
+    def __init__(self, reference: Frame, keyframes: bool = True, refine: str = "fullres"):
         from .photometric import gray_float
 
+        if refine not in ANCHOR_REFINES:
+            raise InputError(f"cannot anchor with refine {refine!r}", hint="use " + ", ".join(ANCHOR_REFINES))
         self._gray = lambda img: gray_float(img)[0]  # noqa: E731
         self.reference = _Anchor(reference.index, self._gray(reference.image), np.eye(3))
         self.key: _Anchor | None = None
         self.keyframes = keyframes
+        self.refine = refine
+
+    def _refine(self, gray, anchor: _Anchor, a_H_k, src_mask):
+        """The anchoring refinement of ``a_H_k`` (frame -> anchor pixels): a RefineResult."""
+        max_shift_px = ANCHOR_MAX_SHIFT_MODEL_PX * max(anchor.wh) / 128.0
+        if self.refine == "fullres":
+            from .fullres import refine_fullres
+
+            return refine_fullres(gray, anchor.gray, a_H_k, max_shift_px=max_shift_px)
+        from .refine import MAX_SIDE, refine_ecc
+
+        # The prediction is about a link's error off: one level at the working size (coarser
+        # levels would only lose precision).
+        return refine_ecc(gray, anchor.gray, a_H_k, src_mask=src_mask, min_level_side=MAX_SIDE,
+                          max_shift_px=max_shift_px, ncc_tolerance=ANCHOR_NCC_TOLERANCE)
 
     def place(self, frame: Frame, ref_H_pred, src_mask=None) -> tuple[np.ndarray, dict]:
         """``(ref_H_k, info)`` for ``frame`` from the chain's prediction ``ref_H_pred`` (``(3, 3)``).
@@ -207,8 +230,6 @@ class Anchors:
         "anchor_status": ...}``: ``ok`` when refined against an anchor, else why not (``overlap``:
         no anchor overlaps enough; or the refinement's ``failed``, ``diverged``, ``worse``).
         """
-        from .refine import MAX_SIDE, refine_ecc
-
         gray = self._gray(frame.image)
         k_wh = (int(gray.shape[1]), int(gray.shape[0]))
         ref_H_pred = geo.normalize(np.asarray(ref_H_pred, np.float64))
@@ -218,11 +239,7 @@ class Anchors:
             a_H_k = geo.compose(geo.invert(a.ref_H), ref_H_pred)
             if overlap(a_H_k, k_wh, a.wh) < MIN_ANCHOR_OVERLAP:
                 continue
-            # The prediction is about a link's error off: one level at the working size (coarser
-            # levels would only lose precision).
-            r = refine_ecc(gray, a.gray, a_H_k, src_mask=src_mask, min_level_side=MAX_SIDE,
-                           max_shift_px=ANCHOR_MAX_SHIFT_MODEL_PX * max(a.wh) / 128.0,
-                           ncc_tolerance=ANCHOR_NCC_TOLERANCE)
+            r = self._refine(gray, a, a_H_k, src_mask)
             if r.refined:
                 ref_H = geo.compose(a.ref_H, r.tgt_H_src)
                 info = {"anchor": "reference" if a is self.reference else "keyframe", "anchor_frame": a.index,
@@ -271,7 +288,8 @@ _NO_ANCHOR = {"anchor": None, "anchor_frame": None, "anchor_status": None}  # th
 _CHAINED = {"anchor": "chain", "anchor_frame": None, "anchor_status": "off"}  # anchoring not asked for
 
 
-def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, error, anchor: dict) -> dict:
+def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, error, anchor: dict,
+            engine: str) -> dict:
     h, w = frame.image.shape[:2]
     rec = {
         "frame": frame.index,
@@ -287,6 +305,7 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
         "refined": None,
         "refine_status": None,
         "elapsed_ms": None,
+        "engine": engine,
         "stabilized": None,
     }
     if result is not None:
@@ -316,8 +335,8 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
     Yields:
         ``{"frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
         "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "refined",
-        "refine_status", "elapsed_ms", "stabilized"}`` (plus ``"error"`` for a failed link), in
-        frame order. The reference frame's ``H_to_reference`` is the identity; the first frame has
+        "refine_status", "elapsed_ms", "engine", "stabilized"}`` (plus ``"error"`` for a failed link),
+        in frame order. ``engine`` is what runs the network (``torch`` or ``onnx``, every frame's). The reference frame's ``H_to_reference`` is the identity; the first frame has
         no previous one (null fields). ``confidence``, ``refined`` and ``refine_status`` are the
         link's; ``anchor`` says how ``H_to_reference`` was found (null for the reference frame).
     """
@@ -327,7 +346,10 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
         raise InputError(f"unknown anchor {anchor!r}", hint="use " + ", ".join(ANCHORS))
     # The refinement the links get: the one asked for, else the aligner's own.
     refine = align_kw.get("refine") or getattr(getattr(aligner, "pipeline", None), "refine", "none")
-    anchoring = anchor == "keyframes" and refine != "none"
+    # The anchoring refinement: the links' own where it is one of ANCHOR_REFINES (None: chain only).
+    anchoring = None
+    if anchor == "keyframes" and refine != "none":
+        anchoring = refine if refine in ANCHOR_REFINES else ANCHOR_REFINES[0]
     every = _check_every(every)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise InputError("batch_size must be >= 1")
@@ -345,24 +367,25 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
     chain = chain_to_reference(prev_Hs, ref)
     infos = [dict(_NO_ANCHOR) if k == ref else dict(_CHAINED) for k in range(len(links))]
     if anchoring:
-        chain, infos = _anchor_middle(path, every, ref, prev_Hs, chain)
+        chain, infos = _anchor_middle(path, every, ref, prev_Hs, chain, anchoring)
     ref_frame = links[ref][0]
     ref_wh = (ref_frame.image.shape[1], ref_frame.image.shape[0])
     records = []
     for k, (frame, prev_index, prev_H, result, error) in enumerate(links):
-        records.append(_record(frame, ref_frame.index, prev_index, chain[k], prev_H, result, error, infos[k]))
+        records.append(_record(frame, ref_frame.index, prev_index, chain[k], prev_H, result, error, infos[k],
+                               aligner.engine.name))
     if out_dir is not None:
         for k, frame in enumerate(read_frames(path, every)):
             records[k]["stabilized"] = _stabilize(frame, chain[k], ref_wh, out_dir)
     yield from records
 
 
-def _anchor_middle(path, every, ref: int, prev_Hs: list, chain: list) -> tuple[list, list]:
+def _anchor_middle(path, every, ref: int, prev_Hs: list, chain: list, refine: str) -> tuple[list, list]:
     """Reference ``middle``: each frame refined against the reference from the chain's prediction
     (no key frames); a frame left on the chain is then chained from its neighbour towards the
     reference, anchored or not. Returns ``(ref_H per frame, anchor info per frame)``."""
     reference = next(f for k, f in enumerate(read_frames(path, every)) if k == ref)
-    anchors = Anchors(reference, keyframes=False)
+    anchors = Anchors(reference, keyframes=False, refine=refine)
     out, infos = list(chain), [dict(_NO_ANCHOR) for _ in chain]
     for k, frame in enumerate(read_frames(path, every)):
         if k != ref:
@@ -414,7 +437,7 @@ def _aligned(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
         prev = chunk[-1]
 
 
-def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: bool) -> Iterator[dict]:
+def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: str | None) -> Iterator[dict]:
     ref_H = anchors = None
     ref_index = ref_wh = None
     for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw):
@@ -422,7 +445,7 @@ def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: b
         if ref_H is None:  # the reference itself
             ref_H, ref_index = np.eye(3), frame.index
             ref_wh = (frame.image.shape[1], frame.image.shape[0])
-            anchors = Anchors(frame) if anchoring else None
+            anchors = Anchors(frame, refine=anchoring) if anchoring else None
         else:
             # A failed link (None) predicts no motion; anchoring may still place the frame.
             ref_H = geo.compose(ref_H, prev_H if prev_H is not None else np.eye(3))
@@ -430,7 +453,7 @@ def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: b
                 ref_H, info = anchors.place(frame, ref_H, None if result is None else result.mask)
             else:
                 info = dict(_CHAINED)
-        rec = _record(frame, ref_index, prev_index, ref_H, prev_H, result, error, info)
+        rec = _record(frame, ref_index, prev_index, ref_H, prev_H, result, error, info, aligner.engine.name)
         if out_dir is not None:
             rec["stabilized"] = _stabilize(frame, ref_H, ref_wh, out_dir)
         yield rec
