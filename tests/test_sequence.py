@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
 from types import SimpleNamespace
 
 import cv2
@@ -19,6 +22,7 @@ from ihn_cli.api import Aligner
 from ihn_cli.errors import InputError, OutputError
 from ihn_cli.model import PRESETS
 from ihn_cli.pipeline import NETWORK
+from ihn_cli.weights import resolve_onnx
 from test_refine import texture
 
 FW, FH = 96, 80  # frame size
@@ -192,6 +196,35 @@ def test_cli_sequence(frames_dir, tmp_path):
     assert r.exit_code == 3 and r.stderr == f"Error: sequence not found: '{tmp_path / 'missing'}'\n"
     r = ihn(["align", "--sequence", frames_dir, "--stabilized", tmp_path / "no" / "dir", "--weights", w])
     assert r.exit_code == 4 and "does not exist" in r.stderr
+
+
+def test_cli_sequence_records_say_the_engine(frames_dir, tmp_path):
+    w = str(tmp_path / "tiny.pt")
+    make_weights(w, "ihn-1s", name="tiny-1s")
+    quick = ["--every", 2, "--refine", "none", "--confidence", "none"]
+    r = ihn(["align", "--sequence", frames_dir, "--weights", w, "--iters", 2, *quick])
+    assert r.exit_code == 0, r.stderr
+    assert [json.loads(line)["engine"] for line in r.stdout.splitlines()] == ["torch"] * 3  # a weights file
+    r = ihn(["align", "--sequence", frames_dir, "--weights", w, "--engine", "onnx", *quick])
+    assert (r.exit_code, r.stdout) == (6, "")
+    assert r.stderr == "Error: --engine onnx needs an ONNX graph (export one with `ihn export --weights FILE`)\n"
+    # The onnx engine's records: test_sequence_on_the_onnx_engine_never_imports_torch.
+
+
+@pytest.mark.slow
+def test_sequence_on_the_onnx_engine_never_imports_torch(frames_dir):
+    if resolve_onnx("ihn-1s") is None:
+        pytest.skip("no shipped ONNX graph for ihn-1s")
+    code = ("import sys; from ihn_cli.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
+            "sys.stderr.write('TORCH=%s EXIT=%s' % ('torch' in sys.modules, code))")
+    r = subprocess.run([sys.executable, "-c", code, "align", "--sequence", str(frames_dir), "--every", "2",
+                        "--engine", "onnx"], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, CUDA_VISIBLE_DEVICES=""))
+    assert r.stderr.endswith("TORCH=False EXIT=0"), r.stderr
+    recs = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [rec["engine"] for rec in recs] == ["onnx"] * 3
+    assert recs[0]["anchor"] is None and {rec["anchor"] for rec in recs[1:]} <= {"reference", "chain"}
 
 
 # ----------------------------------------------------------------------------------------------
