@@ -296,6 +296,26 @@ def test_fixed_camera_drift_stays_bounded_with_anchoring(tmp_path, refine):
     np.testing.assert_allclose(plain[-1]["H_to_reference"], chained[-1]["H_to_reference"], atol=1e-12)
 
 
+def test_anchoring_keeps_a_refinement_that_lowers_the_agreement_a_little(tmp_path, monkeypatch):
+    # Under noise and JPEG blocks the agreement can peak a fraction of a pixel off the truth;
+    # here it peaks where the biased links point, 0.3 px off.
+    import ihn_cli.fullres as fr
+
+    n = 6
+    still = [np.array([[1, 0, 100], [0, 1, 80], [0, 0, 1.0]])] * n
+    truth = write_frames(tmp_path, still, noise=2.0)
+    peak = np.array([[1, 0, 0.3], [0, 1, 0], [0, 0, 1.0]])
+    monkeypatch.setattr(fr, "cell_agreement",
+                        lambda src, tgt, tgt_H_src, centres, patch: 1.0 - 1e-3 * geo.corner_error(
+                            np.asarray(tgt_H_src), peak, AH, AW))
+    recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))
+    assert [(r["anchor"], r["anchor_status"]) for r in recs[1:]] == [("reference", "ok")] * (n - 1)
+    assert max(chain_error(recs, still)) < 0.1
+    monkeypatch.setattr(sq, "ANCHOR_NCC_TOLERANCE", 0.0)
+    recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))
+    assert (recs[1]["anchor"], recs[1]["anchor_status"]) == ("chain", "worse")
+
+
 @pytest.mark.parametrize("refine", sq.ANCHOR_REFINES)
 def test_key_frames_take_over_when_the_reference_is_out_of_reach(tmp_path, refine):
     n = 14  # 18 px per frame: frame 6 onwards overlaps frame 0 by less than half

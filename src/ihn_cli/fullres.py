@@ -308,7 +308,7 @@ def _prefilter(g: np.ndarray) -> np.ndarray:
 
 def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,
                    max_patches: int | None = None, max_shift_px: float | None = None,
-                   start_error_px: float | None = None) -> FullresResult:
+                   start_error_px: float | None = None, ncc_tolerance: float = 0.0) -> FullresResult:
     """Refine ``tgt_H_src`` at the images' own resolution (see the module's docstring), with a guard.
 
     Args:
@@ -321,6 +321,8 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             scaled from 128 to the target's long side.
         start_error_px: the start's expected worst corner error, px of the network's 128 frame,
             which the coarsest level's search covers; None = :data:`START_ERROR_MODEL_PX`.
+        ncc_tolerance: the guard keeps the start only when the cell agreement goes down by more
+            than this (0 = any drop).
     Returns:
         a :class:`FullresResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
     """
@@ -418,7 +420,7 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
     s, t = pyramid[1.0]
     to_work = lambda H_: geo.resize_H(H_, src_wh, _wh(s), tgt_wh, _wh(t))  # noqa: E731
     before, after = (cell_agreement(s, t, to_work(H_), support, patch) for H_ in (H0, H))
-    if after < before:
+    if after < before - ncc_tolerance:
         return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})",
                     ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
     return done(H, True, "ok", f"cell ncc {before:.4f} -> {after:.4f}, {stats['inliers']} of {stats['patches']} "

@@ -15,16 +15,17 @@ the frame placed by the prediction), so that ``ref_H_k`` carries the error of on
 not of ``k`` links. With reference ``first``, a frame that overlaps the reference too little is
 refined against the latest *key frame* instead (a frame already placed; ``ref_H_k =
 ref_H_key @ key_H_k``); a frame becomes the key frame once it overlaps the previous key frame (or
-the reference) less than :data:`KEYFRAME_OVERLAP`. When no anchor overlaps enough, or the
-refinement fails, diverges or lowers the photometric agreement (the refinement's guard), the
-frame keeps the chain's prediction. Each record says which (``anchor``: ``reference``,
-``keyframe`` or ``chain``). The anchoring refinement is the links' own kind (:data:`ANCHOR_REFINES`):
-with ``fullres`` (the default pipeline's) :func:`ihn_cli.fullres.refine_fullres`, whose robust fit
-leaves out the cells on moving objects; with ``ecc``, ECC at the frames' own resolution, one
-level (capped as in :mod:`ihn_cli.refine`; with an -mov model, the link's mask of moving objects
-in the frame). Either may move a corner at most :data:`ANCHOR_MAX_SHIFT_MODEL_PX` from the
-prediction. Anchoring needs a refinement, so with ``refine="none"`` (or ``anchor="chain"``)
-every frame is chained.
+the reference) less than :data:`KEYFRAME_OVERLAP`.
+
+The anchoring refinement is the links' own kind (:data:`ANCHOR_REFINES`): with ``fullres`` (the
+default pipeline's) :func:`ihn_cli.fullres.refine_fullres`, whose robust fit leaves out the cells
+on moving objects; with ``ecc``, ECC at the frames' own resolution, one level (capped as in
+:mod:`ihn_cli.refine`; with an -mov model, the link's mask of moving objects in the frame). It
+may move a corner at most :data:`ANCHOR_MAX_SHIFT_MODEL_PX` from the prediction. When no anchor
+overlaps enough, or the refinement fails, diverges or lowers the photometric agreement by more
+than :data:`ANCHOR_NCC_TOLERANCE`, the frame keeps the chain's prediction. Each record says which
+(``anchor``: ``reference``, ``keyframe`` or ``chain``). Anchoring needs a refinement, so with
+``refine="none"`` (or ``anchor="chain"``) every frame is chained.
 
 Each processed frame gives one record (a JSON-able dict, see :func:`run_sequence`); with a
 stabilised-output folder, each frame is also warped into the reference frame's pixels
@@ -68,9 +69,10 @@ KEYFRAME_OVERLAP = 0.8
 #: The anchoring refinement may move a corner at most this far from the chain's prediction, px of a
 #: 128 px frame (scaled to the anchor's long side): the prediction is off by about one link's error.
 ANCHOR_MAX_SHIFT_MODEL_PX = 2.0
-#: The ECC anchoring refinement is kept unless it lowers the ncc by more than this: from a start a
-#: fraction of a pixel off, the ncc over the whole overlap (moving objects included) is no guide
-#: (it can be higher 0.2 px off than at the truth), while a wrong optimum costs far more.
+#: The anchoring refinement is kept unless it lowers the agreement by more than this: from a start
+#: a fraction of a pixel off, the agreement is no guide (under noise and JPEG blocks it can be
+#: higher 0.2 px off than at the truth: interpolating between pixels smooths them), while a wrong
+#: optimum costs far more.
 ANCHOR_NCC_TOLERANCE = 2e-3
 
 
@@ -215,7 +217,8 @@ class Anchors:
         if self.refine == "fullres":
             from .fullres import refine_fullres
 
-            return refine_fullres(gray, anchor.gray, a_H_k, max_shift_px=max_shift_px)
+            return refine_fullres(gray, anchor.gray, a_H_k, max_shift_px=max_shift_px,
+                                  ncc_tolerance=ANCHOR_NCC_TOLERANCE)
         from .refine import MAX_SIDE, refine_ecc
 
         # The prediction is about a link's error off: one level at the working size (coarser
