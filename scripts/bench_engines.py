@@ -1,9 +1,10 @@
 """The onnx and torch engines side by side on this CPU, interleaved (the machine may be shared).
 
     python scripts/bench_engines.py [--rounds N] [--models ihn-1s,ihn-2s] [--process-runs N] [--threads T]
+                                    [--precision auto|fp32|bf16]
 
 Prints, for each model and batch size (1 and 16), the network's steady-state time per pair on each
-engine at its best precision here (torch: --precision auto, onnx: fp32), medians over
+engine (torch at ``--precision``, by default auto, its best here; onnx in fp32), medians over
 interleaved rounds and their ratio; the GFLOP per pair (convolutions and matrix products, counted
 by torch's FlopCounterMode) and the fraction of the compute floor each engine reaches (GFLOP per
 pair / time per pair / the throughput of a 64-channel 3x3 convolution on 64x64 maps measured in
@@ -75,7 +76,7 @@ def gflop_per_pair(name: str) -> float:
     return fc.get_total_flops() / 1e9
 
 
-def steady(models, batches, rounds: int, threads: int | None) -> None:
+def steady(models, batches, rounds: int, threads: int | None, precision: str = "auto") -> None:
     from ihn_cli.api import Aligner
 
     if threads:
@@ -88,7 +89,7 @@ def steady(models, batches, rounds: int, threads: int | None) -> None:
 
     for name in models:
         gflop = gflop_per_pair(name)
-        engines = {"torch": Aligner.from_pretrained(name, engine="torch", device="cpu"),
+        engines = {"torch": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=precision),
                    "onnx": Aligner.from_pretrained(name, engine="onnx")}
         rng = np.random.default_rng(0)
         for B in batches:
@@ -144,12 +145,14 @@ def main() -> None:
     ap.add_argument("--batches", default="1,16")
     ap.add_argument("--process-runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="threads of both engines (default: their own)")
+    ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"), help="the torch engine's")
     args = ap.parse_args()
     print(cpu_line(), flush=True)
     if args.process_runs:
         whole_process(args.process_runs)
     if args.rounds:
-        steady(args.models.split(","), [int(b) for b in args.batches.split(",")], args.rounds, args.threads)
+        steady(args.models.split(","), [int(b) for b in args.batches.split(",")], args.rounds, args.threads,
+               args.precision)
 
 
 if __name__ == "__main__":

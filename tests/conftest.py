@@ -1,6 +1,7 @@
 """Shared fixtures."""
 
 import atexit
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -31,6 +32,12 @@ _BEFORE = {p.name for p in ROOT.iterdir()}
 _HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="ihn-hypothesis-")
 atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, ignore_errors=True)
 hypothesis.configuration.set_hypothesis_home_dir(_HYPOTHESIS_HOME)
+
+# The onnx engine keeps graphs optimised for this machine (ihn_cli.ort_cache): in a temporary
+# folder too (subprocesses inherit it), removed at exit.
+_ORT_CACHE = tempfile.mkdtemp(prefix="ihn-ort-cache-")
+atexit.register(shutil.rmtree, _ORT_CACHE, ignore_errors=True)
+os.environ["IHN_CACHE_DIR"] = _ORT_CACHE
 
 
 @pytest.fixture(autouse=True, scope="session")

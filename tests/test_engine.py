@@ -130,3 +130,37 @@ def test_each_shipped_graph_equals_its_weights(name):
         assert np.abs(a.corners - b.corners).max() < 0.01  # px, in the 128 x 128 pairs
         if b.mask is not None:
             assert np.abs(a.mask - b.mask).max() < 0.01
+
+
+def test_the_graph_optimised_for_this_machine_is_kept_and_gives_the_same_answers(tmp_path, monkeypatch):
+    path, onnx_entry = _shipped("ihn-1s")
+    rng = np.random.default_rng(3)
+    src = rng.random((2, 3, 128, 128), dtype=np.float32)
+    tgt = np.roll(src, 3, axis=3)
+    monkeypatch.setenv("IHN_CACHE_DIR", "")
+    plain = eng.OnnxEngine(path, expected_sha256=onnx_entry["sha256"])
+    assert plain.graph_from == "optimised"
+    H, _ = plain.run(src, tgt, 6, 1)
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("IHN_CACHE_DIR", str(cache))
+    seen = []
+    for _ in range(2):
+        e = eng.OnnxEngine(path, expected_sha256=onnx_entry["sha256"])
+        seen.append(e.graph_from)
+        assert np.array_equal(e.run(src, tgt, 6, 1)[0], H)  # the same graph: bit for bit
+        assert e.meta["ihn_name"] == "ihn-1s"
+    assert seen == ["saved", "cached"]
+    [kept] = cache.iterdir()  # no temporary file left beside it
+    assert kept.name.startswith(onnx_entry["sha256"][:32]) and kept.suffix == ".onnx"
+    kept.write_bytes(b"not a graph")  # a damaged cached file is optimised again and replaced
+    e = eng.OnnxEngine(path)
+    assert e.graph_from == "saved" and np.array_equal(e.run(src, tgt, 6, 1)[0], H)
+    assert [p.name for p in cache.iterdir()] == [kept.name] and kept.stat().st_size > 1000
+
+
+def test_an_unwritable_cache_only_costs_the_optimisation(tmp_path, monkeypatch):
+    path, _ = _shipped("ihn-1s")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("IHN_CACHE_DIR", str(blocker / "cache"))  # under a file: cannot be made
+    assert eng.OnnxEngine(path).graph_from == "optimised"

@@ -118,8 +118,10 @@ class OnnxEngine:
         expected_sha256: if given, the file's sha256 must equal it.
         threads: onnxruntime's intra-op threads (None: :func:`set_onnx_threads`'s, else onnxruntime's
             default, one per physical core).
+    ``graph_from`` says whether the session opened the graph already optimised for this machine
+    (``cached``) or optimised it now (``saved`` in the cache, or ``optimised``): see :mod:`ihn_cli.ort_cache`.
     Raises:
-        ModelError: onnxruntime is missing, or the file is not an ihn-cli export.
+        ModelError: onnxruntime is missing, the file cannot be read, or it is not an ihn-cli export.
         WeightsError: the file's sha256 is not the expected one.
     """
 
@@ -133,25 +135,28 @@ class OnnxEngine:
             import onnxruntime as ort
         except ImportError:
             raise ModelError("the onnx engine needs onnxruntime", hint="pip install onnxruntime") from None
-        from .export import checked_metadata
         from .errors import WeightsError
+        from .export import checked_metadata
+        from .ort_cache import open_session
         from .weights import sha256_file
 
         self.path = Path(path)
-        if expected_sha256 is not None:
+        try:
             digest = sha256_file(self.path)
-            if digest != expected_sha256:
-                raise WeightsError(f"'{self.path}' does not match the registry's sha256",
-                                   hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
+        except OSError as e:
+            raise ModelError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
+        if expected_sha256 is not None and digest != expected_sha256:
+            raise WeightsError(f"'{self.path}' does not match the registry's sha256",
+                               hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
         so = ort.SessionOptions()
         self.threads = threads if threads is not None else _onnx_threads
         if self.threads:
             so.intra_op_num_threads = int(self.threads)
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # No busy-waiting between calls: the steps around the network (OpenCV) need those cores.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
-            self.ort = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+            # The graph optimised for this CPU once, then reused (ort_cache): most of a session's start-up.
+            self.ort, self.graph_from = open_session(ort, self.path, digest, so, ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise ModelError(f"cannot load ONNX file '{self.path}': {first}") from None

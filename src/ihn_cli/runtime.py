@@ -9,7 +9,6 @@ the process keeps its peak memory until it exits, which suits a command-line run
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
@@ -28,8 +27,9 @@ def keep_freed_memory(limit_bytes: int = 256 << 20) -> bool:
     if not sys.platform.startswith("linux"):
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
+        # The symbols already loaded into the process (libc's among them): find_library would run
+        # ldconfig in a subprocess at every start.
+        mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # musl and others have no mallopt
         return False
     ok = mallopt(_M_MMAP_THRESHOLD, int(limit_bytes)) == 1 and mallopt(_M_TRIM_THRESHOLD, int(limit_bytes)) == 1

@@ -1,0 +1,100 @@
+"""onnxruntime sessions that optimise a graph once per machine and reuse the result.
+
+Most of opening a session is onnxruntime's graph optimisation (constant folding, operator fusion,
+the convolutions' blocked NCHWc layout). Its result depends on the CPU (the NCHWc block is the
+vector width) and on onnxruntime's version, so it cannot ship with the package. Instead the first
+session on a machine saves its optimised graph in the cache folder, and later sessions open that
+file with optimisation off: the same graph, so the same answers (bit for bit, tested), at about a
+third of the start-up.
+
+The cache folder: ``$IHN_CACHE_DIR``; else ``$XDG_CACHE_HOME/ihn-cli``; else ``~/.cache/ihn-cli``.
+``IHN_CACHE_DIR`` set empty turns the cache off. A folder that cannot be written, or a cached file
+that no longer opens, only costs the optimisation again.
+
+This module does not import torch; onnxruntime is imported by the caller.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import platform
+import tempfile
+from pathlib import Path
+
+__all__ = ["cache_dir", "cached_name", "open_session"]
+
+
+def cache_dir() -> Path | None:
+    """The folder for optimised graphs, or None where the cache is off (``IHN_CACHE_DIR=""``)."""
+    env = os.environ.get("IHN_CACHE_DIR")
+    if env is not None:
+        return Path(env).expanduser() if env else None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ihn-cli"
+
+
+def _machine_tag() -> str:
+    """A short digest of what the optimised graph depends on here: the architecture and the CPU's
+    feature flags (Linux), else the processor's name."""
+    ident = platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags") or line.startswith("Features"):  # x86 / ARM
+                    ident += " " + " ".join(sorted(line.partition(":")[2].split()))
+                    break
+    except OSError:
+        ident += " " + platform.processor()
+    return hashlib.sha256(ident.encode()).hexdigest()[:12]
+
+
+def cached_name(source_sha256: str, ort_version: str) -> str:
+    """The cached file's name for a graph (by its sha256) under this onnxruntime and CPU."""
+    return f"{source_sha256[:32]}-ort{ort_version}-{_machine_tag()}.onnx"
+
+
+def open_session(ort, path: Path, source_sha256: str, options, providers):
+    """``(session, how)``: an ``ort.InferenceSession`` of the graph at ``path`` (sha256
+    ``source_sha256``) with ``options`` (whose graph optimisation level this sets), ``how`` one of
+    ``cached`` (the optimised file was here), ``saved`` (optimised now and kept) or ``optimised``
+    (optimised now, not kept: no cache). onnxruntime's exceptions propagate."""
+    folder = cache_dir()
+    target = None if folder is None else folder / cached_name(source_sha256, ort.__version__)
+    if target is not None and target.is_file():
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        try:
+            return ort.InferenceSession(str(target), options, providers=providers), "cached"
+        except Exception:  # a damaged cached file: optimise the source again below
+            with contextlib.suppress(OSError):
+                target.unlink()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    tmp = None
+    if target is not None:
+        with contextlib.suppress(OSError):
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+            os.close(fd)
+            options.optimized_model_filepath = tmp
+            # onnxruntime warns that a graph saved with the NCHWc layout is specific to this machine:
+            # which is what the file name says.
+            options.log_severity_level = 3
+    try:
+        session = ort.InferenceSession(str(path), options, providers=providers)
+    except BaseException:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        raise
+    if tmp is None:
+        return session, "optimised"
+    try:
+        if os.path.getsize(tmp) == 0:
+            raise OSError("onnxruntime wrote no optimised graph")
+        os.replace(tmp, target)
+        return session, "saved"
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        return session, "optimised"
