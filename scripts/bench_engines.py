@@ -1,23 +1,27 @@
 """The onnx and torch engines side by side on this CPU, interleaved (the machine may be shared).
 
     python scripts/bench_engines.py [--rounds N] [--models ihn-1s,ihn-2s] [--process-runs N] [--threads T]
-                                    [--precision auto|fp32|bf16]
+                                    [--precision auto|fp32|bf16] [--batch-pairs N [--batch-runs R]]
 
 Prints, for each model and batch size (1 and 16), the network's steady-state time per pair on each
 engine (torch at ``--precision``, by default auto, its best here; onnx in fp32), medians over
 interleaved rounds and their ratio; the GFLOP per pair (convolutions and matrix products, counted
 by torch's FlopCounterMode) and the fraction of the compute floor each engine reaches (GFLOP per
 pair / time per pair / the throughput of a 64-channel 3x3 convolution on 64x64 maps measured in
-the same run, in that engine's precision on torch); and the whole-process time of `ihn align` on
-the example pair with each engine (subprocesses, alternated). The CPU's model name and its
-bf16/AVX-512/AMX flags come first. With ``--threads 1`` each engine also reports its CPU time per
-pair (the process's, which at one thread is the work itself and little affected by other processes
-on a shared machine).
+the same run, in that engine's precision on torch); SIFT+RANSAC's time per pair on the same pairs
+(128x128 crops of the example photograph, the paper's protocol), in the same rounds; and the
+whole-process time of `ihn align` on the example pair with each engine (subprocesses,
+alternated); with ``--batch-pairs N``, ``ihn align --batch`` over N pairs of 320x240 JPEGs (the
+example photograph and its copy under a random homography, corners moved by up to 24 px) with
+each engine, alternated, in seconds per pair. The CPU's model name and its bf16/AVX-512/AMX flags come first. Each engine also
+reports its CPU time per pair (the process's: at one thread, the work itself, little affected by
+other processes on a shared machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -76,7 +80,20 @@ def gflop_per_pair(name: str) -> float:
     return fc.get_total_flops() / 1e9
 
 
+def sift_ms(pairs) -> float:
+    """SIFT+RANSAC's mean time per pair, ms, over ``pairs`` (uint8 RGB arrays)."""
+    from ihn_cli.evaluate.baselines import sift_ransac
+
+    t0 = time.perf_counter()
+    for s, t in pairs:
+        sift_ransac(s, t)
+    return (time.perf_counter() - t0) * 1000.0 / len(pairs)
+
+
 def steady(models, batches, rounds: int, threads: int | None, precision: str = "auto") -> None:
+    import cv2
+
+    from ihn_cli import evaluate as E
     from ihn_cli.api import Aligner
 
     if threads:
@@ -86,27 +103,32 @@ def steady(models, batches, rounds: int, threads: int | None, precision: str = "
 
         torch.set_num_threads(threads)
         set_onnx_threads(threads)
+        cv2.setNumThreads(threads)
+    images, _ = E.bench_images()
 
     for name in models:
         gflop = gflop_per_pair(name)
         engines = {"torch": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=precision),
                    "onnx": Aligner.from_pretrained(name, engine="onnx")}
-        rng = np.random.default_rng(0)
         for B in batches:
-            src = rng.random((B, 3, 128, 128), dtype=np.float32)
-            tgt = np.roll(src, 3, axis=3)
+            pairs = E.synthetic_pairs(images, B, seed=0)
+            items = list(zip(pairs.src, pairs.tgt))
+            as_input = lambda imgs: np.stack([im.transpose(2, 0, 1) for im in imgs]).astype(np.float32) / 255.0  # noqa: E731
+            src, tgt = as_input(pairs.src), as_input(pairs.tgt)
             for al in engines.values():
                 for _ in range(2):
                     al.engine.run(src, tgt, al.iters, al.max_scales)
             times = {k: [] for k in engines}
             cpu = {k: [] for k in engines}
             floors = {"fp32": [], "bf16": []}
+            sift = []
             for _ in range(rounds):
                 for k, al in engines.items():
                     t0, c0 = time.perf_counter(), time.process_time()
                     al.engine.run(src, tgt, al.iters, al.max_scales)
                     times[k].append((time.perf_counter() - t0) * 1000.0 / B)
                     cpu[k].append((time.process_time() - c0) * 1000.0 / B)
+                sift.append(sift_ms(items))
                 for p in floors:
                     floors[p].append(conv_gflops(p, 0.3))
             med = {k: statistics.median(v) for k, v in times.items()}
@@ -116,26 +138,88 @@ def steady(models, batches, rounds: int, threads: int | None, precision: str = "
                 frac = gflop / (med[k] / 1000.0) / floor[al.precision]
                 parts.append(f"{k} {al.precision} {med[k]:.1f} ms/pair (cpu {statistics.median(cpu[k]):.1f}; "
                              f"{100 * frac:.0f} % of the {al.precision} floor)")
+            cpu_ratio = statistics.median(cpu["torch"]) / statistics.median(cpu["onnx"])
             print(f"{name} batch {B:2d}: " + "; ".join(parts) + f"; torch/onnx time {med['torch'] / med['onnx']:.2f}"
+                  f" (cpu {cpu_ratio:.2f})"
+                  f"; SIFT+RANSAC {statistics.median(sift):.1f} ms/pair"
                   f"  [{gflop:.2f} GFLOP/pair; conv fp32 {floor['fp32']:.0f}, bf16 {floor['bf16']:.0f} GFLOP/s]",
                   flush=True)
 
 
 def whole_process(runs: int) -> None:
+    """``ihn align`` of the example pair in subprocesses, the engines alternated (ABBA...); wall and
+    CPU (user + system) seconds per run."""
+    import resource
+
+    def cpu_s() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
     ex = ROOT / "examples"
     times = {"onnx": [], "torch": []}
-    for _ in range(runs):
-        for engine in times:
-            t0 = time.perf_counter()
+    cpu = {"onnx": [], "torch": []}
+    for i in range(runs):
+        for engine in (("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")):
+            t0, c0 = time.perf_counter(), cpu_s()
             r = subprocess.run([sys.executable, "-m", "ihn_cli", "align", str(ex / "coffee_src.jpg"),
                                 str(ex / "coffee_tgt.jpg"), "--engine", engine], capture_output=True, text=True)
             times[engine].append(time.perf_counter() - t0)
+            cpu[engine].append(cpu_s() - c0)
             assert r.returncode == 0, r.stderr
     med = {k: statistics.median(v) for k, v in times.items()}
+    med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
     print(f"whole process `ihn align` example pair, median of {runs}: onnx {med['onnx']:.2f} s, torch "
-          f"{med['torch']:.2f} s, onnx/torch {med['onnx'] / med['torch']:.2f}  "
+          f"{med['torch']:.2f} s, onnx/torch {med['onnx'] / med['torch']:.2f}; cpu onnx {med_cpu['onnx']:.2f} s, "
+          f"torch {med_cpu['torch']:.2f} s, onnx/torch {med_cpu['onnx'] / med_cpu['torch']:.2f}  "
           f"(all onnx: {', '.join(f'{t:.2f}' for t in times['onnx'])}; torch: "
           f"{', '.join(f'{t:.2f}' for t in times['torch'])})", flush=True)
+
+
+def batch_file(folder: Path, n: int) -> Path:
+    """``n`` pairs of 320x240 JPEGs in ``folder`` and the tab-separated list of them."""
+    import cv2
+
+    photo = cv2.resize(cv2.imread(str(ROOT / "examples" / "coffee_tgt.jpg")), (320, 240), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(folder / "tgt.jpg"), photo, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    rng = np.random.default_rng(0)
+    corners = np.float32([[0, 0], [319, 0], [319, 239], [0, 239]])
+    lines = []
+    for i in range(n):
+        moved = (corners + rng.uniform(-24, 24, (4, 2))).astype(np.float32)
+        src_H_tgt = cv2.getPerspectiveTransform(corners, moved)
+        src = cv2.warpPerspective(photo, src_H_tgt, (320, 240), borderMode=cv2.BORDER_REFLECT)
+        cv2.imwrite(str(folder / f"src{i:04d}.jpg"), src, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        lines.append(f"{folder / f'src{i:04d}.jpg'}\t{folder / 'tgt.jpg'}\n")
+    listing = folder / "pairs.tsv"
+    listing.write_text("".join(lines))
+    return listing
+
+
+def batch(n: int, runs: int) -> None:
+    """``ihn align --batch`` over ``n`` pairs with each engine, alternated: seconds per pair."""
+    import resource
+    import tempfile
+
+    def cpu_s() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    with tempfile.TemporaryDirectory(prefix="ihn-bench-batch-") as d:
+        listing = batch_file(Path(d), n)
+        wall, cpu = {"onnx": [], "torch": []}, {"onnx": [], "torch": []}
+        for i in range(runs):
+            for engine in (("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")):
+                t0, c0 = time.perf_counter(), cpu_s()
+                r = subprocess.run([sys.executable, "-m", "ihn_cli", "align", "--batch", str(listing), "--engine",
+                                    engine], capture_output=True, text=True)
+                wall[engine].append((time.perf_counter() - t0) / n)
+                cpu[engine].append((cpu_s() - c0) / n)
+                assert r.returncode == 0, r.stderr
+                records = [json.loads(line) for line in r.stdout.splitlines()]
+                assert len(records) == n and all("homography" in rec for rec in records), r.stdout[-500:]
+        print(f"`ihn align --batch` over {n} pairs of 320x240 JPEGs, median of {runs}, s per pair: "
+              + "; ".join(f"{k} {statistics.median(wall[k]):.3f} (cpu {statistics.median(cpu[k]):.3f}; all "
+                          f"{', '.join(f'{t:.3f}' for t in wall[k])})" for k in wall), flush=True)
 
 
 def main() -> None:
@@ -146,10 +230,14 @@ def main() -> None:
     ap.add_argument("--process-runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="threads of both engines (default: their own)")
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"), help="the torch engine's")
+    ap.add_argument("--batch-pairs", type=int, default=0, help="time `ihn align --batch` over this many pairs")
+    ap.add_argument("--batch-runs", type=int, default=2, help="runs of each engine for --batch-pairs")
     args = ap.parse_args()
     print(cpu_line(), flush=True)
     if args.process_runs:
         whole_process(args.process_runs)
+    if args.batch_pairs:
+        batch(args.batch_pairs, args.batch_runs)
     if args.rounds:
         steady(args.models.split(","), [int(b) for b in args.batches.split(",")], args.rounds, args.threads,
                args.precision)

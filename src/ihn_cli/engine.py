@@ -27,13 +27,16 @@ import numpy as np
 
 from .errors import InputError, ModelError
 
-__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "gpu_present", "choose", "set_onnx_threads", "CPU_CHUNK"]
+__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "gpu_present", "choose", "set_onnx_threads", "CPU_CHUNK",
+           "ONNX_CHUNK"]
 
 ENGINES = ("auto", "onnx", "torch")
 
 # Pairs per forward on a CPU: larger batches spill the caches and get slower per pair
 # (docs/benchmarks.md). A GPU takes the whole batch.
 CPU_CHUNK = 4
+# Pairs per run of an ONNX graph: in onnxruntime one pair at a time was the fastest per pair.
+ONNX_CHUNK = 1
 
 
 _onnx_threads: int | None = None
@@ -166,14 +169,14 @@ class OnnxEngine:
         self.outputs = [o.name for o in self.ort.get_outputs()]
 
     def run(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):
-        """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of CPU_CHUNK."""
+        """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of ONNX_CHUNK."""
         if iters != self.iters or scales != self.scales:
             raise InputError(f"the ONNX graph runs {self.iters} iterations and {self.scales} scale(s), "
                              f"not {iters} and {scales}", hint="use --engine torch")
         Hs, masks = [], []
-        for i in range(0, len(src), CPU_CHUNK):
-            feed = {"src": np.ascontiguousarray(src[i : i + CPU_CHUNK], np.float32),
-                    "tgt": np.ascontiguousarray(tgt[i : i + CPU_CHUNK], np.float32)}
+        for i in range(0, len(src), ONNX_CHUNK):
+            feed = {"src": np.ascontiguousarray(src[i : i + ONNX_CHUNK], np.float32),
+                    "tgt": np.ascontiguousarray(tgt[i : i + ONNX_CHUNK], np.float32)}
             out = dict(zip(self.outputs, self.ort.run(self.outputs, feed)))
             Hs.append(out["H"])
             if "mask" in out:
