@@ -136,11 +136,28 @@ def test_the_finest_level_runs_until_its_update_is_small(monkeypatch):
         return centres, 0.6 * shifts, weights
 
     monkeypatch.setattr(fr, "match_patches", short)
+    monkeypatch.setattr(fr, "POLISH_ITERS", 0)  # the last step would hide it
     converged = fr.refine_fullres(src, tgt, start)
     assert converged.refined, converged.detail
     monkeypatch.setattr(fr, "MAX_EXTRA_RUNS", 0)
     planned = fr.refine_fullres(src, tgt, start)
     assert geo.corner_error(converged.tgt_H_src, H_TRUE, H, W) < 0.1 < geo.corner_error(planned.tgt_H_src, H_TRUE, H, W)
+
+
+def test_polish_reaches_the_truth_from_half_a_pixel_off_with_objects_pasted():
+    from ihn_cli.photometric import gray_float
+
+    src, tgt = pair_with(H_TRUE, H, W, seed=4)
+    src = src.copy()
+    src[30:150, 40:90] = texture(H, W, seed=9)[30:150, 40:90]  # a block that moved: its cells disagree
+    s, t = (fr._prefilter(gray_float(a)[0]) for a in (src, tgt))
+    start = moved(H_TRUE, 0.5, W, H)
+    ys, xs = np.mgrid[8:H - 24:16, 8:W - 24:16]
+    cells = np.c_[xs.ravel(), ys.ravel()]
+    polished = fr.polish(s, t, start, cells, 16)
+    assert geo.corner_error(polished, H_TRUE, H, W) < 0.02
+    assert fr.polish(s, t, start, cells[:5], 16) is None  # too few cells
+    np.testing.assert_allclose(fr.polish(s, t, start, cells, 16, iters=0), geo.normalize(start), atol=1e-9)
 
 
 def test_a_singular_start_is_refused_not_raised():

@@ -14,10 +14,16 @@ fine over a pyramid (1/4 -> 1/2 -> 1 of the working size, fewer levels for small
 4. the shifts become correspondences ``warped-frame centre -> centre + shift``, and ONE robust fit
    (MAGSAC++, ``cv2.USAC_MAGSAC``) gives the residual homography ``D``; cells on things that moved
    (people, cars) disagree with the rest and fall out as outliers; ``D`` is composed onto the
-   estimate. The finest level runs twice, with a smaller radius.
+   estimate. The finest level runs again, with a smaller radius, until its update moves no corner
+   by more than :data:`CONVERGED_PX`;
+5. :func:`polish`: Gauss-Newton on the homography's 8 parameters over all the pixels of the inlier
+   cells, each cell normalised to zero mean and unit norm (its own gain and offset): the last
+   fraction of a pixel, which the cells' separate shifts leave.
 
-:func:`refine_or_restart` (what ``--refine fullres`` runs) tries once more from a SIFT + RANSAC
-estimate when the stage refuses the given start.
+:func:`refine_or_restart` (what ``--refine fullres`` runs) keeps that answer when most of its cells
+are inliers; otherwise it runs the stage again from several starts (the given one with a wider
+search, SIFT + RANSAC, denser SIFT + MAGSAC++, and each feature start after one network pass) and
+keeps the best by one photometric score (:func:`agreement`) common to all of them.
 
 A guard keeps the starting estimate when the stage finds too few cells or inliers, gives a
 degenerate warp, moves a corner too far, or lowers the photometric agreement (NCC on the overlap
@@ -92,6 +98,10 @@ RETRY_MAX_SHIFT_MODEL_PX = 32.0
 RETRY_RATIO = 0.85
 #: The denser feature start enlarges a small image by at most this factor.
 DENSE_MAX_ENLARGE = 2.0
+#: The last step (:func:`polish`): at most POLISH_ITERS Gauss-Newton steps, until one moves a
+#: corner by less than POLISH_STEP_PX px of the working size.
+POLISH_ITERS = 10
+POLISH_STEP_PX = 0.005
 #: MAGSAC++'s threshold, px of the level.
 FIT_THRESHOLD_PX = 1.0
 #: The guard: at least this many inliers, and this share of the cells matched, at the finest level.
@@ -411,14 +421,22 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             runs.append((1.0, LAST_RADIUS))
             extra += 1
 
+    # The last step: the estimate moved to the best photometric agreement of the inlier cells, all
+    # their pixels at once (kept only where that agreement does not go down).
+    s, t = pyramid[1.0]
+    to_work = lambda H_: geo.resize_H(H_, src_wh, _wh(s), tgt_wh, _wh(t))  # noqa: E731
+    cells = np.round(support - 0.5 * (patch - 1)).astype(int)
+    H_polished = polish(s, t, to_work(H), cells, patch)
+    if H_polished is not None:
+        H_polished = geo.resize_H(H_polished, _wh(s), src_wh, _wh(t), tgt_wh)
+        if cell_agreement(s, t, to_work(H_polished), support, patch) >= cell_agreement(s, t, to_work(H), support, patch):
+            H = H_polished
     shift = _corner_shift(H0, H, *src_wh)
     if shift > max_shift_px:
         return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
                     shift_px=shift, levels=len(factors))
     # The guard's photometric check, where the static scene has texture: the inlier cells of the
     # last run (things that moved are outliers there, so they cannot vote for a worse answer).
-    s, t = pyramid[1.0]
-    to_work = lambda H_: geo.resize_H(H_, src_wh, _wh(s), tgt_wh, _wh(t))  # noqa: E731
     before, after = (cell_agreement(s, t, to_work(H_), support, patch) for H_ in (H0, H))
     if after < before - ncc_tolerance:
         return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})",
@@ -426,6 +444,77 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
     return done(H, True, "ok", f"cell ncc {before:.4f} -> {after:.4f}, {stats['inliers']} of {stats['patches']} "
                 f"cells inliers, corners moved up to {shift:.2f} px", ncc_before=before, ncc_after=after,
                 shift_px=shift, levels=len(factors))
+
+
+def polish(src: np.ndarray, tgt: np.ndarray, tgt_H_src, cells: np.ndarray, patch: int,
+           iters: int | None = None) -> np.ndarray | None:
+    """``tgt_H_src`` moved to the best agreement of the given target cells: Gauss-Newton on its 8
+    parameters over all the cells' pixels, each cell normalised to zero mean and unit norm (its
+    own gain and offset, as NCC), a Cauchy weight on each cell's residual.
+
+    The cells' shifts are each measured on ``patch**2`` pixels and fitted afterwards; here every
+    pixel's gradient counts in one least-squares step, which is what the finest precision needs.
+
+    Args:
+        src, tgt: ``(h, w)`` float32 gray, the frame of ``tgt_H_src``.
+        cells: ``(K, 2)`` int top-left corners (x, y) of ``patch``-cells in ``tgt`` (the fit's inliers).
+        iters: at most this many steps (None = :data:`POLISH_ITERS`).
+    Returns:
+        ``(3, 3)`` float64, or None with fewer than :data:`MIN_INLIERS` usable cells or a singular step.
+    """
+    iters = POLISH_ITERS if iters is None else int(iters)
+    h, w = tgt.shape
+    cells = np.asarray(cells, int).reshape(-1, 2)
+    ok = (cells[:, 0] >= 1) & (cells[:, 1] >= 1) & (cells[:, 0] + patch + 1 <= w) & (cells[:, 1] + patch + 1 <= h)
+    cells = cells[ok]
+    K = len(cells)
+    if K < MIN_INLIERS:
+        return None
+    T = np.stack([tgt[y : y + patch, x : x + patch] for x, y in cells]).astype(np.float64).reshape(K, -1)
+    T -= T.mean(axis=1, keepdims=True)
+    T /= np.maximum(np.sqrt((T * T).sum(axis=1, keepdims=True)), 1e-12)
+    # Target pixel coordinates, normalised to about [-1, 1] for a well-conditioned step.
+    yy, xx = np.mgrid[0:patch, 0:patch]
+    sc = 2.0 / max(w, h)
+    N = np.array([[sc, 0, -sc * 0.5 * (w - 1)], [0, sc, -sc * 0.5 * (h - 1)], [0, 0, 1.0]])
+    xn = ((cells[:, 0, None, None] + xx).reshape(K, -1) - 0.5 * (w - 1)) * sc
+    yn = ((cells[:, 1, None, None] + yy).reshape(K, -1) - 0.5 * (h - 1)) * sc
+    src_H_tgt = geo.invert(np.asarray(tgt_H_src, np.float64))
+    for _ in range(iters):
+        # The source seen at the cells (one pixel wider, for its gradient in target pixels).
+        ext = _sample(src, src_H_tgt, cells - 1, patch + 2).astype(np.float64)
+        usable = np.isfinite(ext).reshape(K, -1).all(axis=1)
+        if usable.sum() < MIN_INLIERS:
+            return None
+        ext[~usable] = 0.0
+        S = ext[:, 1:-1, 1:-1].reshape(K, -1)
+        gx = (0.5 / sc) * (ext[:, 1:-1, 2:] - ext[:, 1:-1, :-2]).reshape(K, -1)
+        gy = (0.5 / sc) * (ext[:, 2:, 1:-1] - ext[:, :-2, 1:-1]).reshape(K, -1)
+        # d(source value) / d(the 8 parameters of a small homography applied to the target frame).
+        radial = gx * xn + gy * yn
+        J = np.stack([gx * xn, gx * yn, gx, gy * xn, gy * yn, gy, -xn * radial, -yn * radial], axis=2)
+        S = S - S.mean(axis=1, keepdims=True)
+        J = J - J.mean(axis=1, keepdims=True)
+        norm = np.maximum(np.sqrt((S * S).sum(axis=1)), 1e-12)
+        S, J = S / norm[:, None], J / norm[:, None, None]
+        r = T - S
+        e = (r * r).sum(axis=1)
+        weight = usable / (1.0 + (e / (3.0 * np.median(e[usable]) + 1e-12)) ** 2)
+        A = np.einsum("k,kni,knj->ij", weight, J, J)
+        b = np.einsum("k,kni,kn->i", weight, J, r)
+        try:
+            p = np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            return None
+        step_H = np.array([[1 + p[0], p[1], p[2]], [p[3], 1 + p[4], p[5]], [p[6], p[7], 1.0]])
+        new = geo.normalize(src_H_tgt @ np.linalg.inv(N) @ step_H @ N)
+        if not np.all(np.isfinite(new)):
+            return None
+        step = _corner_shift(src_H_tgt, new, w, h)
+        src_H_tgt = new
+        if step < POLISH_STEP_PX:
+            break
+    return geo.invert(src_H_tgt)
 
 
 def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> FullresResult:
