@@ -121,6 +121,7 @@ def measure(aligner: Aligner, pairs: list, cache) -> list[dict]:
             err = float(corner_errors(res.tgt_H_src, H, (src.shape[1], src.shape[0]))[0])
             m = conf.measure(src_gray, tgt_gray, res.tgt_H_src, fine=True)  # every measurement, whatever the evidence
             m["fb_error_px"] = res.confidence.fb_error_px
+            m["tgt_H_src"] = res.tgt_H_src.tolist()
             rows.append({"set": kind, "photo": photo, "config": cfg, "error": err,
                          "tgt_wh": [tgt.shape[1], tgt.shape[0]],
                          "refine_status": res.refine_status, "refine_stats": res.refine_stats, **m})
