@@ -151,8 +151,9 @@ CANDIDATES = {
     "ncc": lambda r: r["ncc"],
     "ncc_fine": lambda r: r["ncc_fine"],
     "ncc_fine_min": lambda r: r["ncc_fine_min"],
-    "ncc_fine_peak (fullres evidence)": lambda r: r["ncc_fine_peak"] if evidence(r) == "fullres" else None,
-    "ncc_fine_peak_min (fullres evidence)": lambda r: r["ncc_fine_peak_min"] if evidence(r) == "fullres" else None,
+    # Already in the photometric features: tried with the refinement's evidence.
+    "ncc_fine_peak": lambda r: r["ncc_fine_peak"] if evidence(r) == "fullres" else None,
+    "ncc_fine_peak_min": lambda r: r["ncc_fine_peak_min"] if evidence(r) == "fullres" else None,
 }
 
 
@@ -414,7 +415,8 @@ def report(rows: list, args) -> tuple[list, dict, dict]:
         for f in range(FOLDS):
             s = score_all(fit_all(X2, kinds, y, fold != f, signed=False), X2, kinds, overlap_ok)
             s2[fold == f] = s[fold == f]
-        L.append(f"- {name} ({', '.join(e for e, j in joins.items() if j) or 'none'}): {log_loss(s2, y):.3f}")
+        L.append(f"- {name} (to {' and '.join(e for e, j in joins.items() if j) or 'no'} evidence): "
+                 f"{log_loss(s2, y):.3f}")
     c = cost(args.val)
     L += ["", "## Cost", "",
           f"`confidence.assess` on a {c['size']} pair (`--confidence fast`, median of 15, {cpu}, one thread): "
