@@ -138,8 +138,9 @@ def estimate_options(f):
         type=click.Choice(list(CONFIDENCES)),
         default=DEFAULT.confidence,
         show_default=True,
-        help="Confidence of the answer: fast = photometric agreement (ncc); full = also the "
-        "forward-backward error (aligns both ways in one batch: twice the network's work).",
+        help="Confidence of the answer (the estimated probability that it is within 1 px): fast = the "
+        "score; full = the score and the forward-backward error (aligns both ways in one batch: twice "
+        "the network's work).",
     )(f)
     f = click.option(
         "--refine",
