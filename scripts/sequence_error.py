@@ -1,6 +1,7 @@
 """Link and chain errors of `ihn align --sequence` tracks and of SIFT baselines, against make_sequence.py's truth.
 
     python scripts/sequence_error.py SEQ_DIR [TRACK.ndjson ...] [--baselines sift,magsac,sift-direct] [--json]
+                                     [--per-frame]
 
 (SEQ_DIR is whichever argument is a folder; the tracks are the others.)
 
@@ -17,6 +18,9 @@ Baselines run on the same frames: ``sift`` (SIFT+RANSAC, ``evaluate.sift_ransac`
 (SIFT+MAGSAC++) link consecutive frames and chain the links as ``ihn align --sequence`` does
 (a failed link is the identity); ``sift-direct`` aligns every frame to the first one directly with
 SIFT+RANSAC (its links are the ones implied, ``inv(ref_H_{k-1}) @ ref_H_k``).
+
+``--per-frame`` adds, for each track, one line per frame: its link's and its chain's error, how
+it was placed (``anchor``, ``anchor_status``) and its link's ``refine_status``, to find the bad ones.
 """
 import argparse
 import json
@@ -47,7 +51,7 @@ def score(name, frames_idx, prev_H, ref_H, ref_index, truth, wh) -> dict:
     links = corner_errors(prev_H[1:], link_gt, wh)
     chain = corner_errors(ref_H, gt_ref, wh)
     return {"method": name, "links": len(links), "link": stats(links), "drift": float(chain[-1]),
-            "chain": stats(chain)}
+            "chain": stats(chain), "link_errors": [float(e) for e in links], "chain_errors": [float(e) for e in chain]}
 
 
 def track_result(path, truth, wh) -> dict:
@@ -59,6 +63,10 @@ def track_result(path, truth, wh) -> dict:
     res = score(path, idx, prev_H, ref_H, recs[0]["reference"], truth, wh)
     anchors = [r.get("anchor") for k, r in enumerate(recs) if k != ref]
     res["anchors"] = {a: anchors.count(a) for a in sorted(set(anchors), key=str)}
+    res["frames"] = [{"frame": r["frame"], "link": None if e_link is None else float(e_link), "chain": float(e_chain),
+                      "anchor": r.get("anchor"), "anchor_status": r.get("anchor_status"),
+                      "refine_status": r.get("refine_status")}
+                     for r, e_link, e_chain in zip(recs, [None] + res.pop("link_errors"), res.pop("chain_errors"))]
     # The same links, chained only (what --anchor chain gives).
     chained = score(path + " (its links chained)", idx, prev_H, chain_to_reference(prev_H, ref), recs[0]["reference"],
                     truth, wh)
@@ -86,6 +94,7 @@ def main():
     ap.add_argument("paths", nargs="+", metavar="SEQ_DIR|TRACK")
     ap.add_argument("--baselines", default="", help="comma-separated: sift, magsac, sift-direct")
     ap.add_argument("--json", action="store_true", help="one JSON line per method instead of the table")
+    ap.add_argument("--per-frame", action="store_true", help="each track's errors frame by frame, after the table")
     args = ap.parse_args()
     dirs = [p for p in args.paths if os.path.isdir(p)]
     if len(dirs) != 1:
@@ -98,6 +107,9 @@ def main():
     if kinds:
         frames = list(read_frames(args.seq))
         results += [baseline_result(k, frames, truth, wh) for k in kinds]
+    for r in results:
+        if "frames" not in r:  # the per-frame lists of the tracks only
+            r.pop("link_errors"), r.pop("chain_errors")
     if args.json:
         for r in results:
             print(json.dumps(r))
@@ -111,6 +123,14 @@ def main():
         anchors = ", ".join(f"{k} {v}" for k, v in r.get("anchors", {}).items())
         print(f"| {r['method']} | {r['links']} | {li['mean']:.4f} / {li['median']:.4f} / {li['max']:.4f} | "
               f"{r['drift']:.4f} | {ch['mean']:.4f} / {ch['max']:.4f} | {anchors} |")
+    if args.per_frame:
+        for r in results:
+            if "frames" in r:
+                print(f"\n{r['method']}: frame, link error, chain error (px), anchor, anchor_status, refine_status")
+                for f in r["frames"]:
+                    link = "-" if f["link"] is None else f"{f['link']:.4f}"
+                    print(f"{f['frame']:6d} {link:>7s} {f['chain']:7.4f}  {f['anchor']} {f['anchor_status']} "
+                          f"{f['refine_status']}")
 
 
 if __name__ == "__main__":
