@@ -366,3 +366,51 @@ def test_overlap():
     shift = np.array([[1, 0, (FW - 1) / 2], [0, 1, 0], [0, 0, 1.0]])
     assert sq.overlap(shift, wh, wh) == pytest.approx(0.5)
     assert sq.overlap(np.diag([-1.0, 1, 1]), wh, wh) == 0.0  # mirrored: not a placement
+
+
+# ----------------------------------------------------------------------------------------------
+# the benchmark's scripts: synthetic video with its truth, and the errors against it
+
+
+def _script(name, *args):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "scripts" / name), *map(str, args)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return r.stdout, root
+
+
+def test_make_sequence_truth_and_sequence_error(tmp_path):
+    from pathlib import Path
+
+    photo = Path(__file__).resolve().parents[1] / "examples" / "coffee_src.jpg"
+    seq = tmp_path / "seq"
+    _script("make_sequence.py", photo, seq, "--camera", "slow", "--frames", 5, "--size", "96x72", "--objects", 1,
+            "--objects-from", photo.parent, "--seed", 1)
+    truth = json.loads((seq / "truth.json").read_text())
+    assert sorted(p.name for p in seq.glob("*.jpg")) == [f"{k:06d}.jpg" for k in range(5)]
+    assert truth["size"] == [96, 72] and truth["camera"] == "slow" and truth["prev_H_frame"][0] is None
+    ref_H = sq.chain_to_reference([None] + [np.array(H) for H in truth["prev_H_frame"][1:]], 0)
+    np.testing.assert_allclose(ref_H[4], geo.normalize(np.array(truth["ref_H_frame"][4])), atol=1e-9)
+    # The truth maps frame 4's pixels onto frame 0's: warped by it, frame 4 looks like frame 0.
+    f0, f4 = (cv2.imread(str(seq / f"{k:06d}.jpg"), cv2.IMREAD_GRAYSCALE).astype(float) for k in (0, 4))
+    warped = cv2.warpPerspective(f4, ref_H[4], (96, 72))
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.abs(warped - f0)[inner].mean() < 0.6 * np.abs(f4 - f0)[inner].mean()
+
+    # A track whose every link is the truth moved 0.5 px in x: each link 0.5 px off, the chain 2 px at the end.
+    shift = np.array([[1, 0, 0.5], [0, 1, 0], [0, 0, 1.0]])
+    links = [None] + [geo.compose(shift, np.array(H)) for H in truth["prev_H_frame"][1:]]
+    chain = sq.chain_to_reference(links, 0)
+    track = tmp_path / "track.ndjson"
+    track.write_text("".join(json.dumps({"frame": k, "reference": 0, "anchor": None if k == 0 else "chain",
+                                         "H_to_previous": None if k == 0 else links[k].tolist(),
+                                         "H_to_reference": chain[k].tolist()}) + "\n" for k in range(5)))
+    out, _ = _script("sequence_error.py", seq, track, "--json")
+    res = [json.loads(line) for line in out.splitlines()]
+    assert res[0]["links"] == 4 and res[0]["link"]["mean"] == pytest.approx(0.5, abs=1e-6)
+    assert res[0]["drift"] == pytest.approx(2.0, rel=0.02) and res[0]["anchors"] == {"chain": 4}
+    assert [f["link"] for f in res[0]["frames"]][:2] == [None, pytest.approx(0.5, abs=1e-6)]
+    assert res[1]["drift"] == pytest.approx(res[0]["drift"], abs=1e-9)  # its links chained: the same here
