@@ -1,10 +1,10 @@
 """The onnx and torch engines side by side on this CPU, interleaved (the machine may be shared).
 
     python scripts/bench_engines.py [--rounds N] [--models ihn-1s,ihn-2s] [--process-runs N] [--threads T]
-                                    [--precision auto|fp32|bf16] [--batch-pairs N [--batch-runs R]]
+                                    [--precision auto|fp32|bf16|fp32,bf16] [--batch-pairs N [--batch-runs R]]
 
 Prints, for each model and batch size (1 and 16), the network's steady-state time per pair on each
-engine (torch at ``--precision``, by default auto, its best here; onnx in fp32), medians over
+engine (torch at each ``--precision``, by default auto, its best here; onnx in fp32), medians over
 interleaved rounds and their ratio; the GFLOP per pair (convolutions and matrix products, counted
 by torch's FlopCounterMode) and the fraction of the compute floor each engine reaches (GFLOP per
 pair / time per pair / the throughput of a 64-channel 3x3 convolution on 64x64 maps measured in
@@ -90,7 +90,7 @@ def sift_ms(pairs) -> float:
     return (time.perf_counter() - t0) * 1000.0 / len(pairs)
 
 
-def steady(models, batches, rounds: int, threads: int | None, precision: str = "auto") -> None:
+def steady(models, batches, rounds: int, threads: int | None, precisions=("auto",)) -> None:
     import cv2
 
     from ihn_cli import evaluate as E
@@ -108,8 +108,9 @@ def steady(models, batches, rounds: int, threads: int | None, precision: str = "
 
     for name in models:
         gflop = gflop_per_pair(name)
-        engines = {"torch": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=precision),
-                   "onnx": Aligner.from_pretrained(name, engine="onnx")}
+        engines = {f"torch {p}": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=p)
+                   for p in precisions}
+        engines["onnx"] = Aligner.from_pretrained(name, engine="onnx")
         for B in batches:
             pairs = E.synthetic_pairs(images, B, seed=0)
             items = list(zip(pairs.src, pairs.tgt))
@@ -122,8 +123,8 @@ def steady(models, batches, rounds: int, threads: int | None, precision: str = "
             cpu = {k: [] for k in engines}
             floors = {"fp32": [], "bf16": []}
             sift = []
-            for _ in range(rounds):
-                for k, al in engines.items():
+            for r in range(rounds):
+                for k, al in (list(engines.items()) if r % 2 == 0 else list(engines.items())[::-1]):
                     t0, c0 = time.perf_counter(), time.process_time()
                     al.engine.run(src, tgt, al.iters, al.max_scales)
                     times[k].append((time.perf_counter() - t0) * 1000.0 / B)
@@ -132,16 +133,16 @@ def steady(models, batches, rounds: int, threads: int | None, precision: str = "
                 for p in floors:
                     floors[p].append(conv_gflops(p, 0.3))
             med = {k: statistics.median(v) for k, v in times.items()}
+            med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
             floor = {p: statistics.median(v) for p, v in floors.items()}
             parts = []
             for k, al in engines.items():
                 frac = gflop / (med[k] / 1000.0) / floor[al.precision]
-                parts.append(f"{k} {al.precision} {med[k]:.1f} ms/pair (cpu {statistics.median(cpu[k]):.1f}; "
-                             f"{100 * frac:.0f} % of the {al.precision} floor)")
-            cpu_ratio = statistics.median(cpu["torch"]) / statistics.median(cpu["onnx"])
-            print(f"{name} batch {B:2d}: " + "; ".join(parts) + f"; torch/onnx time {med['torch'] / med['onnx']:.2f}"
-                  f" (cpu {cpu_ratio:.2f})"
-                  f"; SIFT+RANSAC {statistics.median(sift):.1f} ms/pair"
+                ratio = "" if k == "onnx" else (f", {k}/onnx {med[k] / med['onnx']:.2f} "
+                                                f"(cpu {med_cpu[k] / med_cpu['onnx']:.2f})")
+                parts.append(f"{k} {med[k]:.1f} ms/pair (cpu {med_cpu[k]:.1f}; {100 * frac:.0f} % of the "
+                             f"{al.precision} floor{ratio})")
+            print(f"{name} batch {B:2d}: " + "; ".join(parts) + f"; SIFT+RANSAC {statistics.median(sift):.1f} ms/pair"
                   f"  [{gflop:.2f} GFLOP/pair; conv fp32 {floor['fp32']:.0f}, bf16 {floor['bf16']:.0f} GFLOP/s]",
                   flush=True)
 
@@ -229,7 +230,8 @@ def main() -> None:
     ap.add_argument("--batches", default="1,16")
     ap.add_argument("--process-runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="threads of both engines (default: their own)")
-    ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"), help="the torch engine's")
+    ap.add_argument("--precision", default="auto",
+                    help="the torch engine's: auto, fp32 or bf16, or several (fp32,bf16), each timed")
     ap.add_argument("--batch-pairs", type=int, default=0, help="time `ihn align --batch` over this many pairs")
     ap.add_argument("--batch-runs", type=int, default=2, help="runs of each engine for --batch-pairs")
     args = ap.parse_args()
@@ -240,7 +242,7 @@ def main() -> None:
         batch(args.batch_pairs, args.batch_runs)
     if args.rounds:
         steady(args.models.split(","), [int(b) for b in args.batches.split(",")], args.rounds, args.threads,
-               args.precision)
+               args.precision.split(","))
 
 
 if __name__ == "__main__":

@@ -82,6 +82,14 @@ def open_session(ort, path: Path, source_sha256: str, options, providers):
             options.log_severity_level = 3
     try:
         session = ort.InferenceSession(str(path), options, providers=providers)
+    except Exception:
+        if tmp is None:
+            raise
+        # Perhaps only the optimised copy could not be written (a full disk): once more without it.
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        options.optimized_model_filepath = ""
+        return ort.InferenceSession(str(path), options, providers=providers), "optimised"
     except BaseException:
         if tmp is not None:
             with contextlib.suppress(OSError):
