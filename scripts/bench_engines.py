@@ -80,14 +80,14 @@ def gflop_per_pair(name: str) -> float:
     return fc.get_total_flops() / 1e9
 
 
-def sift_ms(pairs) -> float:
-    """SIFT+RANSAC's mean time per pair, ms, over ``pairs`` (uint8 RGB arrays)."""
+def sift_ms(pairs) -> tuple[float, float]:
+    """SIFT+RANSAC's mean (wall, CPU) time per pair, ms, over ``pairs`` (uint8 RGB arrays)."""
     from ihn_cli.evaluate.baselines import sift_ransac
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for s, t in pairs:
         sift_ransac(s, t)
-    return (time.perf_counter() - t0) * 1000.0 / len(pairs)
+    return ((time.perf_counter() - t0) * 1000.0 / len(pairs), (time.process_time() - c0) * 1000.0 / len(pairs))
 
 
 def steady(models, batches, rounds: int, threads: int | None, precisions=("auto",)) -> None:
@@ -142,7 +142,8 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
                                                 f"(cpu {med_cpu[k] / med_cpu['onnx']:.2f})")
                 parts.append(f"{k} {med[k]:.1f} ms/pair (cpu {med_cpu[k]:.1f}; {100 * frac:.0f} % of the "
                              f"{al.precision} floor{ratio})")
-            print(f"{name} batch {B:2d}: " + "; ".join(parts) + f"; SIFT+RANSAC {statistics.median(sift):.1f} ms/pair"
+            print(f"{name} batch {B:2d}: " + "; ".join(parts) + f"; SIFT+RANSAC {statistics.median(w for w, _ in sift):.1f}"
+                  f" ms/pair (cpu {statistics.median(c for _, c in sift):.1f})"
                   f"  [{gflop:.2f} GFLOP/pair; conv fp32 {floor['fp32']:.0f}, bf16 {floor['bf16']:.0f} GFLOP/s]",
                   flush=True)
 
