@@ -106,8 +106,8 @@ FEATURES = {
 #: The score's logistic coefficients per kind of evidence, ``(intercept, *weights of features())``,
 #: fitted by ``scripts/calibrate_confidence.py`` (docs/confidence.md).
 CALIBRATION = {
-    "fullres": (-9.4722, 3.144, -4.7883, 0.638, 1.3309),
-    "photometric": (-3.8522, 4.151, 6.5289, 10.8514),
+    "fullres": (-15.2886, 0.043, -2.9492, 0.9952, 4.3984),
+    "photometric": (-3.8472, 4.1466, 6.5064, 10.8374),
 }
 
 
