@@ -26,6 +26,7 @@ def no_gpu(monkeypatch):
 
 
 def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(no_gpu, tmp_path, monkeypatch):
+    monkeypatch.setattr(eng, "openvino_available", lambda: False)  # its choice: test_openvino_engine.py
     graph = tmp_path / "m.onnx"
     ok = dict(device="auto", precision="auto", onnx_file=graph)
     assert eng.choose("auto", **ok)[0] == "onnx"

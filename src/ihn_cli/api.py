@@ -222,7 +222,8 @@ class Aligner:
 
     Args:
         model: a network with the ``ihn_cli.model`` interface (run by the torch engine), or an
-            engine (:class:`ihn_cli.engine.OnnxEngine`, :class:`ihn_cli.torch_engine.TorchEngine`).
+            engine (:class:`ihn_cli.engine.OnnxEngine`, :class:`ihn_cli.openvino_engine.OpenVinoEngine`,
+            :class:`ihn_cli.torch_engine.TorchEngine`).
         config: its ``build_model`` config (``image_size``, ``iters``, ``scales``, ``mov``, ...).
         name: the model's name, reported in results.
         device: ``"auto"`` (CUDA if available, else CPU), ``"cpu"`` or ``"cuda"`` (torch engine).
@@ -243,6 +244,8 @@ class Aligner:
         if isinstance(model, eng.OnnxEngine):
             if precision == "bf16":
                 raise ModelError("the onnx engine computes in fp32", hint="use --precision auto or fp32")
+            self.engine = model
+        elif getattr(model, "name", None) == "openvino":  # an OpenVinoEngine (its module imports OpenVINO lazily)
             self.engine = model
         else:
             from .torch_engine import TorchEngine
@@ -273,9 +276,10 @@ class Aligner:
         """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
 
         ``engine``: ``auto`` (the onnx engine where onnxruntime and the model's exported graph are
-        here and it can do what is asked, see :func:`ihn_cli.engine.choose`; else torch), ``onnx`` or ``torch``.
+        here and it can do what is asked, openvino for many pairs on a CPU with native bf16, see
+        :func:`ihn_cli.engine.choose`; else torch), ``onnx``, ``openvino`` or ``torch``.
         ``many``: the aligner will align many pairs (a batch, a sequence), which ``auto`` weighs
-        (:func:`ihn_cli.engine.choose`). The onnx engine never imports torch.
+        (:func:`ihn_cli.engine.choose`). The onnx and openvino engines never import torch.
 
         Raises ModelError for an unknown or untrained name (or an engine that cannot run), WeightsError
         for a bad file.
@@ -287,9 +291,14 @@ class Aligner:
         iters_ok = iters is None or (graph is not None and int(iters) == int(graph[1].get("iters", -1)))
         chosen, why = eng.choose(engine, device=device, precision=precision,
                                  onnx_file=None if graph is None else graph[0], iters_ok=iters_ok, many=many)
-        if chosen == "onnx":
+        if chosen in ("onnx", "openvino"):
             path, onnx_entry = graph
-            model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"))
+            if chosen == "onnx":
+                model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"))
+            else:
+                from .openvino_engine import OpenVinoEngine
+
+                model = OpenVinoEngine(path, expected_sha256=onnx_entry.get("sha256"), precision=precision)
             info = {"name": name, "config": model.config, "path": str(path), "sha256": onnx_entry.get("sha256"),
                     "meta": entry.get("provenance") or {}}
         else:
@@ -310,21 +319,29 @@ class Aligner:
         """A weights file (e.g. the output of ``ihn train``), or an exported ``.onnx`` graph (``ihn export``).
 
         A weights file runs on the torch engine (``engine`` ``auto`` or ``torch``), a graph on the
-        onnx engine (``auto`` or ``onnx``). Raises WeightsError for a bad file, ModelError for an
-        engine that cannot run it.
+        onnx engine (``auto`` or ``onnx``) or the openvino engine (``openvino``). Raises WeightsError
+        for a bad file, ModelError for an engine that cannot run it.
         """
         if str(path).lower().endswith(".onnx"):
             if engine == "torch":
-                raise ModelError("an ONNX graph runs on the onnx engine", hint="use --engine auto or onnx")
-            eng.choose("onnx", device="cpu" if str(device) == "auto" else device, precision=precision,
-                       onnx_file=Path(path), iters_ok=True)  # raises where onnx cannot run
-            model = eng.OnnxEngine(path)
+                raise ModelError("an ONNX graph runs on the onnx or openvino engine",
+                                 hint="use --engine auto, onnx or openvino")
+            runner = "openvino" if engine == "openvino" else "onnx"
+            eng.choose(runner, device="cpu" if str(device) == "auto" else device, precision=precision,
+                       onnx_file=Path(path), iters_ok=True)  # raises where the engine cannot run
+            if runner == "onnx":
+                model = eng.OnnxEngine(path)
+            else:
+                from .openvino_engine import OpenVinoEngine
+
+                model = OpenVinoEngine(path, precision=precision)
             info = {"name": model.meta.get("ihn_name") or Path(path).stem, "config": model.config, "path": str(path),
                     "sha256": None, "meta": {}}
             why = "an ONNX graph"
         else:
-            if engine == "onnx":
-                raise ModelError("--engine onnx needs an ONNX graph", hint="export one with `ihn export --weights FILE`")
+            if engine in ("onnx", "openvino"):
+                raise ModelError(f"--engine {engine} needs an ONNX graph",
+                                 hint="export one with `ihn export --weights FILE`")
             eng.choose(engine, device=device, precision=precision, onnx_file=None)  # an unknown engine raises
             from .torch_engine import resolve_device
             from .weights import load_weights
@@ -347,7 +364,7 @@ class Aligner:
         elif (isinstance(scales, bool) or not isinstance(scales, (int, np.integer))
               or not 1 <= scales <= self.max_scales):
             raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
-        if self.engine.name == "onnx" and (iters, scales) != (self.engine.iters, self.engine.scales):
+        if self.engine.name != "torch" and (iters, scales) != (self.engine.iters, self.engine.scales):
             raise InputError(f"the ONNX graph of '{self.name}' runs {self.engine.iters} iterations and "
                              f"{self.engine.scales} scale(s), not {iters} and {scales}",
                              hint="use --engine torch, or export a graph with those settings (ihn export)")

@@ -1,7 +1,7 @@
 """Engines: what runs the network. The rest of the aligner (resizing, geometry, passes, init,
 refinement, confidence, warping) is numpy and OpenCV whichever engine runs it.
 
-An engine has ``name`` (``torch`` or ``onnx``), ``device`` (``cpu`` or ``cuda``), ``precision``
+An engine has ``name`` (``torch``, ``onnx`` or ``openvino``), ``device`` (``cpu`` or ``cuda``), ``precision``
 and ``precision_reason``, ``iters`` and ``scales`` (the iterations and scales it runs by default
 and at most) and one method::
 
@@ -12,10 +12,12 @@ and at most) and one method::
 
 * :class:`OnnxEngine`: an exported graph (``ihn export``) in onnxruntime, fp32. This module
   imports neither torch nor the model package; onnxruntime loads when the engine is made.
+* :class:`ihn_cli.openvino_engine.OpenVinoEngine`: the same graph in OpenVINO (the ``openvino``
+  extra), its heavy operations in bf16 on a CPU with native bf16, fp32 elsewhere.
 * :class:`ihn_cli.torch_engine.TorchEngine`: the PyTorch model, fp32 or bf16, CPU or CUDA; the
   reference, and the only one that can change the iterations or run fewer scales.
 
-:func:`choose` picks one for ``--engine auto|onnx|torch``.
+:func:`choose` picks one for ``--engine auto|onnx|openvino|torch``.
 """
 
 from __future__ import annotations
@@ -27,10 +29,10 @@ import numpy as np
 
 from .errors import InputError, ModelError
 
-__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "gpu_present", "choose", "set_onnx_threads", "CPU_CHUNK",
-           "ONNX_CHUNK"]
+__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "openvino_available", "gpu_present", "choose",
+           "set_onnx_threads", "CPU_CHUNK", "ONNX_CHUNK"]
 
-ENGINES = ("auto", "onnx", "torch")
+ENGINES = ("auto", "onnx", "openvino", "torch")
 
 # Pairs per forward on a CPU: larger batches spill the caches and get slower per pair
 # (docs/benchmarks.md). A GPU takes the whole batch.
@@ -43,7 +45,7 @@ _onnx_threads: int | None = None
 
 
 def set_onnx_threads(threads: int | None) -> None:
-    """The intra-op threads of the onnx engines made from now on (None: onnxruntime's default)."""
+    """The threads of the onnx and openvino engines made from now on (None: their runtime's default)."""
     global _onnx_threads
     _onnx_threads = threads
 
@@ -53,6 +55,13 @@ def onnx_available() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("onnxruntime") is not None
+
+
+def openvino_available() -> bool:
+    """Whether OpenVINO can be imported (without importing it)."""
+    import importlib.util
+
+    return importlib.util.find_spec("openvino") is not None
 
 
 def gpu_present() -> bool:
@@ -65,51 +74,63 @@ def gpu_present() -> bool:
 
 def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters_ok: bool = True,
            many: bool = False) -> tuple[str, str]:
-    """``(engine, reason)``: which engine runs, for ``engine`` ``auto``, ``onnx`` or ``torch``.
+    """``(engine, reason)``: which engine runs, for ``engine`` ``auto``, ``onnx``, ``openvino`` or ``torch``.
 
     ``auto`` takes onnx where it can do what is asked: onnxruntime is installed, the model has an
     exported graph (``onnx_file``), the device is the CPU (``auto`` with no GPU here, or ``cpu``),
     the precision is not bf16 asked for (onnxruntime's CPU provider computes in fp32) and the
     iterations are the graph's (``iters_ok``); torch otherwise. One exception, by measurement:
     for ``many`` pairs in one process (a batch, a sequence, a benchmark) on a CPU that computes
-    bf16 natively, torch in bf16 is faster per pair than onnxruntime in fp32 once loaded (its
-    ~1.5 s import is then shared by the pairs), so ``auto`` takes torch there
-    (docs/benchmarks.md); a single pair starts faster on onnx.
+    bf16 natively, a bf16 engine is faster per pair than onnxruntime in fp32 once loaded (its
+    start-up is then shared by the pairs; docs/benchmarks.md): ``auto`` takes openvino there
+    where OpenVINO is installed, else torch. A single pair starts faster on onnx.
 
     Raises:
         InputError: an unknown engine.
-        ModelError: ``onnx`` asked for where it cannot run (no onnxruntime, no graph, CUDA, bf16,
-            other iterations), with the reason.
+        ModelError: ``onnx`` or ``openvino`` asked for where it cannot run (no runtime, no graph,
+            CUDA, bf16 on onnx, other iterations), with the reason.
     """
     if engine not in ENGINES:
         raise InputError(f"unknown engine {engine!r}", hint="use " + ", ".join(ENGINES))
     if engine == "torch":
         return "torch", "asked for"
     dev = "auto" if device is None else str(device)
-    blockers = []
-    if not onnx_available():
-        blockers.append(("onnxruntime is not installed", "pip install onnxruntime"))
+    graph_blockers = []  # what stops either graph engine
     if onnx_file is None:
-        blockers.append(("the model has no exported ONNX graph", "export one with `ihn export`"))
+        graph_blockers.append(("the model has no exported ONNX graph", "export one with `ihn export`"))
     if dev.startswith("cuda") or (dev == "auto" and engine == "auto" and gpu_present()):
-        blockers.append(("the onnx engine runs on the CPU", "use --device cpu"))
+        graph_blockers.append((f"the {'openvino' if engine == 'openvino' else 'onnx'} engine runs on the CPU",
+                               "use --device cpu"))
+    if not iters_ok:
+        graph_blockers.append(("the ONNX graph runs the iterations it was exported with", "use --engine torch, "
+                               "or export a graph with those iterations (ihn export --iters K)"))
+    if engine == "openvino":
+        blockers = ([("OpenVINO is not installed", "pip install 'ihn-cli[openvino]'")] if not openvino_available()
+                    else []) + graph_blockers
+        if blockers:
+            why, hint = blockers[0]
+            raise ModelError(f"--engine openvino: {why}", hint=hint)
+        return "openvino", "asked for"
+    blockers = [("onnxruntime is not installed", "pip install onnxruntime")] if not onnx_available() else []
+    blockers += graph_blockers
     if precision == "bf16":
         blockers.append(("the onnx engine computes in fp32", "use --precision auto or fp32"))
-    if not iters_ok:
-        blockers.append(("the ONNX graph runs the iterations it was exported with", "use --engine torch, "
-                         "or export a graph with those iterations (ihn export --iters K)"))
     if engine == "onnx":
         if blockers:
             why, hint = blockers[0]
             raise ModelError(f"--engine onnx: {why}", hint=hint)
         return "onnx", "asked for"
-    if blockers:
-        return "torch", blockers[0][0]
+    many_bf16 = False
     if many and precision == "auto" and not dev.startswith("cuda"):
         from .precision import choose as choose_precision
 
-        if choose_precision("auto", "cpu").precision == "bf16":
-            return "torch", "many pairs on a CPU with native bf16: torch in bf16 is faster per pair"
+        many_bf16 = choose_precision("auto", "cpu").precision == "bf16"
+    if many_bf16 and not graph_blockers and openvino_available():
+        return "openvino", "many pairs on a CPU with native bf16: OpenVINO in bf16 is the fastest per pair"
+    if blockers:
+        return "torch", blockers[0][0]
+    if many_bf16:
+        return "torch", "many pairs on a CPU with native bf16: torch in bf16 is faster per pair"
     return "onnx", "onnxruntime and the model's ONNX graph are here"
 
 

@@ -107,12 +107,14 @@ def precision_option(f):
 def engine_option(f):
     return click.option(
         "--engine",
-        type=click.Choice(["auto", "onnx", "torch"]),
+        type=click.Choice(["auto", "onnx", "openvino", "torch"]),
         default="auto",
         show_default=True,
         help="What runs the network: onnx = the model's exported graph in onnxruntime (fp32, CPU, starts "
-        "without torch); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters); auto = onnx where it "
-        "can do what is asked, else torch.",
+        "without torch); openvino = the same graph in OpenVINO (bf16 on a CPU with native bf16, else fp32; "
+        "the openvino extra); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters); auto = onnx where "
+        "it can do what is asked, openvino (if installed) or torch for many pairs on a CPU with native "
+        "bf16, else torch.",
     )(f)
 
 

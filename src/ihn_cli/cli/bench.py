@@ -27,7 +27,7 @@ __all__ = ["bench"]
 @precision_option
 @engine_option
 @click.option("--threads", type=click.IntRange(1, 1024), default=None, metavar="T",
-              help="CPU threads for the engine (torch or onnxruntime) and OpenCV [default: their own defaults].")
+              help="CPU threads for the engine (torch, onnxruntime or OpenVINO) and OpenCV [default: their own defaults].")
 @click.option("--no-baseline", is_flag=True, help="Skip SIFT+RANSAC.")
 @click.option("--size", "size", default=None, metavar="WxH", callback=lambda ctx, p, v: _parse_size(v),
               help="Instead: time the full-resolution refinement (--refine fullres) on pairs of WxH px, "
@@ -59,7 +59,7 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
 
     if random_init and weights is not None:
         raise click.UsageError("--random-init and --weights are mutually exclusive")
-    if random_init and engine == "onnx":
+    if random_init and engine in ("onnx", "openvino"):
         raise click.UsageError("--random-init runs the torch engine (an untrained network has no ONNX graph)")
     if threads is not None:
         cv2.setNumThreads(threads)
@@ -98,14 +98,16 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
 
 
 def _threads(aligner, cv2) -> dict:
-    """The threads each library runs with: ``{"torch", "onnxruntime", "opencv"}`` (None: not loaded, or its default)."""
+    """The threads each library runs with: ``{"torch", "onnxruntime", "openvino", "opencv"}`` (None: not loaded,
+    or its default)."""
     torch_threads = None
     if aligner.engine.name == "torch":
         import torch
 
         torch_threads = torch.get_num_threads()
-    return {"torch": torch_threads, "onnxruntime": getattr(aligner.engine, "threads", None),
-            "opencv": cv2.getNumThreads()}
+    graph_threads = getattr(aligner.engine, "threads", None)
+    return {"torch": torch_threads, "onnxruntime": graph_threads if aligner.engine.name == "onnx" else None,
+            "openvino": graph_threads if aligner.engine.name == "openvino" else None, "opencv": cv2.getNumThreads()}
 
 
 def _parse_size(value):
@@ -170,7 +172,7 @@ def _load(model, weights, random_init, device, precision, iters, engine, threads
     from ..errors import ModelError
     from ._options import DEFAULT_MODEL, load_aligner
 
-    if threads is not None and engine != "onnx":
+    if threads is not None and engine not in ("onnx", "openvino"):
         import torch  # the torch engine may run (auto falls back to it): its threads are set before it loads
 
         torch.set_num_threads(threads)
@@ -218,8 +220,8 @@ def _table(r: dict) -> None:
 
     console = Console(stderr=True)
     th = r["threads"]
-    engine_threads = (f"torch {th['torch']}" if r["engine"] == "torch"
-                      else f"onnxruntime {th['onnxruntime'] or 'default'}")
+    runtime = {"torch": "torch", "onnx": "onnxruntime", "openvino": "openvino"}[r["engine"]]
+    engine_threads = f"{runtime} {th[runtime] or 'default'}"
     console.print(f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']}), {r['iters']} iterations")
     console.print(f"{r['engine']} engine ({r['engine_reason']}), {r['device']} {r['precision']} ({r['precision_reason']}), "
                   f"threads {engine_threads} / opencv {th['opencv']}; "

@@ -1,0 +1,187 @@
+"""The openvino engine: when ``--engine auto`` takes it, its bf16 graph (heavy ops bf16, the rest
+fp32), the path without torch, the shipped graphs on it equal to their weights."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cli_support import ihn, make_pair, make_weights
+from ihn_cli import engine as eng
+from ihn_cli import precision
+from ihn_cli.errors import ModelError
+
+# The real CPU's native-bf16 flags, read when the module is collected (the session fixture in
+# conftest.py then makes every test see a CPU without them).
+NATIVE_BF16 = bool(precision.cpu_bf16_flags())
+
+
+@pytest.fixture
+def no_gpu(monkeypatch):
+    monkeypatch.setattr(eng, "gpu_present", lambda: False)
+
+
+def test_auto_takes_openvino_for_many_pairs_on_a_cpu_with_native_bf16(no_gpu, tmp_path, monkeypatch):
+    ok = dict(device="auto", precision="auto", onnx_file=tmp_path / "m.onnx")
+    monkeypatch.setattr(eng, "openvino_available", lambda: True)
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
+    assert eng.choose("auto", **ok, many=True)[0] == "openvino"
+    assert eng.choose("auto", **ok)[0] == "onnx"  # a single pair starts faster on onnxruntime
+    assert eng.choose("auto", **{**ok, "precision": "fp32"}, many=True)[0] == "onnx"
+    assert eng.choose("auto", **ok, many=True, iters_ok=False)[0] == "torch"
+    assert eng.choose("auto", **{**ok, "onnx_file": None}, many=True)[0] == "torch"
+    monkeypatch.setattr(eng, "onnx_available", lambda: False)  # openvino does not need onnxruntime
+    assert eng.choose("auto", **ok, many=True)[0] == "openvino"
+    monkeypatch.setattr(eng, "openvino_available", lambda: False)
+    assert eng.choose("auto", **ok, many=True)[0] == "torch"
+    monkeypatch.setattr(eng, "openvino_available", lambda: True)
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: [])
+    assert eng.choose("auto", **ok, many=True)[0] == "torch"  # no onnxruntime, no native bf16
+    monkeypatch.setattr(eng, "gpu_present", lambda: True)
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
+    assert eng.choose("auto", **ok, many=True)[0] == "torch"  # the GPU
+
+
+def test_openvino_asked_for_runs_or_says_why(no_gpu, tmp_path, monkeypatch):
+    ok = dict(device="auto", precision="bf16", onnx_file=tmp_path / "m.onnx")
+    monkeypatch.setattr(eng, "openvino_available", lambda: True)
+    assert eng.choose("openvino", **ok) == ("openvino", "asked for")
+    with pytest.raises(ModelError, match="--engine openvino: the model has no exported ONNX graph"):
+        eng.choose("openvino", **{**ok, "onnx_file": None})
+    with pytest.raises(ModelError, match="--engine openvino: the openvino engine runs on the CPU"):
+        eng.choose("openvino", **{**ok, "device": "cuda"})
+    with pytest.raises(ModelError, match="iterations it was exported with"):
+        eng.choose("openvino", **ok, iters_ok=False)
+    monkeypatch.setattr(eng, "openvino_available", lambda: False)
+    with pytest.raises(ModelError, match="--engine openvino: OpenVINO is not installed") as e:
+        eng.choose("openvino", **ok)
+    assert e.value.hint == "pip install 'ihn-cli[openvino]'"
+
+
+def _tiny_graph():
+    """An OpenVINO model: a 3x3 convolution, a matrix product over 32 terms and one over 3."""
+    ov = pytest.importorskip("openvino")
+    import openvino.opset13 as ops
+
+    rng = np.random.default_rng(0)
+    x = ops.parameter([1, 4, 8, 8], np.float32, name="x")
+    conv = ops.convolution(x, ops.constant(rng.standard_normal((8, 4, 3, 3)).astype(np.float32)),
+                           [1, 1], [1, 1], [1, 1], [1, 1])
+    flat = ops.reshape(conv, ops.constant(np.array([1, 16, 32], np.int64)), False)  # (1, 16, 32)
+    wide = ops.matmul(flat, ops.constant(rng.standard_normal((32, 3)).astype(np.float32)), False, False)
+    narrow = ops.matmul(wide, ops.constant(rng.standard_normal((3, 3)).astype(np.float32)), False, False)
+    return ov, ov.Model([narrow], [x], "tiny")
+
+
+def test_bf16_heavy_ops_converts_the_heavy_ops_only():
+    from ihn_cli.openvino_engine import bf16_heavy_ops
+
+    ov, model = _tiny_graph()
+    assert bf16_heavy_ops(model) == 2  # the convolution and the 32-term product, not the 3-term one
+    kinds = {op.get_type_name(): op for op in model.get_ordered_ops() if op.get_type_name() != "Constant"}
+    assert [op.get_element_type() for op in model.get_ordered_ops()
+            if op.get_type_name() == "Convolution"] == [ov.Type.bf16]
+    matmuls = [op for op in model.get_ordered_ops() if op.get_type_name() == "MatMul"]
+    assert [m.get_element_type() for m in matmuls] == [ov.Type.bf16, ov.Type.f32]
+    assert model.output(0).get_element_type() == ov.Type.f32 and "Convert" in kinds
+
+
+@pytest.mark.skipif(not NATIVE_BF16, reason="the CPU has no native bf16")
+def test_the_bf16_graph_stays_close_to_fp32():
+    from ihn_cli.openvino_engine import bf16_heavy_ops
+
+    ov, model = _tiny_graph()
+    x = np.random.default_rng(1).standard_normal((1, 4, 8, 8)).astype(np.float32)
+    core = ov.Core()
+    ref = core.compile_model(model.clone(), "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})({"x": x})[0]
+    bf16_heavy_ops(model)
+    got = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})({"x": x})[0]
+    assert not np.array_equal(got, ref)  # it did run in bf16
+    assert np.abs(got - ref).max() < 0.02 * np.abs(ref).max()
+
+
+def _openvino_graph(name="ihn-1s"):
+    pytest.importorskip("openvino")
+    from ihn_cli.weights import resolve_onnx
+
+    graph = resolve_onnx(name)
+    if graph is None:
+        pytest.skip(f"no shipped ONNX graph for {name}")
+    return graph
+
+
+def test_precision_follows_the_cpu(monkeypatch):
+    from ihn_cli.openvino_engine import OpenVinoEngine
+
+    path, _ = _openvino_graph()
+    engine = OpenVinoEngine(path, precision="bf16")  # the session fixture: no native bf16
+    assert (engine.precision, engine.precision_reason) == ("fp32", "the CPU has no native bf16, which OpenVINO "
+                                                           "needs for bf16")
+    assert OpenVinoEngine(path).precision == "fp32"
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["avx512_bf16"])
+    engine = OpenVinoEngine(path)
+    assert (engine.precision, engine.precision_reason) == ("bf16", "the CPU has native bf16 (avx512_bf16)")
+    assert OpenVinoEngine(path, precision="fp32").precision == "fp32"
+    assert (engine.iters, engine.scales, engine.meta["ihn_name"]) == (6, 1, "ihn-1s")
+
+
+def test_the_records_say_openvino(tmp_path):
+    _openvino_graph()
+    a, b = make_pair(tmp_path)
+    rec = json.loads(ihn(["align", a, b, "--engine", "openvino", "--format", "json"]).stdout)
+    assert (rec["engine"], rec["precision"]) == ("openvino", "fp32")  # the session fixture: no native bf16
+    r = ihn(["align", a, b, "--engine", "openvino", "--iters", "3"])
+    assert (r.exit_code, r.stdout) == (6, "") and "iterations" in r.stderr
+    make_weights(tmp_path / "w.pt")
+    r = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt"), "--engine", "openvino"])
+    assert (r.exit_code, r.stdout) == (6, "") and "--engine openvino needs an ONNX graph" in r.stderr
+
+
+@pytest.mark.slow
+def test_align_on_the_openvino_engine_never_imports_torch(tmp_path):
+    _openvino_graph()
+    a, b = make_pair(tmp_path)
+    code = ("import sys; from ihn_cli.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
+            "sys.stderr.write('TORCH=%s EXIT=%s' % ('torch' in sys.modules, code))")
+    for args in (["--engine", "openvino", "-o", "w.png", "--overlay", "o.png"],
+                 ["--engine", "openvino", "--init", "auto", "--confidence", "full", "--refine", "ecc"]):
+        r = subprocess.run([sys.executable, "-c", code, "align", a, b, *args], capture_output=True, text=True,
+                           timeout=300, cwd=tmp_path, env=dict(os.environ, CUDA_VISIBLE_DEVICES=""))
+        assert r.stderr.endswith("TORCH=False EXIT=0"), r.stderr
+        rec = json.loads(r.stdout)
+        assert rec["engine"] == "openvino" and rec["precision"] == ("bf16" if NATIVE_BF16 else "fp32")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["ihn-1s", "ihn-mov-1s"])
+def test_each_shipped_graph_on_openvino_equals_its_weights(name, monkeypatch):
+    """fp32: the torch model's corners within 0.01 px; bf16 (where native): within 0.1 px (the torch
+    engine's own bf16 path moves them by ~0.03 px on these pairs)."""
+    from test_engine import _val_pairs
+
+    from ihn_cli.api import Aligner
+    from ihn_cli.openvino_engine import OpenVinoEngine
+    from ihn_cli.pipeline import NETWORK
+
+    path, onnx_entry = _openvino_graph(name)
+    ref = Aligner.from_pretrained(name, engine="torch", device="cpu", precision="fp32", pipeline=NETWORK)
+    pairs = _val_pairs(4)
+    expected = ref.align_batch(pairs)
+    tolerances = {"fp32": (0.01, 0.01)}  # corners px, mask
+    if NATIVE_BF16:
+        tolerances["bf16"] = (0.1, 0.02)
+        monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
+    for prec, (tol, mask_tol) in tolerances.items():
+        engine = OpenVinoEngine(path, expected_sha256=onnx_entry["sha256"], precision=prec)
+        assert engine.precision == prec
+        got = Aligner(engine, engine.config, name=name, pipeline=NETWORK).align_batch(pairs)
+        for a, b in zip(got, expected):
+            assert np.abs(a.corners - b.corners).max() < tol, prec  # px, in the 128 x 128 pairs
+            if b.mask is not None:
+                assert np.abs(a.mask - b.mask).max() < mask_tol, prec
