@@ -64,45 +64,53 @@ def test_openvino_asked_for_runs_or_says_why(no_gpu, tmp_path, monkeypatch):
 
 
 def _tiny_graph():
-    """An OpenVINO model: a 3x3 convolution, a matrix product over 32 terms and one over 3."""
+    """An OpenVINO model of two inputs: a 3x3 convolution, a bias, a ReLU, a matrix product over 32
+    terms, a Floor; and a matrix product over 3 terms of the second input (as a projection)."""
     ov = pytest.importorskip("openvino")
     import openvino.opset13 as ops
 
     rng = np.random.default_rng(0)
+    const = lambda *shape: ops.constant(rng.standard_normal(shape).astype(np.float32))  # noqa: E731
     x = ops.parameter([1, 4, 8, 8], np.float32, name="x")
-    conv = ops.convolution(x, ops.constant(rng.standard_normal((8, 4, 3, 3)).astype(np.float32)),
-                           [1, 1], [1, 1], [1, 1], [1, 1])
-    flat = ops.reshape(conv, ops.constant(np.array([1, 16, 32], np.int64)), False)  # (1, 16, 32)
-    wide = ops.matmul(flat, ops.constant(rng.standard_normal((32, 3)).astype(np.float32)), False, False)
-    narrow = ops.matmul(wide, ops.constant(rng.standard_normal((3, 3)).astype(np.float32)), False, False)
-    return ov, ov.Model([narrow], [x], "tiny")
+    pts = ops.parameter([1, 16, 3], np.float32, name="pts")
+    conv = ops.relu(ops.add(ops.convolution(x, const(8, 4, 3, 3), [1, 1], [1, 1], [1, 1], [1, 1]), const(1, 8, 1, 1)))
+    flat = ops.reshape(conv, ops.constant(np.array([1, 16, 32], np.int64)), False)
+    wide = ops.matmul(flat, const(32, 3), False, False)
+    floor = ops.floor(wide)
+    narrow = ops.matmul(pts, const(3, 3), False, False)
+    return ov, ov.Model([ops.add(floor, narrow)], [x, pts], "tiny")
 
 
-def test_bf16_heavy_ops_converts_the_heavy_ops_only():
-    from ihn_cli.openvino_engine import bf16_heavy_ops
+def _types(model, kind):
+    return [op.get_output_element_type(0) for op in model.get_ordered_ops() if op.get_type_name() == kind]
+
+
+def test_bf16_regions_put_the_network_in_bf16_and_the_rest_in_fp32():
+    from ihn_cli.openvino_engine import bf16_regions
 
     ov, model = _tiny_graph()
-    assert bf16_heavy_ops(model) == 2  # the convolution and the 32-term product, not the 3-term one
-    kinds = {op.get_type_name(): op for op in model.get_ordered_ops() if op.get_type_name() != "Constant"}
-    assert [op.get_element_type() for op in model.get_ordered_ops()
-            if op.get_type_name() == "Convolution"] == [ov.Type.bf16]
-    matmuls = [op for op in model.get_ordered_ops() if op.get_type_name() == "MatMul"]
-    assert [m.get_element_type() for m in matmuls] == [ov.Type.bf16, ov.Type.f32]
-    assert model.output(0).get_element_type() == ov.Type.f32 and "Convert" in kinds
+    assert bf16_regions(model) == 5  # convolution, bias, ReLU, reshape, the 32-term product
+    bf16, f32 = ov.Type.bf16, ov.Type.f32
+    assert (_types(model, "Convolution"), _types(model, "Relu"), _types(model, "Reshape")) == ([bf16],) * 3
+    assert _types(model, "MatMul") == [bf16, f32]  # the 3-term product of fp32 points stays fp32
+    assert _types(model, "Floor") == [f32] and model.output(0).get_element_type() == f32
 
 
 @pytest.mark.skipif(not NATIVE_BF16, reason="the CPU has no native bf16")
 def test_the_bf16_graph_stays_close_to_fp32():
-    from ihn_cli.openvino_engine import bf16_heavy_ops
+    from ihn_cli.openvino_engine import bf16_regions
 
     ov, model = _tiny_graph()
-    x = np.random.default_rng(1).standard_normal((1, 4, 8, 8)).astype(np.float32)
+    rng = np.random.default_rng(1)
+    feed = {"x": rng.standard_normal((1, 4, 8, 8)).astype(np.float32),
+            "pts": rng.standard_normal((1, 16, 3)).astype(np.float32)}
     core = ov.Core()
-    ref = core.compile_model(model.clone(), "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})({"x": x})[0]
-    bf16_heavy_ops(model)
-    got = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})({"x": x})[0]
+    run = lambda m: core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})(feed)[0]  # noqa: E731
+    ref = run(model.clone())
+    bf16_regions(model)
+    got = run(model)
     assert not np.array_equal(got, ref)  # it did run in bf16
-    assert np.abs(got - ref).max() < 0.02 * np.abs(ref).max()
+    assert np.abs(got - ref).max() <= 0.02 * np.abs(ref).max() + 1.0  # + 1: a Floor may step
 
 
 def _openvino_graph(name="ihn-1s"):

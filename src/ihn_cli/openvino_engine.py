@@ -4,14 +4,13 @@ OpenVINO's CPU runtime, bf16 where the CPU computes it natively (see :mod:`ihn_c
 Needs the ``openvino`` extra (``pip install 'ihn-cli[openvino]'``); imports neither torch nor
 onnxruntime.
 
-Precision. On a CPU with native bf16 (AMX-BF16 or AVX512-BF16) the network's heavy operations run
-in bf16: the convolutions, the matrix products that sum over many terms (the correlation volume,
-the GMA's head), the normalisations and the max-pools, each wrapped in explicit conversions in
-the graph (:func:`bf16_heavy_ops`). Everything else stays fp32, as on the torch engine: the
-coordinates, the 4-point DLT and the projections (3-term products), the lookup's indices and
-bilinear blends, the pooled volume. OpenVINO's own bf16 mode (``INFERENCE_PRECISION_HINT`` bf16)
-would also run that arithmetic in bf16, which moves the corners by up to a pixel
-(docs/benchmarks.md). Elsewhere the whole graph runs in fp32.
+Precision. On a CPU with native bf16 (AMX-BF16 or AVX512-BF16) the network runs in bf16 and its
+geometry in fp32, as on the torch engine, by explicit conversions in the graph
+(:func:`bf16_regions`): the encoder, the correlation volume, the gathered samples and the GMA in
+bf16; the coordinates, the 4-point DLT, the projections and the lookup's bilinear blends in fp32.
+OpenVINO's own bf16 mode (``INFERENCE_PRECISION_HINT`` bf16) would run the geometry in bf16 too,
+which moves the corners by up to a pixel (docs/benchmarks.md). Elsewhere the whole graph runs in
+fp32.
 
 Shapes. One compiled model per chunk size (``1 .. CPU_CHUNK`` pairs), made when first needed:
 with a static batch the graph's shape arithmetic folds away, which the dynamic-batch graph
@@ -28,44 +27,69 @@ from . import engine as eng
 from . import precision as prec
 from .errors import InputError, ModelError
 
-__all__ = ["OpenVinoEngine", "bf16_heavy_ops", "BF16_OPS", "MIN_BF16_TERMS"]
+__all__ = ["OpenVinoEngine", "bf16_regions", "BF16_SEEDS", "FP32_ONLY", "MIN_BF16_TERMS"]
 
-# The operations that run in bf16 on a CPU with native bf16 (OpenVINO's type names).
-BF16_OPS = ("Convolution", "GroupConvolution", "MatMul", "MVN", "MaxPool")
-# A matrix product runs in bf16 only when it sums at least this many terms: the volume (256)
-# and the GMA's head (128) do; the projections of points by a 3x3 homography (3) stay fp32.
+# Where bf16 starts: the float inputs of these are converted to bf16 (OpenVINO's type names).
+BF16_SEEDS = ("Convolution", "GroupConvolution", "MatMul")
+# A matrix product starts bf16 only when it sums at least this many terms: the correlation volume
+# (256) and the GMA's head (128) do; the projections of points by a 3x3 homography (3) do not.
 MIN_BF16_TERMS = 16
+# Never bf16, whatever their inputs: rounding positions to pixels, gathers at positions, resampling.
+FP32_ONLY = ("Floor", "Ceiling", "Round", "GatherND", "ScatterND", "ScatterElementsUpdate", "GridSample",
+             "Interpolate", "ShapeOf", "Result")
 
 
-def bf16_heavy_ops(model) -> int:
-    """Convert ``model`` (an ``openvino.Model``, changed in place) so that its :data:`BF16_OPS` run
-    in bf16: each fp32 input is converted to bf16 before the op and each output back to fp32 after
-    it. Matrix products summing fewer than :data:`MIN_BF16_TERMS` terms are left alone. Returns
-    the number of ops converted."""
+def _terms(matmul) -> int:
+    """The number of terms a MatMul sums over (0 where unknown)."""
+    a = matmul.input(0).get_partial_shape()
+    dim = a[a.rank.get_length() - (2 if matmul.get_attributes()["transpose_a"] else 1)]
+    return dim.get_length() if dim.is_static else 0
+
+
+def bf16_regions(model) -> int:
+    """Make ``model`` (an ``openvino.Model``, changed in place) compute its network in bf16 and its
+    geometry in fp32, by explicit conversions; returns the number of ops that now run in bf16.
+
+    Walking the ops in order: a :data:`BF16_SEEDS` op (matrix products of at least
+    :data:`MIN_BF16_TERMS` terms) takes its float inputs in bf16; any other op (but a shorter
+    matrix product) whose float inputs are all bf16 or constants stays in bf16 (biases, norms, ReLUs, pools, reshapes, the volume's
+    layout); an op with an fp32 input that is not a constant, or one of :data:`FP32_ONLY`, gets
+    its bf16 inputs converted to fp32. So the coordinates, the 4-point DLT, the projections and
+    the lookup's blends stay fp32 (their inputs come from fp32 positions), while the volume and
+    the gathered samples are bf16, as on the torch engine. The outputs are fp32.
+    """
     import openvino as ov
     import openvino.opset13 as ops
+    from openvino.passes import ConstantFolding, Manager
 
     f32, bf16 = ov.Type.f32, ov.Type.bf16
+    folding = Manager()
+    folding.register_pass(ConstantFolding())  # biases and scales as plain constants
+    folding.run_passes(model)
+
+    def convert(port, to):
+        port.replace_source_output(ops.convert(port.get_source_output(), to).output(0))
+
     n = 0
     for op in model.get_ordered_ops():
         kind = op.get_type_name()
-        if kind not in BF16_OPS:
-            continue
-        if kind == "MatMul":
-            a = op.input(0).get_partial_shape()
-            terms = a[a.rank.get_length() - (2 if op.get_attributes()["transpose_a"] else 1)]
-            if not terms.is_static or terms.get_length() < MIN_BF16_TERMS:
+        floats = [p for p in op.inputs() if p.get_element_type() in (f32, bf16)]
+        low = [p for p in floats if p.get_element_type() == bf16]
+        seed = kind in BF16_SEEDS and (kind != "MatMul" or _terms(op) >= MIN_BF16_TERMS)
+        fp32_only = kind in FP32_ONLY or kind == "MatMul"  # a MatMul that is not a seed: fp32
+        if seed or (not fp32_only and low and all(
+                p.get_element_type() == bf16 or p.get_source_output().get_node().get_type_name() == "Constant"
+                for p in floats)):
+            for p in floats:
+                if p.get_element_type() == f32:
+                    convert(p, bf16)
+            n += 1
+        else:
+            for p in low:
+                convert(p, f32)
+            if not low:
                 continue
-        consumers = [list(out.get_target_inputs()) for out in op.outputs()]
-        for port in op.inputs():
-            if port.get_element_type() == f32:
-                port.replace_source_output(ops.convert(port.get_source_output(), bf16).output(0))
         op.validate_and_infer_types()
-        for out, targets in zip(op.outputs(), consumers):
-            back = ops.convert(out, f32).output(0)
-            for port in targets:
-                port.replace_source_output(back)
-        n += 1
     model.validate_nodes_and_infer_types()
     return n
 
@@ -132,8 +156,8 @@ class OpenVinoEngine:
             graph = self.graph.clone()
             graph.reshape({"src": [n, 3, *self._size()], "tgt": [n, 3, *self._size()]})
             if self.precision == "bf16":
-                bf16_heavy_ops(graph)
-            # fp32 everywhere else: the bf16 ops above are bf16 in the graph itself.
+                bf16_regions(graph)
+            # The hint fp32: the bf16 parts are bf16 in the graph itself, the rest must stay fp32.
             config = {"INFERENCE_PRECISION_HINT": ov.Type.f32, "PERFORMANCE_HINT": "LATENCY"}
             if self.threads:
                 config["INFERENCE_NUM_THREADS"] = int(self.threads)
