@@ -14,7 +14,8 @@ fp32.
 
 Shapes. One compiled model per chunk size (``1 .. CPU_CHUNK`` pairs), made when first needed:
 with a static batch the graph's shape arithmetic folds away, which the dynamic-batch graph
-cannot do.
+cannot do, and two of the lookup's ops can be rewritten into faster equivalents
+(:func:`faster_lookup`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from . import engine as eng
 from . import precision as prec
 from .errors import InputError, ModelError
 
-__all__ = ["OpenVinoEngine", "bf16_regions", "BF16_SEEDS", "FP32_ONLY", "MIN_BF16_TERMS"]
+__all__ = ["OpenVinoEngine", "bf16_regions", "faster_lookup", "BF16_SEEDS", "FP32_ONLY", "MIN_BF16_TERMS"]
 
 # Where bf16 starts: the float inputs of these are converted to bf16 (OpenVINO's type names).
 BF16_SEEDS = ("Convolution", "GroupConvolution", "MatMul")
@@ -44,6 +45,41 @@ def _terms(matmul) -> int:
     a = matmul.input(0).get_partial_shape()
     dim = a[a.rank.get_length() - (2 if matmul.get_attributes()["transpose_a"] else 1)]
     return dim.get_length() if dim.is_static else 0
+
+
+def faster_lookup(model) -> int:
+    """Rewrite two of the lookup's ops of ``model`` (changed in place) into forms OpenVINO's CPU
+    plugin runs with vectorised kernels, the same values: each row gather
+    (``GatherElements`` on axis 1 of a 2-D tensor, which runs a reference kernel) as ``Gather``
+    with one batch dimension; the pooling of the volume's many single-channel maps
+    (``(N, 1, H, W)``) as one pooling of an ``N``-channel map. Returns the number of ops rewritten."""
+    import numpy as np
+    import openvino.opset13 as ops
+
+    def shape(values):
+        return ops.constant(np.array(values, np.int64))
+
+    n = 0
+    for op in model.get_ordered_ops():
+        kind = op.get_type_name()
+        if kind not in ("GatherElements", "AvgPool"):
+            continue
+        x = op.input_value(0)
+        if kind == "GatherElements" and op.get_attributes()["axis"] == 1 and x.get_partial_shape().rank.get_length() == 2:
+            new = ops.gather(x, op.input_value(1), ops.constant(np.int64(1)), 1)
+        elif kind == "AvgPool" and x.get_partial_shape().is_static and x.get_partial_shape()[1].get_length() == 1:
+            N, _, H, W = (d.get_length() for d in x.get_partial_shape())
+            a = op.get_attributes()
+            pooled = ops.avg_pool(ops.reshape(x, shape([1, N, H, W]), False), a["strides"], a["pads_begin"],
+                                  a["pads_end"], a["kernel"], a["exclude-pad"], a["rounding_type"], a["auto_pad"])
+            new = ops.reshape(pooled, shape([d.get_length() for d in op.get_output_partial_shape(0)]), False)
+        else:
+            continue
+        for port in list(op.output(0).get_target_inputs()):
+            port.replace_source_output(new.output(0))
+        n += 1
+    model.validate_nodes_and_infer_types()
+    return n
 
 
 def bf16_regions(model) -> int:
@@ -155,6 +191,7 @@ class OpenVinoEngine:
 
             graph = self.graph.clone()
             graph.reshape({"src": [n, 3, *self._size()], "tgt": [n, 3, *self._size()]})
+            faster_lookup(graph)
             if self.precision == "bf16":
                 bf16_regions(graph)
             # The hint fp32: the bf16 parts are bf16 in the graph itself, the rest must stay fp32.
