@@ -1,4 +1,5 @@
-"""The onnx and torch engines side by side on this CPU, interleaved (the machine may be shared).
+"""The onnx, openvino (where installed) and torch engines side by side on this CPU, interleaved (the
+machine may be shared).
 
     python scripts/bench_engines.py [--rounds N] [--models ihn-1s,ihn-2s] [--process-runs N] [--threads T]
                                     [--precision auto|fp32|bf16|fp32,bf16] [--batch-pairs N [--batch-runs R]]
@@ -80,6 +81,12 @@ def gflop_per_pair(name: str) -> float:
     return fc.get_total_flops() / 1e9
 
 
+def openvino_available() -> bool:
+    from ihn_cli.engine import openvino_available
+
+    return openvino_available()
+
+
 def sift_ms(pairs) -> tuple[float, float]:
     """SIFT+RANSAC's mean (wall, CPU) time per pair, ms, over ``pairs`` (uint8 RGB arrays)."""
     from ihn_cli.evaluate.baselines import sift_ransac
@@ -111,6 +118,8 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
         engines = {f"torch {p}": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=p)
                    for p in precisions}
         engines["onnx"] = Aligner.from_pretrained(name, engine="onnx")
+        if openvino_available():  # at its best precision here (bf16 where the CPU computes it natively)
+            engines["openvino"] = Aligner.from_pretrained(name, engine="openvino")
         for B in batches:
             pairs = E.synthetic_pairs(images, B, seed=0)
             items = list(zip(pairs.src, pairs.tgt))
@@ -146,6 +155,10 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
                   f" ms/pair (cpu {statistics.median(c for _, c in sift):.1f})"
                   f"  [{gflop:.2f} GFLOP/pair; conv fp32 {floor['fp32']:.0f}, bf16 {floor['bf16']:.0f} GFLOP/s]",
                   flush=True)
+            if "openvino" in engines:
+                print(f"{name} batch {B:2d}: " + "; ".join(
+                    f"{k}/openvino {med[k] / med['openvino']:.2f} (cpu {med_cpu[k] / med_cpu['openvino']:.2f})"
+                    for k in engines if k != "openvino"), flush=True)
 
 
 def whole_process(runs: int) -> None:
