@@ -13,7 +13,7 @@ and at most) and one method::
 * :class:`OnnxEngine`: an exported graph (``ihn export``) in onnxruntime, fp32. This module
   imports neither torch nor the model package; onnxruntime loads when the engine is made.
 * :class:`ihn_cli.openvino_engine.OpenVinoEngine`: the same graph in OpenVINO (the ``openvino``
-  extra), its heavy operations in bf16 on a CPU with native bf16, fp32 elsewhere.
+  extra); on a CPU with native bf16 the network in bf16 and its geometry in fp32, fp32 elsewhere.
 * :class:`ihn_cli.torch_engine.TorchEngine`: the PyTorch model, fp32 or bf16, CPU or CUDA; the
   reference, and the only one that can change the iterations or run fewer scales.
 
