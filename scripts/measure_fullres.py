@@ -8,8 +8,8 @@ The network (``--passes``, default 2) runs once per pair; every option then star
 * ``ecc``: OpenCV's ECC as ``--refine ecc`` (working size capped at 1024 px);
 * ``ecc-full``: ECC at the images' own size (cap 4096 px);
 * ``fullres``: :func:`ihn_cli.fullres.refine_fullres` from the network's answer;
-* ``fullres+restart``: :func:`ihn_cli.fullres.refine_or_restart` (``--refine fullres``): once more
-  from a SIFT + RANSAC start when the stage refuses the network's;
+* ``fullres+restart``: :func:`ihn_cli.fullres.refine_or_restart` (``--refine fullres``'s retries
+  from other starts where the first answer is doubtful, without their network passes);
 * ``ecc+fullres``: the full-resolution stage from ECC's answer.
 
 Scores are corner errors in the target's own pixels; the time is the option's own (after the network).
