@@ -422,14 +422,16 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             extra += 1
 
     # The last step: the estimate moved to the best photometric agreement of the inlier cells, all
-    # their pixels at once (kept only where that agreement does not go down).
+    # their pixels at once; kept only where neither that agreement nor the one on the target's
+    # textured cells (:func:`agreement`: a few inlier cells must not pull the rest off) goes down.
     s, t = pyramid[1.0]
     to_work = lambda H_: geo.resize_H(H_, src_wh, _wh(s), tgt_wh, _wh(t))  # noqa: E731
     cells = np.round(support - 0.5 * (patch - 1)).astype(int)
     H_polished = polish(s, t, to_work(H), cells, patch)
     if H_polished is not None:
         H_polished = geo.resize_H(H_polished, _wh(s), src_wh, _wh(t), tgt_wh)
-        if cell_agreement(s, t, to_work(H_polished), support, patch) >= cell_agreement(s, t, to_work(H), support, patch):
+        if (cell_agreement(s, t, to_work(H_polished), support, patch) >= cell_agreement(s, t, to_work(H), support, patch)
+                and agreement(src_g, tgt_g, to_work(H_polished)) >= agreement(src_g, tgt_g, to_work(H))):
             H = H_polished
     shift = _corner_shift(H0, H, *src_wh)
     if shift > max_shift_px:
