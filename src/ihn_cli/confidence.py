@@ -106,7 +106,7 @@ FEATURES = {
 #: The score's logistic coefficients per kind of evidence, ``(intercept, *weights of features())``,
 #: fitted by ``scripts/calibrate_confidence.py`` (docs/confidence.md).
 CALIBRATION = {
-    "fullres": (-15.2886, 0.043, -2.9492, 0.9952, 4.3984),
+    "fullres": (-10.3503, 0.1171, -3.5461, 1.2385, 2.9546),
     "photometric": (-3.8472, 4.1466, 6.5064, 10.8374),
 }
 
