@@ -211,7 +211,9 @@ def batch_file(folder: Path, n: int) -> Path:
 
 
 def batch(n: int, runs: int) -> None:
-    """``ihn align --batch`` over ``n`` pairs with each engine, alternated: seconds per pair."""
+    """``ihn align --batch`` over ``n`` pairs with each engine (openvino where installed), alternated:
+    seconds per pair."""
+    import importlib.util
     import resource
     import tempfile
 
@@ -221,9 +223,10 @@ def batch(n: int, runs: int) -> None:
 
     with tempfile.TemporaryDirectory(prefix="ihn-bench-batch-") as d:
         listing = batch_file(Path(d), n)
-        wall, cpu = {"onnx": [], "torch": []}, {"onnx": [], "torch": []}
+        engines = ["onnx", "torch"] + (["openvino"] if importlib.util.find_spec("openvino") else [])
+        wall, cpu = {e: [] for e in engines}, {e: [] for e in engines}
         for i in range(runs):
-            for engine in (("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")):
+            for engine in (engines if i % 2 == 0 else engines[::-1]):
                 t0, c0 = time.perf_counter(), cpu_s()
                 r = subprocess.run([sys.executable, "-m", "ihn_cli", "align", "--batch", str(listing), "--engine",
                                     engine], capture_output=True, text=True)
