@@ -142,7 +142,7 @@ class OnnxEngine:
         expected_sha256: if given, the file's sha256 must equal it.
         threads: onnxruntime's intra-op threads (None: :func:`set_onnx_threads`'s, else onnxruntime's
             default, one per physical core).
-    ``graph_from`` says whether the session opened the graph already optimised for this machine
+    ``graph_from`` says whether the InferenceSession opened the graph already optimised for this machine
     (``cached``) or optimised it now (``saved`` in the cache, or ``optimised``): see :mod:`ihn_cli.ort_cache`.
     Raises:
         ModelError: onnxruntime is missing, the file cannot be read, or it is not an ihn-cli export.
@@ -179,7 +179,7 @@ class OnnxEngine:
         # No busy-waiting between calls: the steps around the network (OpenCV) need those cores.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
-            # The graph optimised for this CPU once, then reused (ort_cache): most of a session's start-up.
+            # The graph optimised for this CPU once, then reused (ort_cache): most of an InferenceSession's start-up.
             self.ort, self.graph_from = open_session(ort, self.path, digest, so, ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__

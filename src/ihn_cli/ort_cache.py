@@ -1,9 +1,9 @@
-"""onnxruntime sessions that optimise a graph once per machine and reuse the result.
+"""onnxruntime InferenceSessions that optimise a graph once per machine and reuse the result.
 
-Most of opening a session is onnxruntime's graph optimisation (constant folding, operator fusion,
-the convolutions' blocked NCHWc layout). Its result depends on the CPU (the NCHWc block is the
+Most of opening an InferenceSession is onnxruntime's graph optimisation (constant folding,
+operator fusion, the convolutions' blocked NCHWc layout). Its result depends on the CPU (the NCHWc block is the
 vector width) and on onnxruntime's version, so it cannot ship with the package. Instead the first
-session on a machine saves its optimised graph in the cache folder, and later sessions open that
+run on a machine saves its optimised graph in the cache folder, and later runs open that
 file with optimisation off: the same graph, so the same answers (bit for bit, tested), at about a
 third of the start-up.
 
