@@ -113,10 +113,10 @@ def read_metadata(path) -> dict:
     import onnxruntime as ort
 
     try:
-        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        inference = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types
         raise ModelError(f"cannot read ONNX file '{path}': {str(e).splitlines()[0]}") from None
-    return checked_metadata(session.get_modelmeta().custom_metadata_map, path)
+    return checked_metadata(inference.get_modelmeta().custom_metadata_map, path)
 
 
 def checked_metadata(meta: dict, path) -> dict:

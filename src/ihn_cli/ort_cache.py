@@ -56,7 +56,7 @@ def cached_name(source_sha256: str, ort_version: str) -> str:
 
 
 def open_session(ort, path: Path, source_sha256: str, options, providers):
-    """``(session, how)``: an ``ort.InferenceSession`` of the graph at ``path`` (sha256
+    """``(inference, how)``: an ``ort.InferenceSession`` of the graph at ``path`` (sha256
     ``source_sha256``) with ``options`` (whose graph optimisation level this sets), ``how`` one of
     ``cached`` (the optimised file was here), ``saved`` (optimised now and kept) or ``optimised``
     (optimised now, not kept: no cache). onnxruntime's exceptions propagate."""
@@ -81,7 +81,7 @@ def open_session(ort, path: Path, source_sha256: str, options, providers):
             # which is what the file name says.
             options.log_severity_level = 3
     try:
-        session = ort.InferenceSession(str(path), options, providers=providers)
+        inference = ort.InferenceSession(str(path), options, providers=providers)
     except Exception:
         if tmp is None:
             raise
@@ -96,13 +96,13 @@ def open_session(ort, path: Path, source_sha256: str, options, providers):
                 os.unlink(tmp)
         raise
     if tmp is None:
-        return session, "optimised"
+        return inference, "optimised"
     try:
         if os.path.getsize(tmp) == 0:
             raise OSError("onnxruntime wrote no optimised graph")
         os.replace(tmp, target)
-        return session, "saved"
+        return inference, "saved"
     except OSError:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
-        return session, "optimised"
+        return inference, "optimised"
