@@ -20,10 +20,9 @@ fine over a pyramid (1/4 -> 1/2 -> 1 of the working size, fewer levels for small
    cells, each cell normalised to zero mean and unit norm (its own gain and offset): the last
    fraction of a pixel, which the cells' separate shifts leave.
 
-:func:`refine_or_restart` (what ``--refine fullres`` runs) keeps that answer when most of its cells
-are inliers; otherwise it runs the stage again from several starts (the given one with a wider
-search, SIFT + RANSAC, denser SIFT + MAGSAC++, and each feature start after one network pass) and
-keeps the best by one photometric score (:func:`agreement`) common to all of them.
+:func:`ihn_cli.fullres_restart.refine_or_restart` (what ``--refine fullres`` runs) keeps that
+answer when most of its cells are inliers; otherwise it runs the stage again from several starts
+and keeps the best by one photometric score (:func:`agreement`) common to all of them.
 
 A guard keeps the starting estimate when the stage finds too few cells or inliers, gives a
 degenerate warp, moves a corner too far, or lowers the photometric agreement (NCC on the overlap
@@ -60,7 +59,9 @@ __all__ = [
     "level_factors",
     "match_patches",
     "refine_fullres",
-    "refine_or_restart",
+    "agreement",
+    "cell_agreement",
+    "polish",
 ]
 
 log = logging.getLogger("ihn_cli")
@@ -89,15 +90,6 @@ LAST_RADIUS = 2
 #: by more than CONVERGED_PX px of the working size.
 CONVERGED_PX = 0.05
 MAX_EXTRA_RUNS = 4
-#: refine_or_restart: the first answer stands when it keeps at least this share of its cells as
-#: inliers; otherwise the retries search START/SHIFT px of the 128 frame, and the denser feature
-#: start uses this ratio test.
-SURE_INLIER_FRACTION = 0.5
-RETRY_START_ERROR_MODEL_PX = 8.0
-RETRY_MAX_SHIFT_MODEL_PX = 32.0
-RETRY_RATIO = 0.85
-#: The denser feature start enlarges a small image by at most this factor.
-DENSE_MAX_ENLARGE = 2.0
 #: The last step (:func:`polish`): at most POLISH_ITERS Gauss-Newton steps, until one moves a
 #: corner by less than POLISH_STEP_PX px of the working size.
 POLISH_ITERS = 10
@@ -131,8 +123,8 @@ class FullresResult(RefineResult):
         inlier_fraction: ``inliers / patches``; residual_px: the inliers' RMS distance to the
             fit, target pixels (None without a fit).
         levels: pyramid levels run; elapsed_ms: wall time.
-        start: ``"given"`` (from the estimate passed in) or ``"features"`` (from a SIFT + RANSAC
-            estimate, after the given start was refused; see :func:`refine_or_restart`).
+        start: the start of the answer: ``"given"`` (the estimate passed in), or one of
+            :func:`ihn_cli.fullres_restart.refine_or_restart`'s retries.
     """
 
     patches: int = 0
@@ -517,88 +509,6 @@ def polish(src: np.ndarray, tgt: np.ndarray, tgt_H_src, cells: np.ndarray, patch
         if step < POLISH_STEP_PX:
             break
     return geo.invert(src_H_tgt)
-
-
-def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> FullresResult:
-    """:func:`refine_fullres` from ``tgt_H_src``, and from other starts when that answer is doubtful.
-
-    The answer from ``tgt_H_src`` stands when the stage keeps it with most of its cells inliers
-    (:data:`SURE_INLIER_FRACTION`). Otherwise the stage runs again from several starts with a wider
-    search (:data:`RETRY_START_ERROR_MODEL_PX`) and divergence limit
-    (:data:`RETRY_MAX_SHIFT_MODEL_PX`): the given start, SIFT + RANSAC
-    (:func:`ihn_cli.refine.feature_init`), denser SIFT + MAGSAC++ (:func:`dense_feature_start`),
-    and, with ``network``, each of these feature starts after one network pass. Every answer the
-    stage keeps is scored by :func:`agreement` on one fixed set of target cells, and the best is
-    returned (``start`` says which: ``given``, ``given-wide``, ``features``, ``features-dense``,
-    ``features+network``, ``features-dense+network``); when none is kept, the first result, with
-    the given start.
-
-    Args:
-        network: None, or ``f(tgt_H_src) -> tgt_H_src or None``: the network's answer on the source
-            pre-warped by an estimate, composed with it (images' own pixels).
-        kw: as :func:`refine_fullres` (a ``max_shift_px`` or ``start_error_px`` given is used for
-            every run).
-    """
-    first = refine_fullres(src_img, tgt_img, tgt_H_src, **kw)
-    if first.refined and first.inlier_fraction >= SURE_INLIER_FRACTION:
-        return first
-    from .refine import feature_init
-
-    t0 = time.perf_counter()
-    src_g, _ = gray_float(src_img, kw.get("max_side", MAX_SIDE))
-    tgt_g, _ = gray_float(tgt_img, kw.get("max_side", MAX_SIDE))
-    long_side = max(_wh(np.asarray(tgt_img)))
-    wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * long_side / 128.0,
-            "start_error_px": RETRY_START_ERROR_MODEL_PX, **kw}
-    starts = [("given-wide", tgt_H_src), ("features", feature_init(src_img, tgt_img).tgt_H_src),
-              ("features-dense", dense_feature_start(src_img, tgt_img))]
-    if network is not None:
-        starts += [(f"{name}+network", network(H)) for name, H in starts[1:] if H is not None]
-    kept = [("given", first)] if first.refined else []
-    tried = []
-    for name, H in starts:
-        if H is None:
-            tried.append(f"{name}: no estimate")
-            continue
-        r = refine_fullres(src_img, tgt_img, H, **wide)
-        if r.refined:
-            kept.append((name, r))
-        else:
-            tried.append(f"{name}: {r.detail}")
-    elapsed = first.elapsed_ms + (time.perf_counter() - t0) * 1000.0
-    if not kept:
-        first.detail += "; from the other starts too: " + "; ".join(tried)
-        first.elapsed_ms = elapsed
-        return first
-    scores = [agreement(src_g, tgt_g, geo.resize_H(r.tgt_H_src, _wh(np.asarray(src_img)), _wh(src_g),
-                                                   _wh(np.asarray(tgt_img)), _wh(tgt_g))) for _, r in kept]
-    best = int(np.argmax(scores))
-    name, r = kept[best]
-    r.start, r.elapsed_ms = name, elapsed
-    others = ", ".join(f"{n} {sc:.4f}" for (n, _), sc in zip(kept, scores) if n != name)
-    r.detail = (f"from the {name} start (agreement {scores[best]:.4f}" + (f"; {others}" if others else "")
-                + f"): {r.detail}")
-    return r
-
-
-def dense_feature_start(src_img, tgt_img, max_side: int = 1024) -> np.ndarray | None:
-    """A start for hard pairs: ``sift-dense`` features (:mod:`ihn_cli.features`), the looser ratio
-    :data:`RETRY_RATIO`, MAGSAC++, on 8-bit gray copies scaled to a long side of ``max_side``, small
-    images enlarged by at most :data:`DENSE_MAX_ENLARGE` (SIFT finds few keypoints on them). ``tgt_H_src`` in the images' own pixels, or None."""
-    from . import features as F
-
-    def working(img):
-        g, _ = gray_float(img)
-        f = min(max_side / max(g.shape), DENSE_MAX_ENLARGE)
-        g = cv2.resize(g, _scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
-        return np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)
-
-    s8, t8 = working(src_img), working(tgt_img)
-    W, _ = F.fit_homography(F.match(s8, t8, "sift-dense", RETRY_RATIO), _wh(s8), "magsac")
-    if W is None:
-        return None
-    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
-    return geo.resize_H(W, _wh(s8), src_wh, _wh(t8), tgt_wh)
 
 
 def agreement(src: np.ndarray, tgt: np.ndarray, tgt_H_src, patch: int = PATCH, max_cells: int = MAX_PATCHES) -> float:
