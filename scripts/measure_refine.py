@@ -1,4 +1,4 @@
-"""Measure ECC refinement, the feature-based init and the confidence score; write docs/refine.md.
+"""Measure ECC refinement and the feature-based init; write docs/refine.md.
 
     OMP_NUM_THREADS=1 python scripts/measure_refine.py [--val DIR] [--weights FILE] [--out docs/refine.md]
 
@@ -12,10 +12,9 @@ Every figure in the output comes from this run. What is measured:
    *oracle* in place of the network unless ``--weights`` is given: the oracle answers the true
    residual plus 1 px of corner noise (128 frame) when the residual is inside the training range
    (every corner coordinate within +-32 px), and the truth clipped to +-32 px otherwise.
-3. The confidence score on a labelled set: correct estimates (truth + 0.5 to 2 px) against wrong
-   ones (truth + 8 or 16 px, the identity, unrelated image pairs), ROC AUC with numpy.
-4. The cost per pair of each option through the real ``Aligner`` (random-init ihn-1s unless
-   ``--weights``), on this machine.
+
+The confidence score is calibrated and measured by ``scripts/calibrate_confidence.py``
+(docs/confidence.md).
 """
 
 from __future__ import annotations
@@ -31,7 +30,6 @@ import cv2
 import numpy as np
 import torch
 
-from ihn_cli import confidence as conf
 from ihn_cli import data
 from ihn_cli import geometry as geo
 from ihn_cli import refine as rf
@@ -119,20 +117,6 @@ def stats(errors, seconds=None) -> dict:
     e = np.asarray(errors, np.float64)
     return {"mace": e.mean(), "median": np.median(e), "p90": np.percentile(e, 90), "lt1": np.mean(e < 1),
             "lt3": np.mean(e < 3), "ms": None if seconds is None else seconds * 1000 / len(e)}
-
-
-def auc(pos, neg) -> float:
-    """ROC AUC = P(score of a positive > score of a negative), ties counted half (Mann-Whitney)."""
-    pos, neg = np.asarray(pos, np.float64), np.asarray(neg, np.float64)
-    allv = np.concatenate([pos, neg])
-    order = np.argsort(allv, kind="mergesort")
-    ranks = np.empty(len(allv))
-    ranks[order] = np.arange(1, len(allv) + 1)
-    for v in np.unique(allv):  # average ranks of ties
-        m = allv == v
-        if m.sum() > 1:
-            ranks[m] = ranks[m].mean()
-    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
 def fmt(x, nd=2):
@@ -293,157 +277,7 @@ def section_init(images, per_image, seed, aligner=None):
     return table(fhead, frows), table(head, rows), confident
 
 
-# ----------------------------------------------------------------------------------------------
-# 3. confidence
-
-
-def section_confidence(images, per_image, seed):
-    kinds = ["truth + 8 px", "truth + 16 px", "identity", "unrelated pair"]
-    measures = (("ncc", "ncc"), ("hp", "ncc_highpass"), ("fb", "forward-backward error (lower = better)"),
-                ("fast", "score, --confidence fast"), ("full", "score, --confidence full"))
-
-    def col(items, what):
-        out = []
-        for _, _, fast, full in items:
-            if what == "ncc":
-                out.append(fast.ncc)
-            elif what == "hp":
-                out.append(fast.ncc_highpass)
-            elif what == "fb":
-                out.append(-(full.fb_error_px if full.fb_error_px is not None else 1e9))
-            elif what == "fast":
-                out.append(fast.score)
-            else:
-                out.append(full.score)
-        return out
-
-    rows, drows, trows, n_pairs, kept = [], [], [], 0, {}
-    for hard in (False, True):
-        set_name = "photometric + moving objects" if hard else "paper protocol"
-        pairs = protocol_pairs(images, per_image, seed, hard)
-        n_pairs = len(pairs)
-        rng = np.random.default_rng([seed, 13, hard])
-        labelled = []  # (kind, positive, Confidence fast, Confidence full)
-
-        def add(kind, positive, src, tgt, Hf, Hb):
-            fast = conf.assess(src, tgt, Hf, "fast")
-            full = conf.assess(src, tgt, Hf, "full", src_H_tgt=Hb)
-            labelled.append((kind, positive, fast, full))
-
-        n = len(pairs)
-        for i, (s, t, H) in enumerate(pairs):
-            Hinv = geo.invert(H)
-            for r in (0.5, 1.0, 2.0):
-                add(f"truth + {r:g} px", True, s, t, perturbed(H, r, S, S, rng), perturbed(Hinv, r, S, S, rng))
-            for r in (8.0, 16.0):
-                add(f"truth + {r:g} px", False, s, t, perturbed(H, r, S, S, rng), perturbed(Hinv, r, S, S, rng))
-            add("identity", False, s, t, np.eye(3), np.eye(3))
-            # An unrelated target (a pair of another photo), estimates of the protocol's size both ways.
-            j = (i + 3 * per_image) % n
-            Hr = geo.disp_to_H(rng.uniform(-32, 32, (4, 2)), S, S)
-            Hr2 = geo.disp_to_H(rng.uniform(-32, 32, (4, 2)), S, S)
-            add("unrelated pair", False, s, pairs[j][1], Hr, Hr2)
-
-        pos = [x for x in labelled if x[1]]
-        neg = [x for x in labelled if not x[1]]
-        for what, label in measures:
-            row = [set_name, label, fmt(auc(col(pos, what), col(neg, what)), 3)]
-            for k in kinds:
-                row.append(fmt(auc(col(pos, what), col([x for x in labelled if x[0] == k], what)), 3))
-            rows.append(row)
-        for kind in ["truth + 0.5 px", "truth + 1 px", "truth + 2 px", *kinds]:
-            items = [x for x in labelled if x[0] == kind]
-            nc, hp = np.array(col(items, "ncc")), np.array(col(items, "hp"))
-            fs, fu = np.array(col(items, "fast")), np.array(col(items, "full"))
-            drows.append([set_name, kind, len(items), fmt(np.median(nc), 3), fmt(np.median(hp), 3),
-                          fmt(np.median(fs), 3), fmt(np.percentile(fs, 10), 3), fmt(np.percentile(fs, 90), 3),
-                          fmt(np.median(fu), 3), fmt(np.percentile(fu, 10), 3), fmt(np.percentile(fu, 90), 3)])
-        for thr in (0.3, 0.5, 0.7, 0.9):
-            for mode in ("fast", "full"):
-                p = np.array(col(pos, mode))
-                q = np.array(col(neg, mode))
-                trows.append([set_name, fmt(thr, 1), mode, pct(np.mean(p >= thr)), pct(np.mean(q >= thr))])
-                kept[(set_name, thr, mode)] = (np.mean(p >= thr), np.mean(q >= thr))
-        log(f"confidence {set_name} done")
-    head = ["pairs", "measure", "AUC, all wrong", *[f"AUC vs {k}" for k in kinds]]
-    dhead = ["pairs", "estimates", "n", "ncc: median", "ncc_highpass: median", "fast score: median", "p10", "p90",
-             "full score: median", "p10", "p90"]
-    thead = ["pairs", "--min-confidence", "mode", "correct kept", "wrong kept"]
-    return n_pairs, table(head, rows), table(dhead, drows), table(thead, trows), kept
-
-
-def section_confidence_network(aligner, images, per_image, seed):
-    """The score on the network's own answers (trained weights only): the paper protocol, rho-64
-    pairs (beyond the training range, so some answers are wrong) and unrelated pairs; an answer is
-    correct below 2 px ACE and wrong above 8 px (unrelated pairs: always wrong), others left out."""
-    base = [cv2.resize(im, (512, 384), interpolation=cv2.INTER_AREA) for im in images]
-    sets = [("paper protocol", protocol_pairs(images, per_image, seed, hard=False))]
-    sets.append(("rho 64", [large_motion_pair(img, np.random.default_rng([seed, 17, i, k]), 64, 0)
-                            for i, img in enumerate(base) for k in range(per_image)]))
-    pos, neg, n_mid = [], [], 0
-    for name, pairs in sets:
-        for k, (s, t, H) in enumerate(pairs):
-            for unrelated in (False, True):
-                tgt = pairs[(k + 3 * per_image) % len(pairs)][1] if unrelated else t
-                try:
-                    res = aligner.align(s, tgt, confidence="full")
-                except Exception:
-                    continue  # a degenerate answer is refused before any score
-                ace = np.inf if unrelated else geo.corner_error(res.tgt_H_src, H, S, S)
-                c = res.confidence
-                item = (c.ncc, c.ncc_highpass, -(c.fb_error_px if c.fb_error_px is not None else 1e9), c.score)
-                if ace < 2:
-                    pos.append(item)
-                elif ace > 8:
-                    neg.append(item)
-                else:
-                    n_mid += 1
-    rows = []
-    if pos and neg:
-        for j, label in enumerate(("ncc", "ncc_highpass", "forward-backward error (lower = better)", "score")):
-            rows.append([label, fmt(auc([p[j] for p in pos], [q[j] for q in neg]), 3)])
-    note = f"{len(pos)} correct (< 2 px), {len(neg)} wrong (> 8 px or unrelated), {n_mid} in between left out"
-    return note, table(["measure", "AUC"], rows) if rows else "(not enough correct and wrong answers)"
-
-
-# ----------------------------------------------------------------------------------------------
-# 4. cost
-
-
-def section_cost(aligner, images, folder, seed, n_pairs=8, rounds=2):
-    """Median ms per pair of each option combination, the combinations interleaved pair by pair
-    (so that a load change on a shared machine hits them all alike)."""
-    small = [(s, t) for s, t, _ in protocol_pairs(images, 1, seed, hard=False)[:n_pairs]]
-    full = [(s, t) for s, t, _, _ in full_size_pairs(folder, 1, seed)[:3]]
-    combos = [("identity", "none", "none"), ("identity", "none", "fast"), ("identity", "none", "full"),
-              ("identity", "ecc", "none"), ("identity", "ecc", "fast"), ("auto", "none", "none"),
-              ("features", "ecc", "full")]
-    rows = []
-    for label, pairs, cs in (("128 px pairs", small, combos), ("1024 px photos", full, combos[:5])):
-        for s, t in pairs[:2]:  # warm-up
-            aligner.align(s, t)
-        times = {c: [] for c in cs}
-        for _ in range(rounds):
-            for s, t in pairs:
-                for c in cs:
-                    t0 = time.perf_counter()
-                    try:
-                        aligner.align(s, t, init=c[0], refine=c[1], confidence=c[2])
-                    except Exception:  # a degenerate random-init answer: timed all the same
-                        pass
-                    times[c].append((time.perf_counter() - t0) * 1000)
-        base = np.median(times[cs[0]])
-        for c in cs:
-            med = np.median(times[c])
-            rows.append([label, *c, fmt(med, 1), fmt(med - base, 1)])
-    head = ["pairs", "init", "refine", "confidence", "median ms / pair", "over the network alone"]
-    return len(small), len(full), rounds, table(head, rows)
-
-
-# ----------------------------------------------------------------------------------------------
-
-
-def decide(ecc_summary, confident, kept) -> str:
+def decide(ecc_summary, confident) -> str:
     """The defaults' rationale, written from the measured numbers (so a re-run keeps it true)."""
     default = [x for x in ecc_summary if x[3].startswith("ecc (default")]
     better = [x for x in default if x[4] < x[2]]
@@ -467,9 +301,11 @@ def decide(ecc_summary, confident, kept) -> str:
             parts.append(f"{name}: MACE {', '.join(fmt(x[2], 0) for x in xs)} px -> "
                          f"{', '.join(fmt(x[3], 3) for x in xs)} px at about "
                          f"{fmt(float(np.median([x[4] for x in xs])), 0)} ms per pair")
-    lines.append(f"* **`--refine ecc` is `ihn align`'s default.** With the default settings ECC lowered the "
+    lines.append(f"* **ECC (`--refine ecc`).** With the default settings ECC lowered the "
                  f"corner error in {len(better)} of the {len(default)} settings of section 1 ("
-                 + "; ".join(parts) + "). The guard's verdicts are in the last column. `--refine none` skips it; "
+                 + "; ".join(parts) + "). The guard's verdicts are in the last column. `ihn align`'s default refinement is "
+                 "the full-resolution stage (`--refine fullres`, measured in the README's section on the images' own "
+                 "resolution); `--refine none` skips refinement; "
                  f"a bare model name in `ihn compare` and `ihn bench` measures the network alone. gaussFiltSize {rf.GAUSS_FILT_SIZE} gave the lowest MACE of the "
                  f"gaussFiltSize variants in {gauss_best} of the {len(settings)} settings; ECC without the pyramid "
                  f"was worse than with it in {pyr_worse} of the {len(pyr)} full-size settings.")
@@ -479,16 +315,6 @@ def decide(ecc_summary, confident, kept) -> str:
                  + " of the 128 px pairs: use `--init auto` (or `features`) for large motion and rotations. "
                  "SIFT on 128 px crops whose corners moved by half to three quarters of the crop finds few "
                  "matches; that, not the network, bounds what `auto` gains there.")
-    k5 = kept.get(("paper protocol", 0.5, "fast"))
-    k5h = kept.get(("photometric + moving objects", 0.5, "fast"))
-    f5 = kept.get(("paper protocol", 0.5, "full"))
-    if k5 and k5h and f5:
-        lines.append(f"* **`--confidence fast` is the default** (one warp and two correlations per pair). A "
-                     f"`--min-confidence 0.5` kept {pct(k5[0])} of the correct estimates and {pct(k5[1])} of the wrong "
-                     f"ones on the paper protocol ({pct(k5h[0])} / {pct(k5h[1])} with photometric changes and moving "
-                     f"objects); `full` at 0.5 kept {pct(f5[0])} / {pct(f5[1])}, for one more network direction per "
-                     "pair. The plain ncc separates worse than its high-pass version (see the AUC table), which "
-                     "is why the score is built on `ncc_highpass`.")
     return "\n".join(lines)
 
 
@@ -497,7 +323,7 @@ def main(argv=None):
     p.add_argument("--val", default="../shared/photos/val")
     p.add_argument("--per-image", type=int, default=8, help="pairs per validation photo (128 px sets)")
     p.add_argument("--seed", type=int, default=RNG_SEED)
-    p.add_argument("--weights", default=None, help="a trained weights file for the init and cost sections")
+    p.add_argument("--weights", default=None, help="a trained weights file for the init section")
     p.add_argument("--out", default="docs/refine.md")
     p.add_argument("--conditions", default="a training job was sharing them, so the times are upper bounds",
                    help="what else ran on the machine, for the header")
@@ -520,11 +346,6 @@ def main(argv=None):
     nfull, sizes, eccfull, sumfull = section_ecc_full(args.val, 3, args.seed)
     feat_table, init_table, confident = section_init(images, max(1, args.per_image // 2), args.seed,
                                           aligner if args.weights else None)
-    nconf, auc_table, dist_table, thr_table, kept = section_confidence(images, args.per_image, args.seed)
-    real_conf = None
-    if args.weights:
-        real_conf = section_confidence_network(aligner, images, max(1, args.per_image // 2), args.seed)
-    ncost, nfullcost, rounds, cost_table = section_cost(aligner, images, args.val, args.seed)
     total = time.perf_counter() - t_start
 
     cmd = "OMP_NUM_THREADS=1 python scripts/measure_refine.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
@@ -532,15 +353,8 @@ def main(argv=None):
                 "an **oracle** in place of the network (no trained weights were available): it answers the true "
                 "residual plus 1 px of corner noise (128 frame) when every corner coordinate of the residual is "
                 "within +-32 px (the training range), and the truth clipped to +-32 px otherwise")
-    decisions = decide(sum128 + sumfull, confident, kept)
-    if real_conf is None:
-        confidence_network = ("The same on the network's own answers needs trained weights: re-run with "
-                              "`--weights FILE` (section 3b is then added).")
-    else:
-        confidence_network = (f"### 3b. On the network's own answers ({model_note})\n\nThe paper protocol, "
-                              f"rho-64 pairs and unrelated pairs, `confidence=\"full\"`, no refinement: "
-                              f"{real_conf[0]}.\n\n{real_conf[1]}")
-    doc = f"""# Refinement, large motion and confidence: measurements
+    decisions = decide(sum128 + sumfull, confident)
+    doc = f"""# ECC refinement and the feature-based init: measurements
 
 Produced by `scripts/measure_refine.py`; every number below comes from this command, run on
 {platform.machine()} with 1 thread ({os.cpu_count()} CPUs; {args.conditions}), OpenCV {cv2.__version__}, torch {torch.__version__}, in {total:.0f} s:
@@ -592,37 +406,6 @@ proper homography. `auto` uses them when they move a corner by more than {rf.AUT
 Final accuracy with {init_who}.
 
 {init_table}
-
-## 3. Confidence: separating right from wrong estimates
-
-{nconf} pairs of each 128 px set of section 1 (seed {args.seed}). For each pair: correct estimates (truth +
-0.5, 1 and 2 px corner error), wrong estimates (truth + 8 and 16 px; the identity, i.e. a network
-that did nothing; an unrelated target photo with a random rho-32 estimate). The backward
-estimate for `full` is perturbed independently of the forward one (the network's two directions
-are not independent in reality: a re-run with trained weights is the real test). ROC AUC by the
-rank (Mann-Whitney) formula: 1 = perfect separation, 0.5 = chance.
-
-{auc_table}
-
-Score distributions:
-
-{dist_table}
-
-What a `--min-confidence` threshold keeps:
-
-{thr_table}
-
-{confidence_network}
-
-## 4. Cost per pair
-
-Through `Aligner.align` with {model_note}, CPU, 1 thread: {ncost} pairs of 128 px and {nfullcost}
-full-size photos (section 1's), each option combination run {rounds} times per pair, interleaved,
-after 2 warm-up calls; the median. The network's own time does not depend on the image size (it
-always sees 128 x 128); a random-init network costs what a trained one does. On a machine shared
-with another job, differences of about 10 ms are within the noise (a negative difference is noise).
-
-{cost_table}
 
 ## Decisions drawn from these tables
 
