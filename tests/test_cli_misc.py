@@ -250,3 +250,19 @@ def test_align_through_the_entry_point_writes_everything_and_keeps_the_status(tm
     bad = _run_cli(["align", a, "missing.png", "--weights", "w.pt"], quick, tmp_path)
     assert (bad.returncode, bad.stdout) == (3, "")
     assert bad.stderr.startswith("Error: image not found: 'missing.png'")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("quick", [True, False])
+def test_onnx_align_through_the_entry_point_gives_the_in_process_answer(tmp_path, quick):
+    from ihn_cli.weights import resolve_onnx
+
+    if resolve_onnx("ihn-1s") is None:
+        pytest.skip("no shipped ONNX graph for ihn-1s")
+    a, b = make_pair(tmp_path)
+    r = _run_cli(["align", a, b, "--engine", "onnx", "--overlay", "o.png"], quick, tmp_path)
+    assert r.returncode == 0, r.stderr
+    record = json.loads(r.stdout)
+    assert record["engine"] == "onnx" and (tmp_path / "o.png").is_file()
+    inproc = ihn(["align", a, b, "--engine", "onnx"])
+    assert record["homography"] == json.loads(inproc.stdout)["homography"]

@@ -67,6 +67,16 @@ def test_the_divergence_limit_keeps_the_start():
     np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(start))
 
 
+def test_percentile_and_median_are_numpys_to_the_bit():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 7, 10, 11, 99, 100, 101, 144, 1200):
+        for a in (rng.random(n), rng.integers(0, 4, n).astype(np.float64), np.zeros(n),
+                  rng.standard_normal((n, 1)) * 1e6, rng.random(n) ** 3 * 1e-7):
+            assert fr.median(a) == np.median(a), n
+            for q in (0, 10, 50, 89.5, 90, 99, 100):
+                assert fr.percentile(a, q) == np.percentile(a, q), (n, q)
+
+
 def test_level_factors():
     assert fr.level_factors(160) == [1.0]
     assert fr.level_factors(400) == [0.5, 1.0]

@@ -168,8 +168,38 @@ def _texture(tgt: np.ndarray, patch: int) -> np.ndarray:
     lam_min = 0.5 * (sxx + syy) - np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy ** 2, 0.0))
     if lam_min.size:
         # Texture floor: a cell flatter than a small share of the image's best ones says nothing.
-        lam_min[lam_min <= 0.02 * np.percentile(lam_min, 90) + 1e-9] = 0.0
+        lam_min[lam_min <= 0.02 * percentile(lam_min, 90) + 1e-9] = 0.0
     return lam_min
+
+
+# percentile and median: numpy's, the same values, for finite arrays. np.percentile, np.median and
+# np.unique import numpy.ma on their first call, a cost at the start of every process.
+
+
+def percentile(a: np.ndarray, q: float) -> float:
+    """``np.percentile(a, q)`` (its default, linear interpolation between the two nearest ranks)."""
+    a = np.asarray(a, np.float64).ravel()
+    n = a.size
+    qf = q / 100
+    at = (n - 1) * qf  # the rank, a fraction, as numpy computes it
+    if at >= n - 1:
+        return float(a.max())
+    lo = int(np.floor(at))
+    part = np.partition(a, (lo, lo + 1))
+    below, above = part[lo], part[lo + 1]
+    # numpy's interpolation, from the nearer end.
+    t, d = at - lo, above - below
+    return float(above - d * (1 - t) if t >= 0.5 else below + d * t)
+
+
+def median(a: np.ndarray) -> float:
+    """``np.median(a)``: the middle value, or the mean of the two middle values."""
+    a = np.asarray(a, np.float64).ravel()
+    half = a.size // 2
+    if a.size % 2:
+        return float(np.partition(a, half)[half])
+    part = np.partition(a, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2)
 
 
 def _cells(texture: np.ndarray, patch: int, radius: int, tgt_wh, src_wh, src_H_tgt, max_patches: int) -> np.ndarray:
@@ -195,7 +225,7 @@ def _cells(texture: np.ndarray, patch: int, radius: int, tgt_wh, src_wh, src_H_t
     region = (iy * SPREAD // max(ny, 1)) * SPREAD + ix * SPREAD // max(nx, 1)
     by_texture = np.argsort(-lam, kind="stable")
     rank = np.empty(len(iy), int)
-    for r in np.unique(region):
+    for r in np.flatnonzero(np.bincount(region)):  # the regions present, ascending (np.unique: see percentile)
         members = by_texture[region[by_texture] == r]
         rank[members] = np.arange(len(members))
     order = np.lexsort((-lam, rank))[:max_patches]
@@ -493,7 +523,7 @@ def polish(src: np.ndarray, tgt: np.ndarray, tgt_H_src, cells: np.ndarray, patch
         S, J = S / norm[:, None], J / norm[:, None, None]
         r = T - S
         e = (r * r).sum(axis=1)
-        weight = usable / (1.0 + (e / (3.0 * np.median(e[usable]) + 1e-12)) ** 2)
+        weight = usable / (1.0 + (e / (3.0 * median(e[usable]) + 1e-12)) ** 2)
         A = np.einsum("k,kni,knj->ij", weight, J, J)
         b = np.einsum("k,kni,kn->i", weight, J, r)
         try:

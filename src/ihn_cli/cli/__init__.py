@@ -103,10 +103,10 @@ def main():
 def run() -> None:
     """The console entry point: :func:`main`, then, once its output is flushed, ``os._exit``.
 
-    With torch loaded, the interpreter's teardown (freeing every module, torch's own atexit work)
-    took 0.2-0.65 s of a ~2 s ``ihn align`` here (README, Speed); none of it matters to a process whose
-    outputs are all written (atomically, and closed) by then. Only after the commands in
-    :data:`QUICK_EXIT`, only when torch was imported, and never with ``IHN_NO_QUICK_EXIT=1``
+    The interpreter's teardown (freeing every module; torch's, onnxruntime's and OpenCV's own exit
+    work) is a measurable part of a short ``ihn align`` on either engine (docs/benchmarks.md); none
+    of it matters to a process whose outputs are all written (atomically, and closed) by then.
+    Only after the commands in :data:`QUICK_EXIT`, and never with ``IHN_NO_QUICK_EXIT=1``
     (profilers and coverage tools need their atexit hooks).
     """
     try:
@@ -114,7 +114,7 @@ def run() -> None:
         code = 0
     except SystemExit as e:
         code = e.code
-    if not (_quick_exit and "torch" in sys.modules) or os.environ.get("IHN_NO_QUICK_EXIT") == "1":
+    if not _quick_exit or os.environ.get("IHN_NO_QUICK_EXIT") == "1":
         sys.exit(code)
     if code is None:
         code = 0
