@@ -79,6 +79,32 @@ def test_align_on_the_onnx_engine_never_imports_torch(tmp_path):
         assert json.loads(r.stdout)["engine"] == "onnx"
 
 
+@pytest.mark.slow
+def test_the_default_onnx_align_leaves_the_heavy_modules_out_and_numpys_blas_at_one_thread():
+    # The example photographs: the default pipeline's usual path (its full-resolution stage
+    # sure at once). numpy.ma comes with np.median, np.percentile and np.unique.
+    _shipped("ihn-1s")
+    ex = Path(__file__).resolve().parent.parent / "examples"
+    code = ("import os, sys; from ihn_cli.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
+            "heavy = sorted(m for m in ('torch', 'ihn_cli.model', 'numpy.ma', 'rich') if m in sys.modules)\n"
+            "sys.stderr.write('HEAVY=%s BLAS=%s EXIT=%s' % (heavy, os.environ.get('OPENBLAS_NUM_THREADS'), code))")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    r = subprocess.run([sys.executable, "-c", code, "align", str(ex / "coffee_src.jpg"), str(ex / "coffee_tgt.jpg"),
+                        "--engine", "onnx"], capture_output=True, text=True, timeout=300,
+                       env=dict(env, CUDA_VISIBLE_DEVICES=""))
+    assert r.stderr.endswith("HEAVY=[] BLAS=1 EXIT=0"), r.stderr
+    assert json.loads(r.stdout)["refine_status"] == "ok"
+
+
+def test_numpys_blas_is_left_as_set_or_as_loaded(monkeypatch):
+    from ihn_cli.runtime import single_threaded_numpy_blas
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    assert single_threaded_numpy_blas() is False  # numpy is loaded in this process: too late
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "2"  # the user's own setting stands
+
+
 def test_the_records_say_the_engine(tmp_path):
     a, b = make_pair(tmp_path)
     make_weights(tmp_path / "w.pt")

@@ -1,14 +1,20 @@
 """Process-level tuning for CPU inference and training.
 
-glibc serves allocations above its mmap threshold (a few MB after warm-up) with fresh ``mmap``
+:func:`keep_freed_memory`: glibc serves allocations above its mmap threshold (a few MB after warm-up) with fresh ``mmap``
 pages and returns them on free, so every forward pass page-faults its correlation volume and
 feature maps in again. Keeping freed memory in the heap avoids that (docs/benchmarks.md). The cost is that
 the process keeps its peak memory until it exits, which suits a command-line run.
+
+:func:`single_threaded_numpy_blas`: numpy's matrix products here are small (3 x 3 homographies,
+8 x 8 normal equations, points times a 3 x 3 matrix), too small for a BLAS thread pool to speed
+up, while OpenBLAS's idle workers busy-wait after loading and after each call, on the cores the
+network's and OpenCV's threads need (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import ctypes
+import os
 import sys
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
@@ -35,3 +41,14 @@ def keep_freed_memory(limit_bytes: int = 256 << 20) -> bool:
     ok = mallopt(_M_MMAP_THRESHOLD, int(limit_bytes)) == 1 and mallopt(_M_TRIM_THRESHOLD, int(limit_bytes)) == 1
     _done = ok
     return ok
+
+
+def single_threaded_numpy_blas() -> bool:
+    """Ask numpy's BLAS for one thread (``OPENBLAS_NUM_THREADS=1``), unless the variable is set.
+
+    OpenBLAS reads it when numpy loads it: returns False where numpy was already imported (then
+    nothing changes in this process). Affects the whole process and its children, so the library
+    leaves it to the caller (the CLI does it).
+    """
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return "numpy" not in sys.modules

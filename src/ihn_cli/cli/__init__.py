@@ -55,9 +55,10 @@ class LazyGroup(click.Group):
         _quick_exit = name in QUICK_EXIT
         target, _ = COMMANDS[name]
         module_name, attr = target.split(":")
-        if name in ("align", "bench", "compare", "train"):
-            from ..runtime import keep_freed_memory
+        from ..runtime import keep_freed_memory, single_threaded_numpy_blas
 
+        single_threaded_numpy_blas()  # before any command imports numpy
+        if name in ("align", "bench", "compare", "train"):
             keep_freed_memory()  # the network's big buffers are reused instead of page-faulted in again
         return getattr(importlib.import_module(module_name), attr)
 
