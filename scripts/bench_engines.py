@@ -11,8 +11,8 @@ by torch's FlopCounterMode) and the fraction of the compute floor each engine re
 pair / time per pair / the throughput of a 64-channel 3x3 convolution on 64x64 maps measured in
 the same run, in that engine's precision on torch); SIFT+RANSAC's time per pair on the same pairs
 (128x128 crops of the example photograph, the paper's protocol), in the same rounds; and the
-whole-process time of `ihn align` on the example pair with each engine (subprocesses,
-alternated); with ``--batch-pairs N``, ``ihn align --batch`` over N pairs of 320x240 JPEGs (the
+whole-process time of `ihn align` on the example pair with each engine (subprocesses of the
+`ihn` console script, the package byte-compiled first as an install does; alternated); with ``--batch-pairs N``, ``ihn align --batch`` over N pairs of 320x240 JPEGs (the
 example photograph and its copy under a random homography, corners moved by up to 24 px) with
 each engine, alternated, in seconds per pair. The CPU's model name and its bf16/AVX-512/AMX flags come first. Each engine also
 reports its CPU time per pair (the process's: at one thread, the work itself, little affected by
@@ -161,9 +161,30 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
                     for k in engines if k != "openvino"), flush=True)
 
 
+def ihn_command() -> tuple[list[str], str]:
+    """The ``ihn`` command to time and what it is: the console script next to this Python (what a
+    user runs), else ``python -m ihn_cli``; the package byte-compiled first, as an install does (an
+    editable install otherwise leaves that to each run where ``PYTHONDONTWRITEBYTECODE`` is set)."""
+    import compileall
+    import importlib.metadata
+
+    import ihn_cli
+
+    compileall.compile_dir(str(Path(ihn_cli.__file__).parent), quiet=1)
+    try:
+        direct = json.loads(importlib.metadata.distribution("ihn-cli").read_text("direct_url.json") or "{}")
+        kind = "an editable install" if direct.get("dir_info", {}).get("editable") else "a regular install"
+    except importlib.metadata.PackageNotFoundError:
+        kind = "not installed (on sys.path)"
+    script = Path(sys.executable).with_name("ihn")
+    if script.is_file():
+        return [str(script)], f"the `ihn` console script, {kind}, byte-compiled"
+    return [sys.executable, "-m", "ihn_cli"], f"`python -m ihn_cli`, {kind}, byte-compiled"
+
+
 def whole_process(runs: int) -> None:
-    """``ihn align`` of the example pair in subprocesses, the engines alternated (ABBA...); wall and
-    CPU (user + system) seconds per run."""
+    """``ihn align`` of the example pair in subprocesses (defaults but the engine), the engines
+    alternated (ABBA...); wall and CPU (user + system) seconds per run."""
     import resource
 
     def cpu_s() -> float:
@@ -171,12 +192,14 @@ def whole_process(runs: int) -> None:
         return r.ru_utime + r.ru_stime
 
     ex = ROOT / "examples"
+    ihn, what = ihn_command()
+    print(f"whole process: {what}", flush=True)
     times = {"onnx": [], "torch": []}
     cpu = {"onnx": [], "torch": []}
     for i in range(runs):
         for engine in (("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")):
             t0, c0 = time.perf_counter(), cpu_s()
-            r = subprocess.run([sys.executable, "-m", "ihn_cli", "align", str(ex / "coffee_src.jpg"),
+            r = subprocess.run([*ihn, "align", str(ex / "coffee_src.jpg"),
                                 str(ex / "coffee_tgt.jpg"), "--engine", engine], capture_output=True, text=True)
             times[engine].append(time.perf_counter() - t0)
             cpu[engine].append(cpu_s() - c0)
@@ -221,6 +244,8 @@ def batch(n: int, runs: int) -> None:
         r = resource.getrusage(resource.RUSAGE_CHILDREN)
         return r.ru_utime + r.ru_stime
 
+    ihn, what = ihn_command()
+    print(f"--batch: {what}", flush=True)
     with tempfile.TemporaryDirectory(prefix="ihn-bench-batch-") as d:
         listing = batch_file(Path(d), n)
         engines = ["onnx", "torch"] + (["openvino"] if importlib.util.find_spec("openvino") else [])
@@ -228,8 +253,8 @@ def batch(n: int, runs: int) -> None:
         for i in range(runs):
             for engine in (engines if i % 2 == 0 else engines[::-1]):
                 t0, c0 = time.perf_counter(), cpu_s()
-                r = subprocess.run([sys.executable, "-m", "ihn_cli", "align", "--batch", str(listing), "--engine",
-                                    engine], capture_output=True, text=True)
+                r = subprocess.run([*ihn, "align", "--batch", str(listing), "--engine", engine],
+                                   capture_output=True, text=True)
                 wall[engine].append((time.perf_counter() - t0) / n)
                 cpu[engine].append((cpu_s() - c0) / n)
                 assert r.returncode == 0, r.stderr
