@@ -178,6 +178,9 @@ class OnnxEngine:
             so.intra_op_num_threads = int(self.threads)
         # No busy-waiting between calls: the steps around the network (OpenCV) need those cores.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # No memory pattern: its planned block is allocated (fresh pages) at the second run, which a
+        # single pair's two passes pay for, and later runs were no faster with it (docs/benchmarks.md).
+        so.enable_mem_pattern = False
         try:
             # The graph optimised for this CPU once, then reused (ort_cache): most of an InferenceSession's start-up.
             self.ort, self.graph_from = open_session(ort, self.path, digest, so, ["CPUExecutionProvider"])
