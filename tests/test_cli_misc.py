@@ -266,3 +266,17 @@ def test_onnx_align_through_the_entry_point_gives_the_in_process_answer(tmp_path
     assert record["engine"] == "onnx" and (tmp_path / "o.png").is_file()
     inproc = ihn(["align", a, b, "--engine", "onnx"])
     assert record["homography"] == json.loads(inproc.stdout)["homography"]
+
+
+def test_gc_paused_restores_the_collector_and_freezes_what_was_made():
+    import gc
+
+    from ihn_cli.runtime import gc_paused
+
+    frozen = gc.get_freeze_count()
+    assert gc.isenabled()
+    with gc_paused():
+        assert not gc.isenabled()
+        made = [[] for _ in range(100)]
+    assert gc.isenabled() and gc.get_freeze_count() >= frozen + len(made)
+    gc.unfreeze()  # the test process's later collections see everything again

@@ -5,6 +5,11 @@ pages and returns them on free, so every forward pass page-faults its correlatio
 feature maps in again. Keeping freed memory in the heap avoids that (docs/benchmarks.md). The cost is that
 the process keeps its peak memory until it exits, which suits a command-line run.
 
+:func:`gc_paused`: the imports and the model's loading create some hundred thousand objects that
+live as long as the process, and the cyclic garbage collector passes over them again and again,
+freeing nothing; a single pair's start-up runs without it, and what it made is left out of the
+later collections (``gc.freeze``).
+
 :func:`single_threaded_numpy_blas`: numpy's matrix products here are small (3 x 3 homographies,
 8 x 8 normal equations, points times a 3 x 3 matrix), too small for a BLAS thread pool to speed
 up, while OpenBLAS's idle workers busy-wait after loading and after each call, on the cores the
@@ -13,7 +18,9 @@ network's and OpenCV's threads need (docs/benchmarks.md).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import gc
 import os
 import sys
 
@@ -52,3 +59,18 @@ def single_threaded_numpy_blas() -> bool:
     """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return "numpy" not in sys.modules
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """No cyclic garbage collection inside the block (reference counting still frees as usual);
+    afterwards the objects alive are frozen (``gc.freeze``: never examined again, nor freed) and
+    the collector is back as it was."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if was:
+            gc.enable()
