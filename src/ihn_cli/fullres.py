@@ -269,10 +269,11 @@ def match_patches(templates: np.ndarray, tgt: np.ndarray, cells: np.ndarray, rad
     min_ncc = MIN_PATCH_NCC if min_ncc is None else min_ncc
     centres, shifts, weights = [], [], []
     n = 2 * radius + 1
-    for tpl, (x0, y0) in zip(templates, cells):
-        patch = tpl.shape[0]
-        if not np.isfinite(tpl[0, 0]) or not np.isfinite(tpl[-1, -1]) or not np.isfinite(tpl).all():
+    finite = np.isfinite(templates).all(axis=(1, 2))
+    for tpl, (x0, y0), ok in zip(templates, cells, finite):
+        if not ok:
             continue
+        patch = tpl.shape[0]
         win = tgt[y0 - radius : y0 + patch + radius, x0 - radius : x0 + patch + radius]
         r = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
         _, peak, _, (px, py) = cv2.minMaxLoc(r)
