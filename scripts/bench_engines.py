@@ -117,7 +117,7 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
         gflop = gflop_per_pair(name)
         engines = {f"torch {p}": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=p)
                    for p in precisions}
-        engines["onnx"] = Aligner.from_pretrained(name, engine="onnx")
+        engines["onnx"] = Aligner.from_pretrained(name, engine="onnx", many=True)
         if openvino_available():  # at its best precision here (bf16 where the CPU computes it natively)
             engines["openvino"] = Aligner.from_pretrained(name, engine="openvino")
         for B in batches:

@@ -97,6 +97,13 @@ def test_the_default_onnx_align_leaves_the_heavy_modules_out_and_numpys_blas_at_
     assert json.loads(r.stdout)["refine_status"] == "ok"
 
 
+def test_the_onnx_engine_plans_its_memory_only_for_many_pairs():
+    path, entry = _shipped("ihn-1s")
+    for many in (False, True):
+        engine = eng.OnnxEngine(path, expected_sha256=entry["sha256"], many=many)
+        assert engine.ort.get_session_options().enable_mem_pattern is many
+
+
 def test_numpys_blas_is_left_as_set_or_as_loaded(monkeypatch):
     from ihn_cli.runtime import single_threaded_numpy_blas
 

@@ -279,7 +279,8 @@ class Aligner:
         here and it can do what is asked, openvino for many pairs on a CPU with native bf16, see
         :func:`ihn_cli.engine.choose`; else torch), ``onnx``, ``openvino`` or ``torch``.
         ``many``: the aligner will align many pairs (a batch, a sequence), which ``auto`` weighs
-        (:func:`ihn_cli.engine.choose`). The onnx and openvino engines never import torch.
+        (:func:`ihn_cli.engine.choose`) and the onnx engine plans its memory for
+        (:class:`ihn_cli.engine.OnnxEngine`). The onnx and openvino engines never import torch.
 
         Raises ModelError for an unknown or untrained name (or an engine that cannot run), WeightsError
         for a bad file.
@@ -294,7 +295,7 @@ class Aligner:
         if chosen in ("onnx", "openvino"):
             path, onnx_entry = graph
             if chosen == "onnx":
-                model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"))
+                model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"), many=many)
             else:
                 from .openvino_engine import OpenVinoEngine
 

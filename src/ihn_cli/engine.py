@@ -142,6 +142,9 @@ class OnnxEngine:
         expected_sha256: if given, the file's sha256 must equal it.
         threads: onnxruntime's intra-op threads (None: :func:`set_onnx_threads`'s, else onnxruntime's
             default, one per physical core).
+        many: the engine will run many forwards (a batch, a sequence): onnxruntime then plans the
+            activations' memory after the first (its memory pattern), which a single pair's two
+            forwards pay for and do not gain from (docs/benchmarks.md).
     ``graph_from`` says whether the InferenceSession opened the graph already optimised for this machine
     (``cached``) or optimised it now (``saved`` in the cache, or ``optimised``): see :mod:`ihn_cli.ort_cache`.
     Raises:
@@ -154,7 +157,7 @@ class OnnxEngine:
     precision = "fp32"
     precision_reason = "the onnx engine computes in fp32"
 
-    def __init__(self, path, *, expected_sha256: str | None = None, threads: int | None = None):
+    def __init__(self, path, *, expected_sha256: str | None = None, threads: int | None = None, many: bool = False):
         try:
             import onnxruntime as ort
         except ImportError:
@@ -178,9 +181,8 @@ class OnnxEngine:
             so.intra_op_num_threads = int(self.threads)
         # No busy-waiting between calls: the steps around the network (OpenCV) need those cores.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        # No memory pattern: its planned block is allocated (fresh pages) at the second run, which a
-        # single pair's two passes pay for, and later runs were no faster with it (docs/benchmarks.md).
-        so.enable_mem_pattern = False
+        # The memory pattern's planned block is allocated (fresh pages) at the second run.
+        so.enable_mem_pattern = bool(many)
         try:
             # The graph optimised for this CPU once, then reused (ort_cache): most of an InferenceSession's start-up.
             self.ort, self.graph_from = open_session(ort, self.path, digest, so, ["CPUExecutionProvider"])
