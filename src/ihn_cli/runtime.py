@@ -5,7 +5,7 @@ pages and returns them on free, so every forward pass page-faults its correlatio
 feature maps in again. Keeping freed memory in the heap avoids that (docs/benchmarks.md). The cost is that
 the process keeps its peak memory until it exits, which suits a command-line run.
 
-:func:`gc_paused`: the imports and the model's loading create some hundred thousand objects that
+:func:`gc_paused`: the imports and the model's loading create tens of thousands of objects that
 live as long as the process, and the cyclic garbage collector passes over them again and again,
 freeing nothing; a single pair's start-up runs without it, and what it made is left out of the
 later collections (``gc.freeze``).
@@ -64,8 +64,8 @@ def single_threaded_numpy_blas() -> bool:
 @contextlib.contextmanager
 def gc_paused():
     """No cyclic garbage collection inside the block (reference counting still frees as usual);
-    afterwards the objects alive are frozen (``gc.freeze``: never examined again, nor freed) and
-    the collector is back as it was."""
+    afterwards the objects alive are frozen (``gc.freeze``: the collector never examines them
+    again) and the collector is back as it was."""
     was = gc.isenabled()
     gc.disable()
     try:
