@@ -41,6 +41,24 @@ def test_the_exported_forward_equals_the_torch_path(preset):
         torch.testing.assert_close(exp["mask"], ref["mask"], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("size, band", [(11, 0), (12, 8)])
+def test_the_graph_volumes_and_lookup_equal_the_eager_ones(size, band):
+    # Positions well off the maps and regions: the graph form masks the taps the eager one reads
+    # from a zero ring. 12 px is not a whole number of 8 px tiles (the band pads to them).
+    from ihn_cli.model.corr import BandCorrVolume, CorrVolume
+
+    torch.manual_seed(0)
+    fs, ft = torch.randn(2, 8, size, size), torch.randn(2, 8, size, size)
+    coords = torch.rand(2, 2, size, size) * (size + 12) - 6
+    make = (lambda: BandCorrVolume(fs, ft, radius=2, margin=band, tile=8)) if band else (lambda: CorrVolume(fs, ft, 2))
+    with torch.inference_mode():
+        ref = make().lookup(coords)
+        with mock.patch("torch.compiler.is_exporting", return_value=True):
+            got = make().lookup(coords)
+    assert (ref == 0).float().mean() > 0.1 and ref.abs().max() > 0  # windows off the maps, and on them
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.slow
 def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
     pytest.importorskip("onnx")

@@ -4,12 +4,17 @@
 ``C^1/2``, ``C`` average-pooled by 2 over the target dimensions. The lookup samples a
 ``(2r+1) x (2r+1)`` window around each projected position ``x'`` in both levels (bilinear,
 zero outside), in feature-pixel units: the same window size covers twice the range in ``C^1/2``.
+
+While a graph is exported (``torch.compiler.is_exporting()``) the volumes and the lookup take the
+form of :mod:`ihn_cli.model.corr_graph`: the same values, laid out for a graph runtime.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from . import corr_graph
 
 
 class CorrVolume:
@@ -19,6 +24,10 @@ class CorrVolume:
         B, D, H, W = feat_s.shape
         self.radius = radius
         self.shape = (B, H, W)
+        self.taps = taps(radius, feat_s.device)
+        if torch.compiler.is_exporting():
+            self.levels = corr_graph.all_pairs_levels(feat_s, feat_t)
+            return
         # Scaled by 1/sqrt(D) so the volume's magnitude does not grow with the feature width
         # (applied to the small source map rather than the H*W times larger volume).
         fs = feat_s.flatten(2).transpose(1, 2) * D**-0.5  # (B, HW, D)
@@ -29,7 +38,6 @@ class CorrVolume:
         ring = torch.bmm(fs, ft).float().relu_().view(B * H * W, 1, H + 2, W + 2)
         level0 = Level(ring)
         self.levels = [level0, Level(ringed(pool2(level0.data)))]
-        self.taps = taps(radius, feat_s.device)
 
     def lookup(self, coords: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """Sample both levels around ``coords`` (equal to ``grid_sample``'s bilinear sampling, tested).
@@ -43,6 +51,8 @@ class CorrVolume:
             ``(B, 2 * (2r+1)^2, H, W)`` correlation slices, finest level first, window row-major (dy, dx);
             a channels-last view (of ``out`` when given).
         """
+        if torch.compiler.is_exporting():
+            return corr_graph.lookup(self.levels, coords, self.taps)
         B, H, W = self.shape
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
         pos = [(centre + 0.5) / 2**i - 0.5 for i in range(len(self.levels))]  # level i's pixel-centre frame
@@ -57,11 +67,8 @@ def taps(radius: int, device) -> torch.Tensor:
 def pool2(corr: torch.Tensor) -> torch.Tensor:
     """``(n, 1, h, w)`` -> ``(n, 1, h/2, w/2)``: 2x2 average (``avg_pool2d``'s maths, odd edges dropped).
 
-    Four strided sums: ~2x faster than ``avg_pool2d`` on these many tiny single-channel maps
-    (an exported graph takes ``avg_pool2d``: one AveragePool op, where strided views are slice copies).
+    Four strided sums: ~2x faster than ``avg_pool2d`` on these many tiny single-channel maps.
     """
-    if torch.compiler.is_exporting():
-        return F.avg_pool2d(corr, 2)
     h2, w2 = corr.shape[-2] // 2, corr.shape[-1] // 2
     c = corr[..., : 2 * h2, : 2 * w2]
     rows = c[..., 0::2, :] + c[..., 1::2, :]  # pairs of rows first: the second sum is half the size
@@ -151,8 +158,7 @@ class Level:
 
 
 def _write_windows(levels, positions, taps, shape, out):
-    """Every level's windows side by side in ``out`` ``(B, H, W, C)`` (concatenated, fp32, when None:
-    no in-place writes, the form an exported graph takes)."""
+    """Every level's windows side by side in ``out`` ``(B, H, W, C)`` (concatenated, fp32, when None)."""
     B, H, W = shape
     n, c = B * H * W, (taps.numel() - 1) ** 2
     if out is None:
@@ -188,9 +194,6 @@ def sample_windows(level: Level, pos: torch.Tensor, taps: torch.Tensor) -> torch
     idx = (ys * (level.w + 2))[:, :, None] + xs[:, None, :]
     g = level.gather(idx.view(n, k * k)).view(n, k, k)
     fx, fy = frac[:, 0, None, None], frac[:, 1, None, None]
-    if torch.compiler.is_exporting():  # lerp exports as two blends and a Where; one blend is the same maths
-        gx = g[:, :, :-1] + (g[:, :, 1:] - g[:, :, :-1]) * fx
-        return (gx[:, :-1] + (gx[:, 1:] - gx[:, :-1]) * fy).reshape(n, (k - 1) ** 2)
     gx = torch.lerp(g[:, :, :-1], g[:, :, 1:], fx)  # (n, k, k-1)
     win = torch.lerp(gx[:, :-1], gx[:, 1:], fy)  # (n, k-1, k-1)
     return win.reshape(n, (k - 1) ** 2)
@@ -215,16 +218,22 @@ class BandCorrVolume:
         B, D, H, W = feat_s.shape
         self.radius, self.margin, self.tile = radius, margin, tile
         self.shape = (B, H, W)
-        self.levels = [Level(ring) for ring in band_levels(feat_s, feat_t, margin, tile)]
+        if torch.compiler.is_exporting():
+            self.levels = corr_graph.band_levels(feat_s, feat_t, margin, tile)
+        else:
+            self.levels = [Level(ring) for ring in band_levels(feat_s, feat_t, margin, tile)]
         # Each source pixel's region origin (x, y) in the finest level's target frame.
         ys, xs = torch.meshgrid(torch.arange(H, device=feat_s.device), torch.arange(W, device=feat_s.device),
                                 indexing="ij")
         origin = torch.stack([xs // tile * tile - margin, ys // tile * tile - margin], dim=-1).float()
-        self.origin = origin.view(1, H * W, 2).expand(B, -1, -1).reshape(B * H * W, 2)
+        self.region_origin = origin.view(1, H * W, 2)
+        self.origin = self.region_origin.expand(B, -1, -1).reshape(B * H * W, 2)
         self.taps = taps(radius, feat_s.device)
 
     def lookup(self, coords: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """As :meth:`CorrVolume.lookup`: ``(B, 2, H, W)`` positions -> ``(B, 2 (2r+1)^2, H, W)``."""
+        if torch.compiler.is_exporting():
+            return corr_graph.lookup(self.levels, coords, self.taps, self.region_origin)
         B, H, W = self.shape
         centre = coords.permute(0, 2, 3, 1).reshape(B * H * W, 2).float()
         # Level i of a region starts at origin / 2^i (whole cells: margin and tile are even).
@@ -245,9 +254,6 @@ def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: i
     batch runs over every column of the padded target grid (``nx + 2m`` instead of ``nx``; the
     extra products are dropped). See :class:`_BandVolume`.
     """
-    if torch.compiler.is_exporting():
-        regions = _band_regions_graph(feat_s, feat_t, margin, tile)
-        return ringed(regions), ringed(pool2(regions))
     B, D, H, W = feat_s.shape
     T, m = tile, margin // tile
     Hp, Wp = -(-H // T) * T, -(-W // T) * T
@@ -262,30 +268,6 @@ def band_levels(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: i
     ft = F.pad(feat_t.to(dtype), (margin, Wp - W + margin, margin, Hp - H + margin))
     ft = ft.view(B, D, ny + 2 * m, T, gw, T).permute(0, 2, 4, 3, 5, 1).reshape(B, (ny + 2 * m) * gw, T * T, D)
     return _BandVolume.apply(fs.contiguous(), ft.contiguous(), (B, H, W, T, m, ny, nx))
-
-
-def _band_regions_graph(feat_s: torch.Tensor, feat_t: torch.Tensor, margin: int, tile: int) -> torch.Tensor:
-    """``(B*H*W, 1, L, L)``: each source pixel's ReLU correlation with its tile's target region, the
-    interior of :func:`band_levels`' level 0, built the way an exported graph can: batch-size agnostic
-    (the per-pair loop of GEMMs in :class:`_BandVolume` would fix the batch size in the graph), one
-    Gather of each source tile's ``(2m+1)^2`` target tiles and one broadcast MatMul."""
-    B, D, H, W = feat_s.shape
-    T, m = tile, margin // tile
-    k, L = 2 * m + 1, tile + 2 * margin
-    Hp, Wp = -(-H // T) * T, -(-W // T) * T  # padded to whole tiles
-    ny, nx = Hp // T, Wp // T
-    fs = F.pad(feat_s * D**-0.5, (0, Wp - W, 0, Hp - H))
-    fs = fs.view(B, D, ny, T, nx, T).permute(0, 2, 4, 3, 5, 1).reshape(B, ny * nx, 1, T * T, D)
-    ft = F.pad(feat_t, (margin, Wp - W + margin, margin, Hp - H + margin))  # zeros beyond the image
-    ft = ft.view(B, D, ny + 2 * m, T, nx + 2 * m, T).permute(0, 2, 4, 1, 3, 5).reshape(B, -1, D, T * T)
-    gy, gx = torch.meshgrid(torch.arange(ny, device=fs.device), torch.arange(nx, device=fs.device), indexing="ij")
-    oa, ob = torch.meshgrid(torch.arange(k, device=fs.device), torch.arange(k, device=fs.device), indexing="ij")
-    pick = (gy.reshape(-1, 1) + oa.reshape(1, -1)) * (nx + 2 * m) + gx.reshape(-1, 1) + ob.reshape(1, -1)
-    nb = ft.index_select(1, pick.reshape(-1)).view(B, ny * nx, k * k, D, T * T)
-    corr = torch.relu(torch.matmul(fs, nb))  # (B, tiles, k*k, source px, target px)
-    # (b, gy, gx, oa, ob, sy, sx, ty, tx) -> (b, gy, sy, gx, sx, oa, ty, ob, tx): an L x L region per pixel.
-    corr = corr.view(B, ny, nx, k, k, T, T, T, T).permute(0, 1, 5, 2, 6, 3, 7, 4, 8)
-    return corr.reshape(B, Hp, Wp, L, L)[:, :H, :W].reshape(B * H * W, 1, L, L)
 
 
 class _BandVolume(torch.autograd.Function):

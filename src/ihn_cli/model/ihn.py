@@ -68,7 +68,8 @@ class Estimator(nn.Module):
                 flow = (proj - grid).view(B, h, w, 2)  # homography flow
                 coords = proj.transpose(1, 2).reshape(B, 2, h, w)
                 if exporting:  # an ONNX graph: concatenated, no in-place writes (they become ScatterND)
-                    x = torch.cat([corr.lookup(coords), flow.permute(0, 3, 1, 2)], dim=1)
+                    flow_chw = coords - grid[:1].transpose(1, 2).reshape(1, 2, h, w)  # channels first as it is
+                    x = torch.cat([corr.lookup(coords), flow_chw], dim=1)
                 else:
                     # The GMA's input, (B, h, w, windows + flow), filled in place: no concatenation copy.
                     x = torch.empty(B, h, w, ch + 2, device=dev, dtype=dtype)
