@@ -65,7 +65,8 @@ def test_openvino_asked_for_runs_or_says_why(no_gpu, tmp_path, monkeypatch):
 
 def _tiny_graph():
     """An OpenVINO model of two inputs: a 3x3 convolution, a bias, a ReLU, a matrix product over 32
-    terms, a Floor; and a matrix product over 3 terms of the second input (as a projection)."""
+    terms to 16 columns, a Floor; a matrix product over 3 terms of the second input (as a
+    projection); and, a second output, one over 32 terms to 2 columns (as the GMA's head)."""
     ov = pytest.importorskip("openvino")
     import openvino.opset13 as ops
 
@@ -75,10 +76,11 @@ def _tiny_graph():
     pts = ops.parameter([1, 16, 3], np.float32, name="pts")
     conv = ops.relu(ops.add(ops.convolution(x, const(8, 4, 3, 3), [1, 1], [1, 1], [1, 1], [1, 1]), const(1, 8, 1, 1)))
     flat = ops.reshape(conv, ops.constant(np.array([1, 16, 32], np.int64)), False)
-    wide = ops.matmul(flat, const(32, 3), False, False)
+    wide = ops.matmul(flat, const(32, 16), False, False)
     floor = ops.floor(wide)
-    narrow = ops.matmul(pts, const(3, 3), False, False)
-    return ov, ov.Model([ops.add(floor, narrow)], [x, pts], "tiny")
+    narrow = ops.matmul(pts, const(3, 16), False, False)
+    head = ops.matmul(flat, const(32, 2), False, False)
+    return ov, ov.Model([ops.add(floor, narrow), head], [x, pts], "tiny")
 
 
 def _types(model, kind):
@@ -92,7 +94,10 @@ def test_bf16_regions_put_the_network_in_bf16_and_the_rest_in_fp32():
     assert bf16_regions(model) == 5  # convolution, bias, ReLU, reshape, the 32-term product
     bf16, f32 = ov.Type.bf16, ov.Type.f32
     assert (_types(model, "Convolution"), _types(model, "Relu"), _types(model, "Reshape")) == ([bf16],) * 3
-    assert _types(model, "MatMul") == [bf16, f32]  # the 3-term product of fp32 points stays fp32
+    # The 3-term product of fp32 points and the 2-column product of bf16 values stay fp32.
+    products = {(op.input(0).get_shape()[-1], op.get_output_shape(0)[-1]): op.get_output_element_type(0)
+                for op in model.get_ordered_ops() if op.get_type_name() == "MatMul"}  # (terms, columns): type
+    assert products == {(32, 16): bf16, (3, 16): f32, (32, 2): f32}
     assert _types(model, "Floor") == [f32] and model.output(0).get_element_type() == f32
 
 

@@ -32,8 +32,11 @@ __all__ = ["OpenVinoEngine", "bf16_regions", "faster_lookup", "BF16_SEEDS", "FP3
 
 # Where bf16 starts: the float inputs of these are converted to bf16 (OpenVINO's type names).
 BF16_SEEDS = ("Convolution", "GroupConvolution", "MatMul")
-# A matrix product starts bf16 only when it sums at least this many terms: the correlation volume
-# (256) and the GMA's head (128) do; the projections of points by a 3x3 homography (3) do not.
+# A matrix product starts bf16 only when it sums at least this many terms and gives at least this
+# many columns (an AMX tile's width): the correlation volume (256 terms, a column per target
+# position) and the band volume's pooling (64, 16) do; the projections of points by a 3x3
+# homography (3 terms) do not, nor the GMA's head (128 terms, 2 columns: in bf16 no faster, and its
+# output, the corners' update, would keep ~3 significant digits).
 MIN_BF16_TERMS = 16
 # Never bf16, whatever their inputs: rounding positions to pixels, gathers at positions, resampling.
 FP32_ONLY = ("Floor", "Ceiling", "Round", "GatherND", "ScatterND", "ScatterElementsUpdate", "GridSample",
@@ -44,6 +47,13 @@ def _terms(matmul) -> int:
     """The number of terms a MatMul sums over (0 where unknown)."""
     a = matmul.input(0).get_partial_shape()
     dim = a[a.rank.get_length() - (2 if matmul.get_attributes()["transpose_a"] else 1)]
+    return dim.get_length() if dim.is_static else 0
+
+
+def _columns(matmul) -> int:
+    """The number of columns a MatMul gives (0 where unknown)."""
+    b = matmul.input(1).get_partial_shape()
+    dim = b[b.rank.get_length() - (2 if matmul.get_attributes()["transpose_b"] else 1)]
     return dim.get_length() if dim.is_static else 0
 
 
@@ -87,8 +97,8 @@ def bf16_regions(model) -> int:
     geometry in fp32, by explicit conversions; returns the number of ops that now run in bf16.
 
     Walking the ops in order: a :data:`BF16_SEEDS` op (matrix products of at least
-    :data:`MIN_BF16_TERMS` terms) takes its float inputs in bf16; any other op (but a shorter
-    matrix product) whose float inputs are all bf16 or constants stays in bf16 (biases, norms, ReLUs, pools, reshapes, the volume's
+    :data:`MIN_BF16_TERMS` terms and columns) takes its float inputs in bf16; any other op (but a
+    smaller matrix product) whose float inputs are all bf16 or constants stays in bf16 (biases, norms, ReLUs, pools, reshapes, the volume's
     layout); an op with an fp32 input that is not a constant, or one of :data:`FP32_ONLY`, gets
     its bf16 inputs converted to fp32. So the coordinates, the 4-point DLT, the projections and
     the lookup's blends stay fp32 (their inputs come from fp32 positions), while the volume and
@@ -111,7 +121,7 @@ def bf16_regions(model) -> int:
         kind = op.get_type_name()
         floats = [p for p in op.inputs() if p.get_element_type() in (f32, bf16)]
         low = [p for p in floats if p.get_element_type() == bf16]
-        seed = kind in BF16_SEEDS and (kind != "MatMul" or _terms(op) >= MIN_BF16_TERMS)
+        seed = kind in BF16_SEEDS and (kind != "MatMul" or min(_terms(op), _columns(op)) >= MIN_BF16_TERMS)
         fp32_only = kind in FP32_ONLY or kind == "MatMul"  # a MatMul that is not a seed: fp32
         if seed or (not fp32_only and low and all(
                 p.get_element_type() == bf16 or p.get_source_output().get_node().get_type_name() == "Constant"
