@@ -104,6 +104,16 @@ def test_the_onnx_engine_plans_its_memory_only_for_many_pairs():
         assert engine.ort.get_session_options().enable_mem_pattern is many
 
 
+def test_the_onnx_engine_checks_its_file_before_opening_it(tmp_path):
+    from ihn_cli.errors import WeightsError
+
+    with pytest.raises(ModelError, match="cannot read ONNX file"):
+        eng.OnnxEngine(tmp_path / "missing.onnx")
+    (tmp_path / "g.onnx").write_bytes(b"not the registry's graph")
+    with pytest.raises(WeightsError, match="does not match the registry's sha256"):
+        eng.OnnxEngine(tmp_path / "g.onnx", expected_sha256="0" * 64)
+
+
 def test_numpys_blas_is_left_as_set_or_as_loaded(monkeypatch):
     from ihn_cli.runtime import single_threaded_numpy_blas
 
