@@ -198,3 +198,29 @@ def test_each_shipped_graph_on_openvino_equals_its_weights(name, monkeypatch):
             assert np.abs(a.corners - b.corners).max() < tol, prec  # px, in the 128 x 128 pairs
             if b.mask is not None:
                 assert np.abs(a.mask - b.mask).max() < mask_tol, prec
+
+
+def test_compiled_graphs_are_cached_and_an_unwritable_cache_costs_only_the_compilation(tmp_path, monkeypatch):
+    from ihn_cli.openvino_engine import OpenVinoEngine
+
+    path, _ = _openvino_graph()
+    x = np.random.default_rng(0).random((1, 3, 128, 128), dtype=np.float32)
+    y = x[:, :, ::-1].copy()
+    monkeypatch.setenv("IHN_CACHE_DIR", str(tmp_path / "cache"))
+    first, _ = OpenVinoEngine(path).run(x, y, 6, 1)
+    blobs = list((tmp_path / "cache" / "openvino").glob("*.blob"))
+    assert len(blobs) == 1
+    again, _ = OpenVinoEngine(path).run(x, y, 6, 1)  # loaded from the cache
+    np.testing.assert_array_equal(again, first)
+    assert list((tmp_path / "cache" / "openvino").glob("*.blob")) == blobs
+    blobs[0].chmod(0o600)
+    blobs[0].write_bytes(blobs[0].read_bytes()[:1000])  # damaged: compiled again
+    np.testing.assert_array_equal(OpenVinoEngine(path).run(x, y, 6, 1)[0], first)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("IHN_CACHE_DIR", str(blocker / "cache"))  # under a file: cannot be made
+    np.testing.assert_array_equal(OpenVinoEngine(path).run(x, y, 6, 1)[0], first)
+    monkeypatch.setenv("IHN_CACHE_DIR", "")  # the cache off
+    monkeypatch.chdir(tmp_path)
+    np.testing.assert_array_equal(OpenVinoEngine(path).run(x, y, 6, 1)[0], first)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "file"]

@@ -15,7 +15,8 @@ fp32.
 Shapes. One compiled model per chunk size (``1 .. CPU_CHUNK`` pairs), made when first needed:
 with a static batch the graph's shape arithmetic folds away, which the dynamic-batch graph
 cannot do, and two of the lookup's ops can be rewritten into faster equivalents
-(:func:`faster_lookup`).
+(:func:`faster_lookup`). Compiled models are kept in OpenVINO's own cache, in the folder of
+:mod:`ihn_cli.ort_cache`, so that later processes load them instead of compiling again.
 """
 
 from __future__ import annotations
@@ -208,13 +209,27 @@ class OpenVinoEngine:
             config = {"INFERENCE_PRECISION_HINT": ov.Type.f32, "PERFORMANCE_HINT": "LATENCY"}
             if self.threads:
                 config["INFERENCE_NUM_THREADS"] = int(self.threads)
-            try:
-                compiled = self.core.compile_model(graph, "CPU", config)
-            except Exception as e:  # OpenVINO raises its own exception types
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                raise ModelError(f"OpenVINO cannot compile '{self.path}': {first}") from None
+            compiled = self._compile(graph, config)
             self._compiled[n] = (compiled, compiled.create_infer_request())
         return self._compiled[n]
+
+    def _compile(self, graph, config: dict):
+        """``graph`` compiled for the CPU, through OpenVINO's cache of compiled models where it can
+        be written (:func:`ihn_cli.ort_cache.cache_dir` ``/openvino``): OpenVINO keys each entry by
+        the graph, the configuration and the CPU, and compiles again where an entry does not load.
+        A folder that cannot be written only costs the compilation."""
+        from .ort_cache import cache_dir
+
+        folder = cache_dir()
+        tries = ([{**config, "CACHE_DIR": str(folder / "openvino")}] if folder is not None else []) + [config]
+        for i, options in enumerate(tries):
+            try:
+                return self.core.compile_model(graph, "CPU", options)
+            except Exception as e:  # OpenVINO raises its own exception types
+                if i + 1 < len(tries):
+                    continue
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise ModelError(f"OpenVINO cannot compile '{self.path}': {first}") from None
 
     def _size(self) -> tuple[int, int]:
         S = int(self.config.get("image_size", 128))
