@@ -530,8 +530,10 @@ def polish(src: np.ndarray, tgt: np.ndarray, tgt_H_src, cells: np.ndarray, patch
         r = T - S
         e = (r * r).sum(axis=1)
         weight = usable / (1.0 + (e / (3.0 * median(e[usable]) + 1e-12)) ** 2)
-        A = np.einsum("k,kni,knj->ij", weight, J, J)
-        b = np.einsum("k,kni,kn->i", weight, J, r)
+        # The weighted normal equations as two matrix products (BLAS; einsum would loop).
+        WJ = (J * weight[:, None, None]).reshape(-1, 8)
+        A = WJ.T @ J.reshape(-1, 8)
+        b = WJ.T @ r.reshape(-1)
         try:
             p = np.linalg.solve(A, b)
         except np.linalg.LinAlgError:
