@@ -187,7 +187,7 @@ class OnnxEngine:
 
         self.path = Path(path)
         # The file's sha256 on a thread while onnxruntime loads: reading and hashing release the GIL.
-        digest = _on_thread(sha256_file, self.path)
+        hashing = _on_thread(sha256_file, self.path)
         try:
             import onnxruntime as ort
         except ImportError:
@@ -197,7 +197,7 @@ class OnnxEngine:
         from .ort_cache import open_session
 
         try:
-            digest = digest()
+            digest = hashing()
         except OSError as e:
             raise ModelError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
         if expected_sha256 is not None and digest != expected_sha256:
