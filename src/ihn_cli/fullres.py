@@ -449,25 +449,27 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
     # textured cells (:func:`agreement`: a few inlier cells must not pull the rest off) goes down.
     s, t = pyramid[1.0]
     to_work = lambda H_: geo.resize_H(H_, src_wh, _wh(s), tgt_wh, _wh(t))  # noqa: E731
-    on_support = _Memo(lambda H_: cell_agreement(s, t, to_work(H_), support, patch))  # the guard asks again
+    on_support = lambda H_: cell_agreement(s, t, to_work(H_), support, patch)  # noqa: E731
+    after = on_support(H)  # the answer's agreement on the inlier cells, which the guard checks below
     cells = np.round(support - 0.5 * (patch - 1)).astype(int)
     H_polished = polish(s, t, to_work(H), cells, patch)
     if H_polished is not None:
         H_polished = geo.resize_H(H_polished, _wh(s), src_wh, _wh(t), tgt_wh)
-        if on_support(H_polished) >= on_support(H):
+        polished = on_support(H_polished)
+        if polished >= after:
             # agreement(src_g, tgt_g, .), on the finest level's own prefiltered images and texture.
             centres = _agreement_centres(t, textures[1.0] if patch == PATCH else _texture(t, PATCH), PATCH,
                                          MAX_PATCHES)
             if cell_agreement(s, t, to_work(H_polished), centres, PATCH) >= cell_agreement(s, t, to_work(H), centres,
                                                                                           PATCH):
-                H = H_polished
+                H, after = H_polished, polished
     shift = _corner_shift(H0, H, *src_wh)
     if shift > max_shift_px:
         return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
                     shift_px=shift, levels=len(factors))
     # The guard's photometric check, where the static scene has texture: the inlier cells of the
     # last run (things that moved are outliers there, so they cannot vote for a worse answer).
-    before, after = on_support(H0), on_support(H)
+    before = on_support(H0)
     if after < before - ncc_tolerance:
         return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})",
                     ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
@@ -562,19 +564,6 @@ def _agreement_centres(tgt: np.ndarray, texture: np.ndarray, patch: int, max_cel
     """:func:`agreement`'s cells: ``(K, 2)`` centres of the ``patch``-cells of ``tgt`` (prefiltered)
     with the most ``texture`` (:func:`_texture` of it), at most ``max_cells``, spread."""
     return _cells(texture, patch, 0, _wh(tgt), None, None, max_cells) + 0.5 * (patch - 1)
-
-
-class _Memo:
-    """``f(H)`` computed once per homography (by its float64 bytes)."""
-
-    def __init__(self, f):
-        self.f, self.seen = f, {}
-
-    def __call__(self, H):
-        key = np.asarray(H, np.float64).tobytes()
-        if key not in self.seen:
-            self.seen[key] = self.f(H)
-        return self.seen[key]
 
 
 def cell_agreement(src: np.ndarray, tgt: np.ndarray, tgt_H_src, centres: np.ndarray, patch: int) -> float:
