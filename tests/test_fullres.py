@@ -249,3 +249,70 @@ def test_bench_size_times_the_stage_next_to_sift(tiny_weights):
     assert "full-resolution refinement" in r.stderr and "SIFT+RANSAC" in r.stderr
     bad = ihn(["bench", "--size", "200by150", "--random-init"])
     assert bad.exit_code == 2 and "'200by150' is not WxH" in bad.stderr
+
+
+def test_many_points_project_as_geometry_does_also_on_the_horizon():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-50, 400, (5000, 2))
+    np.testing.assert_allclose(fr._project_many(H_TRUE, pts), geo.project(H_TRUE, pts), rtol=1e-13, atol=1e-12)
+    # A homography whose horizon (w = 0) is the line x = 100: OpenCV's (0, 0) there is not an answer.
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-0.01, 0.0, 1.0]])
+    on = np.array([[100.0, 5.0], [100.0, -7.0], [3.0, 4.0]])
+    with np.errstate(all="ignore"):
+        expected = geo.project(tilt, on)
+    got = fr._project_many(tilt, on)
+    assert not np.isfinite(got[:2]).all() and np.array_equal(np.isfinite(got), np.isfinite(expected))
+    np.testing.assert_allclose(got[2], expected[2], rtol=1e-13)
+    assert fr._project_many(np.eye(3), np.zeros((1, 2))).tolist() == [[0.0, 0.0]]  # a true (0, 0) stays
+
+
+def test_cell_crops_and_grids_are_the_cells_pixels():
+    img = np.arange(40 * 50, dtype=np.float32).reshape(40, 50)
+    cells = np.array([[0, 0], [34, 24], [7, 3]])
+    crops = fr._crop_cells(img, cells, 16)
+    for crop, (x, y) in zip(crops, cells):
+        np.testing.assert_array_equal(crop, img[y : y + 16, x : x + 16])
+    grid = fr._cell_grid(cells, 16).reshape(3, 16, 16, 2)
+    np.testing.assert_array_equal(grid[1, 2, 5], [34 + 5, 24 + 2])  # (x, y) of row 2, column 5 of cell 1
+
+
+def _match_patches_one_by_one(templates, tgt, cells, radius):
+    """match_patches written cell by cell, as the definition to check the vectorised one against."""
+    n = 2 * radius + 1
+    out = []
+    for tpl, (x0, y0) in zip(templates, cells):
+        if not np.isfinite(tpl).all():
+            continue
+        p = tpl.shape[0]
+        r = cv2.matchTemplate(tgt[y0 - radius : y0 + p + radius, x0 - radius : x0 + p + radius], tpl,
+                              cv2.TM_CCOEFF_NORMED).astype(np.float64)
+        _, peak, _, (px, py) = cv2.minMaxLoc(r)
+        if not peak >= fr.MIN_PATCH_NCC or px in (0, n - 1) or py in (0, n - 1):
+            continue
+
+        def vertex(a, b, c):
+            den = a - 2 * b + c
+            return 0.0 if den >= 0 else min(max(0.5 * (a - c) / den, -0.5), 0.5)
+
+        lf, rt, up, dn = r[py, px - 1], r[py, px + 1], r[py - 1, px], r[py + 1, px]
+        curv = min(2 * peak - lf - rt, 2 * peak - up - dn)
+        out.append((x0 + 0.5 * (p - 1), y0 + 0.5 * (p - 1), px + vertex(lf, peak, rt) - radius,
+                    py + vertex(up, peak, dn) - radius, max(curv, 0.0) / max(1.0 - peak, 1e-3)))
+    return np.array(out).reshape(-1, 5)
+
+
+def test_match_patches_equals_its_cell_by_cell_definition():
+    from ihn_cli.photometric import gray_float
+
+    src, tgt = pair_with(H_TRUE, H, W, seed=3)
+    s, t = (fr._prefilter(gray_float(a)[0]) for a in (src, tgt))
+    ys, xs = np.mgrid[8:H - 24:16, 8:W - 24:16]
+    cells = np.c_[xs.ravel(), ys.ravel()]
+    templates = fr._sample(s, geo.invert(moved(H_TRUE, 1.5, W, H)), cells, 16)
+    templates[3] = np.nan  # off the source: skipped
+    templates[5] = templates[5][::-1]  # no clear peak: dropped
+    centres, shifts, weights = fr.match_patches(templates, t, cells, 4)
+    np.testing.assert_array_equal(np.c_[centres, shifts, weights], _match_patches_one_by_one(templates, t, cells, 4))
+    assert 0 < len(centres) < len(cells) - 1
+    empty = fr.match_patches(templates[:0], t, cells[:0], 4)
+    assert [a.shape for a in empty] == [(0, 2), (0, 2), (0,)]

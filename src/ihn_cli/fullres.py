@@ -232,24 +232,50 @@ def _cells(texture: np.ndarray, patch: int, radius: int, tgt_wh, src_wh, src_H_t
     return np.stack([ix[order] * patch, iy[order] * patch], axis=1).astype(int)
 
 
+def _project_many(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """:func:`ihn_cli.geometry.project` of ``(N, 2)`` float64 points by OpenCV, many times faster
+    for the tens of thousands of pixels of a level's cells. OpenCV answers ``(0, 0)`` where a point
+    maps to the horizon (``w`` near 0); those points are projected again by numpy (inf or huge)."""
+    out = cv2.perspectiveTransform(pts[None], H)[0]
+    horizon = (out[:, 0] == 0) & (out[:, 1] == 0)
+    if horizon.any():
+        with np.errstate(all="ignore"):
+            out[horizon] = geo.project(H, pts[horizon])
+    return out
+
+
+def _cell_grid(cells: np.ndarray, patch: int) -> np.ndarray:
+    """The pixels of each cell: ``(K * patch * patch, 2)`` float64 (x, y), cell by cell, row by row."""
+    yy, xx = np.divmod(np.arange(patch * patch), patch)
+    grid = np.empty((len(cells), patch * patch, 2), np.float64)
+    grid[..., 0] = cells[:, 0, None] + xx
+    grid[..., 1] = cells[:, 1, None] + yy
+    return grid.reshape(-1, 2)
+
+
+def _crop_cells(img: np.ndarray, cells: np.ndarray, patch: int) -> np.ndarray:
+    """``img``'s ``patch``-cells with top-left corners ``cells`` ``(K, 2)`` (x, y), each inside
+    ``img``: ``(K, patch, patch)``, a copy."""
+    windows = np.lib.stride_tricks.sliding_window_view(img, (patch, patch))
+    return windows[cells[:, 1], cells[:, 0]]
+
+
 def _sample(src: np.ndarray, src_H_tgt, cells: np.ndarray, patch: int) -> np.ndarray:
     """The source seen through ``src_H_tgt`` at each target cell: ``(K, patch, patch)`` float32
     (bilinear; NaN outside the source). One ``cv2.remap`` for all the cells."""
     if len(cells) == 0:
         return np.zeros((0, patch, patch), np.float32)
-    yy, xx = np.mgrid[0:patch, 0:patch]
-    px = (cells[:, 0, None, None] + xx).reshape(-1)
-    py = (cells[:, 1, None, None] + yy).reshape(-1)
-    sp = geo.project(np.asarray(src_H_tgt, np.float64), np.c_[px, py].astype(np.float64)).astype(np.float32)
+    sp = _project_many(np.asarray(src_H_tgt, np.float64), _cell_grid(cells, patch)).astype(np.float32)
     out = cv2.remap(src, sp[:, 0].reshape(-1, patch), sp[:, 1].reshape(-1, patch), cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
     return out.reshape(len(cells), patch, patch)
 
 
-def _vertex(a: float, b: float, c: float) -> float:
-    """The vertex of the parabola through ``(-1, a), (0, b), (1, c)``, clipped to +-0.5."""
+def _vertex(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The vertices of the parabolas through ``(-1, a), (0, b), (1, c)`` (arrays), clipped to +-0.5."""
     den = a - 2.0 * b + c
-    return 0.0 if den >= 0 else min(max(0.5 * (a - c) / den, -0.5), 0.5)
+    with np.errstate(all="ignore"):
+        return np.where(den >= 0, 0.0, np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
 
 def match_patches(templates: np.ndarray, tgt: np.ndarray, cells: np.ndarray, radius: int,
@@ -267,27 +293,33 @@ def match_patches(templates: np.ndarray, tgt: np.ndarray, cells: np.ndarray, rad
         shift's precision (the peak's curvature over ``1 - peak``: sharp, strong peaks count more).
     """
     min_ncc = MIN_PATCH_NCC if min_ncc is None else min_ncc
-    centres, shifts, weights = [], [], []
     n = 2 * radius + 1
-    finite = np.isfinite(templates).all(axis=(1, 2))
-    for tpl, (x0, y0), ok in zip(templates, cells, finite):
-        if not ok:
-            continue
-        patch = tpl.shape[0]
+    K = len(templates)
+    patch = templates.shape[1] if K else 0
+    scores = np.empty((K, n, n), np.float32)
+    peaks = np.full((K, 3), np.nan)  # (peak, x, y); NaN for a template not searched
+    for k in np.flatnonzero(np.isfinite(templates).all(axis=(1, 2))):
+        x0, y0 = cells[k]
         win = tgt[y0 - radius : y0 + patch + radius, x0 - radius : x0 + patch + radius]
-        r = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
-        _, peak, _, (px, py) = cv2.minMaxLoc(r)
-        if not np.isfinite(peak) or peak < min_ncc or px in (0, n - 1) or py in (0, n - 1):
-            continue
-        left, right, up, down, mid = (float(r[py, px - 1]), float(r[py, px + 1]), float(r[py - 1, px]),
-                                      float(r[py + 1, px]), float(peak))
-        curv = min(2 * mid - left - right, 2 * mid - up - down)
-        centres.append((x0 + 0.5 * (patch - 1), y0 + 0.5 * (patch - 1)))
-        shifts.append((px + _vertex(left, mid, right) - radius, py + _vertex(up, mid, down) - radius))
-        weights.append(max(curv, 0.0) / max(1.0 - mid, 1e-3))
-    if not centres:
+        scores[k] = cv2.matchTemplate(win, templates[k], cv2.TM_CCOEFF_NORMED)
+        _, peak, _, (px, py) = cv2.minMaxLoc(scores[k])
+        peaks[k] = peak, px, py
+    peak = peaks[:, 0]
+    with np.errstate(invalid="ignore"):
+        keep = np.isfinite(peak) & (peak >= min_ncc)
+    px, py = peaks[keep, 1].astype(int), peaks[keep, 2].astype(int)
+    inner = (px > 0) & (px < n - 1) & (py > 0) & (py < n - 1)
+    idx, px, py = np.flatnonzero(keep)[inner], px[inner], py[inner]
+    if len(idx) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-    return np.asarray(centres, np.float64), np.asarray(shifts, np.float64), np.asarray(weights, np.float64)
+    r = scores[idx].astype(np.float64)
+    at = lambda dy, dx: r[np.arange(len(idx)), py + dy, px + dx]  # noqa: E731
+    left, right, up, down, mid = at(0, -1), at(0, 1), at(-1, 0), at(1, 0), peak[idx]
+    curv = np.minimum(2 * mid - left - right, 2 * mid - up - down)
+    centres = cells[idx] + 0.5 * (patch - 1)
+    shifts = np.stack([px + _vertex(left, mid, right) - radius, py + _vertex(up, mid, down) - radius], axis=1)
+    weights = np.maximum(curv, 0.0) / np.maximum(1.0 - mid, 1e-3)
+    return centres.astype(np.float64), shifts, weights
 
 
 def _weighted_fit(p: np.ndarray, q: np.ndarray, w: np.ndarray) -> np.ndarray | None:
@@ -502,7 +534,7 @@ def polish(src: np.ndarray, tgt: np.ndarray, tgt_H_src, cells: np.ndarray, patch
     K = len(cells)
     if K < MIN_INLIERS:
         return None
-    T = np.stack([tgt[y : y + patch, x : x + patch] for x, y in cells]).astype(np.float64).reshape(K, -1)
+    T = _crop_cells(tgt, cells, patch).astype(np.float64).reshape(K, -1)
     T -= T.mean(axis=1, keepdims=True)
     T /= np.maximum(np.sqrt((T * T).sum(axis=1, keepdims=True)), 1e-12)
     # Target pixel coordinates, normalised to about [-1, 1] for a well-conditioned step.
@@ -524,18 +556,19 @@ def polish(src: np.ndarray, tgt: np.ndarray, tgt_H_src, cells: np.ndarray, patch
         gy = (0.5 / sc) * (ext[:, 2:, 1:-1] - ext[:, :-2, 1:-1]).reshape(K, -1)
         # d(source value) / d(the 8 parameters of a small homography applied to the target frame).
         radial = gx * xn + gy * yn
-        J = np.stack([gx * xn, gx * yn, gx, gy * xn, gy * yn, gy, -xn * radial, -yn * radial], axis=2)
+        # (8 parameters, K cells, pixels): each parameter's column contiguous, for the products below.
+        J = np.stack([gx * xn, gx * yn, gx, gy * xn, gy * yn, gy, -xn * radial, -yn * radial])
         S = S - S.mean(axis=1, keepdims=True)
-        J = J - J.mean(axis=1, keepdims=True)
+        J -= J.mean(axis=2, keepdims=True)
         norm = np.maximum(np.sqrt((S * S).sum(axis=1)), 1e-12)
-        S, J = S / norm[:, None], J / norm[:, None, None]
+        S, J = S / norm[:, None], J / norm[:, None]
         r = T - S
         e = (r * r).sum(axis=1)
         weight = usable / (1.0 + (e / (3.0 * median(e[usable]) + 1e-12)) ** 2)
         # The weighted normal equations as two matrix products (BLAS; einsum would loop).
-        WJ = (J * weight[:, None, None]).reshape(-1, 8)
-        A = WJ.T @ J.reshape(-1, 8)
-        b = WJ.T @ r.reshape(-1)
+        WJ = (J * weight[:, None]).reshape(8, -1)
+        A = WJ @ J.reshape(8, -1).T
+        b = WJ @ r.reshape(-1)
         try:
             p = np.linalg.solve(A, b)
         except np.linalg.LinAlgError:
@@ -578,7 +611,7 @@ def cell_agreement(src: np.ndarray, tgt: np.ndarray, tgt_H_src, centres: np.ndar
     inside &= np.isfinite(a).all(axis=1)
     if not inside.any():
         return 0.0
-    b = np.stack([tgt[y : y + patch, x : x + patch].ravel() for x, y in cells[inside]]).astype(np.float64)
+    b = _crop_cells(tgt, cells[inside], patch).astype(np.float64).reshape(int(inside.sum()), -1)
     a = a[inside].astype(np.float64)
     a -= a.mean(axis=1, keepdims=True)
     b -= b.mean(axis=1, keepdims=True)
