@@ -21,7 +21,6 @@ support and raises the photometric agreement) and a fast confidence score.
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +39,6 @@ from .photometric import ncc
 
 __all__ = ["AlignResult", "Aligner", "Pipeline", "INITS", "REFINES", "CONFIDENCES"]
 
-log = logging.getLogger("ihn_cli")
 
 PRECISIONS = prec.PRECISIONS
 

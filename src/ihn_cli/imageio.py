@@ -19,7 +19,6 @@ import os
 import stat
 import struct
 import sys
-import tempfile
 import warnings
 import zlib
 from pathlib import Path
@@ -641,6 +640,8 @@ def _default_file_mode() -> int:
 
 def _make_temp(p: Path) -> tuple[int, str]:
     """A new temporary file ``.NAME.XXXXXXXX.tmp`` next to ``p``: ``(fd, path)``. Raises OutputError."""
+    import tempfile  # here: its imports (shutil, random, bz2, lzma) are not needed by a run that writes nothing
+
     try:
         return tempfile.mkstemp(prefix=f".{p.name}.", suffix=TEMP_SUFFIX, dir=p.parent)
     except PermissionError:

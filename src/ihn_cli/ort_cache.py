@@ -20,7 +20,6 @@ import contextlib
 import hashlib
 import os
 import platform
-import tempfile
 from pathlib import Path
 
 __all__ = ["cache_dir", "cached_name", "open_session"]
@@ -74,6 +73,8 @@ def open_session(ort, path: Path, source_sha256: str, options, providers):
     if target is not None:
         with contextlib.suppress(OSError):
             folder.mkdir(parents=True, exist_ok=True)
+            import tempfile  # only when a graph is saved
+
             fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
             os.close(fd)
             options.optimized_model_filepath = tmp

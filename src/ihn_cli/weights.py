@@ -41,7 +41,6 @@ import os
 import pickle
 import pickletools
 import warnings
-import zipfile
 from pathlib import Path
 
 from .errors import ModelError, OutputError, WeightsError
@@ -401,6 +400,8 @@ def _parses_as_pickle(data: bytes) -> bool:
     """Whether the pickle in ``data`` (the whole stream, or a torch zip's ``data.pkl``) is
     well-formed. ``pickletools.genops`` only parses opcodes: nothing in the file is run."""
     if data[:4] == _ZIP_MAGIC:
+        import zipfile  # only for .pt files (torch's zip format), not for the onnx engine's start
+
         try:
             with zipfile.ZipFile(io.BytesIO(data)) as z:
                 infos = [i for i in z.infolist() if i.filename.rsplit("/", 1)[-1] == "data.pkl"]
