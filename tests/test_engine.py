@@ -209,10 +209,10 @@ def test_an_unwritable_cache_only_costs_the_optimisation(tmp_path, monkeypatch):
     monkeypatch.setenv("IHN_CACHE_DIR", str(blocker / "cache"))  # under a file: cannot be made
     assert eng.OnnxEngine(path).graph_from == "optimised"
     # A folder that takes the file's name but not its bytes (a full disk): onnxruntime's write fails.
-    from ihn_cli import ort_cache
+    import tempfile
 
     monkeypatch.setenv("IHN_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(ort_cache.tempfile, "mkstemp",
+    monkeypatch.setattr(tempfile, "mkstemp",
                         lambda **kw: (os.open(os.devnull, os.O_RDONLY), str(tmp_path / "missing" / "x.tmp")))
     assert eng.OnnxEngine(path).graph_from == "optimised"
     assert list((tmp_path / "cache").iterdir()) == []

@@ -6,6 +6,7 @@ import io
 import os
 import struct
 import sys
+import tempfile
 import zlib
 
 import cv2
@@ -466,7 +467,7 @@ def test_write_permission_denied_simulated(tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(imageio.tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
     with pytest.raises(OutputError, match="permission denied"):
         write_image(tmp_path / "o.png", rgb8())
     assert os.listdir(tmp_path) == []
