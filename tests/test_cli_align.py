@@ -128,6 +128,8 @@ def test_bad_output_extension_fails_before_any_work(pair):
     "args, code, line",
     [
         (["a.png", "nope.png"], 3, "image not found: 'nope.png'"),
+        # The images are read while the model loads: a bad image is still the error reported.
+        (["nope.png", "b.png", "--weights", "missing.pt"], 3, "image not found: 'nope.png'"),
         (["a.png", "b.png", "--weights", "missing.pt"], 7, "weights file 'missing.pt' not found"),
         (
             ["a.png", "b.png", "--weights", "junk.pt"],

@@ -134,31 +134,6 @@ def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters
     return "onnx", "onnxruntime and the model's ONNX graph are here"
 
 
-def _on_thread(f, *args):
-    """``f(*args)`` started on a thread; returns a function that waits for it and gives its value
-    (or raises its exception)."""
-    import threading
-
-    out = {}
-
-    def work():
-        try:
-            out["value"] = f(*args)
-        except BaseException as e:  # handed to the caller
-            out["error"] = e
-
-    thread = threading.Thread(target=work, daemon=True)
-    thread.start()
-
-    def result():
-        thread.join()
-        if "error" in out:
-            raise out["error"]
-        return out["value"]
-
-    return result
-
-
 class OnnxEngine:
     """An exported graph (:mod:`ihn_cli.export`) in onnxruntime's CPU provider (fp32).
 
@@ -183,11 +158,12 @@ class OnnxEngine:
     precision_reason = "the onnx engine computes in fp32"
 
     def __init__(self, path, *, expected_sha256: str | None = None, threads: int | None = None, many: bool = False):
+        from .runtime import on_thread
         from .weights import sha256_file
 
         self.path = Path(path)
         # The file's sha256 on a thread while onnxruntime loads: reading and hashing release the GIL.
-        hashing = _on_thread(sha256_file, self.path)
+        hashing = on_thread(sha256_file, self.path)
         try:
             import onnxruntime as ort
         except ImportError:

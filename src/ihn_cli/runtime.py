@@ -14,6 +14,10 @@ later collections (``gc.freeze``).
 8 x 8 normal equations, points times a 3 x 3 matrix), too small for a BLAS thread pool to speed
 up, while OpenBLAS's idle workers busy-wait after loading and after each call, on the cores the
 network's and OpenCV's threads need (docs/benchmarks.md).
+
+:func:`on_thread`: work that spends its time in C code that releases the GIL (hashing a file,
+decoding an image) started on a thread, while the caller does work that holds it (imports,
+onnxruntime's start).
 """
 
 from __future__ import annotations
@@ -59,6 +63,31 @@ def single_threaded_numpy_blas() -> bool:
     """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return "numpy" not in sys.modules
+
+
+def on_thread(f, *args):
+    """``f(*args)`` started on a thread; returns a function that waits for it and gives its value
+    (or raises its exception, any kind, in the caller's thread)."""
+    import threading
+
+    out = {}
+
+    def work():
+        try:
+            out["value"] = f(*args)
+        except BaseException as e:  # handed to the caller
+            out["error"] = e
+
+    thread = threading.Thread(target=work, daemon=True)
+    thread.start()
+
+    def result():
+        thread.join()
+        if "error" in out:
+            raise out["error"]
+        return out["value"]
+
+    return result
 
 
 @contextlib.contextmanager

@@ -137,14 +137,21 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         raise click.UsageError("SRC and TGT cannot both be '-' (stdin)")
     # Bad output paths fail before any work is done.
     check_outputs({"-o": warped, "--overlay": overlay, "--mask": mask}, inputs=(src, tgt))
-    from ..runtime import gc_paused
+    from ..runtime import gc_paused, on_thread
 
     with gc_paused():  # the start-up: imports, reading, the model (runtime.gc_paused)
         from ..imageio import image_size
 
-        src_img, src_work, src_wh = _read_for_work(src, full=warped is not None or overlay is not None)
-        tgt_img, tgt_work, tgt_wh = _read_for_work(tgt, full=overlay is not None)
-        aligner = load_aligner(model, weights, device, precision, iters, engine)
+        # The images are decoded (C code, without the GIL) while the engine loads; an image's
+        # error is still the one reported when both fail, as if they were read first.
+        reading = on_thread(lambda: (_read_for_work(src, full=warped is not None or overlay is not None),
+                                     _read_for_work(tgt, full=overlay is not None)))
+        try:
+            aligner = load_aligner(model, weights, device, precision, iters, engine)
+        except BaseException:
+            reading()
+            raise
+        (src_img, src_work, src_wh), (tgt_img, tgt_work, tgt_wh) = reading()
     if mask is not None and not aligner.config.get("mov"):
         raise ModelError(
             f"--mask needs a model with an inlier mask; '{aligner.name}' has none",
