@@ -7,7 +7,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb
+from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, textured
+from ihn_cli import geometry as geo
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
@@ -289,3 +290,31 @@ def test_passes_option(pair, weights):
     assert rec["passes"] == 1
     r = _align([*pair, "--passes", "9"], weights)
     assert r.exit_code == 2 and "--passes" in r.stderr
+
+
+def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, weights):
+    # 2300 px wide: the CLI aligns copies with a long side of --max-side (default 2048), as the
+    # library does given those copies, and answers in the full images' pixels; --batch alike.
+    from ihn_cli.api import Aligner
+    from ihn_cli.imageio import image_size, reduce_image
+
+    monkeypatch.chdir(tmp_path)
+    src = textured(5, w=2300, h=1000)
+    cv2.imwrite("a.png", src[:, :, ::-1])
+    cv2.imwrite("b.png", np.roll(src, 3, axis=1)[:, :, ::-1])
+    aligner = Aligner.from_file(weights["1s"])
+    a, b = read_rgb("a.png"), read_rgb("b.png")
+    for side, args in ((2048, []), (1024, ["--max-side", "1024"]), (2300, ["--max-side", "4096"])):
+        r = _align(["a.png", "b.png", *args], weights)
+        assert r.exit_code == 0, r.stderr
+        rec = json.loads(r.stdout)
+        a_w, b_w = reduce_image(a, side), reduce_image(b, side)
+        expected = aligner.align(a_w, b_w, iters=2)
+        H = geo.resize_H(expected.tgt_H_src, image_size(a_w), (2300, 1000), image_size(b_w), (2300, 1000))
+        np.testing.assert_allclose(rec["homography"], geo.normalize(H), rtol=1e-12, atol=1e-9)
+        assert rec["source_size"] == [2300, 1000] and rec["refine_status"] == expected.refine_status
+        batch = _align(["--batch", "-", *args], weights, input="a.png\tb.png\n")
+        assert json.loads(batch.stdout)["homography"] == rec["homography"]
+    r = _align(["--sequence", ".", "--max-side", "1024"], weights)
+    assert r.exit_code == 2 and "--max-side cannot be used with --sequence" in r.stderr
+    assert _align(["a.png", "b.png", "--max-side", "100"], weights).exit_code == 2

@@ -3,7 +3,7 @@
 No line can stop the batch: a line that is not UTF-8, holds a NUL byte, is longer than
 :data:`MAX_LINE_BYTES` (never held nor echoed whole), names a missing or unreadable image, or
 fails in the network gets an ``"error"`` record with its 1-based line number, and the batch goes
-on. Images are read at the working resolution the alignment needs (``refine.MAX_SIDE``), and a
+on. Images are read with their long side at most ``--max-side``, and a
 chunk is sent through the network once it holds ``batch_size`` pairs, or :data:`CHUNK_BYTES` of
 pixels, or when a slow input (a pipe) has been quiet for :data:`IDLE_FLUSH_S`.
 """
@@ -37,8 +37,9 @@ _BLOCK = 1 << 16
 
 
 def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confidence, write_outputs,
-              result_record, check_confidence) -> tuple[int, int]:
-    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin); returns ``(pairs, failed)``.
+              result_record, check_confidence, max_side: int) -> tuple[int, int]:
+    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin), its images read with their long
+    side at most ``max_side``; returns ``(pairs, failed)``.
 
     ``write_outputs``, ``result_record`` and ``check_confidence`` are ``ihn align``'s own, so that
     a batch record is exactly the single-pair record plus its ``"line"``.
@@ -64,7 +65,7 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
             if entry is None:
                 continue
             if "error" not in entry:
-                nbytes += _load(entry)
+                nbytes += _load(entry, max_side)
             chunk.append(entry)
             alignable += "error" not in entry
             if alignable >= batch_size or nbytes >= CHUNK_BYTES:
@@ -196,14 +197,13 @@ def parse_line(lineno: int, raw: bytes | None, length: int) -> dict | None:
 # chunks
 
 
-def _load(entry: dict) -> int:
-    """Read an entry's two images at the working resolution (or set its "error"); their bytes."""
+def _load(entry: dict, side: int) -> int:
+    """Read an entry's two images with their long side at most ``side`` (or set its "error"); their bytes."""
     from ..imageio import read_image_reduced
-    from ..refine import MAX_SIDE
 
     try:
-        src, src_wh = read_image_reduced(entry["source"], MAX_SIDE)
-        tgt, tgt_wh = read_image_reduced(entry["target"], MAX_SIDE)
+        src, src_wh = read_image_reduced(entry["source"], side)
+        tgt, tgt_wh = read_image_reduced(entry["target"], side)
     except IHNError as err:
         entry["error"] = str(err)
         return 0

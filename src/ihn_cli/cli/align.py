@@ -11,6 +11,10 @@ __all__ = ["align", "result_record", "full_frame_result"]
 
 # One line of a batch file (cli/_batch.BATCH_LINE, not imported here: --help stays cheap).
 _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
+#: --max-side's default: larger images are aligned on copies of this long side. Up to it the
+#: full-resolution stage gains from native detail; beyond it, on soft pixels, fewer cells have
+#: the texture it needs (docs/benchmarks.md, the working size of large images).
+MAX_SIDE = 2048
 
 
 @click.command()
@@ -66,9 +70,12 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.option("--anchor", type=click.Choice(["keyframes", "chain"]), default="keyframes", show_default=True,
               help="With --sequence: keyframes = refine each frame against the reference (or the latest key "
               "frame) where they overlap, so that errors do not add up; chain = the product of the links only.")
+@click.option("--max-side", type=click.IntRange(128, 4096), default=None, metavar="PX",
+              help=f"Align images larger than this on copies of this long side (default {MAX_SIDE}; the answer "
+              "is in the full images' pixels): smaller is faster, larger keeps finer detail.")
 def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
           passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
-          anchor):
+          anchor, max_side):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -106,7 +113,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if src is not None or tgt is not None or batch is not None:
             raise click.UsageError("give either SRC TGT, --batch FILE or --sequence DIR|VIDEO")
         for opt, value in (("-o", warped), ("--overlay", overlay), ("--mask", mask),
-                           ("--min-confidence", min_confidence)):
+                           ("--min-confidence", min_confidence), ("--max-side", max_side)):
             if value is not None:
                 raise click.UsageError(f"{opt} cannot be used with --sequence")
         if fmt != "json":
@@ -128,7 +135,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
         _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                     min_confidence)
+                     min_confidence, max_side or MAX_SIDE)
         return
 
     if src is None or tgt is None:
@@ -144,8 +151,9 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
 
         # The images are decoded (C code, without the GIL) while the engine loads; an image's
         # error is still the one reported when both fail, as if they were read first.
-        reading = on_thread(lambda: (_read_for_work(src, full=warped is not None or overlay is not None),
-                                     _read_for_work(tgt, full=overlay is not None)))
+        side = max_side or MAX_SIDE
+        reading = on_thread(lambda: (_read_for_work(src, side, full=warped is not None or overlay is not None),
+                                     _read_for_work(tgt, side, full=overlay is not None)))
         try:
             aligner = load_aligner(model, weights, device, precision, iters, engine)
         except BaseException:
@@ -170,18 +178,17 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         click.echo(_text_summary(record))
 
 
-def _read_for_work(path: str, full: bool):
+def _read_for_work(path: str, side: int, full: bool):
     """``(image, working_copy, full_wh)``: ``image`` at full size when ``full`` (an output needs it),
-    else the working copy itself; the working copy has its long side at most ``refine.MAX_SIDE``
-    (what the alignment uses at most), read at that size where the format allows."""
+    else the working copy itself; the working copy has its long side at most ``side`` (``--max-side``),
+    read at that size where the format allows."""
     from ..imageio import image_size, read_image, read_image_reduced, reduce_image
-    from ..refine import MAX_SIDE
 
     if not full:
-        work, wh = read_image_reduced(path, MAX_SIDE)
+        work, wh = read_image_reduced(path, side)
         return work, work, wh
     img = read_image(path)
-    return img, reduce_image(img, MAX_SIDE), image_size(img)
+    return img, reduce_image(img, side), image_size(img)
 
 
 def full_frame_result(result, src_work_wh, tgt_work_wh, src_wh, tgt_wh):
@@ -291,7 +298,7 @@ def _text_summary(r: dict) -> str:
 
 
 def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                 min_confidence) -> None:
+                 min_confidence, max_side: int) -> None:
     """Run ``ihn align --batch`` (see ``_batch``): one NDJSON line per pair, exit 1 if any failed."""
     from ._batch import run_batch
 
@@ -299,7 +306,7 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
         _batch_file_readable(batch)  # a bad path fails before the model is loaded
     aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
     total, failed = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
-                              min_confidence, _write_outputs, result_record, _check_confidence)
+                              min_confidence, _write_outputs, result_record, _check_confidence, max_side)
     if failed:
         raise IHNError(f"{failed} of {total} pairs failed (see their \"error\" fields)")
 
