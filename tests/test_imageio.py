@@ -529,3 +529,22 @@ def test_atomic_write_keeps_or_sets_permissions(tmp_path):
         f.write(b"\x02")
     assert p.stat().st_mode & 0o777 == 0o640
     assert p.read_bytes() == b"\x02"
+
+
+def test_reduced_jpeg_decoded_at_the_dct_scale_near_the_working_size(tmp_path):
+    rng = np.random.default_rng(0)
+    rgb = cv2.GaussianBlur(rng.integers(0, 256, (300, 400, 3), dtype=np.uint8), (0, 0), 2)
+    path = tmp_path / "p.jpg"
+    Image.fromarray(rgb).save(path, quality=95)
+    # 1/2 scale (200x150) covers 90 % of 210 px: decoded at it, not whole and shrunk.
+    img, wh = imageio.read_image_reduced(path, 210)
+    assert img.shape == (150, 200, 3) and wh == (400, 300)
+    half = Image.open(path)
+    half.draft("RGB", (200, 150))
+    np.testing.assert_array_equal(img, np.asarray(half.convert("RGB")))
+    # 90 % of 230 px is more than 1/2 scale: the whole image, shrunk to 230 px.
+    img, wh = imageio.read_image_reduced(path, 230)
+    assert img.shape == (172, 230, 3) and wh == (400, 300)
+    png = tmp_path / "p.png"
+    Image.fromarray(rgb).save(png)
+    assert imageio.read_image_reduced(png, 210)[0].shape == (158, 210, 3)  # other formats: exactly

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import io
+import math
 import os
 import stat
 import struct
@@ -33,6 +34,7 @@ from .errors import InputError, OutputError
 __all__ = [
     "MAX_PIXELS",
     "MIN_SIZE",
+    "JPEG_SLACK",
     "WRITE_EXTENSIONS",
     "read_image",
     "write_image",
@@ -53,6 +55,11 @@ MAX_PIXELS = 100_000_000
 
 #: Images narrower or shorter than this many pixels are refused.
 MIN_SIZE = 2
+
+#: :func:`read_image_reduced`: a JPEG is decoded at the smallest DCT scale whose long side is at
+#: least this share of the working size (a scale 3-4x cheaper than a whole decode and a shrink,
+#: for a copy at most 10 % smaller).
+JPEG_SLACK = 0.9
 
 #: File extensions :func:`write_image` understands, mapped to the OpenCV encoder extension.
 WRITE_EXTENSIONS = {
@@ -129,16 +136,17 @@ def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> 
 
     For large photos that are aligned but never written at full size: a JPEG is decoded at
     1/2, 1/4 or 1/8 scale directly (libjpeg's DCT scaling, through Pillow's ``draft``), so its
-    full-size pixels are never held; other formats are decoded, shrunk (area averaging) and
-    the full-size array freed at once.
+    full-size pixels are never held, at the smallest scale whose long side is at least
+    :data:`JPEG_SLACK` of ``max_side`` (shrunk to ``max_side`` where it is larger); other formats
+    are decoded, shrunk (area averaging) and the full-size array freed at once.
 
     Args:
         path: as :func:`read_image`.
         max_side: the long side of the answer, at most (a smaller image is returned as it is).
     Returns:
         ``(image, full_wh)``: the image as :func:`read_image` gives it, at
-        ``reduced_size(full_wh, max_side)``, and ``(w, h)`` of the full image (EXIF orientation
-        applied).
+        ``reduced_size(full_wh, max_side)`` (a JPEG possibly smaller, above), and ``(w, h)`` of the
+        full image (EXIF orientation applied).
     Raises:
         InputError: as :func:`read_image`.
     """
@@ -213,7 +221,7 @@ def _shown(name: str) -> str:
 def _decode(data: bytes, name: str, max_pixels: int, max_side: int | None = None):
     """``(array, full_wh)``: the decoded image (shrunk to ``max_side`` when given) and its full size."""
     arr, full_wh = _decode_full(data, name, max_pixels, max_side)
-    if max_side is not None:
+    if max_side is not None and max(image_size(arr)) > max_side:
         arr = _resize_to(arr, reduced_size(full_wh, max_side))
     return np.ascontiguousarray(arr), full_wh
 
@@ -259,10 +267,11 @@ def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
         full_wh = (h, w) if _orientation(im) in (5, 6, 7, 8) else (w, h)
         if max_side is not None and im.format == "JPEG":
             # libjpeg decodes straight at the smallest of 1/1, 1/2, 1/4, 1/8 that still covers
-            # the working size (draft's size is in stored, not EXIF-rotated, orientation).
-            stored = reduced_size((w, h), max_side)
+            # JPEG_SLACK of the working size (draft's size is in stored, not EXIF-rotated,
+            # orientation): a 4000 px photo at 1/2 for 2048 px, not whole and then shrunk.
+            sw, sh = reduced_size((w, h), max_side)
             with contextlib.suppress(*_DECODE_ERRORS):
-                im.draft(im.mode, stored)
+                im.draft(im.mode, (max(1, math.ceil(sw * JPEG_SLACK)), max(1, math.ceil(sh * JPEG_SLACK))))
 
         if _pillow_loses_bits(im, data):
             arr = _decode_cv2(data)
