@@ -240,10 +240,11 @@ def test_real_sigint_in_batch_exits_130_after_whole_records(pair, weights):
 
 @pytest.mark.slow
 def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch):
-    """A source bigger than the alignment ever uses reaches the aligner at refine.MAX_SIDE; the
-    record's homography is in the full image's pixels (a 4x upscale of the same scene)."""
+    """A source bigger than --max-side reaches the aligner with that long side; the record's
+    homography is in the full image's pixels (a 4x upscale of the same scene)."""
     from ihn_cli.api import Aligner
-    from ihn_cli.refine import MAX_SIDE
+
+    MAX_SIDE = 1024
 
     big = cv2.resize(textured(0, 320, 240), (1600, 1200), interpolation=cv2.INTER_CUBIC)
     cv2.imwrite("big.jpg", big[:, :, ::-1])
@@ -257,7 +258,7 @@ def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch
         return res
 
     monkeypatch.setattr(Aligner, "align", spy)
-    r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1])
+    r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "--max-side", 1024])
     assert r.exit_code == 0, r.stderr
     (src_shape, tgt_shape, H_work), = seen
     assert (src_shape, tgt_shape) == ((MAX_SIDE * 3 // 4, MAX_SIDE, 3), (300, 400, 3))
