@@ -82,12 +82,13 @@ _MAX_KEYS_SHOWN = 4
 
 
 def sha256_file(path) -> str:
-    """The sha256 of a file's bytes, as lowercase hex."""
-    h = hashlib.sha256()
+    """The sha256 of a file's bytes, as lowercase hex.
+
+    The file (a model: a few MB) is read whole and hashed in one call: both release the GIL, so
+    on a thread (:class:`ihn_cli.engine.OnnxEngine`) the hash runs beside the imports instead of
+    waiting for the GIL between chunks."""
     with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def tensors_sha256(state_dict: dict) -> str:
