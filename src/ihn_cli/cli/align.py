@@ -13,7 +13,7 @@ __all__ = ["align", "result_record", "full_frame_result"]
 _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 #: --max-side's default: larger images are aligned on copies of this long side. Up to it the
 #: full-resolution stage gains from native detail; beyond it, on soft pixels, fewer cells have
-#: the texture it needs (docs/benchmarks.md, the working size of large images).
+#: the texture it needs (README, Large images).
 MAX_SIDE = 2048
 
 
