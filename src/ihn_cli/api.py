@@ -36,6 +36,7 @@ from . import refine as rf
 from .pipeline import CONFIDENCES, DEFAULT, INITS, NETWORK, REFINES, Pipeline
 from .errors import EstimateError, IHNError, InputError, ModelError
 from .photometric import ncc
+from .result import AlignResult, init_info
 
 __all__ = ["AlignResult", "Aligner", "Pipeline", "INITS", "REFINES", "CONFIDENCES"]
 
@@ -43,97 +44,8 @@ __all__ = ["AlignResult", "Aligner", "Pipeline", "INITS", "REFINES", "CONFIDENCE
 PRECISIONS = prec.PRECISIONS
 
 
-@dataclass
-class AlignResult:
-    """One pair's answer.
-
-    Attributes:
-        tgt_H_src: ``(3, 3)`` float64, ``H[2, 2] = 1``; maps a source pixel to the target pixel.
-        src_wh, tgt_wh: the images' sizes ``(w, h)``.
-        model: the model's name; iters, scales: what the network ran.
-        elapsed_ms: wall time of preprocessing + init + network + conversion + refinement +
-            confidence for this pair (in a batch, the chunk's time shared evenly among its pairs;
-            reading files not included).
-        mask: ``(h, w)`` float32 inlier mask in [0, 1] at the source image's size (-mov models), else None.
-        device, precision: where and how the network ran; precision_reason: why that precision
-            (``auto`` resolves per device, see :mod:`ihn_cli.precision`).
-        engine: what ran the network, ``torch`` or ``onnx`` (see :mod:`ihn_cli.engine`).
-        init: ``{"mode", "used", "inliers", "motion_px"}``: the init asked for, the one used
-            (``identity`` or ``features``), the feature estimate's RANSAC inliers and its corner
-            motion in px of the 128 frame (None where the features were not run or found nothing).
-        refined: whether the refinement was kept; refine_status: ``off`` (not asked), ``ok``,
-            ``failed``, ``diverged`` or ``worse`` (see :class:`ihn_cli.refine.RefineResult` and
-            :class:`ihn_cli.fullres.FullresResult`); refine_detail: one line on why.
-        refine_stats: with ``refine="fullres"``, the evidence of its last level
-            (:meth:`ihn_cli.fullres.FullresResult.stats`: ``patches``, ``inliers``,
-            ``inlier_fraction``, ``residual_px``), else None.
-        confidence: a :class:`ihn_cli.confidence.Confidence`, or None (``confidence="none"``).
-        passes: network passes kept (1 = the network once; see ``Aligner.align(passes=...)``).
-    """
-
-    tgt_H_src: np.ndarray
-    src_wh: tuple[int, int]
-    tgt_wh: tuple[int, int]
-    model: str
-    iters: int
-    scales: int
-    elapsed_ms: float
-    mask: np.ndarray | None = field(default=None, repr=False)
-    device: str = "cpu"
-    precision: str = "fp32"
-    precision_reason: str = "asked for"
-    engine: str = "torch"
-    init: dict = field(default_factory=lambda: _init_info("identity"))
-    refined: bool = False
-    refine_status: str = "off"
-    refine_detail: str = field(default="", repr=False)
-    refine_stats: dict | None = field(default=None, repr=False)
-    confidence: conf.Confidence | None = None
-    passes: int = 1
-
-    @property
-    def inverse(self) -> np.ndarray:
-        """``src_H_tgt``, ``(3, 3)`` float64, normalised."""
-        return geo.invert(self.tgt_H_src)
-
-    @property
-    def corners(self) -> np.ndarray:
-        """``(4, 2)``: the source's TL, TR, BR, BL corner pixel centres, in target pixels."""
-        w, h = self.src_wh
-        return geo.project(self.tgt_H_src, geo.image_corners(h, w))
-
-    def to_dict(self) -> dict:
-        """JSON-able summary (no mask): homography, inverse, corners, sizes as ``[w, h]``, ..."""
-        return {
-            "homography": self.tgt_H_src.tolist(),
-            "inverse": self.inverse.tolist(),
-            "corners": self.corners.tolist(),
-            "model": self.model,
-            "iters": int(self.iters),
-            "scales": int(self.scales),
-            "elapsed_ms": float(self.elapsed_ms),
-            "source_size": [int(self.src_wh[0]), int(self.src_wh[1])],
-            "target_size": [int(self.tgt_wh[0]), int(self.tgt_wh[1])],
-            "device": self.device,
-            "precision": self.precision,
-            "precision_reason": self.precision_reason,
-            "engine": self.engine,
-            "init": dict(self.init),
-            "passes": int(self.passes),
-            "refined": bool(self.refined),
-            "refine_status": self.refine_status,
-            "refine_detail": self.refine_detail,
-            "refine_stats": None if self.refine_stats is None else dict(self.refine_stats),
-            "confidence": None if self.confidence is None else self.confidence.to_dict(),
-        }
-
-
 # ----------------------------------------------------------------------------------------------
 # helpers
-
-
-def _init_info(mode: str) -> dict:
-    return rf.choose_init(None, mode, (1, 1), (1, 1))[1]
 
 
 def _check_iters(iters) -> int:
@@ -196,7 +108,7 @@ class _Pair:
     src_gray: np.ndarray | None = None
     tgt_gray: np.ndarray | None = None
     pre: np.ndarray | None = None
-    init: dict = field(default_factory=lambda: _init_info("identity"))
+    init: dict = field(default_factory=lambda: init_info("identity"))
     result: AlignResult | None = None
 
     @property
@@ -480,7 +392,7 @@ class Aligner:
             if pipe.init != "identity":
                 p.pre, p.init = self._initial(p.src_gray, p.tgt_gray, pipe.init)
             else:
-                p.init = _init_info("identity")
+                p.init = init_info("identity")
             srcs.append(self._tensor(p.src if p.pre is None else rf.prewarp(p.src, p.pre, p.tgt_wh)))
             tgt_tensors[p.index] = self._tensor(p.tgt)
             tgts.append(tgt_tensors[p.index])
