@@ -6,7 +6,9 @@
 Pairs: ``ihn compare --protocol fullres`` (:func:`ihn_cli.evaluate.fullres_pair_set`, seed 1234)
 from the photos enlarged ``--upscale`` times (interpolated: no detail finer than the photo's); or,
 with ``--mosaic``, from mosaics of 3x2 of the photos with a long side of 1024 px (3072x1536, every
-pixel a photo's own; :func:`ihn_cli.fullres_pairs.make_fullres_pair`, seed 7). Each pair is shrunk (area averaging, as ``ihn align``
+pixel a photo's own; :func:`ihn_cli.fullres_pairs.make_fullres_pair`, seed 7); or, with
+``--example F``, the one pair of ``examples/`` enlarged F times (bicubic: very soft pixels), its
+truth ``examples/coffee_gt.json`` scaled alike. Each pair is shrunk (area averaging, as ``ihn align``
 reads a large image) to each long side, aligned with the default pipeline, and its answer
 converted back to the full pair's pixels; a side at or above the pair's own size aligns the pair
 itself. The time is the library's ``align`` alone (no reading).
@@ -35,12 +37,19 @@ def main() -> None:
     ap.add_argument("--sides", default="1024,2048,4096")
     ap.add_argument("--model", default="ihn-1s")
     ap.add_argument("--mosaic", action="store_true", help="pairs cut from mosaics of the 1024 px photos")
+    ap.add_argument("--example", type=float, default=None, metavar="F", help="the example pair enlarged F times")
     a = ap.parse_args()
     sides = [int(s) for s in a.sides.split(",")]
-    pairs = mosaic_pairs(a.val, a.pairs) if a.mosaic else E.fullres_pair_set(a.val, a.pairs, 1234, upscale=a.upscale)
+    if a.example:
+        pairs = example_pair(a.example)
+    elif a.mosaic:
+        pairs = mosaic_pairs(a.val, a.pairs)
+    else:
+        pairs = E.fullres_pair_set(a.val, a.pairs, 1234, upscale=a.upscale)
     aligner = Aligner.from_pretrained(a.model)
     print(f"{platform.processor() or platform.machine()}; {a.model}, engine {aligner.engine.name}; "
-          f"{len(pairs)} pairs, " + ("mosaics" if a.mosaic else f"upscale {a.upscale}"))
+          f"{len(pairs)} pairs, " + (f"the example x{a.example}" if a.example else "mosaics" if a.mosaic
+                                     else f"upscale {a.upscale}"))
     errors = {s: [] for s in sides}
     times = {s: [] for s in sides}
     for i, (src, tgt, H_gt) in enumerate(zip(pairs.src, pairs.tgt, pairs.H_gt)):
@@ -58,6 +67,23 @@ def main() -> None:
     for side in sides:
         e, t = np.array(errors[side]), np.array(times[side])
         print(f"| {side} | {e.mean():.4f} | {np.median(e):.4f} | {100 * (e < 1).mean():.1f} % | {1000 * np.median(t):.0f} |")
+
+
+def example_pair(factor: float) -> E.PairSet:
+    """The pair of ``examples/`` enlarged ``factor`` times (bicubic), with its truth scaled alike."""
+    import json
+    from pathlib import Path
+
+    from ihn_cli.imageio import read_image
+
+    root = Path(__file__).resolve().parent.parent / "examples"
+    src, tgt = read_image(root / "coffee_src.jpg"), read_image(root / "coffee_tgt.jpg")
+    gt = json.loads((root / "coffee_gt.json").read_text())
+    big = [cv2.resize(im, (round(im.shape[1] * factor), round(im.shape[0] * factor)), interpolation=cv2.INTER_CUBIC)
+           for im in (src, tgt)]
+    H = geo.resize_H(np.array(gt["homography"]), image_size(src), image_size(big[0]), image_size(tgt),
+                     image_size(big[1]))
+    return E.PairSet([big[0]], [big[1]], H[None], ["example"], {"protocol": "example", "factor": factor})
 
 
 def mosaic_pairs(folder: str, n: int) -> E.PairSet:
