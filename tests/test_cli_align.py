@@ -315,6 +315,4 @@ def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, w
         assert rec["source_size"] == [2300, 1000] and rec["refine_status"] == expected.refine_status
         batch = _align(["--batch", "-", *args], weights, input="a.png\tb.png\n")
         assert json.loads(batch.stdout)["homography"] == rec["homography"]
-    r = _align(["--sequence", ".", "--max-side", "1024"], weights)
-    assert r.exit_code == 2 and "--max-side cannot be used with --sequence" in r.stderr
     assert _align(["a.png", "b.png", "--max-side", "100"], weights).exit_code == 2

@@ -414,3 +414,32 @@ def test_make_sequence_truth_and_sequence_error(tmp_path):
     assert res[0]["drift"] == pytest.approx(2.0, rel=0.02) and res[0]["anchors"] == {"chain": 4}
     assert [f["link"] for f in res[0]["frames"]][:2] == [None, pytest.approx(0.5, abs=1e-6)]
     assert res[1]["drift"] == pytest.approx(res[0]["drift"], abs=1e-9)  # its links chained: the same here
+
+
+@pytest.mark.parametrize("reference", sq.REFERENCES)
+def test_frames_larger_than_max_side_are_aligned_on_working_copies(tmp_path, reference):
+    # Frames twice the working size: aligned on copies of half their size, the records and the
+    # stabilised frames in the frames' own pixels.
+    big = [np.array([[1, 0, 100 + 3.0 * k], [0, 1, 80 + 2.0 * k], [0, 0, 1.0]]) for k in range(5)]
+    src_dir = tmp_path / "big"
+    src_dir.mkdir()
+    tex = cv2.resize(texture(360, 600, seed=6), (1200, 720), interpolation=cv2.INTER_CUBIC)
+    for k, H in enumerate(big):  # frame k's pixel x shows texture pixel H x; frames (2 AW) x (2 AH)
+        f = cv2.warpPerspective(tex, H, (2 * AW, 2 * AH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        cv2.imwrite(str(src_dir / f"f{k:03d}.png"), f[:, :, ::-1])
+    frames = list(sq.read_frames(src_dir, max_side=AW))
+    assert frames[0].wh == (AW, AH) and frames[0].full_wh == (2 * AW, 2 * AH) and frames[0].full.shape[:2] == (2 * AH, 2 * AW)
+    assert next(sq.read_frames(src_dir, max_side=2 * AW)).full is None
+    al = Aligner(Constant(np.eye(3)), dict(PRESETS["ihn-1s"]), device="cpu")
+    out = tmp_path / "stable"
+    recs = list(sq.run_sequence(al, src_dir, reference=reference, stabilized=out, max_side=AW, refine="ecc",
+                                confidence="none"))
+    ref = recs[0]["reference"]
+    for r in recs:
+        truth = geo.compose(np.linalg.inv(big[ref]), big[r["frame"]])
+        assert r["size"] == [2 * AW, 2 * AH]
+        assert geo.corner_error(np.array(r["H_to_reference"]), truth, 2 * AH, 2 * AW) < 0.3, r["frame"]
+        assert cv2.imread(r["stabilized"]).shape == (2 * AH, 2 * AW, 3)
+        if r["previous"] is not None:
+            prev_truth = geo.compose(np.linalg.inv(big[r["previous"]]), big[r["frame"]])
+            assert geo.corner_error(np.array(r["H_to_previous"]), prev_truth, 2 * AH, 2 * AW) < 0.3

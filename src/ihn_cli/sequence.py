@@ -80,12 +80,31 @@ ANCHOR_NCC_TOLERANCE = 2e-3
 class Frame:
     """One frame: its 0-based index in the whole sequence (every frame counted, processed or not),
     the image (as read: RGB or gray, uint8 or uint16), its file name (folders) and its time in
-    seconds (videos: index / fps)."""
+    seconds (videos: index / fps). ``full``: the frame as read where ``image`` is a smaller working
+    copy of it (:func:`read_frames`' ``max_side``), else None."""
 
     index: int
     image: np.ndarray
     file: str | None = None
     time_s: float | None = None
+    full: np.ndarray | None = None
+
+    @property
+    def wh(self) -> tuple[int, int]:
+        return int(self.image.shape[1]), int(self.image.shape[0])
+
+    @property
+    def full_wh(self) -> tuple[int, int]:
+        """The frame's own size ``(w, h)``: what the records and the stabilised frames are in."""
+        f = self.image if self.full is None else self.full
+        return int(f.shape[1]), int(f.shape[0])
+
+    def light(self) -> "Frame":
+        """The same frame with its pixels replaced by 0-stride arrays of their shapes (no memory)."""
+        def empty(a):
+            return None if a is None else np.broadcast_to(np.zeros((), a.dtype), a.shape)
+
+        return Frame(self.index, empty(self.image), self.file, self.time_s, empty(self.full))
 
 
 def _check_every(every) -> int:
@@ -106,9 +125,11 @@ def check_sequence(path) -> Path:
     return p
 
 
-def read_frames(path, every: int = 1) -> Iterator[Frame]:
+def read_frames(path, every: int = 1, max_side: int | None = None) -> Iterator[Frame]:
     """The frames of ``path``: a folder (its images sorted by name) or a video file (read with
     ``cv2.VideoCapture``, converted to RGB); only every ``every``-th frame (indices 0, N, 2N, ...).
+    With ``max_side``, a frame with a longer side is given as a working copy of that long side
+    (area averaging), the frame as read in its ``full``.
 
     Raises:
         InputError: a missing path, a folder without images, a video that cannot be opened or
@@ -116,6 +137,13 @@ def read_frames(path, every: int = 1) -> Iterator[Frame]:
     """
     every = _check_every(every)
     p = check_sequence(path)
+    from .imageio import image_size, reduce_image
+
+    def frame(k, img, file, time_s):
+        if max_side is None or max(image_size(img)) <= max_side:
+            return Frame(k, img, file=file, time_s=time_s)
+        return Frame(k, reduce_image(img, max_side), file=file, time_s=time_s, full=img)
+
     if p.is_dir():
         from .data import list_images
         from .imageio import read_image
@@ -125,7 +153,7 @@ def read_frames(path, every: int = 1) -> Iterator[Frame]:
             raise InputError(f"no images in folder '{p}'")
         for k, f in enumerate(files):
             if k % every == 0:
-                yield Frame(k, read_image(f), file=f, time_s=None)
+                yield frame(k, read_image(f), f, None)
         return
     cap = cv2.VideoCapture(str(p))
     try:
@@ -139,7 +167,7 @@ def read_frames(path, every: int = 1) -> Iterator[Frame]:
                 break
             if k % every == 0:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr.ndim == 3 else bgr
-                yield Frame(k, rgb, file=None, time_s=(k / fps) if fps and fps > 0 else None)
+                yield frame(k, rgb, None, (k / fps) if fps and fps > 0 else None)
             k += 1
         if k == 0:
             raise InputError(f"no frames could be read from video '{p}'")
@@ -279,12 +307,20 @@ def prepare_output_dir(folder) -> Path:
 
 
 def _stabilize(frame: Frame, ref_H: np.ndarray, ref_wh, folder: Path) -> str:
+    """``frame`` as read warped by ``ref_H`` (between the frames as read) into ``ref_wh``, written."""
     from .imageio import write_image
     from .render import warp_image
 
     path = folder / f"{frame.index:06d}.png"
-    write_image(path, warp_image(frame.image, ref_H, ref_wh))
+    write_image(path, warp_image(frame.image if frame.full is None else frame.full, ref_H, ref_wh))
     return str(path)
+
+
+def _as_read(a_H_k, k: Frame, a: Frame) -> np.ndarray:
+    """``a_H_k`` between the working copies of frames ``k`` and ``a`` -> between the frames as read."""
+    if k.full is None and a.full is None:
+        return a_H_k
+    return geo.normalize(geo.resize_H(a_H_k, k.wh, k.full_wh, a.wh, a.full_wh))
 
 
 _NO_ANCHOR = {"anchor": None, "anchor_frame": None, "anchor_status": None}  # the reference frame
@@ -293,7 +329,7 @@ _CHAINED = {"anchor": "chain", "anchor_frame": None, "anchor_status": "off"}  # 
 
 def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, error, anchor: dict,
             engine: str) -> dict:
-    h, w = frame.image.shape[:2]
+    w, h = frame.full_wh
     rec = {
         "frame": frame.index,
         "file": frame.file,
@@ -321,7 +357,8 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
 
 
 def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, stabilized=None,
-                 batch_size: int = 8, anchor: str = "keyframes", **align_kw) -> Iterator[dict]:
+                 batch_size: int = 8, anchor: str = "keyframes", max_side: int | None = None,
+                 **align_kw) -> Iterator[dict]:
     """Align the frames of ``path`` to the reference frame; yield one record per processed frame.
 
     Args:
@@ -334,6 +371,9 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
         anchor: ``keyframes`` (refine each frame against the reference or a key frame where they
             overlap, see the module's docstring; key frames with reference ``first`` only) or
             ``chain`` (the links' product only).
+        max_side: frames with a longer side are aligned on working copies of this long side
+            (:func:`read_frames`); the records and the stabilised frames are in the frames' own
+            pixels. None: the frames as read.
         align_kw: ``iters``, ``scales``, ``init``, ``refine``, ``confidence`` for ``align_batch``.
     Yields:
         ``{"frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
@@ -359,38 +399,41 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
     out_dir = None if stabilized is None else prepare_output_dir(stabilized)
 
     if reference == "first":
-        yield from _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring)
+        yield from _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring, max_side)
         return
 
     # middle: all the links first (no images kept), then the anchoring (a second reading), then
     # the records, then the stabilised frames.
-    links = list(_links(aligner, path, every, batch_size, align_kw))
+    links = list(_links(aligner, path, every, batch_size, align_kw, max_side))
     ref = len(links) // 2
     prev_Hs = [ln[2] if ln[2] is not None else np.eye(3) for ln in links]
     chain = chain_to_reference(prev_Hs, ref)
     infos = [dict(_NO_ANCHOR) if k == ref else dict(_CHAINED) for k in range(len(links))]
     if anchoring:
-        chain, infos = _anchor_middle(path, every, ref, prev_Hs, chain, anchoring)
+        chain, infos = _anchor_middle(path, every, ref, prev_Hs, chain, anchoring, max_side)
     ref_frame = links[ref][0]
-    ref_wh = (ref_frame.image.shape[1], ref_frame.image.shape[0])
+    chain = [_as_read(H, frame, ref_frame) for H, (frame, *_) in zip(chain, links)]
     records = []
     for k, (frame, prev_index, prev_H, result, error) in enumerate(links):
+        if prev_H is not None:
+            prev_H = _as_read(prev_H, frame, links[k - 1][0])
         records.append(_record(frame, ref_frame.index, prev_index, chain[k], prev_H, result, error, infos[k],
                                aligner.engine.name))
     if out_dir is not None:
-        for k, frame in enumerate(read_frames(path, every)):
-            records[k]["stabilized"] = _stabilize(frame, chain[k], ref_wh, out_dir)
+        for k, frame in enumerate(read_frames(path, every)):  # as read: the stabilised frames are full size
+            records[k]["stabilized"] = _stabilize(frame, chain[k], ref_frame.full_wh, out_dir)
     yield from records
 
 
-def _anchor_middle(path, every, ref: int, prev_Hs: list, chain: list, refine: str) -> tuple[list, list]:
+def _anchor_middle(path, every, ref: int, prev_Hs: list, chain: list, refine: str,
+                   max_side: int | None) -> tuple[list, list]:
     """Reference ``middle``: each frame refined against the reference from the chain's prediction
     (no key frames); a frame left on the chain is then chained from its neighbour towards the
     reference, anchored or not. Returns ``(ref_H per frame, anchor info per frame)``."""
-    reference = next(f for k, f in enumerate(read_frames(path, every)) if k == ref)
+    reference = next(f for k, f in enumerate(read_frames(path, every, max_side)) if k == ref)
     anchors = Anchors(reference, keyframes=False, refine=refine)
     out, infos = list(chain), [dict(_NO_ANCHOR) for _ in chain]
-    for k, frame in enumerate(read_frames(path, every)):
+    for k, frame in enumerate(read_frames(path, every, max_side)):
         if k != ref:
             out[k], infos[k] = anchors.place(frame, chain[k])
     for k in range(ref + 1, len(out)):
@@ -402,21 +445,19 @@ def _anchor_middle(path, every, ref: int, prev_Hs: list, chain: list, refine: st
     return out, infos
 
 
-def _links(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
+def _links(aligner, path, every, batch_size, align_kw, max_side) -> Iterator[tuple]:
     """``(frame, previous index, prev_H or None, AlignResult or None, error or None)`` per frame,
-    the frame's pixels replaced by a 0-stride array of its shape (to keep memory flat)."""
-    for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw):
-        shape = frame.image.shape
+    the frame's pixels replaced by 0-stride arrays of their shapes (to keep memory flat)."""
+    for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw, max_side):
         if result is not None:
             result.mask = None  # a full-size array per frame otherwise (-mov models)
-        light = Frame(frame.index, np.broadcast_to(np.zeros((), frame.image.dtype), shape), frame.file,
-                      frame.time_s)
-        yield light, prev_index, prev_H, result, error
+        yield frame.light(), prev_index, prev_H, result, error
 
 
-def _aligned(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
-    """Frames with their link to the previous processed frame, aligned ``batch_size`` pairs at a time."""
-    frames = read_frames(path, every)
+def _aligned(aligner, path, every, batch_size, align_kw, max_side) -> Iterator[tuple]:
+    """Frames with their link to the previous processed frame, aligned ``batch_size`` pairs at a
+    time (between the working copies)."""
+    frames = read_frames(path, every, max_side)
     prev = next(frames, None)
     if prev is None:
         return
@@ -440,14 +481,13 @@ def _aligned(aligner, path, every, batch_size, align_kw) -> Iterator[tuple]:
         prev = chunk[-1]
 
 
-def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: str | None) -> Iterator[dict]:
-    ref_H = anchors = None
-    ref_index = ref_wh = None
-    for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw):
+def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: str | None,
+               max_side) -> Iterator[dict]:
+    ref_H = anchors = ref_frame = previous = None
+    for frame, prev_index, prev_H, result, error in _aligned(aligner, path, every, batch_size, align_kw, max_side):
         info = dict(_NO_ANCHOR)
         if ref_H is None:  # the reference itself
-            ref_H, ref_index = np.eye(3), frame.index
-            ref_wh = (frame.image.shape[1], frame.image.shape[0])
+            ref_H, ref_frame = np.eye(3), frame.light()
             anchors = Anchors(frame, refine=anchoring) if anchoring else None
         else:
             # A failed link (None) predicts no motion; anchoring may still place the frame.
@@ -456,7 +496,11 @@ def _run_first(aligner, path, every, out_dir, batch_size, align_kw, anchoring: s
                 ref_H, info = anchors.place(frame, ref_H, None if result is None else result.mask)
             else:
                 info = dict(_CHAINED)
-        rec = _record(frame, ref_index, prev_index, ref_H, prev_H, result, error, info, aligner.engine.name)
+        ref_H_read = _as_read(ref_H, frame, ref_frame)
+        prev_H_read = None if prev_H is None else _as_read(prev_H, frame, previous)
+        rec = _record(frame, ref_frame.index, prev_index, ref_H_read, prev_H_read, result, error, info,
+                      aligner.engine.name)
         if out_dir is not None:
-            rec["stabilized"] = _stabilize(frame, ref_H, ref_wh, out_dir)
+            rec["stabilized"] = _stabilize(frame, ref_H_read, ref_frame.full_wh, out_dir)
+        previous = frame.light()
         yield rec

@@ -113,13 +113,13 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if src is not None or tgt is not None or batch is not None:
             raise click.UsageError("give either SRC TGT, --batch FILE or --sequence DIR|VIDEO")
         for opt, value in (("-o", warped), ("--overlay", overlay), ("--mask", mask),
-                           ("--min-confidence", min_confidence), ("--max-side", max_side)):
+                           ("--min-confidence", min_confidence)):
             if value is not None:
                 raise click.UsageError(f"{opt} cannot be used with --sequence")
         if fmt != "json":
             raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
         _align_sequence(sequence, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales,
-                        device, precision, engine, estimate)
+                        device, precision, engine, estimate, max_side or MAX_SIDE)
         return
     for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
                                 ("--every", every, 1), ("--anchor", anchor, "keyframes")):
@@ -322,7 +322,7 @@ def _batch_file_readable(batch: str) -> None:
 
 
 def _align_sequence(path, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales, device,
-                    precision, engine, estimate) -> None:
+                    precision, engine, estimate, max_side: int) -> None:
     """Run ``ihn align --sequence``: one NDJSON line per processed frame, the speed on stderr."""
     import time
 
@@ -335,7 +335,8 @@ def _align_sequence(path, reference, stabilized, every, anchor, batch_size, mode
     t0 = time.perf_counter()
     frames = failed = 0
     for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,
-                            batch_size=batch_size, anchor=anchor, iters=iters, scales=scales, **estimate):
+                            batch_size=batch_size, anchor=anchor, max_side=max_side, iters=iters, scales=scales,
+                            **estimate):
         echo_json(rec)
         frames += 1
         failed += "error" in rec
