@@ -36,6 +36,10 @@ stabilised output).
 
 A link whose estimate fails (a non-finite or degenerate network answer) is reported in its
 frame's record (``error``) and taken as the identity, so that the chain goes on.
+
+With ``max_side``, frames with a longer side are aligned and anchored on working copies of that
+long side (:func:`read_frames`); the records and the stabilised frames are converted to the
+frames' own pixels.
 """
 
 from __future__ import annotations
