@@ -57,7 +57,7 @@ MAX_PIXELS = 100_000_000
 MIN_SIZE = 2
 
 #: :func:`read_image_reduced`: a JPEG is decoded at the smallest DCT scale whose long side is at
-#: least this share of the working size (a scale 3-4x cheaper than a whole decode and a shrink,
+#: least this share of the working size (several times cheaper than a whole decode and a shrink,
 #: for a copy at most 10 % smaller).
 JPEG_SLACK = 0.9
 

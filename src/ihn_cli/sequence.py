@@ -98,10 +98,14 @@ class Frame:
         return int(self.image.shape[1]), int(self.image.shape[0])
 
     @property
+    def as_read(self) -> np.ndarray:
+        """The frame at its own size: ``full``, or ``image`` where that is the frame itself."""
+        return self.image if self.full is None else self.full
+
+    @property
     def full_wh(self) -> tuple[int, int]:
         """The frame's own size ``(w, h)``: what the records and the stabilised frames are in."""
-        f = self.image if self.full is None else self.full
-        return int(f.shape[1]), int(f.shape[0])
+        return int(self.as_read.shape[1]), int(self.as_read.shape[0])
 
     def light(self) -> "Frame":
         """The same frame with its pixels replaced by 0-stride arrays of their shapes (no memory)."""
@@ -316,7 +320,7 @@ def _stabilize(frame: Frame, ref_H: np.ndarray, ref_wh, folder: Path) -> str:
     from .render import warp_image
 
     path = folder / f"{frame.index:06d}.png"
-    write_image(path, warp_image(frame.image if frame.full is None else frame.full, ref_H, ref_wh))
+    write_image(path, warp_image(frame.as_read, ref_H, ref_wh))
     return str(path)
 
 

@@ -14,7 +14,7 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 #: --max-side's default: larger images are aligned on copies of this long side. Up to it the
 #: full-resolution stage gains from native detail; beyond it, on soft pixels, fewer cells have
 #: the texture it needs (README, Large images).
-MAX_SIDE = 2048
+DEFAULT_MAX_SIDE = 2048
 
 
 @click.command()
@@ -71,8 +71,8 @@ MAX_SIDE = 2048
               help="With --sequence: keyframes = refine each frame against the reference (or the latest key "
               "frame) where they overlap, so that errors do not add up; chain = the product of the links only.")
 @click.option("--max-side", type=click.IntRange(128, 4096), default=None, metavar="PX",
-              help=f"Align images larger than this on copies of this long side (default {MAX_SIDE}; the answer "
-              "is in the full images' pixels): smaller is faster, larger keeps finer detail.")
+              help=f"Align images larger than this on copies of this long side (default {DEFAULT_MAX_SIDE}; the "
+              "answer is in the full images' pixels): smaller is faster, larger keeps finer detail.")
 def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
           passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
           anchor, max_side):
@@ -119,7 +119,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
         _align_sequence(sequence, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales,
-                        device, precision, engine, estimate, max_side or MAX_SIDE)
+                        device, precision, engine, estimate, max_side or DEFAULT_MAX_SIDE)
         return
     for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
                                 ("--every", every, 1), ("--anchor", anchor, "keyframes")):
@@ -135,7 +135,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
         _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                     min_confidence, max_side or MAX_SIDE)
+                     min_confidence, max_side or DEFAULT_MAX_SIDE)
         return
 
     if src is None or tgt is None:
@@ -151,7 +151,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
 
         # The images are decoded (C code, without the GIL) while the engine loads; an image's
         # error is still the one reported when both fail, as if they were read first.
-        side = max_side or MAX_SIDE
+        side = max_side or DEFAULT_MAX_SIDE
         reading = on_thread(lambda: (_read_for_work(src, side, full=warped is not None or overlay is not None),
                                      _read_for_work(tgt, side, full=overlay is not None)))
         try:
