@@ -215,9 +215,12 @@ def test_batch_answers_a_slow_pipe_before_its_end(pair, weights):
 def test_real_sigint_in_batch_exits_130_after_whole_records(pair, weights):
     import signal
 
+    # A shell without job control starts a background job with SIGINT ignored, and Python keeps an
+    # inherited SIG_IGN (no KeyboardInterrupt): give the child the default, as a terminal would.
     p = subprocess.Popen([sys.executable, "-m", "ihn_cli", "align", "--weights", weights, "--iters", "2",
                           "--refine", "none", "--passes", "1", "--batch", "-"],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         p.stdin.write(b"a.png\tb.png\n")
         p.stdin.flush()
