@@ -143,6 +143,32 @@ def test_precision_follows_the_cpu(monkeypatch):
     assert (engine.iters, engine.scales, engine.meta["ihn_name"]) == (6, 1, "ihn-1s")
 
 
+def test_chunks_of_one_pair_for_a_two_scale_model_on_one_thread(monkeypatch):
+    from ihn_cli import openvino_engine as ove
+
+    assert [ove.chunk_size(2, t) for t in (1, 2)] == [1, eng.CPU_CHUNK]
+    assert [ove.chunk_size(1, t) for t in (1, 2)] == [eng.CPU_CHUNK] * 2
+    monkeypatch.setattr(ove, "_cores", lambda: 1)  # no thread count given: one per core
+    assert (ove.chunk_size(2, None), ove.chunk_size(2, 2)) == (1, eng.CPU_CHUNK)
+    monkeypatch.setattr(ove, "_cores", lambda: 8)
+    assert ove.chunk_size(2, None) == eng.CPU_CHUNK
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, threads, chunks", [("ihn-1s", 1, [eng.CPU_CHUNK, 1]), ("ihn-2s", 1, [1] * 5),
+                                                   ("ihn-2s", 2, [eng.CPU_CHUNK, 1])])
+def test_run_feeds_the_network_in_those_chunks(name, threads, chunks, monkeypatch):
+    from ihn_cli.openvino_engine import OpenVinoEngine
+
+    path, _ = _openvino_graph(name)
+    engine = OpenVinoEngine(path, threads=threads)
+    seen, real = [], engine._request
+    monkeypatch.setattr(engine, "_request", lambda n: seen.append(n) or real(n))
+    x = np.random.default_rng(0).random((5, 3, 128, 128), np.float32)
+    H, _ = engine.run(x, x[::-1].copy(), engine.iters, engine.scales)
+    assert seen == chunks and H.shape == (5, 3, 3)
+
+
 def test_the_records_say_openvino(tmp_path):
     _openvino_graph()
     a, b = make_pair(tmp_path)

@@ -12,11 +12,16 @@ OpenVINO's own bf16 mode (``INFERENCE_PRECISION_HINT`` bf16) would run the geome
 which moves the corners by up to a pixel (docs/benchmarks.md). Elsewhere the whole graph runs in
 fp32.
 
-Shapes. One compiled model per chunk size (``1 .. CPU_CHUNK`` pairs), made when first needed:
+Shapes. One compiled model per chunk size (``1 .. chunk`` pairs), made when first needed:
 with a static batch the graph's shape arithmetic folds away, which the dynamic-batch graph
 cannot do, and two of the lookup's ops can be rewritten into faster equivalents
 (:func:`faster_lookup`). Compiled models are kept in OpenVINO's own cache, in the folder of
 :mod:`ihn_cli.ort_cache`, so that later processes load them instead of compiling again.
+
+Chunks. Pairs go through the network ``CPU_CHUNK`` at a time, the threads sharing each chunk,
+except a two-scale model on one thread: its 1/2-scale band volume is bound by memory traffic,
+which grows with the chunk, and the convolutions' gain from a batch goes to the threads, not to
+one, so there it takes one pair at a time (:func:`chunk_size`; docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from . import engine as eng
 from . import precision as prec
 from .errors import InputError, ModelError
 
-__all__ = ["OpenVinoEngine", "bf16_regions", "faster_lookup", "BF16_SEEDS", "FP32_ONLY", "MIN_BF16_TERMS"]
+__all__ = ["OpenVinoEngine", "bf16_regions", "chunk_size", "faster_lookup", "BF16_SEEDS", "FP32_ONLY", "MIN_BF16_TERMS"]
 
 # Where bf16 starts: the float inputs of these are converted to bf16 (OpenVINO's type names).
 BF16_SEEDS = ("Convolution", "GroupConvolution", "MatMul")
@@ -141,6 +146,19 @@ def bf16_regions(model) -> int:
     return n
 
 
+def chunk_size(scales: int, threads: int | None) -> int:
+    """Pairs per forward for a model of ``scales`` scales on ``threads`` threads (None: OpenVINO's
+    default, one per core): 1 for a two-scale model on one thread, else ``CPU_CHUNK``."""
+    one_thread = threads == 1 or (threads is None and _cores() == 1)
+    return 1 if scales > 1 and one_thread else eng.CPU_CHUNK
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 class OpenVinoEngine:
     """An exported graph in OpenVINO's CPU runtime; bf16 heavy ops where the CPU has native bf16.
 
@@ -236,14 +254,16 @@ class OpenVinoEngine:
         return S, S
 
     def run(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):
-        """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of CPU_CHUNK."""
+        """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of
+        :func:`chunk_size`."""
         if iters != self.iters or scales != self.scales:
             raise InputError(f"the ONNX graph runs {self.iters} iterations and {self.scales} scale(s), "
                              f"not {iters} and {scales}", hint="use --engine torch")
         Hs, masks = [], []
-        for i in range(0, len(src), eng.CPU_CHUNK):
-            s = np.ascontiguousarray(src[i : i + eng.CPU_CHUNK], np.float32)
-            t = np.ascontiguousarray(tgt[i : i + eng.CPU_CHUNK], np.float32)
+        n = chunk_size(self.scales, self.threads)
+        for i in range(0, len(src), n):
+            s = np.ascontiguousarray(src[i : i + n], np.float32)
+            t = np.ascontiguousarray(tgt[i : i + n], np.float32)
             compiled, request = self._request(len(s))
             out = request.infer({"src": s, "tgt": t})
             # Copies: the request's output buffers are reused by its next call.
