@@ -1,7 +1,7 @@
 #!/bin/bash
-# Speed measurements in a quiet window (nothing else running). Output: /tmp/quiet.txt (kept as docs/measurements/bench_xeon_amx_2cores.txt).
+# Speed measurements in a quiet window (nothing else running). Output: /tmp/quiet.txt (kept in docs/measurements/ as bench_CPU_2cores.txt).
 # The 4000x3000 pair: the example pair upscaled with cv2.resize(..., (4000, 3000), INTER_CUBIC) into /tmp/big_{src,tgt}.jpg.
-# Usage: bash scripts/bench_quiet.sh [IHN_1S_WEIGHTS] [IHN_MOV_1S_WEIGHTS]
+# Usage: [VAL=PHOTO_DIR] bash scripts/bench_quiet.sh [IHN_1S_WEIGHTS] [IHN_MOV_1S_WEIGHTS]
 cd "$(dirname "$0")/.."
 W=${1:-weights/ihn-1s.pt}
 MOV=${2:-weights/ihn-mov-1s.pt}
@@ -40,4 +40,16 @@ for i in 1 2 3 4; do
 done
 echo "== align 4000x3000 pair"; /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align --engine torch /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W --refine none >/dev/null
 /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align --engine torch /tmp/big_src.jpg /tmp/big_tgt.jpg --weights $W -o /tmp/big_w.jpg >/dev/null
+echo "== ihn align, start to exit, the onnx and torch engines alternated (wall, peak RSS)"
+for i in 1 2 3; do
+  for e in onnx torch; do /usr/bin/time -f "$e example pair: %e s wall, %M KB peak RSS" ihn align --engine $e examples/coffee_src.jpg examples/coffee_tgt.jpg >/dev/null; done
+done
+for i in 1 2 3; do
+  for e in onnx torch; do /usr/bin/time -f "$e 4000x3000: %e s wall, %M KB peak RSS" ihn align --engine $e /tmp/big_src.jpg /tmp/big_tgt.jpg >/dev/null; done
+  for e in onnx torch; do /usr/bin/time -f "$e 4000x3000 --max-side 1024: %e s wall, %M KB peak RSS" ihn align --engine $e --max-side 1024 /tmp/big_src.jpg /tmp/big_tgt.jpg >/dev/null; done
+done
+echo "== ihn bench --size 1024x1024 --pairs 10 --threads 2"; ihn bench --size 1024x1024 --pairs 10 --threads 2
+if [ -n "${VAL:-}" ]; then
+  echo "== ihn bench --size 1024x1024 --pairs 10 --threads 2 --images VAL"; ihn bench --size 1024x1024 --pairs 10 --threads 2 --images "$VAL"
+fi
 } > /tmp/quiet.txt 2>&1
