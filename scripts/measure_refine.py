@@ -412,7 +412,7 @@ Final accuracy with {init_who}.
 {decisions}
 """
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    from ihn_cli.imageio import atomic_write
+    from ihn_cli.atomic import atomic_write
 
     with atomic_write(args.out, "w") as f:
         f.write(doc)

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from ihn_cli import weights as W  # noqa: E402
-from ihn_cli.imageio import atomic_write  # noqa: E402
+from ihn_cli.atomic import atomic_write  # noqa: E402
 
 
 def main() -> None:

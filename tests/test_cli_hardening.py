@@ -165,7 +165,7 @@ def test_sigterm_during_a_write_leaves_no_temporary_file(tmp_path):
     script = textwrap.dedent("""
         import os, signal, sys, time
         from ihn_cli.cli._errors import error_edge
-        from ihn_cli.imageio import atomic_write
+        from ihn_cli.atomic import atomic_write
         import click
 
         @click.command()

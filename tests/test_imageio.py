@@ -1,4 +1,4 @@
-"""Tests for ihn_cli.imageio: reading every format / mode, errors, writing, atomic writes."""
+"""Tests for ihn_cli.imageio (reading every format / mode, errors, writing) and ihn_cli.atomic."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from PIL import Image, ImageOps
 
 from ihn_cli import imageio
 from ihn_cli.errors import InputError, OutputError
+from ihn_cli.atomic import atomic_write
 from ihn_cli.imageio import (
-    atomic_write,
     check_output_path,
     image_size,
     read_image,

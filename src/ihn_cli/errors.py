@@ -1,4 +1,5 @@
-"""Typed library errors. The CLI turns each into one line ``Error: ...`` and its exit code.
+"""Typed library errors. The CLI turns each into one line ``Error: ...`` and its exit code;
+:func:`shown` and :func:`one_line` put a file name and a system's message into that line.
 
 Exit codes (documented in the README):
 
@@ -63,3 +64,22 @@ class EstimateError(IHNError):
 
 class LowConfidenceError(IHNError):
     exit_code = 9
+
+
+#: Longest name a message quotes in full; longer ones are cut in the middle.
+MAX_NAME_SHOWN = 120
+
+
+def shown(name: str) -> str:
+    """``'name'`` for a message, cut to :data:`MAX_NAME_SHOWN` characters, NUL bytes escaped."""
+    name = name.replace("\0", "\\0")
+    if len(name) <= MAX_NAME_SHOWN:
+        return f"'{name}'"
+    half = MAX_NAME_SHOWN // 2
+    return f"'{name[:half]}...{name[-half:]}' ({len(name)} characters)"
+
+
+def one_line(e: BaseException) -> str:
+    """An exception's text on one line (its type's name when it has none)."""
+    text = " ".join(str(e).split())
+    return text or type(e).__name__

@@ -67,7 +67,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
 
     import torch
 
-    from .imageio import atomic_write
+    from .atomic import atomic_write
 
     iters = int(iters if iters is not None else config.get("iters", 6))
     S = int(config.get("image_size", 128))

@@ -1,4 +1,4 @@
-"""Reading and writing images, and atomic file writes.
+"""Reading and writing images (written through :func:`ihn_cli.atomic.atomic_write`).
 
 Images are numpy arrays:
 
@@ -13,23 +13,22 @@ This module does not import torch.
 from __future__ import annotations
 
 import contextlib
-import errno
 import io
 import math
 import os
-import stat
 import struct
 import sys
 import warnings
 import zlib
 from pathlib import Path
-from typing import IO, Iterator
+from typing import Iterator
 
 import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from .errors import InputError, OutputError
+from .atomic import atomic_write, check_destination, check_writable, stat_or_none
+from .errors import InputError, OutputError, one_line, shown
 
 __all__ = [
     "MAX_PIXELS",
@@ -39,9 +38,6 @@ __all__ = [
     "read_image",
     "write_image",
     "check_output_path",
-    "atomic_write",
-    "check_writable",
-    "remove_stale_temps",
     "read_image_reduced",
     "reduce_image",
     "reduced_size",
@@ -163,11 +159,11 @@ def _read_bytes(path) -> tuple[bytes, str]:
         try:
             data = sys.stdin.buffer.read()
         except (OSError, AttributeError, ValueError) as e:
-            raise InputError(f"cannot read image from standard input: {_one_line(e)}") from None
+            raise InputError(f"cannot read image from standard input: {one_line(e)}") from None
     else:
         p = Path(os.fspath(path))
         name = str(p)
-        if _stat(p, name, InputError) is None:
+        if stat_or_none(p, name, InputError) is None:
             raise InputError(f"image not found: '{name}'")
         if p.is_dir():
             raise InputError(f"'{name}' is a directory, not an image")
@@ -176,46 +172,10 @@ def _read_bytes(path) -> tuple[bytes, str]:
         except PermissionError:
             raise InputError(f"cannot read '{name}': permission denied") from None
         except OSError as e:
-            raise InputError(f"cannot read '{name}': {e.strerror or _one_line(e)}") from None
+            raise InputError(f"cannot read '{name}': {e.strerror or one_line(e)}") from None
     if not data:
         raise InputError(f"'{name}' is empty, not an image")
     return data, name
-
-
-def _stat(p: Path, name: str, error: type) -> os.stat_result | None:
-    """``os.stat(p)``, or None when nothing is there; a name the system refuses (a NUL byte, a
-    name or path too long, a symlink loop) raises ``error``: InputError ("cannot read ...") or
-    OutputError ("cannot write ...")."""
-    verb = "write" if error is OutputError else "read"
-    try:
-        return p.stat()
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    except ValueError:  # os.stat's "embedded null byte"
-        raise error(f"cannot {verb} {_shown(name)}: the name holds a NUL byte") from None
-    except OSError as e:
-        if e.errno == errno.ELOOP:
-            why = "too many levels of symbolic links (a symlink loop)"
-        elif e.errno == errno.ENAMETOOLONG:
-            why = "file name too long"
-        elif isinstance(e, PermissionError):
-            why = "permission denied"
-        else:
-            why = e.strerror or _one_line(e)
-        raise error(f"cannot {verb} {_shown(name)}: {why}") from None
-
-
-#: Longest name a message quotes in full; longer ones are cut in the middle.
-_MAX_NAME_SHOWN = 120
-
-
-def _shown(name: str) -> str:
-    """``'name'`` for a message, cut to :data:`_MAX_NAME_SHOWN` characters, NUL bytes escaped."""
-    name = name.replace("\0", "\\0")
-    if len(name) <= _MAX_NAME_SHOWN:
-        return f"'{name}'"
-    half = _MAX_NAME_SHOWN // 2
-    return f"'{name[:half]}...{name[-half:]}' ({len(name)} characters)"
 
 
 def _decode(data: bytes, name: str, max_pixels: int, max_side: int | None = None):
@@ -289,7 +249,7 @@ def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
                 if im.format == "TIFF" and "truncated" not in str(e):
                     arr = _decode_cv2(data)
                 if arr is None:
-                    raise InputError(f"'{name}' is truncated or corrupt: {_one_line(e)}") from None
+                    raise InputError(f"'{name}' is truncated or corrupt: {one_line(e)}") from None
                 arr = _apply_orientation(arr, _orientation(im))
             else:
                 arr = _pil_to_array(_exif_transpose(im))
@@ -434,11 +394,6 @@ def _to_integer_image(arr: np.ndarray) -> np.ndarray:
     return np.round((a - lo) / (hi - lo) * 65535).astype(np.uint16)
 
 
-def _one_line(e: BaseException) -> str:
-    text = " ".join(str(e).split())
-    return text or type(e).__name__
-
-
 # --------------------------------------------------------------------------------------------
 # Conversions
 
@@ -536,36 +491,7 @@ def check_output_path(path) -> None:
 def _check_extension(p: Path) -> None:
     if p.suffix.lower() not in WRITE_EXTENSIONS:
         what = f"extension '{p.suffix}'" if p.suffix else "no extension"
-        raise OutputError(f"cannot write {_shown(str(p))}: unknown image format ({what}); supported: {_supported()}")
-
-
-def _check_destination(p: Path) -> None:
-    """The checks :func:`atomic_write` makes before creating its temporary file."""
-    parent = p.parent
-    parent_st = _stat(parent, str(parent), OutputError)
-    if parent_st is None:
-        raise OutputError(f"cannot write '{p}': directory '{parent}' does not exist")
-    if not stat.S_ISDIR(parent_st.st_mode):
-        raise OutputError(f"cannot write '{p}': '{parent}' is not a directory")
-    st = _stat(p, str(p), OutputError)
-    if st is not None and stat.S_ISDIR(st.st_mode):
-        raise OutputError(f"cannot write '{p}': it is a directory")
-
-
-def check_writable(path) -> None:
-    """Refuse, before any work, a destination that :func:`atomic_write` could not write: the
-    checks of its destination, then a real try: a temporary file is created next to ``path``
-    and removed at once (permissions, a read-only file system, a name too long for it).
-
-    Raises:
-        OutputError: with the message :func:`atomic_write` would give.
-    """
-    p = Path(os.fspath(path))
-    _check_destination(p)
-    fd, tmp = _make_temp(p)
-    os.close(fd)
-    with contextlib.suppress(OSError):
-        os.unlink(tmp)
+        raise OutputError(f"cannot write {shown(str(p))}: unknown image format ({what}); supported: {_supported()}")
 
 
 def write_image(path, img, *, quality: int = 95) -> None:
@@ -587,7 +513,7 @@ def write_image(path, img, *, quality: int = 95) -> None:
     """
     p = Path(os.fspath(path))
     _check_extension(p)
-    _check_destination(p)
+    check_destination(p)
     enc = WRITE_EXTENSIONS[p.suffix.lower()]
     try:
         a = _check_array(img)
@@ -621,7 +547,7 @@ def _encode_webp(p: Path, a: np.ndarray) -> bytes:
     try:
         Image.fromarray(a).save(buf, "WEBP", lossless=True, exact=True)
     except (OSError, ValueError) as e:
-        raise OutputError(f"cannot write '{p}': encoding failed ({_one_line(e)})") from None
+        raise OutputError(f"cannot write '{p}': encoding failed ({one_line(e)})") from None
     return buf.getvalue()
 
 
@@ -634,96 +560,7 @@ def _encode_cv2(p: Path, enc: str, a: np.ndarray, quality: int) -> bytes:
         with _quiet_cv2():
             ok, buf = cv2.imencode(enc, a, params)
     except cv2.error as e:
-        raise OutputError(f"cannot write '{p}': encoding failed ({_one_line(e).split(' error: ')[-1]})") from None
+        raise OutputError(f"cannot write '{p}': encoding failed ({one_line(e).split(' error: ')[-1]})") from None
     if not ok:
         raise OutputError(f"cannot write '{p}': encoding failed")
     return buf.tobytes()
-
-
-def _default_file_mode() -> int:
-    # mkstemp creates 0600 files; a plain open() would give 0666 minus the umask.
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
-def _make_temp(p: Path) -> tuple[int, str]:
-    """A new temporary file ``.NAME.XXXXXXXX.tmp`` next to ``p``: ``(fd, path)``. Raises OutputError."""
-    import tempfile  # here: its imports (shutil, random, bz2, lzma) are not needed by a run that writes nothing
-
-    try:
-        return tempfile.mkstemp(prefix=f".{p.name}.", suffix=TEMP_SUFFIX, dir=p.parent)
-    except PermissionError:
-        raise OutputError(f"cannot write {_shown(str(p))}: permission denied") from None
-    except OSError as e:
-        raise OutputError(f"cannot write {_shown(str(p))}: {e.strerror or _one_line(e)}") from None
-
-
-#: The suffix of :func:`atomic_write`'s temporary files (``.NAME.XXXXXXXX.tmp``).
-TEMP_SUFFIX = ".tmp"
-
-
-@contextlib.contextmanager
-def atomic_write(path, mode: str = "wb", *, encoding: str | None = "utf-8") -> Iterator[IO]:
-    """Open ``path`` for writing so that it appears complete or not at all.
-
-    The one implementation of atomic writes: images, JSON, weights files and training
-    checkpoints all go through it. Yields a file object for a temporary file
-    ``.NAME.XXXXXXXX.tmp`` in the same directory; when the block ends without an exception the
-    data is flushed, fsync'ed and renamed over ``path`` (which keeps its permissions if it
-    existed). On any exception, KeyboardInterrupt included (the CLI raises one for SIGTERM too),
-    the temporary file is removed, ``path`` is left as it was, and the exception propagates
-    (an ``OSError`` as :class:`OutputError`).
-
-    Args:
-        path: the destination file.
-        mode: ``"wb"`` (bytes) or ``"w"`` (text, with ``encoding``).
-    Raises:
-        OutputError: the directory is missing, not a directory or not writable, ``path`` is
-            a directory, or writing / renaming fails.
-    """
-    if mode not in ("wb", "w"):
-        raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")
-    p = Path(os.fspath(path))
-    _check_destination(p)
-    try:
-        file_mode = p.stat().st_mode & 0o7777 if p.exists() else _default_file_mode()
-    except OSError:
-        file_mode = _default_file_mode()
-
-    tmp = None
-    try:
-        fd, tmp = _make_temp(p)
-        with os.fdopen(fd, mode, encoding=None if "b" in mode else encoding) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, file_mode)
-        os.replace(tmp, p)
-        tmp = None
-    except OSError as e:
-        raise OutputError(f"cannot write {_shown(str(p))}: {e.strerror or _one_line(e)}") from None
-    finally:
-        if tmp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-
-
-def remove_stale_temps(path) -> list[str]:
-    """Remove the temporary files that interrupted :func:`atomic_write` calls (a kill -9, a power
-    cut) left next to ``path``; returns their paths. Only names of the exact form
-    ``.NAME.XXXXXXXX.tmp`` are touched. Run it only when no other process writes ``path``."""
-    p = Path(os.fspath(path))
-    removed = []
-    prefix = f".{p.name}."
-    try:
-        names = os.listdir(p.parent)
-    except OSError:
-        return removed
-    for n in names:
-        middle = n[len(prefix):-len(TEMP_SUFFIX)] if n.startswith(prefix) and n.endswith(TEMP_SUFFIX) else ""
-        if len(middle) == 8 and middle.replace("_", "").isalnum():
-            with contextlib.suppress(OSError):
-                os.unlink(p.parent / n)
-                removed.append(str(p.parent / n))
-    return removed

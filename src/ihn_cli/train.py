@@ -128,7 +128,7 @@ def evaluate(model, src, tgt, gt, *, iters: int, batch: int = 32, precision: str
 
 
 def _atomic_save(obj, path: str):
-    from .imageio import atomic_write
+    from .atomic import atomic_write
 
     with atomic_write(path, "wb") as f:
         torch.save(obj, f)
@@ -137,7 +137,7 @@ def _atomic_save(obj, path: str):
 def remove_stale_temps(ckpt_path: str) -> list[str]:
     """Remove what interrupted checkpoint writes left next to ``ckpt_path``: ``atomic_write``'s
     ``.checkpoint.pt.XXXXXXXX.tmp`` and the ``checkpoint.pt.<pid>.tmp`` of older runs. Returns them."""
-    from .imageio import remove_stale_temps as remove_atomic_temps
+    from .atomic import remove_stale_temps as remove_atomic_temps
 
     removed = remove_atomic_temps(ckpt_path)
     folder, name = os.path.split(ckpt_path)
@@ -305,7 +305,7 @@ class Trainer:
     def save_checkpoint(self):
         if not self.is_main:
             return
-        from .imageio import atomic_write
+        from .atomic import atomic_write
         from .weights import tensors_sha256
 
         state = self.model.state_dict()

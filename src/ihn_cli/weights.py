@@ -105,9 +105,9 @@ def tensors_sha256(state_dict: dict) -> str:
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (``imageio.atomic_write``: temp file + os.replace),
+    """Write ``data`` to ``path`` atomically (``atomic.atomic_write``: temp file + os.replace),
     creating its folder first. Raises OutputError."""
-    from .imageio import atomic_write
+    from .atomic import atomic_write
 
     path = Path(path)
     try:

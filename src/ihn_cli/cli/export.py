@@ -29,7 +29,7 @@ def export(model_name, model, weights, output, iters):
       ihn export --weights runs/ihn-1s/ihn-1s.pt --iters 8 -o mine.onnx
     """
     from ..export import export_onnx
-    from ..imageio import check_writable
+    from ..atomic import check_writable
     from ..weights import load_named, load_weights, sha256_file
 
     if model_name is not None and (model is not None or weights is not None):

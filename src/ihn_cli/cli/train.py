@@ -121,7 +121,7 @@ def _check_export(path: str) -> None:
     above it that exists (``save_weights`` creates the missing ones), takes a new file."""
     from pathlib import Path
 
-    from ..imageio import check_writable
+    from ..atomic import check_writable
 
     p = Path(os.path.abspath(path))
     parent = p.parent
