@@ -318,6 +318,17 @@ def decide(ecc_summary, confident) -> str:
     return "\n".join(lines)
 
 
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), else the machine type."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--val", default="../shared/photos/val")
@@ -348,7 +359,11 @@ def main(argv=None):
                                           aligner if args.weights else None)
     total = time.perf_counter() - t_start
 
-    cmd = "OMP_NUM_THREADS=1 python scripts/measure_refine.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    shown = [a for a in (argv or sys.argv[1:])]
+    if "--out" in shown:  # where the page goes is not part of what it measures
+        i = shown.index("--out")
+        del shown[i : i + 2]
+    cmd = "OMP_NUM_THREADS=1 python scripts/measure_refine.py " + " ".join(shlex.quote(a) for a in shown)
     init_who = (f"the real pipeline with {model_note}" if args.weights else
                 "an **oracle** in place of the network (no trained weights were available): it answers the true "
                 "residual plus 1 px of corner noise (128 frame) when every corner coordinate of the residual is "
@@ -357,13 +372,13 @@ def main(argv=None):
     doc = f"""# ECC refinement and the feature-based init: measurements
 
 Produced by `scripts/measure_refine.py`; every number below comes from this command, run on
-{platform.machine()} with 1 thread ({os.cpu_count()} CPUs; {args.conditions}), OpenCV {cv2.__version__}, torch {torch.__version__}, in {total:.0f} s:
+{cpu_name()} with 1 thread ({os.cpu_count()} CPUs; {args.conditions}), OpenCV {cv2.__version__}, torch {torch.__version__}, in {total:.0f} s:
 
 ```
 {cmd.strip()}
 ```
 
-Validation photos: `{args.val}` ({len(images)} photos, resized to 320x240 for the 128 px protocol).
+Validation photos: the {len(images)} photos of `{args.val}` (never trained on), resized to 320x240 for the 128 px protocol.
 Errors are the average corner error (ACE, target pixels) against the known homography; MACE is
 its mean over the set, `< 1 px` the share of pairs under 1 px.
 

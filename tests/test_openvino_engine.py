@@ -101,6 +101,61 @@ def test_bf16_regions_put_the_network_in_bf16_and_the_rest_in_fp32():
     assert _types(model, "Floor") == [f32] and model.output(0).get_element_type() == f32
 
 
+def test_bf16_convolutions_get_their_input_channels_padded_to_a_block_with_the_same_values():
+    from ihn_cli.openvino_engine import CHANNEL_BLOCK, padded_channels
+
+    ov = pytest.importorskip("openvino")
+    import openvino.opset13 as ops
+
+    rng = np.random.default_rng(2)
+
+    def model(channels):  # an fp32 input, converted to bf16 for one 3x3 convolution per channel count
+        x = ops.parameter([2, channels, 6, 6], ov.Type.f32, name="x")
+        w = rng.standard_normal((8, channels, 3, 3)).astype(np.float32)
+        y = ops.convolution(ops.convert(x, ov.Type.bf16), ops.convert(ops.constant(w), ov.Type.bf16),
+                            [1, 1], [1, 1], [1, 1], [1, 1])
+        return ov.Model([ops.convert(y, ov.Type.f32)], [x])
+
+    core = ov.Core()
+    for channels, padded in ((164, 176), (20, 32), (162, None), (160, None), (3, None)):
+        m = model(channels)
+        feed = {"x": rng.standard_normal((2, channels, 6, 6)).astype(np.float32)}
+        ref = core.compile_model(m.clone(), "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})(feed)[0]
+        assert padded_channels(m) == (padded is not None)
+        conv = next(op for op in m.get_ordered_ops() if op.get_type_name() == "Convolution")
+        assert conv.input(0).get_shape()[1] == (padded or channels) and conv.input(1).get_shape()[1] == (padded or channels)
+        got = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})(feed)[0]
+        # Each added term is an exact zero; a kernel may add the rest in another order, and the
+        # bf16 output rounds, so one bf16 step at most.
+        assert np.abs(got - ref).max() <= 2**-7 * np.abs(ref).max()
+    assert CHANNEL_BLOCK == 16
+    fp32 = ops.convolution(ops.parameter([1, 164, 6, 6], ov.Type.f32), ops.constant(np.ones((8, 164, 3, 3), np.float32)),
+                           [1, 1], [1, 1], [1, 1], [1, 1])
+    assert padded_channels(ov.Model([fp32], [fp32.input_value(0).get_node()])) == 0  # fp32: left as it is
+
+
+@pytest.mark.slow
+def test_the_shipped_graph_in_bf16_gives_the_same_answer_with_its_convolutions_padded():
+    from ihn_cli.openvino_engine import bf16_regions, faster_lookup, padded_channels
+
+    path, _ = _openvino_graph()
+    import openvino as ov
+
+    core = ov.Core()
+    x = np.random.default_rng(3).random((1, 3, 128, 128), np.float32)
+    outs = []
+    for pad in (False, True):
+        m = core.read_model(str(path))
+        m.reshape({"src": [1, 3, 128, 128], "tgt": [1, 3, 128, 128]})
+        faster_lookup(m)
+        bf16_regions(m)
+        if pad:
+            assert padded_channels(m) == 6  # the motion encoder's first convolution, 164 channels, per iteration
+        compiled = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})
+        outs.append(compiled({"src": x, "tgt": x[:, ::-1].copy()})[compiled.output("H")])
+    assert np.abs(outs[0] - outs[1]).max() <= 1e-3 * np.abs(outs[0]).max()  # equal here; see above
+
+
 @pytest.mark.skipif(not NATIVE_BF16, reason="the CPU has no native bf16")
 def test_the_bf16_graph_stays_close_to_fp32():
     from ihn_cli.openvino_engine import bf16_regions

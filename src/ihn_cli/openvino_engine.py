@@ -15,7 +15,8 @@ fp32.
 Shapes. One compiled model per chunk size (``1 .. chunk`` pairs), made when first needed:
 with a static batch the graph's shape arithmetic folds away, which the dynamic-batch graph
 cannot do, and two of the lookup's ops can be rewritten into faster equivalents
-(:func:`faster_lookup`). Compiled models are kept in OpenVINO's own cache, in the folder of
+(:func:`faster_lookup`); in bf16, a convolution whose input channels the kernels reorder slowly
+gets zero channels (:func:`padded_channels`). Compiled models are kept in OpenVINO's own cache, in the folder of
 :mod:`ihn_cli.ort_cache`, so that later processes load them instead of compiling again.
 
 Chunks. Pairs go through the network ``CPU_CHUNK`` at a time, the threads sharing each chunk,
@@ -34,7 +35,8 @@ from . import engine as eng
 from . import precision as prec
 from .errors import InputError, ModelError
 
-__all__ = ["OpenVinoEngine", "bf16_regions", "chunk_size", "faster_lookup", "BF16_SEEDS", "FP32_ONLY", "MIN_BF16_TERMS"]
+__all__ = ["OpenVinoEngine", "bf16_regions", "chunk_size", "faster_lookup", "padded_channels", "BF16_SEEDS",
+           "CHANNEL_BLOCK", "FP32_ONLY", "MIN_BF16_TERMS"]
 
 # Where bf16 starts: the float inputs of these are converted to bf16 (OpenVINO's type names).
 BF16_SEEDS = ("Convolution", "GroupConvolution", "MatMul")
@@ -93,6 +95,43 @@ def faster_lookup(model) -> int:
             continue
         for port in list(op.output(0).get_target_inputs()):
             port.replace_source_output(new.output(0))
+        n += 1
+    model.validate_nodes_and_infer_types()
+    return n
+
+
+#: A bf16 convolution whose input channels are a multiple of 4 but not of this runs its input's
+#: layout reorder on a slow path (~5x the time; 164 channels, the motion encoder's input, is one).
+CHANNEL_BLOCK = 16
+
+
+def padded_channels(model) -> int:
+    """Give each bf16 convolution of ``model`` (changed in place) whose input has a multiple of 4
+    but not of :data:`CHANNEL_BLOCK` channels zero channels up to the next multiple, and its
+    weights zero input channels to match: the same sums (each added term is an exact zero; a
+    kernel may add the others in another order), without the slow reorder. Returns the number
+    of convolutions padded."""
+    import numpy as np
+    import openvino as ov
+    import openvino.opset13 as ops
+
+    def zeros(shape, like):
+        return ops.convert(ops.constant(np.zeros(shape, np.float32)), like.get_element_type())
+
+    n = 0
+    for op in model.get_ordered_ops():
+        if op.get_type_name() != "Convolution":
+            continue
+        x, w = op.input_value(0), op.input_value(1)
+        if x.get_element_type() != ov.Type.bf16 or not (x.get_partial_shape().is_static
+                                                        and w.get_partial_shape().is_static):
+            continue
+        (B, C, H, W), (O, _, kh, kw) = x.get_shape(), w.get_shape()
+        if C % 4 or not C % CHANNEL_BLOCK:
+            continue
+        extra = -C % CHANNEL_BLOCK
+        op.input(0).replace_source_output(ops.concat([x, zeros([B, extra, H, W], x)], 1).output(0))
+        op.input(1).replace_source_output(ops.concat([w, zeros([O, extra, kh, kw], w)], 1).output(0))
         n += 1
     model.validate_nodes_and_infer_types()
     return n
@@ -223,6 +262,7 @@ class OpenVinoEngine:
             faster_lookup(graph)
             if self.precision == "bf16":
                 bf16_regions(graph)
+                padded_channels(graph)
             # The hint fp32: the bf16 parts are bf16 in the graph itself, the rest must stay fp32.
             config = {"INFERENCE_PRECISION_HINT": ov.Type.f32, "PERFORMANCE_HINT": "LATENCY"}
             if self.threads:
