@@ -123,15 +123,15 @@ def test_bf16_convolutions_get_their_input_channels_padded_to_a_block_with_the_s
         ref = core.compile_model(m.clone(), "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})(feed)[0]
         assert padded_channels(m) == (padded is not None)
         conv = next(op for op in m.get_ordered_ops() if op.get_type_name() == "Convolution")
-        assert conv.input(0).get_shape()[1] == (padded or channels) and conv.input(1).get_shape()[1] == (padded or channels)
+        assert [conv.input(i).get_shape()[1] for i in (0, 1)] == [padded or channels] * 2  # data, weights
         got = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": ov.Type.f32})(feed)[0]
         # Each added term is an exact zero; a kernel may add the rest in another order, and the
         # bf16 output rounds, so one bf16 step at most.
         assert np.abs(got - ref).max() <= 2**-7 * np.abs(ref).max()
     assert CHANNEL_BLOCK == 16
-    fp32 = ops.convolution(ops.parameter([1, 164, 6, 6], ov.Type.f32), ops.constant(np.ones((8, 164, 3, 3), np.float32)),
-                           [1, 1], [1, 1], [1, 1], [1, 1])
-    assert padded_channels(ov.Model([fp32], [fp32.input_value(0).get_node()])) == 0  # fp32: left as it is
+    x = ops.parameter([1, 164, 6, 6], ov.Type.f32)
+    fp32 = ops.convolution(x, ops.constant(np.ones((8, 164, 3, 3), np.float32)), [1, 1], [1, 1], [1, 1], [1, 1])
+    assert padded_channels(ov.Model([fp32], [x])) == 0  # fp32: left as it is
 
 
 @pytest.mark.slow

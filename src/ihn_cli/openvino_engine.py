@@ -16,8 +16,9 @@ Shapes. One compiled model per chunk size (``1 .. chunk`` pairs), made when firs
 with a static batch the graph's shape arithmetic folds away, which the dynamic-batch graph
 cannot do, and two of the lookup's ops can be rewritten into faster equivalents
 (:func:`faster_lookup`); in bf16, a convolution whose input channels the kernels reorder slowly
-gets zero channels (:func:`padded_channels`). Compiled models are kept in OpenVINO's own cache, in the folder of
-:mod:`ihn_cli.ort_cache`, so that later processes load them instead of compiling again.
+gets zero channels (:func:`padded_channels`). Compiled models are kept in OpenVINO's own cache,
+in the folder of :mod:`ihn_cli.ort_cache`, so that later processes load them instead of
+compiling again.
 
 Chunks. Pairs go through the network ``CPU_CHUNK`` at a time, the threads sharing each chunk,
 except a two-scale model on one thread: its 1/2-scale band volume is bound by memory traffic,
@@ -100,8 +101,8 @@ def faster_lookup(model) -> int:
     return n
 
 
-#: A bf16 convolution whose input channels are a multiple of 4 but not of this runs its input's
-#: layout reorder on a slow path (~5x the time; 164 channels, the motion encoder's input, is one).
+#: A bf16 convolution whose input channels are a multiple of 4 but not of this reorders its input
+#: into its kernel's layout on a slow path (the motion encoder's 164 channels; docs/benchmarks.md).
 CHANNEL_BLOCK = 16
 
 
