@@ -359,7 +359,7 @@ def main(argv=None):
                                           aligner if args.weights else None)
     total = time.perf_counter() - t_start
 
-    shown = [a for a in (argv or sys.argv[1:])]
+    shown = list(argv or sys.argv[1:])
     if "--out" in shown:  # where the page goes is not part of what it measures
         i = shown.index("--out")
         del shown[i : i + 2]

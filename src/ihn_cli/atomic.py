@@ -11,38 +11,14 @@ one-line message that names the file. Imports neither OpenCV nor Pillow.
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 import stat
 from pathlib import Path
 from typing import IO, Iterator
 
-from .errors import OutputError, one_line, shown
+from .errors import OutputError, one_line, shown, stat_or_none
 
-__all__ = ["TEMP_SUFFIX", "atomic_write", "check_destination", "check_writable", "remove_stale_temps", "stat_or_none"]
-
-
-def stat_or_none(p: Path, name: str, error: type) -> os.stat_result | None:
-    """``os.stat(p)``, or None when nothing is there; a name the system refuses (a NUL byte, a
-    name or path too long, a symlink loop) raises ``error``: ``InputError`` ("cannot read ...") or
-    ``OutputError`` ("cannot write ...")."""
-    verb = "write" if error is OutputError else "read"
-    try:
-        return p.stat()
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    except ValueError:  # os.stat's "embedded null byte"
-        raise error(f"cannot {verb} {shown(name)}: the name holds a NUL byte") from None
-    except OSError as e:
-        if e.errno == errno.ELOOP:
-            why = "too many levels of symbolic links (a symlink loop)"
-        elif e.errno == errno.ENAMETOOLONG:
-            why = "file name too long"
-        elif isinstance(e, PermissionError):
-            why = "permission denied"
-        else:
-            why = e.strerror or one_line(e)
-        raise error(f"cannot {verb} {shown(name)}: {why}") from None
+__all__ = ["TEMP_SUFFIX", "atomic_write", "check_destination", "check_writable", "remove_stale_temps"]
 
 
 def check_destination(p: Path) -> None:

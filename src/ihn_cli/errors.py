@@ -1,5 +1,6 @@
 """Typed library errors. The CLI turns each into one line ``Error: ...`` and its exit code;
-:func:`shown` and :func:`one_line` put a file name and a system's message into that line.
+:func:`shown` and :func:`one_line` put a file name and a system's message into that line, and
+:func:`stat_or_none` turns the system's refusal of a file name into the right one.
 
 Exit codes (documented in the README):
 
@@ -22,6 +23,10 @@ code  class                    when
 """
 
 from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
 
 
 class IHNError(Exception):
@@ -83,3 +88,26 @@ def one_line(e: BaseException) -> str:
     """An exception's text on one line (its type's name when it has none)."""
     text = " ".join(str(e).split())
     return text or type(e).__name__
+
+
+def stat_or_none(p: Path, name: str, error: type) -> os.stat_result | None:
+    """``os.stat(p)``, or None when nothing is there; a name the system refuses (a NUL byte, a
+    name or path too long, a symlink loop) raises ``error``: :class:`InputError` ("cannot read
+    ...") or :class:`OutputError` ("cannot write ...")."""
+    verb = "write" if error is OutputError else "read"
+    try:
+        return p.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except ValueError:  # os.stat's "embedded null byte"
+        raise error(f"cannot {verb} {shown(name)}: the name holds a NUL byte") from None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            why = "too many levels of symbolic links (a symlink loop)"
+        elif e.errno == errno.ENAMETOOLONG:
+            why = "file name too long"
+        elif isinstance(e, PermissionError):
+            why = "permission denied"
+        else:
+            why = e.strerror or one_line(e)
+        raise error(f"cannot {verb} {shown(name)}: {why}") from None

@@ -27,8 +27,8 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from .atomic import atomic_write, check_destination, check_writable, stat_or_none
-from .errors import InputError, OutputError, one_line, shown
+from .atomic import atomic_write, check_destination, check_writable
+from .errors import InputError, OutputError, one_line, shown, stat_or_none
 
 __all__ = [
     "MAX_PIXELS",
