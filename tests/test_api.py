@@ -348,7 +348,7 @@ def test_default_pipeline_is_ihn_aligns():
     from ihn_cli.pipeline import REFINES
 
     options = {p.name: p for p in align_command.params}
-    assert {k: options[k].default for k in ("init", "passes", "refine", "confidence")} == DEFAULT.as_dict()
+    assert {k: options[k].default for k in ("init", "passes", "refine", "confidence", "max_side")} == DEFAULT.as_dict()
     assert list(options["refine"].type.choices) == list(REFINES)  # a new mode reaches the CLI by itself
 
     src = _img(128, 128, 5)

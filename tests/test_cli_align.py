@@ -293,10 +293,9 @@ def test_passes_option(pair, weights):
 
 
 def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, weights):
-    # 2300 px wide: the CLI aligns copies with a long side of --max-side (default 2048), as the
-    # library does given those copies, and answers in the full images' pixels; --batch alike.
+    # 2300 px wide: the CLI and the library align copies with a long side of --max-side (default
+    # 2048) and answer in the full images' pixels; --batch alike.
     from ihn_cli.api import Aligner
-    from ihn_cli.imageio import image_size, reduce_image
 
     monkeypatch.chdir(tmp_path)
     src = textured(5, w=2300, h=1000)
@@ -304,15 +303,55 @@ def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, w
     cv2.imwrite("b.png", np.roll(src, 3, axis=1)[:, :, ::-1])
     aligner = Aligner.from_file(weights["1s"])
     a, b = read_rgb("a.png"), read_rgb("b.png")
+    seen = set()
     for side, args in ((2048, []), (1024, ["--max-side", "1024"]), (2300, ["--max-side", "4096"])):
         r = _align(["a.png", "b.png", *args], weights)
         assert r.exit_code == 0, r.stderr
         rec = json.loads(r.stdout)
-        a_w, b_w = reduce_image(a, side), reduce_image(b, side)
-        expected = aligner.align(a_w, b_w, iters=2)
-        H = geo.resize_H(expected.tgt_H_src, image_size(a_w), (2300, 1000), image_size(b_w), (2300, 1000))
-        np.testing.assert_allclose(rec["homography"], geo.normalize(H), rtol=1e-12, atol=1e-9)
+        expected = aligner.align(a, b, iters=2, max_side=side)  # arrays: reduced as the files are
+        np.testing.assert_allclose(rec["homography"], expected.tgt_H_src, rtol=1e-12, atol=1e-9)
         assert rec["source_size"] == [2300, 1000] and rec["refine_status"] == expected.refine_status
         batch = _align(["--batch", "-", *args], weights, input="a.png\tb.png\n")
         assert json.loads(batch.stdout)["homography"] == rec["homography"]
+        seen.add(json.dumps(rec["homography"]))
+    assert len(seen) == 3  # the working size changes the answer a little: each side was used
     assert _align(["a.png", "b.png", "--max-side", "100"], weights).exit_code == 2
+
+
+def test_a_large_photo_gets_the_same_answer_from_the_library_and_every_output(tmp_path, monkeypatch, weights):
+    """A real photo larger than --max-side: `ihn align`, with -o, with --overlay, in a batch with an
+    OUTPUT column, and `Aligner.align` on the same files give one record (in the full images'
+    pixels), and -o is the full source warped by that homography."""
+    from pathlib import Path
+
+    from ihn_cli.api import Aligner
+    from ihn_cli.render import warp_image
+    from ihn_cli.result import pair_record
+
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    monkeypatch.chdir(tmp_path)
+    big = cv2.resize(cv2.imread(str(examples / "coffee_src.jpg")), (3200, 2400), interpolation=cv2.INTER_CUBIC)
+    cv2.imwrite("big.jpg", big)
+    cv2.imwrite("tgt.png", cv2.imread(str(examples / "coffee_tgt.jpg")))
+    lib = Aligner.from_file(weights["1s"]).align("big.jpg", "tgt.png", iters=2)
+    expected = pair_record("big.jpg", "tgt.png", lib, {"warped": None, "overlay": None, "mask": None})
+    assert expected["source_size"] == [3200, 2400]
+
+    def record(args, **kw):
+        r = _align(args, weights, **kw)
+        assert r.exit_code == 0, r.stderr
+        return json.loads(r.stdout)
+
+    answers = {
+        "plain": record(["big.jpg", "tgt.png"]),
+        "-o": record(["big.jpg", "tgt.png", "-o", "w.png"]),
+        "--overlay": record(["big.jpg", "tgt.png", "--overlay", "o.png"]),
+        "--batch": record(["--batch", "-"], input="big.jpg\ttgt.png\tbw.png\n"),
+    }
+    for how, rec in answers.items():
+        for key in ("source_size", "target_size", "homography", "corners", "refine_status", "confidence"):
+            assert rec[key] == expected[key], (how, key)
+    warped = warp_image(read_rgb("big.jpg"), lib.tgt_H_src, tuple(lib.tgt_wh))
+    for out in ("w.png", "bw.png"):
+        np.testing.assert_array_equal(read_rgb(out), warped)
+    assert read_rgb("o.png").shape[:2] == read_rgb("tgt.png").shape[:2]

@@ -39,6 +39,7 @@ __all__ = [
     "write_image",
     "check_output_path",
     "read_image_reduced",
+    "read_image_and_working_copy",
     "reduce_image",
     "reduced_size",
     "to_rgb_float",
@@ -149,6 +150,22 @@ def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> 
     data, name = _read_bytes(path)
     arr, full_wh = _decode(data, name, max_pixels, max_side=max_side)
     return arr, full_wh
+
+
+def read_image_and_working_copy(path, max_side: int | None, *,
+                                max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, np.ndarray]:
+    """``(image, working_copy)``: the image at its own size (as :func:`read_image`) and the copy
+    :func:`read_image_reduced` gives for ``max_side`` (the same pixels as without the full image:
+    a large JPEG decoded a second time at its reduced DCT scale), the file read once.
+    ``working_copy`` is ``image`` itself where it fits ``max_side`` (or ``max_side`` is None)."""
+    data, name = _read_bytes(path)
+    full, _ = _decode(data, name, max_pixels)
+    if max_side is None or max(image_size(full)) <= max_side:
+        return full, full
+    if data[:3] == b"\xff\xd8\xff":  # a JPEG: its working copy is decoded at a reduced scale
+        work, _ = _decode(data, name, max_pixels, max_side=max_side)
+        return full, work
+    return full, reduce_image(full, max_side)
 
 
 def _read_bytes(path) -> tuple[bytes, str]:

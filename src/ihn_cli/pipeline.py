@@ -10,6 +10,8 @@ A :class:`Pipeline` says what runs for one pair besides the network's first pass
 * ``refine``: a key of :data:`REFINES`, run on the network's answer at the images' own resolution.
 * ``confidence``: ``none``, ``fast`` (photometric agreement) or ``full`` (and the
   forward-backward error); it scores the answer and never changes it.
+* ``max_side``: images with a longer side are aligned on working copies of this long side
+  (:mod:`ihn_cli.pair`), the answer given in the images' own pixels; None: as they are.
 
 :data:`DEFAULT` is what :meth:`ihn_cli.api.Aligner.align` and ``ihn align`` run unless told
 otherwise: the most accurate answer the shipped models give at the images' own resolution (two
@@ -26,11 +28,16 @@ from dataclasses import asdict, dataclass, replace
 
 from .errors import InputError
 
-__all__ = ["INITS", "REFINES", "CONFIDENCES", "MAX_PASSES", "Pipeline", "DEFAULT", "NETWORK"]
+__all__ = ["INITS", "REFINES", "CONFIDENCES", "MAX_PASSES", "MAX_SIDES", "DEFAULT_MAX_SIDE", "Pipeline", "DEFAULT", "NETWORK"]
 
 INITS = ("identity", "features", "auto")
 CONFIDENCES = ("none", "fast", "full")
 MAX_PASSES = 8
+#: The working size's range, px of the long side (``max_side``).
+MAX_SIDES = (128, 16384)
+#: ``max_side``'s default (``--max-side``). Up to it the full-resolution refinement gains from
+#: native detail; beyond it, on soft pixels, fewer cells have the texture it needs.
+DEFAULT_MAX_SIDE = 2048
 
 
 def _ecc(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
@@ -67,6 +74,7 @@ class Pipeline:
     passes: int = 2
     refine: str = "fullres"
     confidence: str = "fast"
+    max_side: int | None = DEFAULT_MAX_SIDE
 
     def __post_init__(self):
         for value, choices, what in ((self.init, INITS, "init"), (self.refine, tuple(REFINES), "refine"),
@@ -77,13 +85,19 @@ class Pipeline:
         if isinstance(p, bool) or not isinstance(p, numbers.Integral) or not 1 <= p <= MAX_PASSES:
             raise InputError(f"passes must be an integer from 1 to {MAX_PASSES}, not {p!r}")
         object.__setattr__(self, "passes", int(p))  # a numpy integer becomes a plain one
+        m = self.max_side
+        if m is not None:
+            lo, hi = MAX_SIDES
+            if isinstance(m, bool) or not isinstance(m, numbers.Integral) or not lo <= m <= hi:
+                raise InputError(f"max_side must be None or an integer from {lo} to {hi}, not {m!r}")
+            object.__setattr__(self, "max_side", int(m))
 
     def with_(self, **changes) -> "Pipeline":
         """A copy with some steps changed; a value of None keeps this pipeline's."""
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
     def as_dict(self) -> dict:
-        """``{"init", "passes", "refine", "confidence"}``."""
+        """``{"init", "passes", "refine", "confidence", "max_side"}``."""
         return asdict(self)
 
     def describe(self) -> str:

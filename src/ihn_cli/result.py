@@ -14,7 +14,7 @@ from . import confidence as conf
 from . import geometry as geo
 from . import refine as rf
 
-__all__ = ["AlignResult", "init_info"]
+__all__ = ["AlignResult", "init_info", "ANSWER_FIELDS", "answer_fields", "pair_record", "error_record"]
 
 
 def init_info(mode: str) -> dict:
@@ -105,3 +105,29 @@ class AlignResult:
             "refine_stats": None if self.refine_stats is None else dict(self.refine_stats),
             "confidence": None if self.confidence is None else self.confidence.to_dict(),
         }
+
+
+#: The fields of an answer in a record, in their order (see docs/cli.md's schema).
+ANSWER_FIELDS = ("source_size", "target_size", "homography", "inverse", "corners", "model", "iters", "scales",
+                 "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes", "refined",
+                 "refine_status", "refine_detail", "refine_stats", "confidence")
+
+
+def answer_fields(result: AlignResult, fields=ANSWER_FIELDS) -> dict:
+    """``fields`` of ``result``'s JSON form, in that order (``elapsed_ms`` to the microsecond)."""
+    d = result.to_dict()
+    d["elapsed_ms"] = round(d["elapsed_ms"], 3)
+    return {k: d[k] for k in fields}
+
+
+def pair_record(source, target, result: AlignResult, outputs: dict, line: int | None = None) -> dict:
+    """The JSON record of one aligned pair: ``ihn align``'s object, a ``--batch`` line (with its
+    1-based ``line`` first)."""
+    head = {} if line is None else {"line": line}
+    return {**head, "source": source, "target": target, **answer_fields(result), "outputs": outputs}
+
+
+def error_record(error, **context) -> dict:
+    """The JSON record of an input that got no answer: ``context`` (e.g. ``line``, ``source``,
+    ``target``) and ``error``, the one-line message."""
+    return {**context, "error": str(error)}

@@ -356,9 +356,9 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
         "stabilized": None,
     }
     if result is not None:
-        d = result.to_dict()
-        rec.update(confidence=d["confidence"], refined=d["refined"], refine_status=d["refine_status"],
-                   elapsed_ms=round(d["elapsed_ms"], 3))
+        from .result import answer_fields
+
+        rec.update(answer_fields(result, ("confidence", "refined", "refine_status", "elapsed_ms")))
     if error is not None:
         rec["error"] = error
     return rec
@@ -381,7 +381,7 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
             ``chain`` (the links' product only).
         max_side: frames with a longer side are aligned on working copies of this long side
             (:func:`read_frames`); the records and the stabilised frames are in the frames' own
-            pixels. None: the frames as read.
+            pixels. None: the aligner's pipeline's (``Pipeline.max_side``).
         align_kw: ``iters``, ``scales``, ``init``, ``refine``, ``confidence`` for ``align_batch``.
     Yields:
         ``{"frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
@@ -402,6 +402,10 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
     if anchor == "keyframes" and refine != "none":
         anchoring = refine if refine in ANCHOR_REFINES else ANCHOR_REFINES[0]
     every = _check_every(every)
+    if max_side is None:
+        max_side = getattr(getattr(aligner, "pipeline", None), "max_side", None)
+    if max_side is not None:
+        align_kw["max_side"] = max_side  # the working copies fit it: the links are between them
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise InputError("batch_size must be >= 1")
     out_dir = None if stabilized is None else prepare_output_dir(stabilized)

@@ -19,6 +19,7 @@ from typing import Iterator
 from .. import textfiles
 from ..errors import IHNError, InputError
 from ._options import check_image_output, echo_json
+from ._progress import progress
 
 __all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "IDLE", "run_batch", "open_batch",
            "read_lines", "parse_line"]
@@ -36,42 +37,42 @@ IDLE = None
 _BLOCK = 1 << 16
 
 
-def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confidence, write_outputs,
-              result_record, check_confidence, max_side: int) -> tuple[int, int]:
-    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin), its images read with their long
-    side at most ``max_side``; returns ``(pairs, failed)``.
+def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confidence) -> tuple[int, int]:
+    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin); returns ``(pairs, failed)``.
 
-    ``write_outputs``, ``result_record`` and ``check_confidence`` are ``ihn align``'s own, so that
-    a batch record is exactly the single-pair record plus its ``"line"``.
+    ``align_kw``: ``Aligner.align``'s settings (``max_side`` among them: the images are read with
+    their long side at most that). A record is exactly ``ihn align``'s for the pair plus its ``"line"``.
     """
     f = open_batch(batch)
     total = failed = 0
     chunk, alignable, nbytes = [], 0, 0
+    side = align_kw.get("max_side") or aligner.pipeline.max_side
 
     def flush():
         nonlocal chunk, alignable, nbytes, total, failed
-        failed += _run_chunk(aligner, chunk, align_kw, min_confidence, write_outputs, result_record,
-                             check_confidence)
+        failed += _run_chunk(aligner, chunk, align_kw, min_confidence)
         total += len(chunk)
+        shown.advance(len(chunk))
         chunk, alignable, nbytes = [], 0, 0
 
     try:
-        for item in read_lines(f, MAX_LINE_BYTES, IDLE_FLUSH_S):
-            if item is IDLE:
-                if chunk:
+        with progress("aligned", "pairs") as shown:
+            for item in read_lines(f, MAX_LINE_BYTES, IDLE_FLUSH_S):
+                if item is IDLE:
+                    if chunk:
+                        flush()
+                    continue
+                entry = parse_line(*item)
+                if entry is None:
+                    continue
+                if "error" not in entry:
+                    nbytes += _load(entry, side)
+                chunk.append(entry)
+                alignable += "error" not in entry
+                if alignable >= batch_size or nbytes >= CHUNK_BYTES:
                     flush()
-                continue
-            entry = parse_line(*item)
-            if entry is None:
-                continue
-            if "error" not in entry:
-                nbytes += _load(entry, max_side)
-            chunk.append(entry)
-            alignable += "error" not in entry
-            if alignable >= batch_size or nbytes >= CHUNK_BYTES:
+            if chunk:
                 flush()
-        if chunk:
-            flush()
     finally:
         if batch != "-":
             f.close()
@@ -199,24 +200,22 @@ def parse_line(lineno: int, raw: bytes | None, length: int) -> dict | None:
 
 def _load(entry: dict, side: int) -> int:
     """Read an entry's two images with their long side at most ``side`` (or set its "error"); their bytes."""
-    from ..imageio import read_image_reduced
+    from ..pair import load_image
 
     try:
-        src, src_wh = read_image_reduced(entry["source"], side)
-        tgt, tgt_wh = read_image_reduced(entry["target"], side)
+        src = load_image(entry["source"], side, what="source")
+        tgt = load_image(entry["target"], side, what="target")
     except IHNError as err:
         entry["error"] = str(err)
         return 0
     entry["images"] = (src, tgt)
-    entry["full_wh"] = (src_wh, tgt_wh)
-    return src.nbytes + tgt.nbytes
+    return src.work.nbytes + tgt.work.nbytes
 
 
-def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outputs, result_record,
-               check_confidence) -> int:
+def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence) -> int:
     """Align and write one chunk of entries, print their records in order; return the failures."""
-    from ..imageio import image_size
-    from .align import full_frame_result
+    from ..result import error_record, pair_record
+    from ._outputs import check_confidence, write_outputs
 
     todo = [e for e in chunk if "error" not in e]
     results = []
@@ -224,20 +223,18 @@ def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outpu
         results = aligner.align_batch([e["images"] for e in todo], batch_size=len(todo), on_error="return",
                                       **align_kw)
     for e, result in zip(todo, results):
-        src, tgt = e.pop("images")
+        src, _ = e.pop("images")
         if isinstance(result, IHNError):
             e["error"] = str(result)
             continue
         try:
-            result = full_frame_result(result, image_size(src), image_size(tgt), *e["full_wh"])
             check_confidence(result, min_confidence)
-            if e["output"] is not None:
-                src = _full_image(e["source"], src, e["full_wh"][0])
-            outputs = write_outputs(result, src, None, warped=e["output"])
+            full = None if e["output"] is None else _full_image(e["source"], src)
+            outputs = write_outputs(result, full, None, warped=e["output"])
         except IHNError as err:
             e["error"] = str(err)
             continue
-        e["record"] = {"line": e["line"], **result_record(e["source"], e["target"], result, outputs)}
+        e["record"] = pair_record(e["source"], e["target"], result, outputs, line=e["line"])
 
     failed = 0
     for e in chunk:
@@ -245,17 +242,18 @@ def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, write_outpu
             echo_json(e["record"])
         else:
             failed += 1
-            echo_json({"line": e["line"], "source": e["source"], "target": e["target"], "error": e["error"]})
+            echo_json(error_record(e["error"], line=e["line"], source=e["source"], target=e["target"]))
     return failed
 
 
-def _full_image(path: str, reduced, full_wh):
-    """The image at full size for writing: read again when the working copy was reduced."""
+def _full_image(path: str, img):
+    """The image at its own size for writing (an :class:`ihn_cli.pair.Image`): read again where
+    only its working copy was kept."""
     from ..imageio import image_size, read_image
 
-    if image_size(reduced) == tuple(full_wh):
-        return reduced
-    img = read_image(path)
-    if image_size(img) != tuple(full_wh):  # the file changed since it was read
+    if img.full is not None:
+        return img.full
+    full = read_image(path)
+    if image_size(full) != tuple(img.full_wh):  # the file changed since it was read
         raise InputError(f"'{path}' changed while the batch ran")
-    return img
+    return full

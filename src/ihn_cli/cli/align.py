@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import click
 
-from ..errors import IHNError, LowConfidenceError, ModelError
+from ..errors import IHNError, ModelError
+from ..pipeline import DEFAULT_MAX_SIDE
 from ._options import aligner_options, check_outputs, echo_json, estimate_options, load_aligner
 
-__all__ = ["align", "result_record", "full_frame_result"]
+__all__ = ["align"]
 
 # One line of a batch file (cli/_batch.BATCH_LINE, not imported here: --help stays cheap).
 _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
-#: --max-side's default: larger images are aligned on copies of this long side. Up to it the
-#: full-resolution stage gains from native detail; beyond it, on soft pixels, fewer cells have
-#: the texture it needs (README, Large images).
-DEFAULT_MAX_SIDE = 2048
 
 
 @click.command()
@@ -70,9 +67,9 @@ DEFAULT_MAX_SIDE = 2048
 @click.option("--anchor", type=click.Choice(["keyframes", "chain"]), default="keyframes", show_default=True,
               help="With --sequence: keyframes = refine each frame against the reference (or the latest key "
               "frame) where they overlap, so that errors do not add up; chain = the product of the links only.")
-@click.option("--max-side", type=click.IntRange(128, 4096), default=None, metavar="PX",
-              help=f"Align images larger than this on copies of this long side (default {DEFAULT_MAX_SIDE}; the "
-              "answer is in the full images' pixels): smaller is faster, larger keeps finer detail.")
+@click.option("--max-side", type=click.IntRange(128, 4096), default=DEFAULT_MAX_SIDE, show_default=True, metavar="PX",
+              help="Align images larger than this on copies of this long side (the answer is in the full images' "
+              "pixels): smaller is faster, larger keeps finer detail.")
 def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
           passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
           anchor, max_side):
@@ -108,7 +105,8 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         raise click.UsageError("--overlay-style needs --overlay FILE")
     if min_confidence is not None and confidence == "none":
         raise click.UsageError("--min-confidence needs a confidence: use --confidence fast or full")
-    estimate = {"init": init, "passes": passes, "refine": refine, "confidence": confidence}
+    estimate = {"init": init, "passes": passes, "refine": refine, "confidence": confidence,
+                "max_side": max_side}
     if sequence is not None:
         if src is not None or tgt is not None or batch is not None:
             raise click.UsageError("give either SRC TGT, --batch FILE or --sequence DIR|VIDEO")
@@ -119,7 +117,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
         _align_sequence(sequence, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales,
-                        device, precision, engine, estimate, max_side or DEFAULT_MAX_SIDE)
+                        device, precision, engine, estimate)
         return
     for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
                                 ("--every", every, 1), ("--anchor", anchor, "keyframes")):
@@ -135,7 +133,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
         _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                     min_confidence, max_side or DEFAULT_MAX_SIDE)
+                     min_confidence)
         return
 
     if src is None or tgt is None:
@@ -144,120 +142,38 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         raise click.UsageError("SRC and TGT cannot both be '-' (stdin)")
     # Bad output paths fail before any work is done.
     check_outputs({"-o": warped, "--overlay": overlay, "--mask": mask}, inputs=(src, tgt))
+    from ..pair import load_image
+    from ..result import pair_record
     from ..runtime import gc_paused, on_thread
+    from ._outputs import check_confidence, write_outputs
 
     with gc_paused():  # the start-up: imports, reading, the model (runtime.gc_paused)
-        from ..imageio import image_size
-
         # The images are decoded (C code, without the GIL) while the engine loads; an image's
         # error is still the one reported when both fail, as if they were read first.
-        side = max_side or DEFAULT_MAX_SIDE
-        reading = on_thread(lambda: (_read_for_work(src, side, full=warped is not None or overlay is not None),
-                                     _read_for_work(tgt, side, full=overlay is not None)))
+        side = estimate["max_side"]
+        reading = on_thread(lambda: (
+            load_image(src, side, keep_full=warped is not None or overlay is not None, what="source"),
+            load_image(tgt, side, keep_full=overlay is not None, what="target")))
         try:
             aligner = load_aligner(model, weights, device, precision, iters, engine)
         except BaseException:
             reading()
             raise
-        (src_img, src_work, src_wh), (tgt_img, tgt_work, tgt_wh) = reading()
+        src_img, tgt_img = reading()
     if mask is not None and not aligner.config.get("mov"):
         raise ModelError(
             f"--mask needs a model with an inlier mask; '{aligner.name}' has none",
             hint="use a -mov model, e.g. --model ihn-mov-2s",
         )
-    result = aligner.align(src_work, tgt_work, iters=iters, scales=scales, **estimate)
-    del src_work, tgt_work
-    result = full_frame_result(result, image_size(src_img), image_size(tgt_img), src_wh, tgt_wh)
-    _check_confidence(result, min_confidence)
-    outputs = _write_outputs(result, src_img, tgt_img, warped=warped, overlay=overlay, mask=mask,
-                             overlay_style=overlay_style or "falsecolor")
-    record = result_record(src, tgt, result, outputs)
+    result = aligner.align(src_img, tgt_img, iters=iters, scales=scales, **estimate)
+    check_confidence(result, min_confidence)
+    outputs = write_outputs(result, src_img.full, tgt_img.full, warped=warped, overlay=overlay, mask=mask,
+                            overlay_style=overlay_style or "falsecolor")
+    record = pair_record(src, tgt, result, outputs)
     if fmt == "json":
         echo_json(record)
     else:
         click.echo(_text_summary(record))
-
-
-def _read_for_work(path: str, side: int, full: bool):
-    """``(image, working_copy, full_wh)``: ``image`` at full size when ``full`` (an output needs it),
-    else the working copy itself; the working copy has its long side at most ``side`` (``--max-side``),
-    read at that size where the format allows."""
-    from ..imageio import image_size, read_image, read_image_reduced, reduce_image
-
-    if not full:
-        work, wh = read_image_reduced(path, side)
-        return work, work, wh
-    img = read_image(path)
-    return img, reduce_image(img, side), image_size(img)
-
-
-def full_frame_result(result, src_work_wh, tgt_work_wh, src_wh, tgt_wh):
-    """``result`` of images aligned at working sizes, re-expressed for the full-size images:
-    the homography between the full frames (``geometry.resize_H``), their sizes, the
-    forward-backward error in full target pixels. The mask stays at the working size (it is
-    resized when written). Returns ``result`` itself when nothing was reduced."""
-    import dataclasses
-
-    from .. import geometry as geo
-
-    src_work_wh, tgt_work_wh = tuple(src_work_wh), tuple(tgt_work_wh)
-    src_wh, tgt_wh = tuple(src_wh), tuple(tgt_wh)
-    if (src_work_wh, tgt_work_wh) == (src_wh, tgt_wh):
-        return result
-    H = geo.normalize(geo.resize_H(result.tgt_H_src, src_work_wh, src_wh, tgt_work_wh, tgt_wh))
-    conf = result.confidence
-    if conf is not None and conf.fb_error_px is not None:
-        conf = dataclasses.replace(conf, fb_error_px=conf.fb_error_px * max(tgt_wh) / max(tgt_work_wh))
-    return dataclasses.replace(result, tgt_H_src=H, src_wh=src_wh, tgt_wh=tgt_wh, confidence=conf)
-
-
-def result_record(source: str, target: str, result, outputs: dict) -> dict:
-    """The JSON object ``ihn align`` prints for one pair (see the README's schema)."""
-    d = result.to_dict()
-    return {
-        "source": source,
-        "target": target,
-        **{k: d[k] for k in ("source_size", "target_size", "homography", "inverse", "corners")},
-        **{k: d[k] for k in ("model", "iters", "scales")},
-        "elapsed_ms": round(d["elapsed_ms"], 3),
-        "device": d["device"],
-        "precision": d["precision"],
-        "precision_reason": d["precision_reason"],
-        "engine": d["engine"],
-        **{k: d[k] for k in ("init", "passes", "refined", "refine_status", "refine_detail", "refine_stats",
-                             "confidence")},
-        "outputs": outputs,
-    }
-
-
-def _check_confidence(result, min_confidence) -> None:
-    """LowConfidenceError when the result's score is below ``min_confidence`` (None = no minimum)."""
-    if min_confidence is None or result.confidence is None:
-        return
-    score = result.confidence.score
-    if score < min_confidence:
-        raise LowConfidenceError(f"confidence {score:.3f} is below --min-confidence {min_confidence:g}",
-                                 hint="no output written")
-
-
-def _write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=None,
-                   overlay_style="falsecolor") -> dict:
-    """Write the requested images; ``{"warped": path|None, "overlay": ..., "mask": ...}``.
-
-    ``src_img`` is needed for ``warped`` and ``overlay``, ``tgt_img`` for ``overlay`` only; the
-    output sizes come from ``result`` (TGT's size for the warped image, SRC's for the mask).
-    ``overlay_style`` is one of :data:`ihn_cli.render.OVERLAY_STYLES`.
-    """
-    from ..imageio import write_image
-    from ..render import render_mask, render_overlay, warp_image
-
-    if warped is not None:
-        write_image(warped, warp_image(src_img, result.tgt_H_src, tuple(result.tgt_wh)))
-    if overlay is not None:
-        write_image(overlay, render_overlay(src_img, tgt_img, result.tgt_H_src, style=overlay_style))
-    if mask is not None:
-        write_image(mask, render_mask(result.mask, tuple(result.src_wh)))
-    return {"warped": warped, "overlay": overlay, "mask": mask}
 
 
 def _text_summary(r: dict) -> str:
@@ -298,7 +214,7 @@ def _text_summary(r: dict) -> str:
 
 
 def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                 min_confidence, max_side: int) -> None:
+                 min_confidence) -> None:
     """Run ``ihn align --batch`` (see ``_batch``): one NDJSON line per pair, exit 1 if any failed."""
     from ._batch import run_batch
 
@@ -306,7 +222,7 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
         _batch_file_readable(batch)  # a bad path fails before the model is loaded
     aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
     total, failed = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
-                              min_confidence, _write_outputs, result_record, _check_confidence, max_side)
+                              min_confidence)
     if failed:
         raise IHNError(f"{failed} of {total} pairs failed (see their \"error\" fields)")
 
@@ -322,7 +238,7 @@ def _batch_file_readable(batch: str) -> None:
 
 
 def _align_sequence(path, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales, device,
-                    precision, engine, estimate, max_side: int) -> None:
+                    precision, engine, estimate) -> None:
     """Run ``ihn align --sequence``: one NDJSON line per processed frame, the speed on stderr."""
     import time
 
@@ -331,15 +247,18 @@ def _align_sequence(path, reference, stabilized, every, anchor, batch_size, mode
     check_sequence(path)  # bad paths fail before the model is loaded
     if stabilized is not None:
         prepare_output_dir(stabilized)
+    from ._progress import progress
+
     aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
     t0 = time.perf_counter()
     frames = failed = 0
-    for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,
-                            batch_size=batch_size, anchor=anchor, max_side=max_side, iters=iters, scales=scales,
-                            **estimate):
-        echo_json(rec)
-        frames += 1
-        failed += "error" in rec
+    with progress("aligned", "frames") as shown:
+        for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,
+                                batch_size=batch_size, anchor=anchor, iters=iters, scales=scales, **estimate):
+            echo_json(rec)
+            frames += 1
+            failed += "error" in rec
+            shown.advance()
     seconds = time.perf_counter() - t0
     fps = frames / seconds if seconds > 0 else float("inf")
     click.echo(f"{frames} frames in {seconds:.2f} s ({fps:.2f} fps)", err=True)
