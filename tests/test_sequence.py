@@ -311,7 +311,9 @@ def test_anchoring_keeps_a_refinement_that_lowers_the_agreement_a_little(tmp_pat
     recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))
     assert [(r["anchor"], r["anchor_status"]) for r in recs[1:]] == [("reference", "ok")] * (n - 1)
     assert max(chain_error(recs, still)) < 0.1
-    monkeypatch.setattr(sq, "ANCHOR_NCC_TOLERANCE", 0.0)
+    import ihn_cli.anchors as anchors
+
+    monkeypatch.setattr(anchors, "ANCHOR_NCC_TOLERANCE", 0.0)
     recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))
     assert (recs[1]["anchor"], recs[1]["anchor_status"]) == ("chain", "worse")
 

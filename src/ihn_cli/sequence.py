@@ -45,142 +45,25 @@ frames' own pixels.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from . import geometry as geo
+from .anchors import (ANCHOR_MAX_SHIFT_MODEL_PX, ANCHOR_NCC_TOLERANCE, ANCHOR_REFINES, KEYFRAME_OVERLAP,
+                      MIN_ANCHOR_OVERLAP, Anchors, overlap)
 from .errors import IHNError, InputError, OutputError
+from .frames import VIDEO_EXTS, Frame, check_every, check_sequence, read_frames
 
 __all__ = ["VIDEO_EXTS", "REFERENCES", "ANCHORS", "ANCHOR_REFINES", "MIN_ANCHOR_OVERLAP", "KEYFRAME_OVERLAP", "ANCHOR_MAX_SHIFT_MODEL_PX",
            "ANCHOR_NCC_TOLERANCE", "Frame", "check_sequence", "read_frames", "chain_to_reference", "overlap", "Anchors",
            "prepare_output_dir", "run_sequence"]
 
-VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".ogv")
 REFERENCES = ("first", "middle")
 #: ``keyframes``: refine each frame against the reference (or a key frame) where they overlap;
 #: ``chain``: the product of the links only.
 ANCHORS = ("keyframes", "chain")
-#: The refinements that can anchor a frame (the links' ``refine``; ``none`` chains every frame).
-ANCHOR_REFINES = ("fullres", "ecc")
-#: A frame is refined against an anchor frame when it covers at least this share of the anchor's area.
-MIN_ANCHOR_OVERLAP = 0.5
-#: A placed frame covering less than this share of the latest key frame (or the reference) becomes the key frame.
-KEYFRAME_OVERLAP = 0.8
-#: The anchoring refinement may move a corner at most this far from the chain's prediction, px of a
-#: 128 px frame (scaled to the anchor's long side): the prediction is off by about one link's error.
-ANCHOR_MAX_SHIFT_MODEL_PX = 2.0
-#: The anchoring refinement is kept unless it lowers the agreement by more than this: from a start
-#: a fraction of a pixel off, the agreement is no guide (under noise and JPEG blocks it can be
-#: higher 0.2 px off than at the truth: interpolating between pixels smooths them), while a wrong
-#: optimum costs far more.
-ANCHOR_NCC_TOLERANCE = 2e-3
-
-
-@dataclass
-class Frame:
-    """One frame: its 0-based index in the whole sequence (every frame counted, processed or not),
-    the image (as read: RGB or gray, uint8 or uint16), its file name (folders) and its time in
-    seconds (videos: index / fps). ``full``: the frame as read where ``image`` is a smaller working
-    copy of it (:func:`read_frames`' ``max_side``), else None."""
-
-    index: int
-    image: np.ndarray
-    file: str | None = None
-    time_s: float | None = None
-    full: np.ndarray | None = None
-
-    @property
-    def wh(self) -> tuple[int, int]:
-        return int(self.image.shape[1]), int(self.image.shape[0])
-
-    @property
-    def as_read(self) -> np.ndarray:
-        """The frame at its own size: ``full``, or ``image`` where that is the frame itself."""
-        return self.image if self.full is None else self.full
-
-    @property
-    def full_wh(self) -> tuple[int, int]:
-        """The frame's own size ``(w, h)``: what the records and the stabilised frames are in."""
-        return int(self.as_read.shape[1]), int(self.as_read.shape[0])
-
-    def light(self) -> "Frame":
-        """The same frame with its pixels replaced by 0-stride arrays of their shapes (no memory)."""
-        def empty(a):
-            return None if a is None else np.broadcast_to(np.zeros((), a.dtype), a.shape)
-
-        return Frame(self.index, empty(self.image), self.file, self.time_s, empty(self.full))
-
-
-def _check_every(every) -> int:
-    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
-        raise InputError(f"every must be an integer >= 1, not {every!r}")
-    return int(every)
-
-
-def check_sequence(path) -> Path:
-    """``path`` as a Path when it is a folder or a file with a video extension, else InputError."""
-    p = Path(os.fspath(path))
-    if p.is_dir():
-        return p
-    if not p.exists():
-        raise InputError(f"sequence not found: '{p}'")
-    if p.suffix.lower() not in VIDEO_EXTS:
-        raise InputError(f"not a folder or a video: '{p}'", hint="video extensions: " + ", ".join(VIDEO_EXTS))
-    return p
-
-
-def read_frames(path, every: int = 1, max_side: int | None = None) -> Iterator[Frame]:
-    """The frames of ``path``: a folder (its images sorted by name) or a video file (read with
-    ``cv2.VideoCapture``, converted to RGB); only every ``every``-th frame (indices 0, N, 2N, ...).
-    With ``max_side``, a frame with a longer side is given as a working copy of that long side
-    (area averaging), the frame as read in its ``full``.
-
-    Raises:
-        InputError: a missing path, a folder without images, a video that cannot be opened or
-            has no frames, or an unreadable image in the folder.
-    """
-    every = _check_every(every)
-    p = check_sequence(path)
-    from .imageio import image_size, reduce_image
-
-    def frame(k, img, file, time_s):
-        if max_side is None or max(image_size(img)) <= max_side:
-            return Frame(k, img, file=file, time_s=time_s)
-        return Frame(k, reduce_image(img, max_side), file=file, time_s=time_s, full=img)
-
-    if p.is_dir():
-        from .data import list_images
-        from .imageio import read_image
-
-        files = list_images(str(p))
-        if not files:
-            raise InputError(f"no images in folder '{p}'")
-        for k, f in enumerate(files):
-            if k % every == 0:
-                yield frame(k, read_image(f), f, None)
-        return
-    cap = cv2.VideoCapture(str(p))
-    try:
-        if not cap.isOpened():
-            raise InputError(f"cannot open video '{p}'")
-        fps = cap.get(cv2.CAP_PROP_FPS)
-        k = 0
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            if k % every == 0:
-                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr.ndim == 3 else bgr
-                yield frame(k, rgb, None, (k / fps) if fps and fps > 0 else None)
-            k += 1
-        if k == 0:
-            raise InputError(f"no frames could be read from video '{p}'")
-    finally:
-        cap.release()
 
 
 def chain_to_reference(prev_H: list, ref: int) -> list[np.ndarray]:
@@ -203,98 +86,6 @@ def chain_to_reference(prev_H: list, ref: int) -> list[np.ndarray]:
     for k in range(ref - 1, -1, -1):
         out[k] = geo.compose(out[k + 1], geo.invert(prev_H[k + 1]))
     return out
-
-
-def overlap(a_H_k, k_wh, a_wh) -> float:
-    """The share of the ``a_wh = (w, h)`` anchor frame's area that the ``k_wh`` frame covers when
-    placed by ``a_H_k`` (frame k's pixel -> the anchor's pixel); 0.0 for an improper homography."""
-    if not geo.is_proper(a_H_k, k_wh):
-        return 0.0
-    quad = geo.project(np.asarray(a_H_k, np.float64), geo.image_corners(k_wh[1], k_wh[0])).astype(np.float32)
-    box = geo.image_corners(a_wh[1], a_wh[0]).astype(np.float32)
-    area, _ = cv2.intersectConvexConvex(quad, box)
-    return float(max(area, 0.0) / ((a_wh[0] - 1) * (a_wh[1] - 1)))
-
-
-@dataclass
-class _Anchor:
-    index: int
-    gray: np.ndarray  # (h, w) float32 in [0, 1], full size
-    ref_H: np.ndarray  # this anchor's pixel -> the reference's pixel
-
-    @property
-    def wh(self) -> tuple[int, int]:
-        return int(self.gray.shape[1]), int(self.gray.shape[0])
-
-
-class Anchors:
-    """The reference frame and the latest key frame; places frames against them (see the module's docstring).
-
-    Args:
-        reference: the reference frame.
-        keyframes: whether key frames are made (else only the reference is an anchor).
-        refine: the anchoring refinement, one of :data:`ANCHOR_REFINES`.
-    """
-
-    def __init__(self, reference: Frame, keyframes: bool = True, refine: str = "fullres"):
-        from .photometric import gray_float
-
-        if refine not in ANCHOR_REFINES:
-            raise InputError(f"cannot anchor with refine {refine!r}", hint="use " + ", ".join(ANCHOR_REFINES))
-        self._gray = lambda img: gray_float(img)[0]  # noqa: E731
-        self.reference = _Anchor(reference.index, self._gray(reference.image), np.eye(3))
-        self.key: _Anchor | None = None
-        self.keyframes = keyframes
-        self.refine = refine
-
-    def _refine(self, gray, anchor: _Anchor, a_H_k, src_mask):
-        """The anchoring refinement of ``a_H_k`` (frame -> anchor pixels): a RefineResult."""
-        max_shift_px = ANCHOR_MAX_SHIFT_MODEL_PX * max(anchor.wh) / 128.0
-        if self.refine == "fullres":
-            from .fullres import refine_fullres
-
-            return refine_fullres(gray, anchor.gray, a_H_k, max_shift_px=max_shift_px,
-                                  ncc_tolerance=ANCHOR_NCC_TOLERANCE)
-        from .refine import MAX_SIDE, refine_ecc
-
-        # The prediction is about a link's error off: one level at the working size (coarser
-        # levels would only lose precision).
-        return refine_ecc(gray, anchor.gray, a_H_k, src_mask=src_mask, min_level_side=MAX_SIDE,
-                          max_shift_px=max_shift_px, ncc_tolerance=ANCHOR_NCC_TOLERANCE)
-
-    def place(self, frame: Frame, ref_H_pred, src_mask=None) -> tuple[np.ndarray, dict]:
-        """``(ref_H_k, info)`` for ``frame`` from the chain's prediction ``ref_H_pred`` (``(3, 3)``).
-
-        ``info`` is ``{"anchor": "reference" | "keyframe" | "chain", "anchor_frame": index or None,
-        "anchor_status": ...}``: ``ok`` when refined against an anchor, else why not (``overlap``:
-        no anchor overlaps enough; or the refinement's ``failed``, ``diverged``, ``worse``).
-        """
-        gray = self._gray(frame.image)
-        k_wh = (int(gray.shape[1]), int(gray.shape[0]))
-        ref_H_pred = geo.normalize(np.asarray(ref_H_pred, np.float64))
-        status = "overlap"
-        ref_H, info = ref_H_pred, None
-        for a in [self.reference] + ([self.key] if self.key is not None else []):
-            a_H_k = geo.compose(geo.invert(a.ref_H), ref_H_pred)
-            if overlap(a_H_k, k_wh, a.wh) < MIN_ANCHOR_OVERLAP:
-                continue
-            r = self._refine(gray, a, a_H_k, src_mask)
-            if r.refined:
-                ref_H = geo.compose(a.ref_H, r.tgt_H_src)
-                info = {"anchor": "reference" if a is self.reference else "keyframe", "anchor_frame": a.index,
-                        "anchor_status": "ok"}
-                break
-            status = r.status
-        if info is None:
-            info = {"anchor": "chain", "anchor_frame": None, "anchor_status": status}
-        if self.keyframes:
-            latest = self.key if self.key is not None else self.reference
-            cover = overlap(geo.compose(geo.invert(latest.ref_H), ref_H), k_wh, latest.wh)
-            # An anchored frame takes over before the key frame goes out of reach; a chained one
-            # only once nothing is left to anchor to.
-            if cover < (KEYFRAME_OVERLAP if info["anchor"] != "chain" else MIN_ANCHOR_OVERLAP):
-                self.key = _Anchor(frame.index, gray, ref_H)
-        return ref_H, info
 
 
 def prepare_output_dir(folder) -> Path:
@@ -401,7 +192,7 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
     anchoring = None
     if anchor == "keyframes" and refine != "none":
         anchoring = refine if refine in ANCHOR_REFINES else ANCHOR_REFINES[0]
-    every = _check_every(every)
+    every = check_every(every)
     if max_side is None:
         max_side = getattr(getattr(aligner, "pipeline", None), "max_side", None)
     if max_side is not None:
