@@ -263,10 +263,10 @@ def test_to_dict_is_json():
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
                       "target_size", "device", "precision", "precision_reason", "engine", "init", "passes", "refined",
-                      "refine_status", "refine_detail", "refine_stats", "confidence"}
+                      "refine_status", "refine_detail", "refine_stats", "confidence", "status"}
     assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
     assert d["refined"] is False and d["refine_status"] == "off"
-    assert d["confidence"] is None  # the network alone
+    assert d["confidence"] is None and d["status"] is None  # the network alone
     d = al.align(_img(200, 300, 1), _img(400, 150, 2), confidence="full").to_dict()
     assert set(d["confidence"]) == {"mode", "score", "evidence", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak",
                                     "ncc_fine_min", "ncc_fine_peak_min", "overlap", "fb_error_px"}

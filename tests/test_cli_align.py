@@ -13,7 +13,7 @@ from ihn_cli import geometry as geo
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
     "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes",
-    "refined", "refine_status", "refine_detail", "refine_stats", "confidence", "outputs",
+    "refined", "refine_status", "refine_detail", "refine_stats", "confidence", "status", "outputs",
 ]  # fmt: skip
 
 
@@ -41,11 +41,14 @@ def _align(args, weights, key="1s", **kw):
 
 
 def test_json_record_fields_types_and_geometry(pair, weights):
+    from ihn_cli.cli._outputs import status_warning
+
     r = _align(pair, weights)
     assert r.exit_code == 0, r.stderr
-    assert r.stderr == ""
     assert r.stdout.count("\n") == 1  # exactly one JSON object, one line
     rec = json.loads(r.stdout)
+    warning = status_warning(rec)  # random-init weights: the answer may well be doubtful
+    assert r.stderr == ("" if warning is None else warning + "\n")
     assert list(rec) == FIELDS
     assert rec["source"] == "a.png" and rec["target"] == "b.png"
     assert rec["source_size"] == [W, H] and rec["target_size"] == [W, H]
@@ -355,3 +358,34 @@ def test_a_large_photo_gets_the_same_answer_from_the_library_and_every_output(tm
     for out in ("w.png", "bw.png"):
         np.testing.assert_array_equal(read_rgb(out), warped)
     assert read_rgb("o.png").shape[:2] == read_rgb("tgt.png").shape[:2]
+
+
+def test_an_answer_that_is_not_ok_says_so_on_stderr_and_exits_0(tmp_path, monkeypatch, weights):
+    """Two unrelated images: the record's status is failed, one warning line on stderr, exit 0;
+    in a batch, one summary line at the end."""
+    monkeypatch.chdir(tmp_path)
+    cv2.imwrite("x.png", textured(11)[:, :, ::-1])
+    cv2.imwrite("y.png", textured(12)[:, :, ::-1])
+    r = _align(["x.png", "y.png"], weights)
+    rec = json.loads(r.stdout)
+    assert r.exit_code == 0 and rec["status"] == "failed" and rec["confidence"]["score"] < 0.02
+    assert r.stderr == (f"Warning: the answer has likely failed (confidence {rec['confidence']['score']:.3f}): "
+                        "the images may not show the same scene, or overlap too little\n")
+    r = _align(["--batch", "-"], weights, input="x.png\ty.png\ny.png\tx.png\n")
+    assert r.exit_code == 0 and [json.loads(x)["status"] for x in r.stdout.splitlines()] == ["failed"] * 2
+    assert r.stderr == 'Warning: 2 failed answers of 2 (see their "status")\n'
+    assert _align(["x.png", "y.png", "--min-confidence", "0.5"], weights).exit_code == 9
+
+
+def test_status_follows_the_score():
+    from ihn_cli.cli._outputs import status_summary, status_warning
+    from ihn_cli.confidence import FAILED_SCORE, OK_SCORE, status
+
+    assert [status(s) for s in (None, 0.0, FAILED_SCORE, OK_SCORE - 1e-9, OK_SCORE, 1.0)] == [
+        None, "failed", "doubtful", "doubtful", "ok", "ok"]
+    assert status_warning({"status": "ok"}) is None and status_warning({"status": None}) is None
+    assert status_warning({"status": "doubtful", "confidence": {"score": 0.1234}}) == (
+        "Warning: doubtful answer (confidence 0.123, ok from 0.28); --min-confidence rejects such answers")
+    assert status_summary({"ok": 5}, 5, "answers") is None
+    assert status_summary({"ok": 5, "doubtful": 2, "failed": 1}, 8, "answers") == (
+        'Warning: 2 doubtful and 1 failed answers of 8 (see their "status")')

@@ -54,7 +54,8 @@ def test_batch_file_bad_bytes_each_line_its_own_error(pair, weights):
         f.write(b"\n".join(lines) + b"\n")
     r = _batch(weights, "pairs.tsv")
     assert r.exit_code == 1
-    assert r.stderr == 'Error: 6 of 8 pairs failed (see their "error" fields)\n'
+    assert r.stderr.endswith('Error: 6 of 8 pairs failed (see their "error" fields)\n')
+    assert r.stderr.count("\n") <= 2  # and at most the line on the answers' status before it
     assert len(r.stdout) < 20_000
     recs = [json.loads(line) for line in r.stdout.splitlines()]
     assert [rec["line"] for rec in recs] == list(range(1, 9))

@@ -167,12 +167,15 @@ def test_cli_sequence(frames_dir, tmp_path):
     r = ihn(["align", "--sequence", frames_dir, "--weights", w, "--iters", 2, "--every", 2, "--stabilized", out,
              "--confidence", "full"])
     assert r.exit_code == 0, r.stderr
-    assert re.fullmatch(r"3 frames in \d+\.\d\d s \(\d+\.\d\d fps\)\n", r.stderr), r.stderr
+    # random-init weights: the links' answers may be doubtful, which one line says
+    assert re.fullmatch(r"3 frames in \d+\.\d\d s \(\d+\.\d\d fps\)\n"
+                        r"(Warning: (\d doubtful|\d failed|\d doubtful and \d failed) frame links of 2 \(see their \"status\"\)\n)?",
+                        r.stderr), r.stderr
     recs = [json.loads(line) for line in r.stdout.splitlines()]
     assert [rec["frame"] for rec in recs] == [0, 2, 4] and [rec["previous"] for rec in recs] == [None, 0, 2]
     assert list(recs[1]) == ["frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
-                             "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "refined",
-                             "refine_status", "elapsed_ms", "engine", "stabilized"]
+                             "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "status",
+                             "refined", "refine_status", "elapsed_ms", "engine", "stabilized"]
     assert recs[0]["anchor"] is None and {rec["anchor"] for rec in recs[1:]} <= {"reference", "chain"}
     assert recs[1]["size"] == [FW, FH] and recs[1]["confidence"]["mode"] == "full"
     assert sorted(p.name for p in out.iterdir()) == ["000000.png", "000002.png", "000004.png"]

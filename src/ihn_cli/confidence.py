@@ -58,6 +58,10 @@ from .photometric import gray_float, highpass, ncc
 from .pipeline import CONFIDENCES
 
 __all__ = [
+    "STATUSES",
+    "OK_SCORE",
+    "FAILED_SCORE",
+    "status",
     "MODES",
     "EVIDENCE",
     "NCC_MAX_SIDE",
@@ -109,6 +113,24 @@ CALIBRATION = {
     "fullres": (-10.3503, 0.1171, -3.5461, 1.2385, 2.9546),
     "photometric": (-3.8472, 4.1466, 6.5064, 10.8374),
 }
+
+
+#: What a record's ``status`` says of its answer.
+STATUSES = ("ok", "doubtful", "failed")
+#: An answer scoring at least this is ``ok``: the calibrated ``--min-confidence`` of
+#: docs/confidence.md (it kept 99.7 % of the validation answers under 1 px and rejected most of
+#: those worse than 3 px).
+OK_SCORE = 0.28
+#: An answer scoring under this is ``failed``: under 2 % likely to be within a pixel (unrelated
+#: images, or a start the refinement could not rescue).
+FAILED_SCORE = 0.02
+
+
+def status(score: float | None) -> str | None:
+    """``ok``, ``doubtful`` or ``failed`` for a confidence ``score`` (None: no score, no status)."""
+    if score is None:
+        return None
+    return "ok" if score >= OK_SCORE else ("failed" if score < FAILED_SCORE else "doubtful")
 
 
 @dataclass

@@ -46,7 +46,8 @@ class AlignResult:
         refine_stats: with ``refine="fullres"``, the evidence of its last level
             (:meth:`ihn_cli.fullres.FullresResult.stats`: ``patches``, ``inliers``,
             ``inlier_fraction``, ``residual_px``), else None.
-        confidence: a :class:`ihn_cli.confidence.Confidence`, or None (``confidence="none"``).
+        confidence: a :class:`ihn_cli.confidence.Confidence`, or None (``confidence="none"``);
+            ``status`` (a property) reads it: ``ok``, ``doubtful`` or ``failed``.
         passes: network passes kept (1 = the network once; see ``Aligner.align(passes=...)``).
     """
 
@@ -69,6 +70,12 @@ class AlignResult:
     refine_stats: dict | None = field(default=None, repr=False)
     confidence: conf.Confidence | None = None
     passes: int = 1
+
+    @property
+    def status(self) -> str | None:
+        """``ok``, ``doubtful`` or ``failed`` from the confidence score
+        (:func:`ihn_cli.confidence.status`); None without a confidence."""
+        return conf.status(None if self.confidence is None else self.confidence.score)
 
     @property
     def inverse(self) -> np.ndarray:
@@ -104,13 +111,14 @@ class AlignResult:
             "refine_detail": self.refine_detail,
             "refine_stats": None if self.refine_stats is None else dict(self.refine_stats),
             "confidence": None if self.confidence is None else self.confidence.to_dict(),
+            "status": self.status,
         }
 
 
 #: The fields of an answer in a record, in their order (see docs/cli.md's schema).
 ANSWER_FIELDS = ("source_size", "target_size", "homography", "inverse", "corners", "model", "iters", "scales",
                  "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes", "refined",
-                 "refine_status", "refine_detail", "refine_stats", "confidence")
+                 "refine_status", "refine_detail", "refine_stats", "confidence", "status")
 
 
 def answer_fields(result: AlignResult, fields=ANSWER_FIELDS) -> dict:

@@ -140,6 +140,7 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
         "H_to_previous": None if prev_H is None else np.asarray(prev_H, np.float64).tolist(),
         **anchor,
         "confidence": None,
+        "status": None,
         "refined": None,
         "refine_status": None,
         "elapsed_ms": None,
@@ -149,7 +150,7 @@ def _record(frame: Frame, ref_index: int, prev_index, ref_H, prev_H, result, err
     if result is not None:
         from .result import answer_fields
 
-        rec.update(answer_fields(result, ("confidence", "refined", "refine_status", "elapsed_ms")))
+        rec.update(answer_fields(result, ("confidence", "status", "refined", "refine_status", "elapsed_ms")))
     if error is not None:
         rec["error"] = error
     return rec
@@ -176,7 +177,7 @@ def run_sequence(aligner, path, *, reference: str = "first", every: int = 1, sta
         align_kw: ``iters``, ``scales``, ``init``, ``refine``, ``confidence`` for ``align_batch``.
     Yields:
         ``{"frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
-        "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "refined",
+        "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "status", "refined",
         "refine_status", "elapsed_ms", "engine", "stabilized"}`` (plus ``"error"`` for a failed link),
         in frame order. ``engine`` is what runs the network (``torch`` or ``onnx``, every frame's). The reference frame's ``H_to_reference`` is the identity; the first frame has
         no previous one (null fields). ``confidence``, ``refined`` and ``refine_status`` are the

@@ -37,20 +37,22 @@ IDLE = None
 _BLOCK = 1 << 16
 
 
-def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confidence) -> tuple[int, int]:
-    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin); returns ``(pairs, failed)``.
+def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confidence) -> tuple[int, int, dict]:
+    """Run a whole batch from ``batch`` (a path, or ``-`` for stdin); returns ``(pairs, failed,
+    statuses)``, ``statuses`` the answers' ``status`` -> how many.
 
     ``align_kw``: ``Aligner.align``'s settings (``max_side`` among them: the images are read with
     their long side at most that). A record is exactly ``ihn align``'s for the pair plus its ``"line"``.
     """
     f = open_batch(batch)
     total = failed = 0
+    statuses: dict = {}
     chunk, alignable, nbytes = [], 0, 0
     side = align_kw.get("max_side") or aligner.pipeline.max_side
 
     def flush():
         nonlocal chunk, alignable, nbytes, total, failed
-        failed += _run_chunk(aligner, chunk, align_kw, min_confidence)
+        failed += _run_chunk(aligner, chunk, align_kw, min_confidence, statuses)
         total += len(chunk)
         shown.advance(len(chunk))
         chunk, alignable, nbytes = [], 0, 0
@@ -76,7 +78,7 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
     finally:
         if batch != "-":
             f.close()
-    return total, failed
+    return total, failed, statuses
 
 
 def open_batch(batch: str):
@@ -212,8 +214,9 @@ def _load(entry: dict, side: int) -> int:
     return src.work.nbytes + tgt.work.nbytes
 
 
-def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence) -> int:
-    """Align and write one chunk of entries, print their records in order; return the failures."""
+def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, statuses: dict) -> int:
+    """Align and write one chunk of entries, print their records in order; return the failures
+    (``statuses`` counts the answers' ``status``)."""
     from ..result import error_record, pair_record
     from ._outputs import check_confidence, write_outputs
 
@@ -235,6 +238,7 @@ def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence) -> int:
             e["error"] = str(err)
             continue
         e["record"] = pair_record(e["source"], e["target"], result, outputs, line=e["line"])
+        statuses[result.status] = statuses.get(result.status, 0) + 1
 
     failed = 0
     for e in chunk:

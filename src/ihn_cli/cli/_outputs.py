@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from ..errors import LowConfidenceError
 
-__all__ = ["check_confidence", "write_outputs"]
+__all__ = ["check_confidence", "write_outputs", "status_warning", "status_summary"]
 
 
 def check_confidence(result, min_confidence) -> None:
@@ -36,3 +36,26 @@ def write_outputs(result, src_img, tgt_img, *, warped=None, overlay=None, mask=N
     if mask is not None:
         write_image(mask, render_mask(result.mask, tuple(result.src_wh)))
     return {"warped": warped, "overlay": overlay, "mask": mask}
+
+
+def status_warning(record: dict) -> str | None:
+    """The warning line for one record whose ``status`` is not ``ok`` (None where it is, or has none)."""
+    from ..confidence import OK_SCORE
+
+    st = record.get("status")
+    if st in (None, "ok"):
+        return None
+    score = record["confidence"]["score"]
+    if st == "failed":
+        return (f"Warning: the answer has likely failed (confidence {score:.3f}): "
+                "the images may not show the same scene, or overlap too little")
+    return f"Warning: doubtful answer (confidence {score:.3f}, ok from {OK_SCORE:g}); --min-confidence rejects such answers"
+
+
+def status_summary(counts: dict, total: int, what: str) -> str | None:
+    """One warning line for a batch or sequence: how many of ``total`` answers were doubtful or
+    failed (``counts``: status -> number), None when all were ok."""
+    parts = [f"{counts[k]} {k}" for k in ("doubtful", "failed") if counts.get(k)]
+    if not parts:
+        return None
+    return f"Warning: {' and '.join(parts)} {what} of {total} (see their \"status\")"

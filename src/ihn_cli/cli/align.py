@@ -145,7 +145,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
     from ..pair import load_image
     from ..result import pair_record
     from ..runtime import gc_paused, on_thread
-    from ._outputs import check_confidence, write_outputs
+    from ._outputs import check_confidence, status_warning, write_outputs
 
     with gc_paused():  # the start-up: imports, reading, the model (runtime.gc_paused)
         # The images are decoded (C code, without the GIL) while the engine loads; an image's
@@ -174,6 +174,9 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         echo_json(record)
     else:
         click.echo(_text_summary(record))
+    warning = status_warning(record)
+    if warning is not None:
+        click.echo(warning, err=True)
 
 
 def _text_summary(r: dict) -> str:
@@ -221,8 +224,13 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
     if batch != "-":
         _batch_file_readable(batch)  # a bad path fails before the model is loaded
     aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
-    total, failed = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
-                              min_confidence)
+    from ._outputs import status_summary
+
+    total, failed, statuses = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
+                                        min_confidence)
+    warning = status_summary(statuses, total - failed, "answers")
+    if warning is not None:
+        click.echo(warning, err=True)
     if failed:
         raise IHNError(f"{failed} of {total} pairs failed (see their \"error\" fields)")
 
@@ -250,17 +258,24 @@ def _align_sequence(path, reference, stabilized, every, anchor, batch_size, mode
     from ._progress import progress
 
     aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
+    from ._outputs import status_summary
+
     t0 = time.perf_counter()
     frames = failed = 0
+    statuses = {}
     with progress("aligned", "frames") as shown:
         for rec in run_sequence(aligner, path, reference=reference, every=every, stabilized=stabilized,
                                 batch_size=batch_size, anchor=anchor, iters=iters, scales=scales, **estimate):
             echo_json(rec)
             frames += 1
             failed += "error" in rec
+            statuses[rec.get("status")] = statuses.get(rec.get("status"), 0) + 1
             shown.advance()
     seconds = time.perf_counter() - t0
     fps = frames / seconds if seconds > 0 else float("inf")
     click.echo(f"{frames} frames in {seconds:.2f} s ({fps:.2f} fps)", err=True)
+    warning = status_summary(statuses, frames - 1, "frame links")
+    if warning is not None:
+        click.echo(warning, err=True)
     if failed:
         raise IHNError(f"{failed} of {frames - 1} frame links failed (see their \"error\" fields; taken as identity)")
