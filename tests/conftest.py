@@ -12,13 +12,16 @@ import pytest
 
 @pytest.fixture(autouse=True, scope="session")
 def _cpu_without_native_bf16():
-    """``--precision auto`` resolves as on a CPU without native bf16 (fp32), so that every test sees the
-    same precision on every machine (module-scoped fixtures included); tests of the detection itself
-    mock it their own way. Subprocesses see the real CPU."""
-    from ihn_cli import precision
+    """The library sees this machine as it is, but for a CPU without native bf16 (``--precision auto``
+    resolves to fp32), so that every test sees the same precision on every machine (module-scoped
+    fixtures included); tests of the choice hand their own :class:`ihn_cli.host.Host`.
+    Subprocesses see the real machine."""
+    from ihn_cli import host
 
+    real = host.Host.probe()
+    pinned = real.with_(cpu_flags=None if real.cpu_flags is None else real.cpu_flags - set(host.BF16_FLAGS))
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(precision, "cpu_bf16_flags", lambda: [])
+        mp.setattr(host, "detect", lambda: pinned)
         yield
 
 

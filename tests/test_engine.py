@@ -15,20 +15,21 @@ import pytest
 from cli_support import ihn, make_pair, make_weights
 from ihn_cli import engine as eng
 from ihn_cli.errors import InputError, ModelError
+from ihn_cli.host import Host
 
 ROOT = Path(__file__).resolve().parent.parent
 VAL = Path("/work/shared/photos/val")
 
 
-@pytest.fixture
-def no_gpu(monkeypatch):
-    monkeypatch.setattr(eng, "gpu_present", lambda: False)
+def host(*flags, runtimes=("onnxruntime", "torch"), gpu=False):
+    """A machine whose CPU has ``flags``, with those runtimes and (or not) a GPU."""
+    return Host(cpu_flags=frozenset(flags), runtimes=frozenset(runtimes), gpu=gpu)
 
 
-def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(no_gpu, tmp_path, monkeypatch):
-    monkeypatch.setattr(eng, "openvino_available", lambda: False)  # its choice: test_openvino_engine.py
+def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(tmp_path):
     graph = tmp_path / "m.onnx"
-    ok = dict(device="auto", precision="auto", onnx_file=graph)
+    plain = host("avx2")  # no OpenVINO: its choice is in test_openvino_engine.py
+    ok = dict(device="auto", precision="auto", onnx_file=graph, host=plain)
     assert eng.choose("auto", **ok)[0] == "onnx"
     assert eng.choose("torch", **ok) == ("torch", "asked for")
     assert eng.choose("auto", **{**ok, "onnx_file": None}) == ("torch", "the model has no exported ONNX graph")
@@ -36,21 +37,18 @@ def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(no_gpu, tmp_path, mo
     assert eng.choose("auto", **{**ok, "device": "cuda"})[0] == "torch"
     assert eng.choose("auto", **ok, iters_ok=False)[0] == "torch"
     # Many pairs on a CPU with native bf16: torch bf16 (faster per pair once loaded); a single pair: onnx.
-    from ihn_cli import precision
-
-    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
-    assert eng.choose("auto", **ok, many=True)[0] == "torch"
-    assert eng.choose("auto", **ok)[0] == "onnx"
-    assert eng.choose("auto", **{**ok, "precision": "fp32"}, many=True)[0] == "onnx"
-    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: [])
+    amx = {**ok, "host": host("amx_bf16")}
+    assert eng.choose("auto", **amx, many=True)[0] == "torch"
+    assert eng.choose("auto", **amx)[0] == "onnx"
+    assert eng.choose("auto", **{**amx, "precision": "fp32"}, many=True)[0] == "onnx"
     assert eng.choose("auto", **ok, many=True)[0] == "onnx"
-    monkeypatch.setattr(eng, "gpu_present", lambda: True)
-    assert eng.choose("auto", **ok) == ("torch", "the onnx engine runs on the CPU")
-    assert eng.choose("auto", **{**ok, "device": "cpu"})[0] == "onnx"
-    monkeypatch.setattr(eng, "onnx_available", lambda: False)
-    assert eng.choose("auto", **{**ok, "device": "cpu"}) == ("torch", "onnxruntime is not installed")
+    gpu = {**ok, "host": host("avx2", gpu=True)}
+    assert eng.choose("auto", **gpu) == ("torch", "the onnx engine runs on the CPU")
+    assert eng.choose("auto", **{**gpu, "device": "cpu"})[0] == "onnx"
+    bare = {**ok, "device": "cpu", "host": host("avx2", runtimes=("torch",))}
+    assert eng.choose("auto", **bare) == ("torch", "onnxruntime is not installed")
     with pytest.raises(ModelError, match="--engine onnx: onnxruntime is not installed"):
-        eng.choose("onnx", **ok)
+        eng.choose("onnx", **bare)
     with pytest.raises(InputError, match="unknown engine"):
         eng.choose("tensorrt", **ok)
 

@@ -276,12 +276,20 @@ def test_instance_norm_kernels_agree():
     assert torch.allclose(inference, ref, atol=1e-5) and torch.allclose(training, ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_packed_convolution_equals_conv2d(dtype):
-    from ihn_cli.model.packed import PackedConv2d, packing_available
+def _skip_without_reorder(dtype):
+    from ihn_cli.model.packed import packing_available, reorder_supported
 
     if not packing_available():
         pytest.skip("no oneDNN in this torch build")
+    if not reorder_supported(dtype):
+        pytest.skip(f"oneDNN cannot reorder {dtype} weights on this CPU (bf16 needs AVX512-BW/VL/DQ or AVX-NE-CONVERT)")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_packed_convolution_equals_conv2d(dtype):
+    from ihn_cli.model.packed import PackedConv2d
+
+    _skip_without_reorder(dtype)
     torch.manual_seed(0)
     for cin, cout, k, pad, size in [(164, 128, 3, 1, 32), (128, 2, 1, 0, 2), (3, 64, 7, 3, 20)]:
         conv = torch.nn.Conv2d(cin, cout, k, padding=pad).to(dtype)
@@ -297,15 +305,30 @@ def test_packed_convolution_equals_conv2d(dtype):
         assert packed._packed is not None  # the packed path ran
 
 
-def test_packed_model_keeps_weights_and_outputs():
-    from ihn_cli.model.packed import PackedConv2d, pack_convolutions, packing_available
+def test_a_convolution_oneDNN_cannot_reorder_stays_conv2d(monkeypatch):
+    from ihn_cli.model import packed
 
-    if not packing_available():
-        pytest.skip("no oneDNN in this torch build")
+    monkeypatch.setattr(packed, "reorder_supported", lambda dtype: False)  # as bf16 on an AVX2-only CPU
     torch.manual_seed(0)
-    m = build_model({**PRESETS["ihn-mov-1s"], "iters": 2}).eval().bfloat16()
+    conv = torch.nn.Conv2d(8, 4, 3, padding=1)
+    p = packed.PackedConv2d(conv)
+    x = torch.randn(2, 8, 8, 8)
+    with torch.inference_mode():
+        assert torch.equal(p(x), torch.nn.functional.conv2d(x, conv.weight, conv.bias, padding=1))
+    assert p._packed is None
+    m = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3))
+    assert type(packed.pack_convolutions(m)[0]) is torch.nn.Conv2d
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_packed_model_keeps_weights_and_outputs(dtype):
+    from ihn_cli.model.packed import PackedConv2d, pack_convolutions
+
+    _skip_without_reorder(dtype)
+    torch.manual_seed(0)
+    m = build_model({**PRESETS["ihn-mov-1s"], "iters": 2}).eval().to(dtype)
     keys = set(m.state_dict())
-    src, tgt = torch.rand(2, 3, 128, 128).bfloat16(), torch.rand(2, 3, 128, 128).bfloat16()
+    src, tgt = torch.rand(2, 3, 128, 128).to(dtype), torch.rand(2, 3, 128, 128).to(dtype)
     with torch.inference_mode():
         ref = m(src, tgt)["disp"].float()
         pack_convolutions(m)

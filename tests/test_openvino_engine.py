@@ -13,43 +13,36 @@ import pytest
 
 from cli_support import ihn, make_pair, make_weights
 from ihn_cli import engine as eng
-from ihn_cli import precision
 from ihn_cli.errors import ModelError
+from ihn_cli.host import Host
 
-# The real CPU's native-bf16 flags, read when the module is collected (the session fixture in
-# conftest.py then makes every test see a CPU without them).
-NATIVE_BF16 = bool(precision.cpu_bf16_flags())
-
-
-@pytest.fixture
-def no_gpu(monkeypatch):
-    monkeypatch.setattr(eng, "gpu_present", lambda: False)
+# The real CPU (the session fixture in conftest.py makes the library see one without native bf16).
+NATIVE_BF16 = Host.probe().native_bf16
 
 
-def test_auto_takes_openvino_for_many_pairs_on_a_cpu_with_native_bf16(no_gpu, tmp_path, monkeypatch):
-    ok = dict(device="auto", precision="auto", onnx_file=tmp_path / "m.onnx")
-    monkeypatch.setattr(eng, "openvino_available", lambda: True)
-    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
+def host(*flags, runtimes=("onnxruntime", "openvino", "torch"), gpu=False):
+    """A machine whose CPU has ``flags``, with those runtimes and (or not) a GPU."""
+    return Host(cpu_flags=frozenset(flags), runtimes=frozenset(runtimes), gpu=gpu)
+
+
+def test_auto_takes_openvino_for_many_pairs_on_a_cpu_with_native_bf16(tmp_path):
+    ok = dict(device="auto", precision="auto", onnx_file=tmp_path / "m.onnx", host=host("amx_bf16"))
     assert eng.choose("auto", **ok, many=True)[0] == "openvino"
     assert eng.choose("auto", **ok)[0] == "onnx"  # a single pair starts faster on onnxruntime
     assert eng.choose("auto", **{**ok, "precision": "fp32"}, many=True)[0] == "onnx"
     assert eng.choose("auto", **ok, many=True, iters_ok=False)[0] == "torch"
     assert eng.choose("auto", **{**ok, "onnx_file": None}, many=True)[0] == "torch"
-    monkeypatch.setattr(eng, "onnx_available", lambda: False)  # openvino does not need onnxruntime
-    assert eng.choose("auto", **ok, many=True)[0] == "openvino"
-    monkeypatch.setattr(eng, "openvino_available", lambda: False)
-    assert eng.choose("auto", **ok, many=True)[0] == "torch"
-    monkeypatch.setattr(eng, "openvino_available", lambda: True)
-    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: [])
-    assert eng.choose("auto", **ok, many=True)[0] == "torch"  # no onnxruntime, no native bf16
-    monkeypatch.setattr(eng, "gpu_present", lambda: True)
-    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
-    assert eng.choose("auto", **ok, many=True)[0] == "torch"  # the GPU
+    no_ort = host("amx_bf16", runtimes=("openvino", "torch"))  # openvino does not need onnxruntime
+    assert eng.choose("auto", **{**ok, "host": no_ort}, many=True)[0] == "openvino"
+    assert eng.choose("auto", **{**ok, "host": host("amx_bf16", runtimes=("torch",))}, many=True)[0] == "torch"
+    no_bf16 = host("avx2", runtimes=("openvino", "torch"))
+    assert eng.choose("auto", **{**ok, "host": no_bf16}, many=True)[0] == "torch"  # no onnxruntime, no native bf16
+    gpu = host("amx_bf16", gpu=True)
+    assert eng.choose("auto", **{**ok, "host": gpu}, many=True)[0] == "torch"  # the GPU
 
 
-def test_openvino_asked_for_runs_or_says_why(no_gpu, tmp_path, monkeypatch):
-    ok = dict(device="auto", precision="bf16", onnx_file=tmp_path / "m.onnx")
-    monkeypatch.setattr(eng, "openvino_available", lambda: True)
+def test_openvino_asked_for_runs_or_says_why(tmp_path):
+    ok = dict(device="auto", precision="bf16", onnx_file=tmp_path / "m.onnx", host=host("avx2"))
     assert eng.choose("openvino", **ok) == ("openvino", "asked for")
     with pytest.raises(ModelError, match="--engine openvino: the model has no exported ONNX graph"):
         eng.choose("openvino", **{**ok, "onnx_file": None})
@@ -57,9 +50,8 @@ def test_openvino_asked_for_runs_or_says_why(no_gpu, tmp_path, monkeypatch):
         eng.choose("openvino", **{**ok, "device": "cuda"})
     with pytest.raises(ModelError, match="iterations it was exported with"):
         eng.choose("openvino", **ok, iters_ok=False)
-    monkeypatch.setattr(eng, "openvino_available", lambda: False)
     with pytest.raises(ModelError, match="--engine openvino: OpenVINO is not installed") as e:
-        eng.choose("openvino", **ok)
+        eng.choose("openvino", **{**ok, "host": host("avx2", runtimes=("onnxruntime",))})
     assert e.value.hint == "pip install 'ihn-cli[openvino]'"
 
 
@@ -183,7 +175,7 @@ def _openvino_graph(name="ihn-1s"):
     return graph
 
 
-def test_precision_follows_the_cpu(monkeypatch):
+def test_precision_follows_the_cpu():
     from ihn_cli.openvino_engine import OpenVinoEngine
 
     path, _ = _openvino_graph()
@@ -191,8 +183,7 @@ def test_precision_follows_the_cpu(monkeypatch):
     assert (engine.precision, engine.precision_reason) == ("fp32", "the CPU has no native bf16, which OpenVINO "
                                                            "needs for bf16")
     assert OpenVinoEngine(path).precision == "fp32"
-    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["avx512_bf16"])
-    engine = OpenVinoEngine(path)
+    engine = OpenVinoEngine(path, host=host("avx512_bf16"))
     assert (engine.precision, engine.precision_reason) == ("bf16", "the CPU has native bf16 (avx512_bf16)")
     assert OpenVinoEngine(path, precision="fp32").precision == "fp32"
     assert (engine.iters, engine.scales, engine.meta["ihn_name"]) == (6, 1, "ihn-1s")
@@ -254,7 +245,7 @@ def test_align_on_the_openvino_engine_never_imports_torch(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["ihn-1s", "ihn-mov-1s"])
-def test_each_shipped_graph_on_openvino_equals_its_weights(name, monkeypatch):
+def test_each_shipped_graph_on_openvino_equals_its_weights(name):
     """fp32: the torch model's corners within 0.01 px; bf16 (where native): within 0.1 px (the torch
     engine's own bf16 path moves them by ~0.03 px on these pairs)."""
     from test_engine import _val_pairs
@@ -270,9 +261,8 @@ def test_each_shipped_graph_on_openvino_equals_its_weights(name, monkeypatch):
     tolerances = {"fp32": (0.01, 0.01)}  # corners px, mask
     if NATIVE_BF16:
         tolerances["bf16"] = (0.1, 0.02)
-        monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["amx_bf16"])
     for prec, (tol, mask_tol) in tolerances.items():
-        engine = OpenVinoEngine(path, expected_sha256=onnx_entry["sha256"], precision=prec)
+        engine = OpenVinoEngine(path, expected_sha256=onnx_entry["sha256"], precision=prec, host=Host.probe())
         assert engine.precision == prec
         got = Aligner(engine, engine.config, name=name, pipeline=NETWORK).align_batch(pairs)
         for a, b in zip(got, expected):

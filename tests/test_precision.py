@@ -1,14 +1,19 @@
-"""``--precision auto``: bf16 only where the device computes it natively (detection mocked both ways)."""
+"""``--precision auto``: bf16 only where the device computes it natively, for CPUs handed in as a
+:class:`ihn_cli.host.Host` (no test depends on the CPU it runs on)."""
 
 import pytest
 
 from ihn_cli import precision as prec
+from ihn_cli.host import Host, read_cpu_flags
 
 AMX = "processor\t: 0\nflags\t\t: fpu sse2 avx512f avx512bw amx_bf16 amx_tile avx512_bf16\n"
 AVX512_ONLY = "processor\t: 0\nflags\t\t: fpu sse2 avx512f avx512bw avx512dq avx512vl\n"
-# The real reader (conftest pins the detection for the other tests; this module is imported first).
-read_flags = prec.cpu_bf16_flags
 ARM_BF16 = "processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n"
+
+
+def cpu(*flags):
+    """A host whose CPU has ``flags``."""
+    return Host(cpu_flags=frozenset(flags))
 
 
 def _cpuinfo(tmp_path, text):
@@ -18,22 +23,23 @@ def _cpuinfo(tmp_path, text):
 
 
 def test_cpu_flags_read_from_cpuinfo(tmp_path):
-    assert read_flags(_cpuinfo(tmp_path, AMX)) == ["amx_bf16", "avx512_bf16"]
-    assert read_flags(_cpuinfo(tmp_path, AVX512_ONLY)) == []
-    assert read_flags(_cpuinfo(tmp_path, ARM_BF16)) == ["bf16"]
-    assert read_flags(_cpuinfo(tmp_path, "processor\t: 0\n")) is None
-    assert read_flags(str(tmp_path / "missing")) is None
+    assert Host(cpu_flags=read_cpu_flags(_cpuinfo(tmp_path, AMX))).bf16_flags == ("amx_bf16", "avx512_bf16")
+    assert Host(cpu_flags=read_cpu_flags(_cpuinfo(tmp_path, AVX512_ONLY))).bf16_flags == ()
+    assert Host(cpu_flags=read_cpu_flags(_cpuinfo(tmp_path, ARM_BF16))).bf16_flags == ("bf16",)
+    assert read_cpu_flags(_cpuinfo(tmp_path, "processor\t: 0\n")) is None
+    assert read_cpu_flags(str(tmp_path / "missing")) is None
+    probed = Host.probe(_cpuinfo(tmp_path, AVX512_ONLY))
+    assert "avx512vl" in probed.cpu_flags and not probed.native_bf16
 
 
-@pytest.mark.parametrize("flags, expected", [(["amx_bf16"], "bf16"), (["avx512_bf16"], "bf16"), ([], "fp32"),
-                                             (None, "fp32")])
-def test_auto_on_cpu(monkeypatch, flags, expected):
-    monkeypatch.setattr(prec, "cpu_bf16_flags", lambda: flags)
-    choice = prec.choose("auto", "cpu")
+@pytest.mark.parametrize("host, expected", [(cpu("amx_bf16"), "bf16"), (cpu("avx512_bf16"), "bf16"),
+                                            (cpu("avx2", "fma"), "fp32"), (Host(cpu_flags=None), "fp32")])
+def test_auto_on_cpu(host, expected):
+    choice = prec.choose("auto", "cpu", host=host)
     assert choice.precision == expected
-    if flags:
-        assert flags[0] in choice.reason
-    elif flags is None:
+    if host.native_bf16:
+        assert host.bf16_flags[0] in choice.reason
+    elif host.cpu_flags is None:
         assert "cannot be read" in choice.reason
     else:
         assert "no native bf16" in choice.reason
@@ -45,23 +51,33 @@ def test_auto_on_cuda(monkeypatch, native, expected):
     assert prec.choose("auto", "cuda").precision == expected
 
 
-def test_explicit_precision_is_kept_and_onnx_is_fp32(monkeypatch):
-    monkeypatch.setattr(prec, "cpu_bf16_flags", lambda: [])
-    assert prec.choose("bf16", "cpu") == prec.Choice("bf16", "asked for")
-    assert prec.choose("fp32", "cpu") == prec.Choice("fp32", "asked for")
-    monkeypatch.setattr(prec, "cpu_bf16_flags", lambda: ["amx_bf16"])
-    assert prec.choose("auto", "cpu", engine="onnx").precision == "fp32"
+def test_explicit_precision_is_kept_and_onnx_is_fp32():
+    assert prec.choose("bf16", "cpu", host=cpu()) == prec.Choice("bf16", "asked for")
+    assert prec.choose("fp32", "cpu", host=cpu()) == prec.Choice("fp32", "asked for")
+    assert prec.choose("auto", "cpu", engine="onnx", host=cpu("amx_bf16")).precision == "fp32"
     with pytest.raises(ValueError):
         prec.choose("fp16", "cpu")
 
 
-@pytest.mark.parametrize("flags, expected", [(["amx_bf16"], "bf16"), ([], "fp32")])
-def test_aligner_resolves_auto(monkeypatch, flags, expected):
+@pytest.mark.parametrize("host, expected", [(cpu("amx_bf16"), "bf16"), (cpu("avx2"), "fp32")])
+def test_aligner_resolves_auto(host, expected):
     from ihn_cli.api import Aligner
     from ihn_cli.model import PRESETS, build_model
 
-    monkeypatch.setattr(prec, "cpu_bf16_flags", lambda: flags)
     config = {**PRESETS["ihn-1s"], "dim": 16, "n1": 16}
-    al = Aligner(build_model(config), config, device="cpu")
+    al = Aligner(build_model(config), config, device="cpu", host=host)
     assert al.precision == expected
-    assert al.precision_reason == prec.choose("auto", "cpu").reason
+    assert al.precision_reason == prec.choose("auto", "cpu", host=host).reason
+    # It runs on this CPU whatever it is told: where oneDNN cannot pack bf16 weights, plain convolutions.
+    import numpy as np
+
+    x = np.random.default_rng(0).random((1, 3, 128, 128), np.float32)
+    H, _ = al.engine.run(x, x, 1, 1)
+    assert H.shape == (1, 3, 3) and np.isfinite(H).all()
+
+
+def test_the_tests_see_a_cpu_without_native_bf16():
+    from ihn_cli import host
+
+    assert not host.detect().native_bf16  # conftest's pinned host
+    assert prec.choose("auto", "cpu").precision == "fp32"

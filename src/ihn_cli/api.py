@@ -144,10 +144,11 @@ class Aligner:
         info: the weights file's info (``ihn_cli.weights.load_weights``), kept as ``self.info``.
         pipeline: the steps around the network that :meth:`align` runs unless told otherwise
             (:data:`ihn_cli.pipeline.DEFAULT`, the same as ``ihn align``'s).
+        host: the machine's capabilities (:class:`ihn_cli.host.Host`; None: this machine's).
     """
 
     def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "auto",
-                 iters: int | None = None, info: dict | None = None, pipeline: Pipeline = DEFAULT):
+                 iters: int | None = None, info: dict | None = None, pipeline: Pipeline = DEFAULT, host=None):
         if precision not in PRECISIONS:
             raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32 or bf16")
         self.config = dict(config)
@@ -161,7 +162,7 @@ class Aligner:
             from .torch_engine import TorchEngine
 
             self.engine = (model if isinstance(model, TorchEngine)
-                           else TorchEngine(model, self.config, device=device, precision=precision))
+                           else TorchEngine(model, self.config, device=device, precision=precision, host=host))
         self.device, self.precision, self.precision_reason = (
             self.engine.device, self.engine.precision, self.engine.precision_reason)
         self.name = name

@@ -22,14 +22,15 @@ and at most) and one method::
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from . import host as hostinfo
 from .errors import InputError, ModelError
+from .host import Host
 
-__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "openvino_available", "gpu_present", "choose",
+__all__ = ["ENGINES", "OnnxEngine", "onnx_available", "openvino_available", "choose",
            "set_onnx_threads", "CPU_CHUNK", "ONNX_CHUNK"]
 
 ENGINES = ("auto", "onnx", "openvino", "torch")
@@ -51,29 +52,17 @@ def set_onnx_threads(threads: int | None) -> None:
 
 
 def onnx_available() -> bool:
-    """Whether onnxruntime can be imported (without importing it)."""
-    import importlib.util
-
-    return importlib.util.find_spec("onnxruntime") is not None
+    """Whether onnxruntime is installed (without importing it)."""
+    return hostinfo.detect().has("onnxruntime")
 
 
 def openvino_available() -> bool:
-    """Whether OpenVINO can be imported (without importing it)."""
-    import importlib.util
-
-    return importlib.util.find_spec("openvino") is not None
-
-
-def gpu_present() -> bool:
-    """Whether an NVIDIA GPU appears to be here, without importing torch (the driver's proc file
-    on Linux); ``CUDA_VISIBLE_DEVICES`` set empty or to ``-1`` hides it."""
-    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
-        return False
-    return Path("/proc/driver/nvidia/version").exists()
+    """Whether OpenVINO is installed (without importing it)."""
+    return hostinfo.detect().has("openvino")
 
 
 def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters_ok: bool = True,
-           many: bool = False) -> tuple[str, str]:
+           many: bool = False, host: Host | None = None) -> tuple[str, str]:
     """``(engine, reason)``: which engine runs, for ``engine`` ``auto``, ``onnx``, ``openvino`` or ``torch``.
 
     ``auto`` takes onnx where it can do what is asked: onnxruntime is installed, the model has an
@@ -84,6 +73,7 @@ def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters
     bf16 natively, a bf16 engine is faster per pair than onnxruntime in fp32 once loaded (its
     start-up is then shared by the pairs; docs/benchmarks.md): ``auto`` takes openvino there
     where OpenVINO is installed, else torch. A single pair starts faster on onnx.
+    ``host``: the machine's capabilities (None: :func:`ihn_cli.host.detect`).
 
     Raises:
         InputError: an unknown engine.
@@ -94,24 +84,25 @@ def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters
         raise InputError(f"unknown engine {engine!r}", hint="use " + ", ".join(ENGINES))
     if engine == "torch":
         return "torch", "asked for"
+    host = host or hostinfo.detect()
     dev = "auto" if device is None else str(device)
     graph_blockers = []  # what stops either graph engine
     if onnx_file is None:
         graph_blockers.append(("the model has no exported ONNX graph", "export one with `ihn export`"))
-    if dev.startswith("cuda") or (dev == "auto" and engine == "auto" and gpu_present()):
+    if dev.startswith("cuda") or (dev == "auto" and engine == "auto" and host.gpu):
         graph_blockers.append((f"the {'openvino' if engine == 'openvino' else 'onnx'} engine runs on the CPU",
                                "use --device cpu"))
     if not iters_ok:
         graph_blockers.append(("the ONNX graph runs the iterations it was exported with", "use --engine torch, "
                                "or export a graph with those iterations (ihn export --iters K)"))
     if engine == "openvino":
-        blockers = ([("OpenVINO is not installed", "pip install 'ihn-cli[openvino]'")] if not openvino_available()
+        blockers = ([("OpenVINO is not installed", "pip install 'ihn-cli[openvino]'")] if not host.has("openvino")
                     else []) + graph_blockers
         if blockers:
             why, hint = blockers[0]
             raise ModelError(f"--engine openvino: {why}", hint=hint)
         return "openvino", "asked for"
-    blockers = [("onnxruntime is not installed", "pip install onnxruntime")] if not onnx_available() else []
+    blockers = [("onnxruntime is not installed", "pip install onnxruntime")] if not host.has("onnxruntime") else []
     blockers += graph_blockers
     if precision == "bf16":
         blockers.append(("the onnx engine computes in fp32", "use --precision auto or fp32"))
@@ -122,10 +113,8 @@ def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters
         return "onnx", "asked for"
     many_bf16 = False
     if many and precision == "auto" and not dev.startswith("cuda"):
-        from .precision import choose as choose_precision
-
-        many_bf16 = choose_precision("auto", "cpu").precision == "bf16"
-    if many_bf16 and not graph_blockers and openvino_available():
+        many_bf16 = host.native_bf16
+    if many_bf16 and not graph_blockers and host.has("openvino"):
         return "openvino", "many pairs on a CPU with native bf16: OpenVINO in bf16 is the fastest per pair"
     if blockers:
         return "torch", blockers[0][0]

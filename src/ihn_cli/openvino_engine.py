@@ -209,6 +209,7 @@ class OpenVinoEngine:
             ``bf16`` (fp32 where the CPU has no native bf16: OpenVINO does not emulate it).
         threads: inference threads (None: those of :func:`ihn_cli.engine.set_onnx_threads`, else
             OpenVINO's default, one per core).
+        host: the machine's capabilities (:class:`ihn_cli.host.Host`; None: :func:`ihn_cli.host.detect`).
     Raises:
         ModelError: OpenVINO is missing, or the file cannot be read or is not an ihn-cli export.
         WeightsError: the file's sha256 is not the expected one.
@@ -218,7 +219,7 @@ class OpenVinoEngine:
     device = "cpu"
 
     def __init__(self, path, *, expected_sha256: str | None = None, precision: str = "auto",
-                 threads: int | None = None):
+                 threads: int | None = None, host=None):
         try:
             import openvino as ov
         except ImportError:
@@ -233,8 +234,11 @@ class OpenVinoEngine:
             if digest != expected_sha256:
                 raise WeightsError(f"'{self.path}' does not match the registry's sha256",
                                    hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
-        choice = prec.choose(precision, "cpu")
-        if choice.precision == "bf16" and not prec.cpu_bf16_flags():
+        from . import host as hostinfo
+
+        host = host or hostinfo.detect()
+        choice = prec.choose(precision, "cpu", host=host)
+        if choice.precision == "bf16" and not host.native_bf16:
             choice = prec.Choice("fp32", "the CPU has no native bf16, which OpenVINO needs for bf16")
         self.precision, self.precision_reason = choice.precision, choice.reason
         self.threads = threads if threads is not None else eng._onnx_threads

@@ -4,9 +4,9 @@ bf16 where the hardware has no bf16 arithmetic is emulated and slower than fp32 
 AVX-512 CPU without AVX512-BF16), so ``auto`` asks the hardware:
 
 * CUDA: bf16 when the GPU computes it (compute capability 8.0, Ampere, or later).
-* CPU: bf16 when the CPU has AMX-BF16 or AVX512-BF16, read from the ``flags`` line of
-  ``/proc/cpuinfo`` (Linux). Where the flags cannot be read (macOS, Windows), fp32: the portable
-  choice, never slow.
+* CPU: bf16 when the CPU has AMX-BF16 or AVX512-BF16 (ARM: bf16), as the :class:`ihn_cli.host.Host`
+  says (read from ``/proc/cpuinfo`` on Linux). Where the flags cannot be read (macOS, Windows),
+  fp32: the portable choice, never slow.
 
 This module does not import torch (the onnx engine's path stays without it); the CUDA check
 imports it only when asked about a CUDA device.
@@ -16,12 +16,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PRECISIONS", "Choice", "choose", "cpu_bf16_flags", "cuda_bf16_native"]
+from . import host as hostinfo
+from .host import Host
+
+__all__ = ["PRECISIONS", "Choice", "choose", "cuda_bf16_native"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
-
-# CPU flags (as /proc/cpuinfo spells them) that mean native bf16 arithmetic.
-BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
 @dataclass(frozen=True)
@@ -30,20 +30,6 @@ class Choice:
 
     precision: str
     reason: str
-
-
-def cpu_bf16_flags(cpuinfo: str = "/proc/cpuinfo") -> list[str] | None:
-    """The native-bf16 flags this CPU reports (a subset of ``BF16_FLAGS``, possibly empty), or None
-    where there is no readable flags line (not Linux)."""
-    try:
-        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
-            for line in f:
-                if line.startswith("flags") or line.startswith("Features"):  # x86 / ARM
-                    flags = set(line.partition(":")[2].split())
-                    return [f for f in BF16_FLAGS if f in flags] + (["bf16"] if "bf16" in flags else [])
-    except OSError:
-        return None
-    return None
 
 
 def cuda_bf16_native(device_index: int | None = None) -> bool:
@@ -56,8 +42,10 @@ def cuda_bf16_native(device_index: int | None = None) -> bool:
     return major >= 8
 
 
-def choose(requested: str, device_type: str, *, engine: str = "torch", device_index: int | None = None) -> Choice:
-    """Resolve ``requested`` (``auto``, ``fp32`` or ``bf16``) for a ``cpu`` or ``cuda`` device.
+def choose(requested: str, device_type: str, *, host: Host | None = None, engine: str = "torch",
+           device_index: int | None = None) -> Choice:
+    """Resolve ``requested`` (``auto``, ``fp32`` or ``bf16``) for a ``cpu`` or ``cuda`` device of
+    ``host`` (None: :func:`ihn_cli.host.detect`).
 
     ``fp32`` and ``bf16`` are kept as asked (bf16 without native support is emulated: slow, but
     the user's choice). ``auto`` gives bf16 only where the device computes it natively; the onnx
@@ -75,9 +63,13 @@ def choose(requested: str, device_type: str, *, engine: str = "torch", device_in
         if cuda_bf16_native(device_index):
             return Choice("bf16", "the GPU computes bf16 natively")
         return Choice("fp32", "the GPU has no native bf16 (compute capability < 8.0)")
-    flags = cpu_bf16_flags()
-    if flags is None:
+    return cpu_choice(host or hostinfo.detect())
+
+
+def cpu_choice(host: Host) -> Choice:
+    """``auto`` on ``host``'s CPU: bf16 where it computes bf16 natively, else fp32, with the reason."""
+    if host.cpu_flags is None:
         return Choice("fp32", "the CPU's flags cannot be read here; fp32 is never emulated")
-    if flags:
-        return Choice("bf16", "the CPU has native bf16 (" + ", ".join(flags) + ")")
+    if host.native_bf16:
+        return Choice("bf16", "the CPU has native bf16 (" + ", ".join(host.bf16_flags) + ")")
     return Choice("fp32", "the CPU has no native bf16 (no amx_bf16 or avx512_bf16 flag)")

@@ -8,9 +8,11 @@ import logging
 import numpy as np
 import torch
 
+from . import host as hostinfo
 from . import precision as prec
 from .engine import CPU_CHUNK
 from .errors import ModelError
+from .host import Host
 from .model.packed import pack_convolutions
 
 __all__ = ["TorchEngine", "resolve_device"]
@@ -33,13 +35,11 @@ def resolve_device(device) -> torch.device:
     return dev
 
 
-def _bf16_supported(dev: torch.device) -> bool:
+def _bf16_native(dev: torch.device, host: Host) -> bool:
+    """Whether ``dev`` computes bf16 natively: the GPU by torch's word, the CPU by ``host``'s flags."""
     if dev.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    try:  # private, but the only direct probe; without it assume the CPU can do it
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except Exception:
-        return True
+    return host.native_bf16
 
 
 class TorchEngine:
@@ -50,16 +50,18 @@ class TorchEngine:
         config: its ``build_model`` config (``iters``, ``scales``).
         device: ``auto``, ``cpu``, ``cuda`` or a torch device.
         precision: ``auto``, ``fp32`` or ``bf16`` (see :mod:`ihn_cli.precision`; bf16 falls back to
-            fp32 with a logged warning where the device cannot do bf16 at all).
+            fp32 with a logged warning where the device has no native bf16).
+        host: the machine's capabilities (None: :func:`ihn_cli.host.detect`).
     """
 
     name = "torch"
 
-    def __init__(self, model, config: dict, *, device="auto", precision: str = "auto"):
+    def __init__(self, model, config: dict, *, device="auto", precision: str = "auto", host: Host | None = None):
+        host = host or hostinfo.detect()
         self.torch_device = resolve_device(device)
         self.device = self.torch_device.type
-        choice = prec.choose(precision, self.device, device_index=self.torch_device.index)
-        if choice.precision == "bf16" and not _bf16_supported(self.torch_device):
+        choice = prec.choose(precision, self.device, host=host, device_index=self.torch_device.index)
+        if choice.precision == "bf16" and not _bf16_native(self.torch_device, host):
             log.warning("bf16 is not supported on this %s; using fp32", self.device)
             choice = prec.Choice("fp32", f"bf16 is not supported on this {self.device}")
         self.precision, self.precision_reason = choice.precision, choice.reason
