@@ -18,6 +18,7 @@ its own to the model's ``S x S`` frame (S = 128), its answer re-expressed with
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -35,6 +36,7 @@ __all__ = ["AlignResult", "Aligner", "Image", "Pipeline", "INITS", "REFINES", "C
 
 
 PRECISIONS = prec.PRECISIONS
+log = logging.getLogger("ihn_cli")
 
 
 def _check_iters(iters) -> int:
@@ -68,7 +70,10 @@ class Aligner:
     def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "auto",
                  iters: int | None = None, info: dict | None = None, pipeline: Pipeline = DEFAULT, host=None):
         if precision not in PRECISIONS:
-            raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32 or bf16")
+            raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32, bf16 or int8")
+        if precision == "int8" and getattr(model, "precision", None) != "int8":
+            log.warning("int8 is not used (%s is not an int8 graph); using fp32", name)
+            precision = "fp32"
         self.config = dict(config)
         if isinstance(model, eng.OnnxEngine):
             if precision == "bf16":
@@ -114,10 +119,12 @@ class Aligner:
         Raises ModelError for an unknown or untrained name (or an engine that cannot run), WeightsError
         for a bad file.
         """
+        from .quantize import choose_graph
         from .weights import resolve, resolve_onnx
 
         _, entry = resolve(name)
-        graph = resolve_onnx(name)
+        precision, int8_graph = choose_graph(name, precision, engine=engine, device=device)
+        graph = int8_graph or resolve_onnx(name)
         iters_ok = iters is None or (graph is not None and int(iters) == int(graph[1].get("iters", -1)))
         chosen, why = eng.choose(engine, device=device, precision=precision,
                                  onnx_file=None if graph is None else graph[0], iters_ok=iters_ok, many=many)

@@ -185,6 +185,8 @@ class OnnxEngine:
         self.meta = checked_metadata(self.ort.get_modelmeta().custom_metadata_map, self.path)
         self.config = self.meta["ihn_config"]
         self.iters, self.scales = self.meta["ihn_iters"], self.meta["ihn_scales"]
+        if self.meta.get("ihn_precision") == "int8":  # its convolutions in int8 (ihn_cli.quantize)
+            self.precision, self.precision_reason = "int8", "an int8 graph (ihn export --precision int8)"
         self.outputs = [o.name for o in self.ort.get_outputs()]
 
     def run(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):

@@ -21,7 +21,7 @@ from .host import Host
 
 __all__ = ["PRECISIONS", "Choice", "choose", "cuda_bf16_native"]
 
-PRECISIONS = ("auto", "fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16", "int8")  # int8: the onnx engine's int8 graphs (ihn_cli.quantize)
 
 
 @dataclass(frozen=True)

@@ -96,11 +96,12 @@ def device_option(f):
 def precision_option(f):
     return click.option(
         "--precision",
-        type=click.Choice(["auto", "fp32", "bf16"]),
+        type=click.Choice(["auto", "fp32", "bf16", "int8"]),
         default="auto",
         show_default=True,
         help="Numeric precision of the network: auto = bf16 where the device computes it natively "
-        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32.",
+        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32; int8 = the model's int8 graph "
+        "on the onnx engine where the CPU runs it faster (auto takes it where its accuracy was measured to hold).",
     )(f)
 
 

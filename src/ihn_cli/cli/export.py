@@ -14,7 +14,13 @@ __all__ = ["export"]
 @model_options
 @click.option("-o", "--output", required=True, metavar="FILE", help="The .onnx file to write (atomically).")
 @iters_option
-def export(model_name, model, weights, output, iters):
+@click.option("--precision", type=click.Choice(["fp32", "int8"]), default="fp32", show_default=True,
+              help="int8: the convolutions quantized, calibrated on pairs made from --calibration's photos.")
+@click.option("--calibration", metavar="DIR", default=None, type=click.Path(file_okay=False),
+              help="With --precision int8: a folder of training photos (never the ones you evaluate on).")
+@click.option("--calibration-pairs", type=click.IntRange(1, 100_000), default=None, metavar="N",
+              help="With --precision int8: how many calibration pairs [default: 200].")
+def export(model_name, model, weights, output, iters, precision, calibration, calibration_pairs):
     """Export a model (MODEL, --model NAME or --weights FILE) as one ONNX graph.
 
     The graph holds the whole network: encoder, correlation volume, every iteration and the
@@ -23,10 +29,13 @@ def export(model_name, model, weights, output, iters):
     (B, 1, h, w). Opset 18. The file's metadata records the config, the iterations, the sha256 of
     the weights it came from and ihn-cli's version; stdout gets them as one JSON object.
     Needs the export extra (pip install 'ihn-cli[export]'); takes a minute or more.
+    With --precision int8 the graph's convolutions are then quantized to int8 (docs/int8.md):
+    faster on CPUs with AVX2, VNNI or AMX; a few minutes more for the calibration.
 
     \b
       ihn export ihn-2s -o ihn-2s.onnx
       ihn export --weights runs/ihn-1s/ihn-1s.pt --iters 8 -o mine.onnx
+      ihn export ihn-1s --precision int8 --calibration photos/train -o ihn-1s-int8.onnx
     """
     from ..export import export_onnx
     from ..atomic import check_writable
@@ -36,6 +45,10 @@ def export(model_name, model, weights, output, iters):
         raise click.UsageError("give the model once: MODEL, --model NAME or --weights FILE")
     if not output.endswith(".onnx"):
         raise click.UsageError(f"-o {output!r}: the output must end in .onnx")
+    if (precision == "int8") != (calibration is not None):
+        raise click.UsageError("--precision int8 needs --calibration DIR, and --calibration needs --precision int8")
+    if calibration_pairs is not None and calibration is None:
+        raise click.UsageError("--calibration-pairs needs --calibration DIR")
     check_writable(output)  # before the minute of work
     name = model_name or model
     if weights is not None:
@@ -44,6 +57,16 @@ def export(model_name, model, weights, output, iters):
         from ._options import DEFAULT_MODEL
 
         net, info = load_named(name or DEFAULT_MODEL)
-    meta = export_onnx(net, info["config"], output, name=info.get("name") or name, iters=iters,
-                       source_sha256=info["sha256"])
+    kw = dict(name=info.get("name") or name, iters=iters, source_sha256=info["sha256"])
+    if precision == "int8":
+        import tempfile
+
+        from ..quantize import quantize_graph
+
+        with tempfile.TemporaryDirectory(prefix="ihn-export-") as tmp:
+            fp32 = f"{tmp}/fp32.onnx"
+            export_onnx(net, info["config"], fp32, **kw)
+            meta = quantize_graph(fp32, output, calibration, pairs=calibration_pairs)
+    else:
+        meta = export_onnx(net, info["config"], output, **kw)
     echo_json({"output": output, "sha256": sha256_file(output), **meta})
