@@ -128,8 +128,8 @@ def test_the_records_say_the_engine(tmp_path):
     r = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt"), "--engine", "onnx"])
     assert (r.exit_code, r.stdout) == (6, "") and "--engine onnx needs an ONNX graph" in r.stderr
     _shipped("ihn-1s")
-    rec = json.loads(ihn(["align", a, b, "--engine", "onnx", "--format", "json"]).stdout)
-    assert (rec["engine"], rec["precision"]) == ("onnx", "fp32")
+    rec = json.loads(ihn(["align", a, b, "--engine", "onnx", "--precision", "fp32", "--format", "json"]).stdout)
+    assert (rec["engine"], rec["precision"]) == ("onnx", "fp32")  # auto may take the int8 graph (test_quantize)
     r = ihn(["align", a, b, "--engine", "onnx", "--precision", "bf16"])
     assert r.exit_code == 6 and "computes in fp32" in r.stderr
     r = ihn(["align", a, b, "--engine", "onnx", "--iters", "3"])

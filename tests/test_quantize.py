@@ -26,24 +26,27 @@ def test_a_quantized_tiny_graph_runs_close_to_fp32(tmp_path):
     import torch
 
     from ihn_cli.engine import OnnxEngine
-    from ihn_cli.export import export_onnx
     from ihn_cli.model import build_model
-    from ihn_cli.quantize import image_convs, quantize_graph
+    from ihn_cli.quantize import image_convs
+    from ihn_cli.torch_engine import TorchEngine
+    from ihn_cli.weights import save_weights
 
     config = tiny_config("ihn-1s")
     torch.manual_seed(0)
     model = build_model(config).eval()
     torch.nn.init.normal_(model.est1.gma.head.weight, std=0.05)  # iterations that move the corners
-    fp32 = tmp_path / "fp32.onnx"
-    export_onnx(model, config, fp32, name="tiny-1s", iters=2)
+    save_weights(tmp_path / "w.pt", model, config, "tiny-1s")
     photos = tmp_path / "photos"
     photos.mkdir()
     for k in range(3):
         cv2.imwrite(str(photos / f"{k}.png"), textured(k, 320, 240))
     out = tmp_path / "int8.onnx"
-    meta = quantize_graph(fp32, out, photos, pairs=6)
+    r = ihn(["export", "--weights", str(tmp_path / "w.pt"), "--iters", "2", "--precision", "int8",
+             "--calibration", str(photos), "--calibration-pairs", "6", "-o", str(out)])
+    assert r.exit_code == 0, r.stderr
+    meta = json.loads(r.stdout)
     assert meta["ihn_precision"] == "int8" and json.loads(meta["ihn_int8_recipe"])["pairs"] == 6
-    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*.tmp"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["int8.onnx", "photos", "w.pt"]  # no temporary left
 
     graph = onnx.load(str(out))
     ops = [n.op_type for n in graph.graph.node]
@@ -52,8 +55,8 @@ def test_a_quantized_tiny_graph_runs_close_to_fp32(tmp_path):
     stem = [n for n in graph.graph.node if n.name in image_convs(graph)]
     assert stem and all(n.input[0] not in dequantized for n in stem)  # the image convolution stays fp32
 
-    a, b = OnnxEngine(fp32), OnnxEngine(out)
-    assert (a.precision, b.precision) == ("fp32", "int8")
+    a, b = TorchEngine(model, config, device="cpu", precision="fp32"), OnnxEngine(out)
+    assert b.precision == "int8"
     rng = np.random.default_rng(1)
     img = cv2.GaussianBlur(rng.random((64, 70, 3), dtype=np.float32), (0, 0), 2.0).transpose(2, 0, 1)
     src, tgt = img[None, :, :, :64], img[None, :, :, 4:68]

@@ -123,7 +123,7 @@ class Aligner:
         from .weights import resolve, resolve_onnx
 
         _, entry = resolve(name)
-        precision, int8_graph = choose_graph(name, precision, engine=engine, device=device)
+        asked, (precision, int8_graph) = precision, choose_graph(name, precision, engine=engine, device=device)
         graph = int8_graph or resolve_onnx(name)
         iters_ok = iters is None or (graph is not None and int(iters) == int(graph[1].get("iters", -1)))
         chosen, why = eng.choose(engine, device=device, precision=precision,
@@ -148,6 +148,9 @@ class Aligner:
         aligner = cls(model, info["config"], name=name, device=device, precision=precision, iters=iters, info=info,
                       pipeline=pipeline)
         aligner.engine_reason = why
+        if int8_graph is not None:
+            aligner.precision_reason = ("asked for" if asked == "int8" else
+                                        "auto: the CPU runs the int8 graph faster and its accuracy holds")
         return aligner
 
     @classmethod

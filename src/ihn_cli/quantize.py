@@ -28,6 +28,8 @@ Needs onnxruntime and onnx (the ``export`` extra) to quantize; running an int8 g
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import logging
 import os
@@ -93,6 +95,23 @@ def calibration_reader(folder, n_pairs: int, seed: int, size: int = 128, rho: fl
     return chunk
 
 
+@contextlib.contextmanager
+def _quiet_onnxruntime():
+    """onnxruntime's quantization prints to stdout (which holds a command's JSON) and logs advice on the
+    root logger: both silenced while it runs."""
+
+    def advice(record):
+        return "onnxruntime" not in record.pathname
+
+    root = logging.getLogger()
+    root.addFilter(advice)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        root.removeFilter(advice)
+
+
 def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None = None,
                    seed: int | None = None, progress=None) -> dict:
     """Write the int8 graph of the fp32 graph ``fp32_path`` to ``out_path`` (atomically), by :data:`RECIPE`.
@@ -130,7 +149,7 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
         def get_next(self):
             return next(self.feeds, None)
 
-    with tempfile.TemporaryDirectory(prefix="ihn-int8-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="ihn-int8-") as tmp, _quiet_onnxruntime():
         calibrator = create_calibrator(Path(fp32_path), recipe["ops"], augmented_model_path=os.path.join(tmp, "a.onnx"),
                                        calibrate_method=CalibrationMethod.Percentile,
                                        extra_options={"percentile": recipe["percentile"], "num_bins": 2048})
