@@ -132,7 +132,8 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
     from .export import checked_metadata
     from .weights import sha256_file
 
-    recipe = dict(RECIPE, pairs=int(pairs or RECIPE["pairs"]), seed=int(RECIPE["seed"] if seed is None else seed))
+    recipe = dict(RECIPE, pairs=int(RECIPE["pairs"] if pairs is None else pairs),
+                  seed=int(RECIPE["seed"] if seed is None else seed))
     if recipe["pairs"] < 1:
         raise InputError("the calibration needs at least one pair")
     fp32 = onnx.load(str(fp32_path))
