@@ -39,6 +39,43 @@ def test_bare_list_defaults_to_the_source_size(here):
     _same("w.png", _expected(HOM, (W, H)))
 
 
+@pytest.mark.parametrize("name", ["H.xml", "H.yml", "H.json"])
+def test_opencv_filestorage_matrix(here, name):
+    # What `ihn compare --gt` reads, `ihn warp --matrix` reads: a matrix written by cv2.FileStorage
+    # (next to another node, at another scale: the warp does not depend on it).
+    fs = cv2.FileStorage(str(here / name), cv2.FILE_STORAGE_WRITE)
+    fs.write("note", "written by OpenCV")
+    fs.write("H", HOM * 3.0)
+    fs.release()
+    r = ihn(["warp", "a.png", "--matrix", name, "-o", "w.png"])
+    assert r.exit_code == 0, r.stderr
+    _same("w.png", _expected(HOM, (W, H)))  # no sizes in the file: SRC's size
+    r = ihn(["warp", "a.png", "--matrix", "-", "-o", "w2.png", "--size", "40x30"],
+            input=(here / name).read_text())  # on stdin: the format from the content
+    assert r.exit_code == 0, r.stderr
+    _same("w2.png", _expected(HOM, (40, 30)))
+
+
+def test_plain_text_matrix_oxford_and_hpatches(here):
+    (here / "H1to2p").write_text("\n".join("  ".join(f"{v:.10e}" for v in row) for row in HOM) + "\n")
+    (here / "H_1_2").write_text("# HPatches\n" + " ".join(repr(float(v)) for v in HOM.ravel()) + "\n")
+    for path in ("H1to2p", "H_1_2"):
+        r = ihn(["warp", "a.png", "--matrix", path, "-o", "w.png", "--like", "b.png"])
+        assert r.exit_code == 0, r.stderr
+        _same("w.png", _expected(HOM, (W, H)))
+    (here / "short.txt").write_text("1 0 0 0 1 0 0 0")
+    r = ihn(["warp", "a.png", "--matrix", "short.txt", "-o", "w.png"])
+    assert (r.exit_code, r.stderr) == (5, "Error: matrix 'short.txt' must hold 9 numbers (a 3x3 matrix), "
+                                          "found 8 values\n")
+    fs = cv2.FileStorage(str(here / "two.xml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("A", np.eye(3))
+    fs.write("B", HOM)
+    fs.release()
+    r = ihn(["warp", "a.png", "--matrix", "two.xml", "-o", "bad.png"])
+    assert r.exit_code == 5 and "several 3x3 matrices (A, B); name the homography 'H'" in r.stderr
+    assert not (here / "bad.png").exists()
+
+
 def test_align_json_sizes_and_overrides(here):
     rec = {"homography": HOM.tolist(), "source_size": [W, H], "target_size": [40, 30]}
     (here / "r.json").write_text(json.dumps(rec, indent=2))

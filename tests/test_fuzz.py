@@ -248,5 +248,5 @@ def test_found_by_fuzzing_an_xml_file_without_nodes(tmp_path):
 
     path = tmp_path / "H.xml"
     path.write_bytes(b"\r")
-    with pytest.raises(MatrixError, match="has no 3x3 matrix|not a valid OpenCV FileStorage"):
+    with pytest.raises(MatrixError, match="is empty|has no 3x3 matrix|not a valid OpenCV FileStorage"):
         read_homography(path)

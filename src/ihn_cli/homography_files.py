@@ -1,7 +1,19 @@
-"""Homography files: ground truth for ``ihn compare --gt`` (OpenCV FileStorage XML/YAML, JSON,
-plain text) and the matrix ``ihn warp`` reads (``ihn align``'s JSON or NDJSON, a bare 3x3 list).
+"""Homography files: one reader for the matrix ``ihn warp --matrix`` takes and the ground truth
+``ihn compare --gt`` reads.
 
-Both take a matrix as ``tgt_H_src`` in the images' own pixels, as is (see :mod:`ihn_cli.geometry`).
+Formats (chosen by the file's extension, else by its content):
+
+* OpenCV FileStorage XML / YAML / JSON (``.xml``, ``.yml``, ``.yaml``; a JSON object whose nodes
+  are ``opencv-matrix`` maps), as ``cv2.FileStorage`` writes it: the one 3x3 matrix node in it
+  (an ``opencv-matrix`` or a list of 9 numbers); with several, the one named ``homography``,
+  ``H``, ``tgt_H_src``, ``H1to2``, ...
+* ``ihn align``'s JSON (its ``homography``, and ``source_size`` / ``target_size``), its NDJSON
+  (``--batch`` / ``--sequence``: the first line), or a bare 3x3 JSON list.
+* Plain text (anything else, e.g. Oxford's ``H1to2p`` or HPatches' ``H_1_2``): 9
+  whitespace-separated numbers, row-major; ``#`` starts a comment.
+
+Every format gives the matrix as ``tgt_H_src`` in the images' own pixels, as is (see
+:mod:`ihn_cli.geometry`).
 """
 
 from __future__ import annotations
@@ -20,58 +32,73 @@ __all__ = ["read_homography", "parse_matrix", "json_homography"]
 
 # Node names tried first when an OpenCV FileStorage file holds several 3x3 matrices.
 _GT_NODE_NAMES = ("homography", "h", "tgt_h_src", "h1to2", "h12", "h_1_2")
+_FILESTORAGE_EXTS = (".xml", ".yml", ".yaml")
+_JSON_EXTS = (".json", ".ndjson", ".jsonl")
 
 
 def read_homography(path) -> np.ndarray:
-    """Read a ground-truth homography file.
-
-    Formats (chosen by extension, else by content):
-
-    * OpenCV FileStorage XML / YAML (``.xml``, ``.yml``, ``.yaml``): the one 3x3 matrix node in
-      it (an ``opencv-matrix`` or a list of 9 numbers); with several, the one named
-      ``homography``, ``H``, ``tgt_H_src``, ``H1to2``, ...
-    * JSON (``.json``): ``ihn align``'s object (its ``homography`` field) or a bare 3x3 list.
-    * Plain text (anything else, e.g. Oxford's ``H1to2p``): 9 whitespace-separated numbers,
-      row-major; ``#`` starts a comment.
-
-    The matrix is taken as ``tgt_H_src`` in the images' own pixels, as is.
+    """Read a ground-truth homography file (any format of this module).
 
     Returns:
         ``(3, 3)`` float64, normalised to ``H[2, 2] = 1`` when that entry is not 0.
     Raises:
         InputError: the file is missing or unreadable. MatrixError: it holds no usable matrix.
     """
-    from .render import check_homography
-
     p = Path(path)
-    text = read_text(p, "ground-truth file")
-    ext = p.suffix.lower()
-    head = text.lstrip()[:16]
-    if ext in (".xml", ".yml", ".yaml") or head.startswith(("<?xml", "%YAML", "<opencv_storage")):
-        H = _read_filestorage(text, p)
-    elif ext == ".json" or head.startswith(("{", "[")):
-        H = _read_json(text, p)
-    else:
-        H = _read_plain(text, p)
-    try:
-        H = check_homography(H)
-    except MatrixError as e:
-        raise MatrixError(f"ground truth '{p}': {e.message}") from None
+    H, _ = parse_matrix(read_text(p, "ground-truth file"), str(p), suffix=p.suffix, what="ground truth")
     return geo.normalize(H) if H[2, 2] != 0 else H
 
 
-def _read_filestorage(text: str, p: Path) -> np.ndarray:
+def parse_matrix(text: str, name: str = "<stdin>", *, suffix: str = "", what: str = "matrix") -> tuple[np.ndarray, dict]:
+    """Parse a homography from a file's text, in any format of this module.
+
+    Args:
+        text: the file's contents.
+        name: how to name the file in messages (its path, or '<stdin>').
+        suffix: the file's extension (``".xml"``, ...), which picks the format; ``""`` = by content.
+        what: what the file is, for messages (``"matrix"``, ``"ground truth"``).
+    Returns:
+        ``(H, sizes)``: ``H`` a ``(3, 3)`` float64 array (finite, not singular, as written: not
+        normalised), and ``sizes`` ``{"source_size": (w, h), "target_size": (w, h)}`` with the
+        entries the file had (only ``ihn align``'s JSON has them).
+    Raises:
+        MatrixError: empty, unparsable, no homography in it, not 3x3 numbers, non-finite, or singular.
+    """
+    from .render import check_homography
+
+    where = f"{what} '{name}'"
+    text = text.strip()
+    if not text:
+        raise MatrixError(f"{where} is empty")
+    ext = suffix.lower()
+    head = text[:16]
+    sizes = {}
+    if ext in _FILESTORAGE_EXTS or head.startswith(("<?xml", "%YAML", "<opencv_storage")):
+        H = _read_filestorage(text, where)
+    elif ext in _JSON_EXTS or head.startswith(("{", "[")):
+        H, sizes = _read_json(text, where)
+    else:
+        H = _read_plain(text, where)
+    try:
+        return check_homography(H), sizes
+    except OverflowError:  # an integer too large for a float
+        raise MatrixError(f"{where}: homography has non-finite entries") from None
+    except MatrixError as e:
+        raise MatrixError(f"{where}: {e.message}") from None
+
+
+def _read_filestorage(text: str, where: str) -> np.ndarray:
     from .imageio import _quiet_cv2
 
-    where = f"ground truth '{p}'"
+    invalid = f"{where} is not a valid OpenCV FileStorage XML/YAML/JSON file"
     with _quiet_cv2():
         try:
             fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
         except Exception:  # cv2.error, or SystemError wrapping it for a parse failure
-            raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file") from None
+            raise MatrixError(invalid) from None
     try:
         if not fs.isOpened():
-            raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file")
+            raise MatrixError(invalid)
         found = {}
         try:
             root = fs.root()
@@ -80,7 +107,7 @@ def _read_filestorage(text: str, p: Path) -> np.ndarray:
                 if m is not None and m.shape == (3, 3):
                     found[key] = m
         except cv2.error:
-            raise MatrixError(f"{where} is not a valid OpenCV FileStorage XML/YAML file") from None
+            raise MatrixError(invalid) from None
     finally:
         fs.release()
     if not found:
@@ -109,15 +136,23 @@ def _node_matrix(node) -> np.ndarray | None:
     return None
 
 
-def _read_json(text: str, p: Path) -> np.ndarray:
-    where = f"ground truth '{p}'"
+def _read_json(text: str, where: str) -> tuple[list, dict]:
+    """A JSON file: whole, else its first line (NDJSON); an OpenCV FileStorage JSON object goes there."""
     try:
-        obj = json.loads(text)
-    except ValueError as e:
-        raise MatrixError(f"{where} is not valid JSON: {e}") from None
-    except RecursionError:
+        try:
+            obj = json.loads(text)
+        except ValueError:
+            try:
+                obj = json.loads(text.splitlines()[0])
+            except ValueError as e:
+                raise MatrixError(f"{where} is not JSON: {e}") from None
+    except RecursionError:  # e.g. [[[[...]]]] 100000 deep
         raise MatrixError(f"{where} is not a 3x3 matrix: its JSON is nested too deeply") from None
-    return json_homography(obj, where)[0]
+    if isinstance(obj, dict) and "homography" not in obj and any(
+        isinstance(v, dict) and v.get("type_id") == "opencv-matrix" for v in obj.values()
+    ):
+        return _read_filestorage(text, where), {}
+    return json_homography(obj, where)
 
 
 def json_homography(obj, where: str) -> tuple[list, dict]:
@@ -151,45 +186,6 @@ def json_homography(obj, where: str) -> tuple[list, dict]:
     return obj, sizes
 
 
-def parse_matrix(text: str, name: str = "<stdin>") -> tuple[np.ndarray, dict]:
-    """Parse a homography from ``ihn align``'s JSON (or NDJSON: its first line) or a bare 3x3 list.
-
-    Args:
-        text: the file's contents.
-        name: how to name the matrix in messages (its path, or '<stdin>').
-    Returns:
-        ``(H, sizes)``: ``H`` a ``(3, 3)`` float64 array (finite, not singular), and ``sizes``
-        ``{"source_size": (w, h), "target_size": (w, h)}`` with the entries the JSON had.
-    Raises:
-        MatrixError: not JSON, no "homography", not 3x3 numbers, non-finite, or singular.
-    """
-    from .render import check_homography
-
-    where = f"matrix '{name}'"
-    text = text.strip()
-    if not text:
-        raise MatrixError(f"{where} is empty")
-    try:
-        try:
-            obj = json.loads(text)
-        except ValueError:
-            # NDJSON (ihn align --batch): use its first line.
-            first = text.splitlines()[0]
-            try:
-                obj = json.loads(first)
-            except ValueError as e:
-                raise MatrixError(f"{where} is not JSON: {e}") from None
-    except RecursionError:  # e.g. [[[[...]]]] 100000 deep
-        raise MatrixError(f"{where} is not a 3x3 matrix: its JSON is nested too deeply") from None
-    rows, sizes = json_homography(obj, where)
-    try:
-        return check_homography(rows), sizes
-    except OverflowError:  # an integer too large for a float
-        raise MatrixError(f"{where}: homography has non-finite entries") from None
-    except MatrixError as e:
-        raise MatrixError(f"{where}: {e.message}") from None
-
-
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -204,11 +200,11 @@ def _size(value, where: str):
     raise MatrixError(f"{where} must be [width, height] in pixels")
 
 
-def _read_plain(text: str, p: Path) -> np.ndarray:
+def _read_plain(text: str, where: str) -> np.ndarray:
     tokens = [t for line in text.splitlines() for t in line.split("#", 1)[0].split()]
     if len(tokens) != 9:
-        raise MatrixError(f"ground truth '{p}' must hold 9 numbers (a 3x3 matrix), found {len(tokens)} values")
+        raise MatrixError(f"{where} must hold 9 numbers (a 3x3 matrix), found {len(tokens)} values")
     try:
         return np.array([float(t) for t in tokens], np.float64).reshape(3, 3)
     except ValueError:
-        raise MatrixError(f"ground truth '{p}' holds something that is not a number") from None
+        raise MatrixError(f"{where} holds something that is not a number") from None

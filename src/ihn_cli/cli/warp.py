@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 import numpy as np
@@ -19,7 +20,8 @@ __all__ = ["warp"]
     "--matrix",
     required=True,
     metavar="FILE|-",
-    help="ihn align's JSON (or NDJSON: its first line) or a bare 3x3 JSON list; '-' = stdin.",
+    help="The homography: ihn align's JSON (or NDJSON: its first line), OpenCV FileStorage XML/YAML/JSON, "
+    "or plain text (9 numbers, e.g. Oxford's H1to2p); '-' = stdin.",
 )
 @click.option("-o", "--output", required=True, metavar="FILE", help="Where to write the warped image.")
 @click.option("--size", metavar="WxH", help="Output size (default: the JSON's target_size, else SRC's size).")
@@ -28,13 +30,17 @@ __all__ = ["warp"]
 def warp(src, matrix, output, size, like, inverse):
     """Warp SRC with a homography H (tgt_H_src: a SRC pixel to an output pixel).
 
-    The matrix is ihn align's JSON (its "homography", and "target_size" as the output size),
-    or a bare 3x3 JSON list. With --inverse the inverse is used and the default size is the
-    JSON's "source_size". --size or --like override the size; without any size, SRC's own.
+    The matrix file is any that `ihn compare --gt` reads: ihn align's JSON (its "homography",
+    and "target_size" as the output size) or NDJSON, a bare 3x3 JSON list, an OpenCV
+    FileStorage XML/YAML/JSON file (its 3x3 matrix; with several, the one named H), or plain
+    text of 9 numbers, row-major (Oxford's H1to2p, HPatches' H_1_2). With --inverse the
+    inverse is used and the default size is the JSON's "source_size". --size or --like
+    override the size; without any size, SRC's own.
 
     \b
       ihn align a.jpg b.jpg | ihn warp a.jpg --matrix - -o a_in_b.png
       ihn warp b.jpg --matrix result.json --inverse -o b_in_a.png
+      ihn warp img1.ppm --matrix H1to2p --like img2.ppm -o img1_in_2.png
     """
     if size is not None and like is not None:
         raise click.UsageError("--size and --like are mutually exclusive")
@@ -47,7 +53,8 @@ def warp(src, matrix, output, size, like, inverse):
     from ..imageio import image_size, read_image, write_image
     from ..render import warp_image
 
-    H, sizes = parse_matrix(_read_text(matrix), "<stdin>" if matrix == "-" else matrix)
+    H, sizes = parse_matrix(_read_text(matrix), "<stdin>" if matrix == "-" else matrix,
+                            suffix="" if matrix == "-" else Path(matrix).suffix)
     if inverse:
         H = np.linalg.inv(H)  # the warp does not depend on H's scale: no need to normalise
     src_img = read_image(src)
