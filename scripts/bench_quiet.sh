@@ -15,18 +15,18 @@ fi
 echo "== machine"; lscpu | grep "Model name"; nproc; python -c "import torch; print('torch', torch.__version__)"
 echo "== training step"; python scripts/train_step_speed.py
 echo "== ihn --help x5"; for i in 1 2 3 4 5; do /usr/bin/time -f "%e s" ihn --help >/dev/null; done
-echo "== bench ihn-1s fp32 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision fp32 --json
-echo "== bench ihn-1s bf16 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision bf16 --json
-echo "== bench ihn-1s bf16 batch 4"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 4 --precision bf16 --json --no-baseline
-echo "== bench ihn-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-2s --iters 6 --pairs 30 --batch-size 16 --precision bf16 --json --no-baseline
+echo "== bench ihn-1s fp32 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision fp32 --format json
+echo "== bench ihn-1s bf16 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision bf16 --format json
+echo "== bench ihn-1s bf16 batch 4"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 4 --precision bf16 --format json --no-baseline
+echo "== bench ihn-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-2s --iters 6 --pairs 30 --batch-size 16 --precision bf16 --format json --no-baseline
 if [ -f weights/ihn-mov-2s.pt ]; then
-  echo "== bench ihn-mov-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-mov-2s --iters 6 --pairs 20 --precision bf16 --json --no-baseline
+  echo "== bench ihn-mov-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-mov-2s --iters 6 --pairs 20 --precision bf16 --format json --no-baseline
 fi
 echo "== training step, ihn-2s shipped recipe"; python scripts/train_step_speed.py ihn-2s --bf16-only --freeze est1. --freeze encoder.unit2. --freeze encoder.proj_q. --jitter 4
 if [ -f "$MOV" ]; then
-  echo "== bench ihn-mov-1s bf16"; ihn bench --engine torch --weights $MOV --iters 6 --pairs 30 --precision bf16 --json --no-baseline
+  echo "== bench ihn-mov-1s bf16"; ihn bench --engine torch --weights $MOV --iters 6 --pairs 30 --precision bf16 --format json --no-baseline
 else
-  echo "== bench ihn-mov-1s bf16 random-init"; ihn bench --engine torch --model ihn-mov-1s --random-init --iters 6 --pairs 30 --precision bf16 --json --no-baseline
+  echo "== bench ihn-mov-1s bf16 random-init"; ihn bench --engine torch --model ihn-mov-1s --random-init --iters 6 --pairs 30 --precision bf16 --format json --no-baseline
 fi
 echo "== align example pair, process start to exit"
 for r in none ecc; do /usr/bin/time -f "%e s wall, %M KB peak RSS" ihn align --engine torch examples/coffee_src.jpg examples/coffee_tgt.jpg --weights $W --refine $r >/dev/null; done
@@ -48,8 +48,8 @@ for i in 1 2 3; do
   for e in onnx torch; do /usr/bin/time -f "$e 4000x3000: %e s wall, %M KB peak RSS" ihn align --engine $e /tmp/big_src.jpg /tmp/big_tgt.jpg >/dev/null; done
   for e in onnx torch; do /usr/bin/time -f "$e 4000x3000 --max-side 1024: %e s wall, %M KB peak RSS" ihn align --engine $e --max-side 1024 /tmp/big_src.jpg /tmp/big_tgt.jpg >/dev/null; done
 done
-echo "== ihn bench --size 1024x1024 --pairs 10 --threads 2"; ihn bench --size 1024x1024 --pairs 10 --threads 2
+echo "== ihn bench --fullres 1024x1024 --pairs 10 --threads 2"; ihn bench --fullres 1024x1024 --pairs 10 --threads 2
 if [ -n "${VAL:-}" ]; then
-  echo "== ihn bench --size 1024x1024 --pairs 10 --threads 2 --images VAL"; ihn bench --size 1024x1024 --pairs 10 --threads 2 --images "$VAL"
+  echo "== ihn bench --fullres 1024x1024 --pairs 10 --threads 2 --images VAL"; ihn bench --fullres 1024x1024 --pairs 10 --threads 2 --images "$VAL"
 fi
 } > /tmp/quiet.txt 2>&1

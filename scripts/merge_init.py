@@ -1,4 +1,4 @@
-"""Build a starting point for ``ihn train --init`` out of several weights files.
+"""Build a starting point for ``ihn train --init-weights`` out of several weights files.
 
     python scripts/merge_init.py OUT --model ihn-mov-2s --take weights/ihn-mov-1s.pt \
         --take weights/ihn-2s.pt:encoder.proj_h.,est2. --rename est2.gma.units.0.0.=est2.gma.local.
@@ -8,7 +8,7 @@ of FILE whose names (and shapes) match, only those under the prefixes when given
 overriding earlier ones; the rest keeps its random initialisation (``--seed``). ``--rename
 FROM=TO`` first renames the source tensors under FROM (e.g. ihn-2s's first aggregator unit, a
 164->80 convolution and its norm, becomes ihn-mov-2s's local-motion block of the same shapes).
-Prints what came from where. ``ihn train --init`` takes every tensor of OUT whose shape matches, so this is how a
+Prints what came from where. ``ihn train --init-weights`` takes every tensor of OUT whose shape matches, so this is how a
 model starts from two different parents (e.g. ihn-mov-2s: the moving-object encoder and 1/4 scale
 of ihn-mov-1s with the 1/2-scale projection and aggregator of ihn-2s).
 """

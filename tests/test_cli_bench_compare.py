@@ -44,7 +44,7 @@ def image_dir(tmp_path_factory):
 
 def test_bench_json_and_table(weights):
     r = ihn(["bench", "--weights", weights, "--pairs", 2, "--warmup", 1, "--batch-size", 2, "--threads", 1,
-             "--device", "cpu", "--json"])
+             "--device", "cpu", "--format", "json"])
     assert r.exit_code == 0, r.stderr
     rec = json.loads(r.stdout)
     assert set(rec) == BENCH_FIELDS
@@ -67,7 +67,7 @@ def test_bench_json_and_table(weights):
 
 def test_bench_random_init_says_so_and_skips_the_baseline():
     r = ihn(["bench", "--random-init", "--pairs", 1, "--warmup", 0, "--iters", 1, "--no-baseline", "--device", "cpu",
-             "--json"])
+             "--format", "json"])
     assert r.exit_code == 0, r.stderr
     rec = json.loads(r.stdout)
     assert rec["weights"] == "random-init" and rec["model"] == "ihn-1s" and rec["iters"] == 1
@@ -97,7 +97,7 @@ def test_bench_errors(weights, tmp_path):
 def test_compare_synthetic_json_and_plot(weights, image_dir, tmp_path):
     plot = tmp_path / "ace.png"
     r = ihn(["compare", image_dir, "--methods", f"ihn:{weights},sift,orb,magsac", "--pairs-per-image", 1,
-             "--seed", 5, "--plot", plot, "--device", "cpu", "--json"])
+             "--seed", 5, "--plot", plot, "--device", "cpu", "--format", "json"])
     assert r.exit_code == 0, r.stderr
     rec = json.loads(r.stdout)
     assert rec["pairs"] == 2 and rec["protocol"] == "synthetic" and rec["seed"] == 5 and rec["rho"] == 32.0
@@ -119,19 +119,72 @@ def test_compare_synthetic_json_and_plot(weights, image_dir, tmp_path):
     assert img is not None and img.shape == (800, 1200, 3)
     # The table on stderr.
     assert "MACE" in r.stderr and "SIFT+MAGSAC++" in r.stderr and "2 synthetic pairs" in r.stderr
-    assert "pipeline" in r.stderr and "1 pass" in r.stderr and [m["pipeline"] for m in methods] == ["1 pass"] + [None] * 3
+    assert "tiny-1s: 1 pass" in r.stderr and [m["pipeline"] for m in methods] == ["1 pass"] + [None] * 3
+
+
+def _fits(text: str, columns: int) -> None:
+    """No line wider than the terminal, no cell cut short."""
+    widest = max(text.splitlines(), key=len)
+    assert len(widest) <= columns, widest
+    assert "\u2026" not in text  # rich's ellipsis: a cut cell
+
+
+@pytest.mark.parametrize("columns", [80, 200])
+def test_compare_table_fits_the_terminal(weights, image_dir, columns):
+    r = ihn(["compare", image_dir, "--methods", f"ihn:{weights}+p2+ecc,sift,orb,magsac", "--pairs-per-image", 1,
+             "--device", "cpu", "--format", "json"], env={"COLUMNS": str(columns)})
+    assert r.exit_code == 0, r.stderr
+    _fits(r.stderr, columns)
+    methods = json.loads(r.stdout)["methods"]
+    for m in methods:  # every figure whole
+        for figure in (m["label"], f"{m['mace']:.2f}", f"{m['p90']:.2f}", f"{100 * m['under_3px']:.1f}%",
+                       f"{m['failures']}/{m['n']}", f"{m['ms_per_pair']:.2f}"):
+            assert figure in r.stderr, figure
+    header = [line for line in r.stderr.splitlines() if "MACE" in line]
+    assert len(header) == 1 and "ms/pair" in header[0]
+    row = next(line for line in r.stderr.splitlines() if line.lstrip().startswith("tiny-1s+p2+ecc"))
+    if columns == 200:  # one table, the pipeline in its column
+        assert "pipeline" in header[0] and "2 passes + ecc" in row
+    else:  # the pipeline as a note below the table
+        assert "pipeline" not in header[0] and "tiny-1s+p2+ecc: 2 passes + ecc" in r.stderr
+
+
+def test_tables_fall_back_to_one_block_per_row_when_narrow(monkeypatch, capsys):
+    from ihn_cli.cli.compare import _table
+
+    long_name = "ihn:runs/an-experiment-with-a-long-name/ihn-2s.pt+features+p3+fullres"
+    results = [{"label": long_name, "pipeline": "features start + 3 passes + fullres", "mace": 123.456, "median": 0.5,
+                "p90": 1.25, "under_1px": 0.5, "under_3px": 1.0, "failures": 12, "n": 1000, "ms_per_pair": 12345.678},
+               {"label": "SIFT+RANSAC", "pipeline": None, "mace": 0.25, "median": 0.2, "p90": 0.5, "under_1px": 1.0,
+                "under_3px": 1.0, "failures": 0, "n": 1000, "ms_per_pair": 40.0}]  # fmt: skip
+    for columns in (200, 80, 40):
+        monkeypatch.setenv("COLUMNS", str(columns))
+        _table(results, "1000 synthetic pairs")
+        err = capsys.readouterr().err
+        _fits(err, columns)
+        for figure in ("123.46", "0.50", "1.25", "50.0%", "12/1000", "12345.68", "SIFT+RANSAC"):
+            assert figure in err, (columns, figure)
+        assert (long_name in err) == (columns >= 80)  # in its row or its note; folded in its block
+        assert ("\n  MACE " in err) == (columns == 40)  # the narrow layout: one "name  value" line per figure
+
+
+def test_bench_tables_fit_80_columns(weights):
+    r = ihn(["bench", "--weights", weights, "--pairs", 1, "--warmup", 0, "--device", "cpu"], env={"COLUMNS": "80"})
+    assert r.exit_code == 0, r.stderr
+    _fits(r.stderr, 80)
+    assert "median ms" in r.stderr and "corr volume" in r.stderr
 
 
 @pytest.mark.slow
 def test_compare_moving_objects_and_pass_suffix(weights, image_dir):
     r = ihn(["compare", image_dir, "--methods", f"ihn:{weights}+p2,sift", "--pairs-per-image", 1, "--seed", 5,
-             "--moving-objects", "--device", "cpu", "--json"])
+             "--moving-objects", "--device", "cpu", "--format", "json"])
     assert r.exit_code == 0, r.stderr
     rec = json.loads(r.stdout)
     assert rec["moving_objects"] is True and rec["pairs"] == 2
     assert [m["label"] for m in rec["methods"]] == ["tiny-1s+p2", "SIFT+RANSAC"]
     plain = json.loads(ihn(["compare", image_dir, "--methods", "sift", "--pairs-per-image", 1, "--seed", 5,
-                            "--json"]).stdout)
+                            "--format", "json"]).stdout)
     assert plain["moving_objects"] is False
     assert plain["methods"][0]["ace"] != rec["methods"][1]["ace"]  # SIFT saw different sources
 
@@ -155,7 +208,7 @@ def test_compare_gt_list_full_resolution(weights, tmp_path):
     (tmp_path / "pairs.tsv").write_text("img/1.png\timg/2.png\tH1to2.xml\n")
 
     r = ihn(["compare", "--gt", tmp_path / "pairs.tsv", "--methods", f"sift,ihn:{weights}", "--device", "cpu",
-             "--json"])
+             "--format", "json"])
     assert r.exit_code == 0, r.stderr
     rec = json.loads(r.stdout)
     assert rec["pairs"] == 1 and rec["protocol"] == "ground truth" and rec["data"] is None
@@ -197,7 +250,7 @@ def test_compare_method_suffixes(weights, image_dir):
     with pytest.raises(ModelError, match="apply to IHN methods only"):
         resolve_method("sift+ecc")
     r = ihn(["compare", image_dir, "--methods", f"ihn:{weights},ihn:{weights}+ecc", "--pairs-per-image", 1,
-             "--device", "cpu", "--json"])
+             "--device", "cpu", "--format", "json"])
     assert r.exit_code == 0, r.stderr
     coarse, refined = json.loads(r.stdout)["methods"]
     assert refined["label"] == "tiny-1s+ecc" and refined["n"] == coarse["n"] == 2

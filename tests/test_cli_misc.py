@@ -92,7 +92,7 @@ def test_models_table_and_json(registry):
         "tiny-1s  1       yes      12.35 px\n"
         "ihn-2s   2       no       -\n"
     )
-    r = ihn(["models", "--json"])
+    r = ihn(["models", "--format", "json"])
     rows = json.loads(r.stdout)
     assert [{k: row[k] for k in ("name", "scales", "mask", "trained", "file", "accuracy", "description")}
             for row in rows] == [
@@ -204,8 +204,8 @@ def test_closed_pipe_ends_quietly_with_141(how):
 
 
 def test_models_json_into_a_closed_pipe():
-    # `ihn models --json | head -c 0`: the reader is gone before the command writes.
-    p = subprocess.Popen([sys.executable, "-m", "ihn_cli", "models", "--json"], stdout=subprocess.PIPE,
+    # `ihn models --format json | head -c 0`: the reader is gone before the command writes.
+    p = subprocess.Popen([sys.executable, "-m", "ihn_cli", "models", "--format", "json"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)  # fmt: skip
     p.stdout.close()
     _, err = p.communicate(timeout=60)

@@ -218,7 +218,7 @@ def test_compare_fullres_protocol(photos, tiny_weights):
     from cli_support import ihn
 
     r = ihn(["compare", photos, "--protocol", "fullres", "--pairs", 3, "--seed", 4,
-             "--methods", f"ihn:{tiny_weights}+fullres,sift", "--device", "cpu", "--json"])
+             "--methods", f"ihn:{tiny_weights}+fullres,sift", "--device", "cpu", "--format", "json"])
     assert r.exit_code == 0, r.stderr
     rec = json.loads(r.stdout)
     assert rec["pairs"] == 3 and rec["protocol"] == "fullres" and rec["seed"] == 4 and rec["upscale"] == 1.0
@@ -227,19 +227,19 @@ def test_compare_fullres_protocol(photos, tiny_weights):
     head = f"3 full-resolution pairs from {photos}: 140x100 to 140x100, corners moved up to 25 %"
     assert " ".join(r.stderr.split()).startswith(head)
     again = json.loads(ihn(["compare", photos, "--protocol", "fullres", "--pairs", 3, "--seed", 4,
-                            "--methods", "sift", "--json"]).stdout)
+                            "--methods", "sift", "--format", "json"]).stdout)
     assert again["methods"][0]["ace"] == rec["methods"][1]["ace"]  # seeded: the same pairs
     big = ihn(["compare", photos, "--protocol", "fullres", "--pairs", 1, "--upscale", 2, "--methods", "sift"])
     assert big.exit_code == 0 and "upscaled 2x: 280x200 to 280x200" in " ".join(big.stderr.split())
 
 
-def test_bench_size_times_the_stage_next_to_sift(tiny_weights):
+def test_bench_fullres_times_the_stage_next_to_sift(tiny_weights):
     import json
 
     from cli_support import ihn
 
-    r = ihn(["bench", "--weights", tiny_weights, "--size", "200x150", "--pairs", 2, "--warmup", 0, "--device", "cpu",
-             "--json"])
+    r = ihn(["bench", "--weights", tiny_weights, "--fullres", "200x150", "--pairs", 2, "--warmup", 0, "--device", "cpu",
+             "--format", "json"])
     assert r.exit_code == 0, r.stderr
     f = json.loads(r.stdout)["fullres"]
     assert f["size"] == [200, 150] and f["megapixels"] == pytest.approx(0.03)
@@ -247,7 +247,7 @@ def test_bench_size_times_the_stage_next_to_sift(tiny_weights):
     assert f["s_per_megapixel"] == pytest.approx(f["latency_ms"]["median"] / 1000 / 0.03, rel=1e-3)
     assert f["baseline"]["label"] == "SIFT+RANSAC" and f["ratio"] > 0
     assert "full-resolution refinement" in r.stderr and "SIFT+RANSAC" in r.stderr
-    bad = ihn(["bench", "--size", "200by150", "--random-init"])
+    bad = ihn(["bench", "--fullres", "200by150", "--random-init"])
     assert bad.exit_code == 2 and "'200by150' is not WxH" in bad.stderr
 
 

@@ -19,7 +19,10 @@ __all__ = [
     "model_options",
     "iters_option",
     "scales_option",
+    "DEVICE",
     "device_option",
+    "threads_option",
+    "format_option",
     "precision_option",
     "engine_option",
     "aligner_options",
@@ -83,14 +86,73 @@ def scales_option(f):
     )(f)
 
 
+class DeviceType(click.ParamType):
+    """``--device``: ``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N``."""
+
+    name = "device"
+
+    def get_metavar(self, param, ctx=None):
+        return "auto|cpu|cuda[:N]"
+
+    def convert(self, value, param, ctx):
+        text = str(value).strip().lower()
+        kind, sep, index = text.partition(":")
+        if text in ("auto", "cpu", "cuda") or (kind == "cuda" and sep and index.isdigit()):
+            return text
+        self.fail(f"'{value}' is not auto, cpu, cuda or cuda:N", param, ctx)
+
+
+#: The one type of every command's ``--device``.
+DEVICE = DeviceType()
+
+
 def device_option(f):
+    """``--device``, default ``auto`` (``ihn train`` has its own default, the same type)."""
     return click.option(
         "--device",
-        type=click.Choice(["auto", "cpu", "cuda"]),
+        type=DEVICE,
         default="auto",
         show_default=True,
-        help="Where to run the network; auto = cuda when available.",
+        help="Where to run the network: auto = cuda when available, else cpu; cuda:N = the N-th GPU.",
     )(f)
+
+
+def threads_option(help: str):
+    """``--threads T`` (0 or unset: the libraries' own defaults); passes ``threads`` (int, or None)."""
+    return click.option(
+        "--threads",
+        type=click.IntRange(0, 1024),
+        default=None,
+        metavar="T",
+        callback=lambda ctx, param, value: value or None,
+        help=help + " [default: the libraries' own]",
+    )
+
+
+def format_option(default: str, text_help: str, json_help: str):
+    """``--format text|json`` (the helps say what each writes) and its former spelling,
+    a hidden ``--json`` flag (= ``--format json``). Passes ``fmt``."""
+
+    def deco(f):
+        f = click.option("--json", "json_flag", is_flag=True, hidden=True)(f)
+        f = click.option(
+            "--format",
+            "fmt",
+            type=click.Choice(["text", "json"] if default == "text" else ["json", "text"]),
+            default=default,
+            show_default=True,
+            help=f"text: {text_help}; json: {json_help}",
+        )(f)
+
+        @functools.wraps(f)
+        def wrapper(*args, **kwargs):
+            if kwargs.pop("json_flag", False):
+                kwargs["fmt"] = "json"
+            return f(*args, **kwargs)
+
+        return wrapper
+
+    return deco
 
 
 def precision_option(f):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from ..errors import IHNError, LowConfidenceError, ModelError
+from ._command import Command
 from ._options import aligner_options, check_outputs, echo_json, estimate_options, load_aligner
 
 __all__ = ["align", "result_record", "full_frame_result"]
@@ -17,7 +18,10 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 DEFAULT_MAX_SIDE = 2048
 
 
-@click.command()
+@click.command(cls=Command, sections={
+    "Many pairs": ("batch", "batch_size", "sequence", "reference", "stabilized", "every", "anchor"),
+    "Advanced": ("iters", "scales", "device", "precision", "engine", "init", "passes", "max_side"),
+})
 @click.argument("src", required=False, metavar="SRC")
 @click.argument("tgt", required=False, metavar="TGT")
 @click.option("-o", "--output", "warped", metavar="FILE", help="Write SRC warped into TGT's frame, at TGT's size.")
@@ -47,6 +51,7 @@ DEFAULT_MAX_SIDE = 2048
     type=click.IntRange(1, 1024),
     default=16,
     show_default=True,
+    metavar="B",
     help="Pairs sent through the network at once with --batch (and --sequence).",
 )
 @click.option(

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import click
 
-from ._options import device_option, echo_json, engine_option, iters_option, model_options, precision_option
+from ._command import Command, Option
+from ._options import (device_option, echo_json, engine_option, format_option, iters_option, model_options,
+                       precision_option, threads_option)
 
 __all__ = ["bench"]
 
 
-@click.command()
+@click.command(cls=Command, sections={
+    "Advanced": ("iters", "warmup", "batch_size", "images", "seed", "device", "precision", "threads"),
+})
 @model_options
 @click.option("--random-init", is_flag=True,
               help="Time an untrained network of the --model preset (speed does not depend on the weights).")
@@ -22,36 +26,37 @@ __all__ = ["bench"]
               help="Also measure batched throughput with this many pairs per forward (when > 1).")
 @click.option("--images", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Cut the pairs from these images [default: the bundled example photo, or a random texture].")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic pairs.")
+@click.option("--seed", type=int, default=0, show_default=True, metavar="S", help="Seed of the synthetic pairs.")
 @device_option
 @precision_option
 @engine_option
-@click.option("--threads", type=click.IntRange(1, 1024), default=None, metavar="T",
-              help="CPU threads for the engine (torch, onnxruntime or OpenVINO) and OpenCV [default: their own defaults].")
+@threads_option("CPU threads for the engine (torch, onnxruntime or OpenVINO) and OpenCV.")
 @click.option("--no-baseline", is_flag=True, help="Skip SIFT+RANSAC.")
-@click.option("--size", "size", default=None, metavar="WxH", callback=lambda ctx, p, v: _parse_size(v),
+@click.option("--fullres", "--size", "size", cls=Option, former=("--size",), default=None, metavar="WxH",
+              callback=lambda ctx, p, v: _parse_size(v),
               help="Instead: time the full-resolution refinement (--refine fullres) on pairs of WxH px, "
               "next to SIFT+RANSAC on the same pairs.")
-@click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
+@format_option("text", text_help="the tables on stderr",
+               json_help="the tables on stderr and the figures as one JSON object on stdout")
 def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, images, seed, device, precision, engine,
-          threads, no_baseline, size, as_json):
+          threads, no_baseline, size, fmt):
     """Measure IHN's speed on synthetic 128x128 pairs, and SIFT+RANSAC's on the same pairs.
 
     After --warmup untimed pairs, each of --pairs pairs goes through the aligner one at a time
     (resize, network, frame change): frames per second, median and p90 latency. A second pass
     splits the network's time into encoder, correlation volume and iterations. With
     --batch-size B > 1, the batched throughput too. Peak memory is the process's peak RSS on
-    CPU, the CUDA allocator's peak on a GPU. The table goes to stderr; --json prints the figures
-    on stdout.
+    CPU, the CUDA allocator's peak on a GPU. The tables go to stderr; --format json prints the
+    figures on stdout too.
 
-    With --size WxH, the full-resolution refinement instead: pairs of WxH px (the fullres
+    With --fullres WxH, the full-resolution refinement instead: pairs of WxH px (the fullres
     protocol of `ihn compare`, from the same images), the refinement timed on its own from the
     network's answer, SIFT+RANSAC on the same pairs, interleaved; seconds per megapixel.
 
     \b
       ihn bench --random-init                     before trained weights exist
-      ihn bench --model ihn-2s --device cuda --batch-size 32 --json
-      ihn bench --size 1280x800 --pairs 10
+      ihn bench --model ihn-2s --device cuda --batch-size 32 --format json
+      ihn bench --fullres 1280x800 --pairs 10
     """
     import cv2
 
@@ -67,7 +72,7 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
     src_images, origin = E.bench_images(images)
     if size is not None:
         _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, warmup, seed, iters, no_baseline,
-                       as_json)
+                       fmt == "json")
         return
     per_image = -(-(n_pairs) // len(src_images))  # ceil
     pairs = E.synthetic_pairs(src_images, per_image, seed, limit=n_pairs)
@@ -93,7 +98,7 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         **res,
     }
     _table(record)
-    if as_json:
+    if fmt == "json":
         echo_json(_rounded(record))
 
 
@@ -142,29 +147,34 @@ def _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, war
 
 
 def _fullres_table(r: dict) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
+    from ._tables import console
 
-    console = Console(stderr=True)
+    con = console()
     f = r["fullres"]
     w, h = f["size"]
-    console.print(f"[bold]ihn bench --size[/]  {r['pairs']} pairs {w}x{h} ({f['megapixels']:.2f} Mpx) from "
-                  f"{r['pairs_from']}; start: {r['model']}; threads opencv {r['threads']['opencv']}")
-    t = Table(title="one pair at a time", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-    for col in ("method", "median ms", "p90 ms", "min ms", "s / Mpx"):
-        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
+    con.print(f"[bold]ihn bench --fullres[/]  {r['pairs']} pairs {w}x{h} ({f['megapixels']:.2f} Mpx) from "
+              f"{r['pairs_from']}; start: {r['model']}; threads opencv {r['threads']['opencv']}")
     lat = f["latency_ms"]
-    t.add_row("full-resolution refinement", f"{lat['median']:.1f}", f"{lat['p90']:.1f}", f"{lat['min']:.1f}",
-              f"{f['s_per_megapixel']:.3f}")
+    rows = [["full-resolution refinement", f"{lat['median']:.1f}", f"{lat['p90']:.1f}", f"{lat['min']:.1f}",
+             f"{f['s_per_megapixel']:.3f}"]]
     b = f["baseline"]
     if b is not None:
         bl = b["latency_ms"]
-        t.add_row(b["label"], f"{bl['median']:.1f}", f"{bl['p90']:.1f}", f"{bl['min']:.1f}",
-                  f"{bl['median'] / 1000.0 / f['megapixels']:.3f}")
-    console.print(t)
-    console.print(f"refinement kept on {f['refined']} of {r['pairs']} pairs"
-                  + ("" if f["ratio"] is None else f"; SIFT+RANSAC time / refinement time: {f['ratio']:.3g}"))
+        rows.append([b["label"], f"{bl['median']:.1f}", f"{bl['p90']:.1f}", f"{bl['min']:.1f}",
+                     f"{bl['median'] / 1000.0 / f['megapixels']:.3f}"])
+    _print_rows(con, "one pair at a time", ["method", "median ms", "p90 ms", "min ms", "s / Mpx"], rows)
+    con.print(f"refinement kept on {f['refined']} of {r['pairs']} pairs"
+              + ("" if f["ratio"] is None else f"; SIFT+RANSAC time / refinement time: {f['ratio']:.3g}"))
+
+
+def _print_rows(con, title: str, heads: list, rows: list) -> None:
+    """A table of named rows, or (on a narrow terminal) one block per row."""
+    from rich.console import Group
+
+    from ._tables import key_values, print_fitting, table
+
+    blocks = Group(title, *(key_values(row[0], zip(heads[1:], row[1:])) for row in rows))
+    print_fitting(con, table(heads, rows, title=title, wrap=("method",)), blocks)
 
 
 def _load(model, weights, random_init, device, precision, iters, engine, threads):
@@ -214,36 +224,29 @@ def _rounded(obj, nd: int = 4):
 
 
 def _table(r: dict) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
+    from ._tables import console, key_values, print_fitting, table
 
-    console = Console(stderr=True)
+    con = console()
     th = r["threads"]
     runtime = {"torch": "torch", "onnx": "onnxruntime", "openvino": "openvino"}[r["engine"]]
     engine_threads = f"{runtime} {th[runtime] or 'default'}"
-    console.print(f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']}), {r['iters']} iterations")
-    console.print(f"{r['engine']} engine ({r['engine_reason']}), {r['device']} {r['precision']} ({r['precision_reason']}), "
-                  f"threads {engine_threads} / opencv {th['opencv']}; "
-                  f"{r['pairs']} pairs 128x128 from {r['pairs_from']} after {r['warmup']} warm-up")
-    t = Table(title="one pair at a time", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-    for col in ("method", "fps", "median ms", "p90 ms", "min ms"):
-        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
+    con.print(f"[bold]ihn bench[/]  model [bold]{r['model']}[/] (weights: {r['weights']}), {r['iters']} iterations")
+    con.print(f"{r['engine']} engine ({r['engine_reason']}), {r['device']} {r['precision']} ({r['precision_reason']}), "
+              f"threads {engine_threads} / opencv {th['opencv']}; "
+              f"{r['pairs']} pairs 128x128 from {r['pairs_from']} after {r['warmup']} warm-up")
     lat = r["latency_ms"]
-    t.add_row(f"IHN {r['model']}", f"{r['fps']:.1f}", f"{lat['median']:.2f}", f"{lat['p90']:.2f}", f"{lat['min']:.2f}")
+    rows = [[f"IHN {r['model']}", f"{r['fps']:.1f}", f"{lat['median']:.2f}", f"{lat['p90']:.2f}", f"{lat['min']:.2f}"]]
     b = r["baseline"]
     if b is not None:
         bl = b["latency_ms"]
-        t.add_row(b["label"], f"{b['fps']:.1f}", f"{bl['median']:.2f}", f"{bl['p90']:.2f}", f"{bl['min']:.2f}")
-    console.print(t)
+        rows.append([b["label"], f"{b['fps']:.1f}", f"{bl['median']:.2f}", f"{bl['p90']:.2f}", f"{bl['min']:.2f}"])
+    _print_rows(con, "one pair at a time", ["method", "fps", "median ms", "p90 ms", "min ms"], rows)
     s = r["split_ms"]
     if s is not None:
-        t = Table(title="IHN time per pair (median ms, separate pass)", title_justify="left", box=box.SIMPLE_HEAD,
-                  pad_edge=False)
-        for col in ("encoder", "corr volume", "iterations", "other", "total"):
-            t.add_column(col, justify="right")
-        t.add_row(*(f"{s[k]:.2f}" for k in ("encoder", "corr", "iters", "other", "total")))
-        console.print(t)
+        title = "IHN time per pair (median ms, separate pass)"
+        heads = ["encoder", "corr volume", "iterations", "other", "total"]
+        cells = [f"{s[k]:.2f}" for k in ("encoder", "corr", "iters", "other", "total")]
+        print_fitting(con, table(heads, [cells], title=title, text=0), key_values(title, zip(heads, cells)))
     lines = []
     if r["batched"] is not None:
         bt = r["batched"]
@@ -254,4 +257,4 @@ def _table(r: dict) -> None:
         lines.append(f"IHN fps / SIFT+RANSAC fps: {r['ratio']:.3g}"
                      + (f" (SIFT failures: {b['failures']})" if b["failures"] else ""))
     for line in lines:
-        console.print(line)
+        con.print(line)

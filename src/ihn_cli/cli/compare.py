@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import click
 
-from ._options import check_image_output, device_option, echo_json, engine_option, iters_option, precision_option
+from ._command import Command
+from ._options import (check_image_output, device_option, echo_json, engine_option, format_option, iters_option,
+                       precision_option)
 
 __all__ = ["compare"]
 
@@ -13,7 +15,10 @@ DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
 DEFAULT_FULLRES_METHODS = "ihn-1s+default,ihn-1s+p2+ecc,sift,magsac"
 
 
-@click.command()
+@click.command(cls=Command, sections={
+    "Pairs made from DIR": ("upscale", "pairs_per_image", "seed", "rho", "moving_objects"),
+    "Network": ("iters", "batch_size", "device", "precision", "engine"),
+})
 @click.argument("data", required=False, type=click.Path(file_okay=False), metavar="[DIR]")
 @click.option("--methods", default=None,
               help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac. "
@@ -25,29 +30,30 @@ DEFAULT_FULLRES_METHODS = "ihn-1s+default,ihn-1s+p2+ecc,sift,magsac"
               "resolution with corners moved up to 25 %, lighting, gamma, blur, noise, JPEG and pasted objects.")
 @click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=48, show_default=True, metavar="N",
               help="With --protocol fullres: how many pairs (cycling through the photos).")
+@click.option("--gt", "gt_list", metavar="LIST", default=None,
+              help="Real pairs instead: each line SRC<TAB>TGT<TAB>H_FILE (paths relative to LIST's folder).")
+@click.option("--plot", metavar="FILE.png", default=None,
+              help="Write the cumulative distribution of the corner error (the paper's Fig. 4).")
+@format_option("text", text_help="the table on stderr",
+               json_help="the table on stderr and the figures as one JSON object on stdout")
 @click.option("--upscale", type=click.FloatRange(1.0, 8.0), default=1.0, show_default=True, metavar="F",
               help="With --protocol fullres: enlarge each photo by F first (a set of larger images).")
 @click.option("--pairs-per-image", type=click.IntRange(1, 100_000), default=10, show_default=True, metavar="N",
               help="Synthetic pairs cut from each image of DIR.")
 @click.option("--seed", type=int, default=1234, show_default=True, metavar="S",
-              help="Seed of the synthetic pairs (1234 = ihn train's validation set).")
+              help="Seed of the pairs (1234 = ihn train's validation set).")
 @click.option("--rho", type=click.FloatRange(1, 56), default=32.0, show_default=True, metavar="PX",
               help="Maximum corner shift of the synthetic pairs, px.")
 @click.option("--moving-objects", is_flag=True,
               help="Paste 1-3 patches of other images onto each synthetic source (the IHN-mov setting).")
-@click.option("--gt", "gt_list", metavar="LIST", default=None,
-              help="Real pairs instead: each line SRC<TAB>TGT<TAB>H_FILE (paths relative to LIST's folder).")
-@click.option("--plot", metavar="FILE.png", default=None,
-              help="Write the cumulative distribution of the corner error (the paper's Fig. 4).")
 @iters_option
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True, metavar="B",
               help="Pairs per network forward (ms per pair is then the batch's time shared).")
 @device_option
 @precision_option
 @engine_option
-@click.option("--json", "as_json", is_flag=True, help="Also print the figures as one JSON object on stdout.")
-def compare(data, methods, protocol, n_pairs, upscale, pairs_per_image, seed, rho, moving_objects, gt_list, plot, iters,
-            batch_size, device, precision, engine, as_json):
+def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs_per_image, seed, rho, moving_objects,
+            iters, batch_size, device, precision, engine):
     """Compare methods on the same pairs: MACE, median, p90, < 1 px, < 3 px, failures, ms per pair.
 
     The pairs are synthetic, made from the images in DIR with the paper's protocol (each
@@ -64,7 +70,7 @@ def compare(data, methods, protocol, n_pairs, upscale, pairs_per_image, seed, rh
     \b
       ihn compare my_photos/ --methods ihn-1s,ihn-2s,sift --plot cdf.png
       ihn compare my_photos/ --protocol fullres --pairs 24
-      ihn compare --gt pairs.tsv --methods ihn-2s,sift --json
+      ihn compare --gt pairs.tsv --methods ihn-2s,sift --format json
     """
     from .. import evaluate as E
 
@@ -99,7 +105,7 @@ def compare(data, methods, protocol, n_pairs, upscale, pairs_per_image, seed, rh
     if plot is not None:
         E.write_cdf_plot(plot, results, subtitle=subtitle)
     _table(results, subtitle)
-    if as_json:
+    if fmt == "json":
         ihn = next((m.aligner for m in chosen if m.aligner is not None), None)
         echo_json({
             "pairs": len(pairs),
@@ -148,19 +154,35 @@ class _Progress:
             self.p.__exit__(*exc)
 
 
-def _table(results: list, subtitle: str) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
+# The figure columns of the table, and how each is written from a result.
+_FIGURES = (
+    ("MACE", lambda r: f"{r['mace']:.2f}"),
+    ("median", lambda r: f"{r['median']:.2f}"),
+    ("p90", lambda r: f"{r['p90']:.2f}"),
+    ("<1px", lambda r: f"{100 * r['under_1px']:.1f}%"),
+    ("<3px", lambda r: f"{100 * r['under_3px']:.1f}%"),
+    ("failures", lambda r: f"{r['failures']}/{r['n']}"),
+    ("ms/pair", lambda r: f"{r['ms_per_pair']:.2f}"),
+)
 
-    console = Console(stderr=True)
-    console.print(subtitle)
-    t = Table(box=box.SIMPLE_HEAD, pad_edge=False)
-    for col in ("method", "pipeline", "MACE", "median", "p90", "<1px", "<3px", "failures", "ms/pair"):
-        left = col in ("method", "pipeline")
-        t.add_column(col, justify="left" if left else "right", no_wrap=left)
-    for r in results:
-        t.add_row(r["label"], r["pipeline"] or "-", f"{r['mace']:.2f}", f"{r['median']:.2f}", f"{r['p90']:.2f}",
-                  f"{100 * r['under_1px']:.1f}%", f"{100 * r['under_3px']:.1f}%", f"{r['failures']}/{r['n']}",
-                  f"{r['ms_per_pair']:.2f}")
-    console.print(t)
+
+def _table(results: list, subtitle: str) -> None:
+    """The results on stderr in the widest layout that fits the terminal: one table with the
+    pipelines; the table with the pipelines as notes below it; one block per method."""
+    from rich.console import Group
+    from rich.text import Text
+
+    from ._tables import console, key_values, print_fitting, table
+
+    con = console()
+    con.print(subtitle)
+    heads = [name for name, _ in _FIGURES]
+    figures = [[fmt(r) for _, fmt in _FIGURES] for r in results]
+    wide = table(["method", "pipeline", *heads],
+                 [[r["label"], r["pipeline"] or "-", *f] for r, f in zip(results, figures)], text=2)
+    notes = [Text(f"{r['label']}: {r['pipeline']}", overflow="fold") for r in results if r["pipeline"]]
+    compact = Group(table(["method", *heads], [[r["label"], *f] for r, f in zip(results, figures)],
+                          wrap=("method",)), *notes)
+    blocks = Group(*(key_values(r["label"] + (f" ({r['pipeline']})" if r["pipeline"] else ""), zip(heads, f))
+                     for r, f in zip(results, figures)))
+    print_fitting(con, wide, compact, blocks)

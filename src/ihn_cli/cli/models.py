@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import click
 
-from ._options import echo_json
+from ._options import echo_json, format_option
 
 __all__ = ["models"]
 
 
 @click.command()
-@click.option("--json", "as_json", is_flag=True, help="Everything the registry records, as one JSON list.")
-def models(as_json):
+@format_option("text", text_help="a table", json_help="everything the registry records, as one JSON list")
+def models(fmt):
     """List the registered models: name, scales, whether trained weights exist, their accuracy.
 
     The accuracy is the validation MACE of one network pass (for models with an inlier mask, on
-    pairs with moving objects); --json adds the configuration, the weights file and its sha256,
+    pairs with moving objects); --format json adds the configuration, the weights file and its sha256,
     every accuracy figure with how it was measured, and the training provenance.
     The registry is weights/registry.json, or $IHN_WEIGHTS_DIR/registry.json when set.
     A model without weights cannot be used with --model (train it, or pass --weights FILE).
@@ -23,7 +23,7 @@ def models(as_json):
     from ..weights import list_models
 
     rows = [_row(name, entry) for name, entry in list_models().items()]
-    if as_json:
+    if fmt == "json":
         echo_json(rows)
         return
     table = [("NAME", "SCALES", "TRAINED", "VAL MACE")]

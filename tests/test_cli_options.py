@@ -1,0 +1,119 @@
+"""The option names across commands: one meaning per name, one output-format option, the rarely
+used knobs in --help sections, and former names that still work without being shown."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import re
+from collections import defaultdict
+
+import click
+import pytest
+from cli_support import ihn
+
+from ihn_cli.cli import COMMANDS
+
+
+def _commands() -> dict[str, click.Command]:
+    out = {}
+    for name, (target, _) in COMMANDS.items():
+        module, attr = target.split(":")
+        out[name] = getattr(importlib.import_module(module), attr)
+    return out
+
+
+def _shown_names(p: click.Option) -> list[str]:
+    return [*getattr(p, "shown_opts", p.opts), *p.secondary_opts]
+
+
+def _meaning(p: click.Option) -> tuple:
+    """What an option takes: its type's kind (and choices), how many values, flag or not, the metavar."""
+    choices = tuple(sorted(p.type.choices)) if isinstance(p.type, click.Choice) else None
+    return type(p.type).__name__, choices, p.nargs, p.is_flag, p.metavar
+
+
+def _shown_options():
+    for cmd_name, cmd in _commands().items():
+        for p in cmd.params:
+            if isinstance(p, click.Option) and not p.hidden:
+                yield cmd_name, p
+
+
+def test_no_option_name_has_two_meanings():
+    meanings = defaultdict(dict)  # option name -> {command: meaning}
+    for cmd_name, p in _shown_options():
+        for name in _shown_names(p):
+            meanings[name][cmd_name] = _meaning(p)
+    assert len(meanings) > 40  # the walk saw the commands' options
+    clashes = {name: by_cmd for name, by_cmd in meanings.items() if len(set(by_cmd.values())) > 1}
+    assert clashes == {}
+    # The names that once had two meanings: now one each.
+    assert set(meanings["--pairs"]) == {"bench", "compare"}
+    assert set(meanings["--init"]) == {"align"} and set(meanings["--init-weights"]) == {"train"}
+    assert set(meanings["--device"]) == {"align", "bench", "compare", "train"}
+    assert set(meanings["--size"]) == {"warp"} and set(meanings["--fullres"]) == {"bench"}
+
+
+def test_a_short_flag_is_always_the_same_long_option():
+    longs = defaultdict(set)
+    for _, p in _shown_options():
+        names = _shown_names(p)
+        for short in (n for n in names if not n.startswith("--")):
+            longs[short] |= {n for n in names if n.startswith("--")}
+    assert {k: v for k, v in longs.items() if len(v) != 1} == {}
+    assert longs["-m"] == {"--model"} and longs["-k"] == {"--iters"} and longs["-o"] == {"--output"}
+
+
+def test_one_output_format_option():
+    formats = {cmd_name: p for cmd_name, p in _shown_options() if "--format" in p.opts}
+    assert set(formats) == {"align", "bench", "compare", "models"}
+    for p in formats.values():
+        assert set(p.type.choices) == {"json", "text"}
+    assert not [cmd_name for cmd_name, p in _shown_options() if "--json" in _shown_names(p)]
+
+
+@pytest.mark.parametrize("command, section, options", [
+    ("align", "Advanced", ["--iters", "--device", "--engine", "--init", "--max-side"]),
+    ("align", "Many pairs", ["--batch", "--sequence", "--anchor"]),
+    ("bench", "Advanced", ["--warmup", "--threads"]),
+    ("compare", "Network", ["--iters", "--device"]),
+    ("train", "Advanced", ["--lr", "--freeze", "--val-every"]),
+])  # fmt: skip
+def test_rarely_used_options_are_in_help_sections(command, section, options):
+    r = ihn([command, "--help"], env={"COLUMNS": "100"})
+    assert r.exit_code == 0, r.stderr
+    common, rest = r.stdout.split(f"\n{section}:\n", 1)
+    assert "\nOptions:\n" in common
+    for opt in options:
+        assert opt in rest.split("\n\n")[0], opt
+        assert f"  {opt} " not in common and f", {opt} " not in common, opt
+
+
+def test_former_names_work_but_are_not_shown(tmp_path):
+    for command, former in (("bench", "--size"), ("bench", "--json"), ("compare", "--json"), ("models", "--json"),
+                            ("train", "--pairs"), ("train", "--init")):
+        assert not re.search(rf"(?<![\w-]){former}(?![\w-])", ihn([command, "--help"]).stdout), (command, former)
+    assert json.loads(ihn(["models", "--json"]).stdout) == json.loads(ihn(["models", "--format", "json"]).stdout)
+    # Each former name is parsed as the new one: the same error further on, named by the new name.
+    r = ihn(["bench", "--size", "200by150", "--random-init"])
+    assert r.exit_code == 2 and "'--fullres'" in r.stderr and "'200by150' is not WxH" in r.stderr
+    missing = str(tmp_path / "missing")
+    r = ihn(["train", "--pairs", missing, missing, "--out", str(tmp_path / "run")])
+    assert r.exit_code == 3 and r.stderr == f"Error: not a directory: '{missing}'\n"
+    r = ihn(["train", str(tmp_path), "--pairs", missing, missing])
+    assert r.exit_code == 2 and "--pair-dirs DIR_A DIR_B, not both" in r.stderr
+    r = ihn(["train", "--init", str(tmp_path)])
+    assert r.exit_code == 2 and "'--init-weights'" in r.stderr and "is a directory" in r.stderr
+
+
+def test_device_takes_auto_cpu_cuda_and_cuda_n():
+    from ihn_cli.cli._options import DEVICE
+
+    for value in ("auto", "cpu", "cuda", "cuda:1", "CPU"):
+        assert DEVICE.convert(value, None, None) == value.lower()
+    for value in ("gpu", "cuda:", "cuda:x", "cpu:0"):
+        with pytest.raises(click.BadParameter, match="not auto, cpu, cuda or cuda:N"):
+            DEVICE.convert(value, None, None)
+    r = ihn(["align", "a.png", "b.png", "--device", "tpu"])
+    assert r.exit_code == 2 and "'tpu' is not auto, cpu, cuda or cuda:N" in r.stderr
