@@ -67,7 +67,7 @@ def parse_matrix(text: str, name: str = "<stdin>", *, suffix: str = "", what: st
     from .render import check_homography
 
     where = f"{what} '{name}'"
-    text = text.strip()
+    text = text.lstrip("\ufeff").strip()  # a byte-order mark, as some editors write
     if not text:
         raise MatrixError(f"{where} is empty")
     ext = suffix.lower()

@@ -14,8 +14,8 @@ from ._options import DEVICE, precision_option, threads_option
 
 @click.command("train", cls=Command, sections={
     "Augmentation": ("rho", "photometric", "blur", "noise", "moving_objects"),
-    "Advanced": ("lr", "weight_decay", "alpha", "iters", "scale2_jitter", "freeze", "arch", "seed", "precision",
-                 "threads", "ckpt_every", "val_every", "log_every", "val_per_image", "export_only"),
+    "Advanced": ("lr", "weight_decay", "alpha", "iters", "scale2_jitter", "freeze", "seed", "precision", "threads",
+                 "ckpt_every", "val_every", "log_every", "val_per_image", "arch", "export_only"),
 })
 @click.argument("data", required=False, type=click.Path(file_okay=False))
 @click.option("--pair-dirs", "--pairs", "pairs", cls=Option, former=("--pairs",), nargs=2,
@@ -26,18 +26,12 @@ from ._options import DEVICE, precision_option, threads_option
               help="Held-out folder for validation MACE.")
 @click.option("--model", "-m", default="ihn-1s", show_default=True, metavar="NAME", help="Architecture preset to train.")
 @click.option("--steps", type=click.IntRange(1), default=120_000, show_default=True, metavar="N", help="Optimiser steps.")
-@click.option("--batch-size", "batch", type=click.IntRange(1, 1024), default=16, show_default=True, metavar="B",
+@click.option("--batch-size", "batch", type=click.IntRange(1), default=16, show_default=True, metavar="B",
               help="Pairs per optimiser step.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
-              help="Run folder for checkpoint, log and history [default: runs/MODEL].")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
-@click.option("--init-weights", "--init", "init", cls=Option, former=("--init",), type=click.Path(dir_okay=False),
-              default=None, metavar="FILE",
-              help="Start from the parameters of this weights file that fit the preset (e.g. ihn-1s's for ihn-2s).")
-@click.option("--export", type=click.Path(dir_okay=False), default=None, metavar="FILE",
-              help="Write registry-format weights here at the end [default: OUT/MODEL.pt].")
-@click.option("--device", type=DEVICE, default="cpu", show_default=True,
-              help="Where to train: cpu, cuda, cuda:N = the N-th GPU, or auto = cuda when available.")
+@click.option("--lr", type=float, default=2.5e-4, show_default=True, help="Maximum learning rate (one-cycle).")
+@click.option("--weight-decay", type=float, default=1e-5, show_default=True)
+@click.option("--alpha", type=float, default=0.85, show_default=True, help="Loss weight decay over iterations.")
+@click.option("--iters", "-k", type=click.IntRange(1), default=6, show_default=True, metavar="K", help="Iterations per scale.")
 @click.option("--rho", type=click.FloatRange(1, 64), default=32.0, show_default=True, metavar="PX",
               help="Maximum corner shift of the synthetic pairs, px.")
 @click.option("--photometric/--no-photometric", default=False, help="Independent illumination changes per side.")
@@ -45,11 +39,6 @@ from ._options import DEVICE, precision_option, threads_option
 @click.option("--noise", type=click.FloatRange(0, 1), default=0.0, metavar="P",
               help="Probability of adding noise to each side.")
 @click.option("--moving-objects", is_flag=True, help="Paste foreign patches onto the source (for ihn-mov).")
-@click.option("--lr", type=float, default=2.5e-4, show_default=True, help="Maximum learning rate (one-cycle).")
-@click.option("--weight-decay", type=float, default=1e-5, show_default=True)
-@click.option("--alpha", type=float, default=0.85, show_default=True, help="Loss weight decay over iterations.")
-@click.option("--iters", "-k", type=click.IntRange(1, 1000), default=6, show_default=True, metavar="K",
-              help="Iterations per scale.")
 @click.option("--scale2-jitter", type=click.FloatRange(0, 32), default=0.0, show_default=True, metavar="PX",
               help="2 scales: move the corners of the scale-1 estimate that scale 2 starts from by up to PX "
                    "(training only; gives a warm-started scale 2 residuals to learn from).")
@@ -57,15 +46,25 @@ from ._options import DEVICE, precision_option, threads_option
               help="Keep the parameters whose names start with PREFIX fixed (repeatable), e.g. est1. "
                    "encoder.unit2. encoder.proj_q. (what only the 1/4 scale uses); 'scale1' = those and "
                    "the shared stem and first unit.")
-@click.option("--arch", multiple=True, metavar="KEY=VALUE",
-              help="Override an architecture value of the preset, e.g. --arch n1=64 (repeatable).")
 @click.option("--seed", type=int, default=0, show_default=True, metavar="S")
 @precision_option
+@click.option("--device", type=DEVICE, default="cpu", show_default=True, callback=lambda ctx, p, v: _auto_device(v),
+              help="Where to train: cpu, cuda, cuda:N = the N-th GPU, or auto = cuda when available.")
 @threads_option("Torch CPU threads.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Run folder for checkpoint, log and history [default: runs/MODEL].")
 @click.option("--ckpt-every", type=click.IntRange(1), default=200, show_default=True, metavar="N")
 @click.option("--val-every", type=click.IntRange(1), default=500, show_default=True, metavar="N")
 @click.option("--log-every", type=click.IntRange(1), default=20, show_default=True, metavar="N")
 @click.option("--val-per-image", type=click.IntRange(1), default=10, show_default=True, metavar="N")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@click.option("--init-weights", "--init", "init", cls=Option, former=("--init",), type=click.Path(dir_okay=False),
+              default=None, metavar="FILE",
+              help="Start from the parameters of this weights file that fit the preset (e.g. ihn-1s's for ihn-2s).")
+@click.option("--export", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Write registry-format weights here at the end [default: OUT/MODEL.pt].")
+@click.option("--arch", multiple=True, metavar="KEY=VALUE",
+              help="Override an architecture value of the preset, e.g. --arch n1=64 (repeatable).")
 @click.option("--export-only", is_flag=True, help="Export the checkpoint in --out without training.")
 def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters, rho, photometric, blur, noise,
           moving_objects, scale2_jitter, freeze, seed, precision, device, threads, out_dir, ckpt_every, val_every, log_every, val_per_image, resume,
@@ -80,12 +79,6 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
       ihn train photos/train --model ihn-2s --init-weights runs/ihn-1s/ihn-1s.pt
     """
     from ..errors import InputError
-
-    threads = threads or 0  # 0: torch's default
-    if device == "auto":
-        import torch
-
-        device = "cuda" if torch.cuda.is_available() else "cpu"
 
     if pairs:
         if data:
@@ -120,7 +113,7 @@ def _train(data, pairs_b, val, model, steps, batch, lr, weight_decay, alpha, ite
         data=data, pairs_b=pairs_b, model=model, val=val, steps=steps, batch=batch, lr=lr,
         weight_decay=weight_decay, alpha=alpha, iters=iters, rho=rho, photometric=photometric, blur=blur,
         noise=noise, moving_objects=moving_objects, scale2_jitter=scale2_jitter, freeze=list(freeze), seed=seed, precision=precision, device=device,
-        threads=threads, out_dir=out_dir, ckpt_every=ckpt_every, val_every=val_every, log_every=log_every,
+        threads=threads or 0, out_dir=out_dir, ckpt_every=ckpt_every, val_every=val_every, log_every=log_every,
         val_per_image=val_per_image, init=init, export=export, arch=_parse_arch(arch),
     )
     export = export or os.path.join(out_dir, f"{model}.pt")
@@ -139,6 +132,15 @@ def _train(data, pairs_b, val, model, steps, batch, lr, weight_decay, alpha, ite
     sha = trainer.export(export)
     if sha:
         click.echo(f"wrote {export} (sha256 {sha}) after {trainer.step} steps", err=True)
+
+
+def _auto_device(device: str) -> str:
+    """``--device auto``: cuda when torch sees a GPU, else cpu; any other value as it is."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def _check_export(path: str) -> None:

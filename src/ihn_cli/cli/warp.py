@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import click
 import numpy as np
@@ -48,6 +47,8 @@ def warp(src, matrix, output, size, like, inverse):
         raise click.UsageError("SRC and --matrix cannot both be '-' (stdin)")
     check_image_output(output, inputs=(src, like))
     out_wh = _parse_size(size) if size is not None else None
+
+    from pathlib import Path
 
     from ..homography_files import parse_matrix
     from ..imageio import image_size, read_image, write_image
