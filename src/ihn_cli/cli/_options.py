@@ -117,7 +117,7 @@ def device_option(f):
     )(f)
 
 
-def threads_option(help: str):
+def threads_option(what: str):
     """``--threads T`` (0 or unset: the libraries' own defaults); passes ``threads`` (int, or None)."""
     return click.option(
         "--threads",
@@ -125,20 +125,21 @@ def threads_option(help: str):
         default=None,
         metavar="T",
         callback=lambda ctx, param, value: value or None,
-        help=help + " [default: the libraries' own]",
+        help=what + " [default: the libraries' own]",
     )
 
 
 def format_option(default: str, text_help: str, json_help: str):
-    """``--format text|json`` (the helps say what each writes) and its former spelling,
-    a hidden ``--json`` flag (= ``--format json``). Passes ``fmt``."""
+    """``--format text|json`` (``text_help``, ``json_help``: what each writes) and its former
+    spelling, a hidden ``--json`` flag that means ``--format json`` (a flag cannot be a former
+    name of a choice, so it is an option of its own). Passes ``fmt``."""
 
     def deco(f):
         f = click.option("--json", "json_flag", is_flag=True, hidden=True)(f)
         f = click.option(
             "--format",
             "fmt",
-            type=click.Choice(["text", "json"] if default == "text" else ["json", "text"]),
+            type=click.Choice(["text", "json"]),
             default=default,
             show_default=True,
             help=f"text: {text_help}; json: {json_help}",
