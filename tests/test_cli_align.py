@@ -13,7 +13,7 @@ from ihn_cli import geometry as geo
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
     "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes",
-    "refined", "refine_status", "refine_detail", "refine_stats", "confidence", "outputs",
+    "refined", "refine_status", "refine_detail", "refine_stats", "confidence", "status", "outputs",
 ]  # fmt: skip
 
 
@@ -41,11 +41,14 @@ def _align(args, weights, key="1s", **kw):
 
 
 def test_json_record_fields_types_and_geometry(pair, weights):
+    from ihn_cli.cli._outputs import status_warning
+
     r = _align(pair, weights)
     assert r.exit_code == 0, r.stderr
-    assert r.stderr == ""
     assert r.stdout.count("\n") == 1  # exactly one JSON object, one line
     rec = json.loads(r.stdout)
+    warning = status_warning(rec)  # random-init weights: the answer may well be doubtful
+    assert r.stderr == ("" if warning is None else warning + "\n")
     assert list(rec) == FIELDS
     assert rec["source"] == "a.png" and rec["target"] == "b.png"
     assert rec["source_size"] == [W, H] and rec["target_size"] == [W, H]
@@ -293,10 +296,9 @@ def test_passes_option(pair, weights):
 
 
 def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, weights):
-    # 2300 px wide: the CLI aligns copies with a long side of --max-side (default 2048), as the
-    # library does given those copies, and answers in the full images' pixels; --batch alike.
+    # 2300 px wide: the CLI and the library align copies with a long side of --max-side (default
+    # 2048) and answer in the full images' pixels; --batch alike.
     from ihn_cli.api import Aligner
-    from ihn_cli.imageio import image_size, reduce_image
 
     monkeypatch.chdir(tmp_path)
     src = textured(5, w=2300, h=1000)
@@ -304,15 +306,86 @@ def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, w
     cv2.imwrite("b.png", np.roll(src, 3, axis=1)[:, :, ::-1])
     aligner = Aligner.from_file(weights["1s"])
     a, b = read_rgb("a.png"), read_rgb("b.png")
+    seen = set()
     for side, args in ((2048, []), (1024, ["--max-side", "1024"]), (2300, ["--max-side", "4096"])):
         r = _align(["a.png", "b.png", *args], weights)
         assert r.exit_code == 0, r.stderr
         rec = json.loads(r.stdout)
-        a_w, b_w = reduce_image(a, side), reduce_image(b, side)
-        expected = aligner.align(a_w, b_w, iters=2)
-        H = geo.resize_H(expected.tgt_H_src, image_size(a_w), (2300, 1000), image_size(b_w), (2300, 1000))
-        np.testing.assert_allclose(rec["homography"], geo.normalize(H), rtol=1e-12, atol=1e-9)
+        expected = aligner.align(a, b, iters=2, max_side=side)  # arrays: reduced as the files are
+        np.testing.assert_allclose(rec["homography"], expected.tgt_H_src, rtol=1e-12, atol=1e-9)
         assert rec["source_size"] == [2300, 1000] and rec["refine_status"] == expected.refine_status
         batch = _align(["--batch", "-", *args], weights, input="a.png\tb.png\n")
         assert json.loads(batch.stdout)["homography"] == rec["homography"]
+        seen.add(json.dumps(rec["homography"]))
+    assert len(seen) == 3  # the working size changes the answer a little: each side was used
     assert _align(["a.png", "b.png", "--max-side", "100"], weights).exit_code == 2
+
+
+def test_a_large_photo_gets_the_same_answer_from_the_library_and_every_output(tmp_path, monkeypatch, weights):
+    """A real photo larger than --max-side: `ihn align`, with -o, with --overlay, in a batch with an
+    OUTPUT column, and `Aligner.align` on the same files give one record (in the full images'
+    pixels), and -o is the full source warped by that homography."""
+    from pathlib import Path
+
+    from ihn_cli.api import Aligner
+    from ihn_cli.render import warp_image
+    from ihn_cli.result import pair_record
+
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    monkeypatch.chdir(tmp_path)
+    big = cv2.resize(cv2.imread(str(examples / "coffee_src.jpg")), (3200, 2400), interpolation=cv2.INTER_CUBIC)
+    cv2.imwrite("big.jpg", big)
+    cv2.imwrite("tgt.png", cv2.imread(str(examples / "coffee_tgt.jpg")))
+    lib = Aligner.from_file(weights["1s"]).align("big.jpg", "tgt.png", iters=2)
+    expected = pair_record("big.jpg", "tgt.png", lib, {"warped": None, "overlay": None, "mask": None})
+    assert expected["source_size"] == [3200, 2400]
+
+    def record(args, **kw):
+        r = _align(args, weights, **kw)
+        assert r.exit_code == 0, r.stderr
+        return json.loads(r.stdout)
+
+    answers = {
+        "plain": record(["big.jpg", "tgt.png"]),
+        "-o": record(["big.jpg", "tgt.png", "-o", "w.png"]),
+        "--overlay": record(["big.jpg", "tgt.png", "--overlay", "o.png"]),
+        "--batch": record(["--batch", "-"], input="big.jpg\ttgt.png\tbw.png\n"),
+    }
+    for how, rec in answers.items():
+        for key in ("source_size", "target_size", "homography", "corners", "refine_status", "confidence"):
+            assert rec[key] == expected[key], (how, key)
+    warped = warp_image(read_rgb("big.jpg"), lib.tgt_H_src, tuple(lib.tgt_wh))
+    for out in ("w.png", "bw.png"):
+        np.testing.assert_array_equal(read_rgb(out), warped)
+    assert read_rgb("o.png").shape[:2] == read_rgb("tgt.png").shape[:2]
+
+
+def test_an_answer_that_is_not_ok_says_so_on_stderr_and_exits_0(tmp_path, monkeypatch, weights):
+    """Two unrelated images: the record's status is failed, one warning line on stderr, exit 0;
+    in a batch, one summary line at the end."""
+    monkeypatch.chdir(tmp_path)
+    cv2.imwrite("x.png", textured(11)[:, :, ::-1])
+    cv2.imwrite("y.png", textured(12)[:, :, ::-1])
+    r = _align(["x.png", "y.png"], weights)
+    rec = json.loads(r.stdout)
+    assert r.exit_code == 0 and rec["status"] == "failed" and rec["confidence"]["score"] < 0.02
+    assert r.stderr == (f"Warning: the answer has likely failed (confidence {rec['confidence']['score']:.3f}): "
+                        "the images may not show the same scene, or overlap too little\n")
+    r = _align(["--batch", "-"], weights, input="x.png\ty.png\ny.png\tx.png\n")
+    assert r.exit_code == 0 and [json.loads(x)["status"] for x in r.stdout.splitlines()] == ["failed"] * 2
+    assert r.stderr == 'Warning: 2 failed answers of 2 (see their "status")\n'
+    assert _align(["x.png", "y.png", "--min-confidence", "0.5"], weights).exit_code == 9
+
+
+def test_status_follows_the_score():
+    from ihn_cli.cli._outputs import status_summary, status_warning
+    from ihn_cli.confidence import FAILED_SCORE, OK_SCORE, status
+
+    assert [status(s) for s in (None, 0.0, FAILED_SCORE, OK_SCORE - 1e-9, OK_SCORE, 1.0)] == [
+        None, "failed", "doubtful", "doubtful", "ok", "ok"]
+    assert status_warning({"status": "ok"}) is None and status_warning({"status": None}) is None
+    assert status_warning({"status": "doubtful", "confidence": {"score": 0.1234}}) == (
+        "Warning: doubtful answer (confidence 0.123, ok from 0.28); --min-confidence rejects such answers")
+    assert status_summary({"ok": 5}, 5, "answers") is None
+    assert status_summary({"ok": 5, "doubtful": 2, "failed": 1}, 8, "answers") == (
+        'Warning: 2 doubtful and 1 failed answers of 8 (see their "status")')
