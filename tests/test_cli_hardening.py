@@ -120,7 +120,7 @@ def test_usage_errors_are_one_line():
 def test_ctrl_c_in_batch_exits_130_with_valid_ndjson(pair, weights, monkeypatch):
     from ihn_cli.cli import _batch
 
-    real = _batch._run_chunk
+    real = _batch.chunk_records
     calls = []
 
     def interrupted_second_time(*args, **kw):
@@ -129,7 +129,7 @@ def test_ctrl_c_in_batch_exits_130_with_valid_ndjson(pair, weights, monkeypatch)
             raise KeyboardInterrupt
         return real(*args, **kw)
 
-    monkeypatch.setattr(_batch, "_run_chunk", interrupted_second_time)
+    monkeypatch.setattr(_batch, "chunk_records", interrupted_second_time)
     r = _batch_cli(weights, "a.png\tb.png\nb.png\ta.png\na.png\tb.png\n")
     assert r.exit_code == 130
     assert r.stderr == "Error: interrupted\n"
@@ -141,13 +141,13 @@ def test_a_chunk_is_bounded_by_its_pixels_as_well_as_its_pairs(pair, weights, mo
     from ihn_cli.cli import _batch
 
     sizes = []
-    real = _batch._run_chunk
+    real = _batch.chunk_records
 
     def count(aligner, chunk, *args):
         sizes.append(len(chunk))
         return real(aligner, chunk, *args)
 
-    monkeypatch.setattr(_batch, "_run_chunk", count)
+    monkeypatch.setattr(_batch, "chunk_records", count)
     monkeypatch.setattr(_batch, "CHUNK_BYTES", 2 * 64 * 48 * 3 * 2)  # two pairs of 64x48 RGB
     text = "a.png\tb.png\n" * 5
     r = ihn(["align", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", 1, "--batch", "-",

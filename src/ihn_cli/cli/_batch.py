@@ -22,7 +22,7 @@ from ._options import check_image_output, echo_json
 from ._progress import progress
 
 __all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "IDLE", "run_batch", "open_batch",
-           "read_lines", "parse_line"]
+           "read_lines", "parse_line", "entries", "load_entry", "chunk_records", "emit"]
 
 #: One line of a batch file.
 BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
@@ -52,7 +52,7 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
 
     def flush():
         nonlocal chunk, alignable, nbytes, total, failed
-        failed += _run_chunk(aligner, chunk, align_kw, min_confidence, statuses)
+        failed += emit(chunk_records(aligner, chunk, align_kw, min_confidence), statuses)
         total += len(chunk)
         shown.advance(len(chunk))
         chunk, alignable, nbytes = [], 0, 0
@@ -68,7 +68,7 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
                 if entry is None:
                     continue
                 if "error" not in entry:
-                    nbytes += _load(entry, side)
+                    nbytes += load_entry(entry, side)
                 chunk.append(entry)
                 alignable += "error" not in entry
                 if alignable >= batch_size or nbytes >= CHUNK_BYTES:
@@ -200,7 +200,7 @@ def parse_line(lineno: int, raw: bytes | None, length: int) -> dict | None:
 # chunks
 
 
-def _load(entry: dict, side: int) -> int:
+def load_entry(entry: dict, side: int) -> int:
     """Read an entry's two images with their long side at most ``side`` (or set its "error"); their bytes."""
     from ..pair import load_image
 
@@ -214,9 +214,9 @@ def _load(entry: dict, side: int) -> int:
     return src.work.nbytes + tgt.work.nbytes
 
 
-def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, statuses: dict) -> int:
-    """Align and write one chunk of entries, print their records in order; return the failures
-    (``statuses`` counts the answers' ``status``)."""
+def chunk_records(aligner, chunk: list, align_kw: dict, min_confidence) -> list[dict]:
+    """Align and write one chunk of entries (their images loaded by :func:`load_entry`, or an
+    ``"error"``); their records, in order: a pair's record, or an error record."""
     from ..result import error_record, pair_record
     from ._outputs import check_confidence, write_outputs
 
@@ -238,15 +238,19 @@ def _run_chunk(aligner, chunk: list, align_kw: dict, min_confidence, statuses: d
             e["error"] = str(err)
             continue
         e["record"] = pair_record(e["source"], e["target"], result, outputs, line=e["line"])
-        statuses[result.status] = statuses.get(result.status, 0) + 1
+    return [e["record"] if "record" in e else
+            error_record(e["error"], line=e["line"], source=e["source"], target=e["target"]) for e in chunk]
 
+
+def emit(records: list, statuses: dict) -> int:
+    """Print records as NDJSON; count the answers' ``status`` in ``statuses``; return the errors."""
     failed = 0
-    for e in chunk:
-        if "record" in e:
-            echo_json(e["record"])
-        else:
+    for rec in records:
+        echo_json(rec)
+        if "error" in rec:
             failed += 1
-            echo_json(error_record(e["error"], line=e["line"], source=e["source"], target=e["target"]))
+        else:
+            statuses[rec["status"]] = statuses.get(rec["status"], 0) + 1
     return failed
 
 

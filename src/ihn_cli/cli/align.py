@@ -70,9 +70,12 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.option("--max-side", type=click.IntRange(128, 4096), default=DEFAULT_MAX_SIDE, show_default=True, metavar="PX",
               help="Align images larger than this on copies of this long side (the answer is in the full images' "
               "pixels): smaller is faster, larger keeps finer detail.")
+@click.option("--dask", "dask_address", metavar="ADDRESS", default=None,
+              help="With --batch: align the chunks on a Dask cluster (its scheduler's address, e.g. "
+              "tcp://host:8786, or 'local' for one worker per core here); the same records, in order.")
 def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
           passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
-          anchor, max_side):
+          anchor, max_side, dask_address):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -133,8 +136,10 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
         _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                     min_confidence)
+                     min_confidence, dask_address)
         return
+    if dask_address is not None:
+        raise click.UsageError("--dask needs --batch FILE")
 
     if src is None or tgt is None:
         raise click.UsageError("give SRC and TGT (or --batch FILE)")
@@ -217,17 +222,25 @@ def _text_summary(r: dict) -> str:
 
 
 def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                 min_confidence) -> None:
-    """Run ``ihn align --batch`` (see ``_batch``): one NDJSON line per pair, exit 1 if any failed."""
-    from ._batch import run_batch
+                 min_confidence, dask_address=None) -> None:
+    """Run ``ihn align --batch`` (see ``_batch``, and ``_dask`` with ``--dask``): one NDJSON line
+    per pair, exit 1 if any failed."""
+    from ._outputs import status_summary
 
     if batch != "-":
         _batch_file_readable(batch)  # a bad path fails before the model is loaded
-    aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
-    from ._outputs import status_summary
+    align_kw = {"iters": iters, "scales": scales, **estimate}
+    if dask_address is not None:
+        from ._dask import run_batch_dask
 
-    total, failed, statuses = run_batch(batch, aligner, batch_size, {"iters": iters, "scales": scales, **estimate},
-                                        min_confidence)
+        spec = {"model": model, "weights": weights, "device": device, "precision": precision, "iters": iters,
+                "engine": engine, "threads": 1 if dask_address == "local" else None}
+        total, failed, statuses = run_batch_dask(batch, dask_address, spec, batch_size, align_kw, min_confidence)
+    else:
+        from ._batch import run_batch
+
+        aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
+        total, failed, statuses = run_batch(batch, aligner, batch_size, align_kw, min_confidence)
     warning = status_summary(statuses, total - failed, "answers")
     if warning is not None:
         click.echo(warning, err=True)
