@@ -59,3 +59,19 @@ def read_rgb(path) -> np.ndarray:
 def ihn(args, input=None, env=None):
     """Run ``ihn ARGS`` in-process; stdout and stderr stay separate (click >= 8.2)."""
     return CliRunner().invoke(main, [str(a) for a in args], input=input, env=env)
+
+
+def status_line(stdout: str, what: str = "answers") -> str:
+    """The summary line ``ihn align --batch`` prints on stderr for the records in ``stdout``
+    ("" when every answer is ok): random-init weights often give doubtful answers."""
+    import json
+
+    from ihn_cli.cli._outputs import status_summary
+
+    recs = [json.loads(line) for line in stdout.splitlines()]
+    answers = [r for r in recs if "error" not in r]
+    counts = {}
+    for r in answers:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    line = status_summary(counts, len(answers), what)
+    return "" if line is None else line + "\n"

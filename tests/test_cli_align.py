@@ -7,7 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
-from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, textured
+from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, status_line, textured
 from ihn_cli import geometry as geo
 
 FIELDS = [
@@ -212,7 +212,7 @@ def test_batch_bad_line_in_the_middle(pair, weights):
         f.write("a.png\tb.png\tw1.png\n# a comment\n\nb.png\tnope.png\nb.png\ta.png\n")
     r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights["1s"], "--iters", 2])
     assert r.exit_code == 1
-    assert r.stderr == 'Error: 1 of 3 pairs failed (see their "error" fields)\n'
+    assert r.stderr == status_line(r.stdout) + 'Error: 1 of 3 pairs failed (see their "error" fields)\n'
     recs = [json.loads(line) for line in r.stdout.splitlines()]
     assert [rec["line"] for rec in recs] == [1, 4, 5]  # the file's own line numbers
     assert recs[1] == {"line": 4, "source": "b.png", "target": "nope.png", "error": "image not found: 'nope.png'"}
@@ -244,7 +244,7 @@ def test_batch_from_stdin_chunks_and_line_errors(pair, weights):
     ]
     for r in runs:
         assert r.exit_code == 1
-        assert r.stderr == 'Error: 4 of 6 pairs failed (see their "error" fields)\n'
+        assert r.stderr == status_line(r.stdout) + 'Error: 4 of 6 pairs failed (see their "error" fields)\n'
     recs = [[json.loads(line) for line in r.stdout.splitlines()] for r in runs]
     assert [rec["line"] for rec in recs[0]] == [1, 2, 3, 4, 5, 6]
     errors = [rec.get("error") for rec in recs[0]]
@@ -271,7 +271,7 @@ def test_batch_all_good_exits_0_and_missing_batch_file(pair, weights):
         f.write("a.png\tb.png\n")
     r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights["1s"], "--iters", 2])
     assert r.exit_code == 0, r.stderr
-    assert r.stderr == ""
+    assert r.stderr == status_line(r.stdout)
     assert json.loads(r.stdout)["line"] == 1
 
     r = ihn(["align", "--batch", "nope.tsv", "--weights", weights["1s"]])

@@ -258,18 +258,17 @@ def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch
 
     def spy(self, src, tgt, **kw):
         res = real(self, src, tgt, **kw)
-        seen.append((src.shape, tgt.shape, res.tgt_H_src.copy()))
+        seen.append((src.work.shape, tgt.work.shape, res.tgt_H_src.copy()))
         return res
 
     monkeypatch.setattr(Aligner, "align", spy)
     r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "--max-side", 1024])
     assert r.exit_code == 0, r.stderr
-    (src_shape, tgt_shape, H_work), = seen
+    (src_shape, tgt_shape, H), = seen
     assert (src_shape, tgt_shape) == ((MAX_SIDE * 3 // 4, MAX_SIDE, 3), (300, 400, 3))
     rec = json.loads(r.stdout)
     assert rec["source_size"] == [1600, 1200] and rec["target_size"] == [400, 300]
-    expected = geo.normalize(geo.resize_H(H_work, (MAX_SIDE, MAX_SIDE * 3 // 4), (1600, 1200), (400, 300), (400, 300)))
-    np.testing.assert_allclose(rec["homography"], expected, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(rec["homography"], H, rtol=1e-12, atol=1e-12)  # the library answers in full pixels
     # Written at full size: -o is at the target's size, warped from the full source.
     r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "-o", "w.png"])
     assert r.exit_code == 0 and cv2.imread("w.png").shape == (300, 400, 3)
