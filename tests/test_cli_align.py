@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 import pytest
 from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, status_line, textured
-from ihn_cli import geometry as geo
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",

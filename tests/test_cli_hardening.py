@@ -13,7 +13,6 @@ import textwrap
 import cv2
 import numpy as np
 import pytest
-from ihn_cli import geometry as geo
 from cli_support import ihn, make_pair, make_weights, textured
 
 LONG = "/tmp/" + "0" * 300 + ".png"  # one name of 300 characters: ENAMETOOLONG

@@ -22,7 +22,7 @@ from ._options import check_image_output, echo_json
 from ._progress import progress
 
 __all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "IDLE", "run_batch", "open_batch",
-           "read_lines", "parse_line", "entries", "load_entry", "chunk_records", "emit"]
+           "read_lines", "parse_line", "load_entry", "chunk_records", "emit"]
 
 #: One line of a batch file.
 BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
