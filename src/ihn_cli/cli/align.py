@@ -16,7 +16,7 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 
 
 @click.command(cls=Command, sections={
-    "Many pairs": ("batch", "batch_size", "sequence", "reference", "stabilized", "every", "anchor"),
+    "Many pairs": ("batch", "batch_size", "dask_address", "sequence", "reference", "stabilized", "every", "anchor"),
     "Advanced": ("iters", "scales", "device", "precision", "engine", "init", "passes", "max_side"),
 })
 @click.argument("src", required=False, metavar="SRC")
