@@ -2,7 +2,7 @@
 :func:`shown` and :func:`one_line` put a file name and a system's message into that line, and
 :func:`stat_or_none` turns the system's refusal of a file name into the right one.
 
-Exit codes (documented in the README):
+Exit codes (documented in docs/cli.md):
 
 ====  =======================  ==============================================================
 code  class                    when

@@ -100,7 +100,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
     With --sequence DIR|VIDEO, consecutive frames are aligned and chained to the reference
     frame, and each frame is refined directly against the reference (or the latest key frame)
     where they overlap enough (--anchor keyframes); each frame's line has "H_to_reference",
-    "H_to_previous" and "anchor" (reference, keyframe or chain; see the README), and the speed is
+    "H_to_previous" and "anchor" (reference, keyframe or chain; see docs/cli.md), and the speed is
     reported on stderr at the end.
 
     \b
