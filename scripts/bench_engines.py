@@ -106,10 +106,7 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
     if threads:
         import torch
 
-        from ihn_cli.engine import set_onnx_threads
-
         torch.set_num_threads(threads)
-        set_onnx_threads(threads)
         cv2.setNumThreads(threads)
     images, _ = E.bench_images()
 
@@ -117,9 +114,9 @@ def steady(models, batches, rounds: int, threads: int | None, precisions=("auto"
         gflop = gflop_per_pair(name)
         engines = {f"torch {p}": Aligner.from_pretrained(name, engine="torch", device="cpu", precision=p)
                    for p in precisions}
-        engines["onnx"] = Aligner.from_pretrained(name, engine="onnx", many=True)
+        engines["onnx"] = Aligner.from_pretrained(name, engine="onnx", many=True, threads=threads)
         if openvino_available():  # at its best precision here (bf16 where the CPU computes it natively)
-            engines["openvino"] = Aligner.from_pretrained(name, engine="openvino")
+            engines["openvino"] = Aligner.from_pretrained(name, engine="openvino", threads=threads)
         for B in batches:
             pairs = E.synthetic_pairs(images, B, seed=0)
             items = list(zip(pairs.src, pairs.tgt))

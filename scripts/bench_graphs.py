@@ -133,10 +133,8 @@ def main() -> None:
     ap.add_argument("--engines", default="onnx,openvino")
     ap.add_argument("--profile", action="store_true", help="per-op profile of the first graph instead")
     args = ap.parse_args()
-    from ihn_cli import engine
     from bench_engines import cpu_line
 
-    engine.set_onnx_threads(1)
     print(cpu_line(), flush=True)
     kinds = args.engines.split(",")
     if args.profile:

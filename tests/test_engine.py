@@ -33,7 +33,9 @@ def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(tmp_path):
     assert eng.choose("auto", **ok)[0] == "onnx"
     assert eng.choose("torch", **ok) == ("torch", "asked for")
     assert eng.choose("auto", **{**ok, "onnx_file": None}) == ("torch", "the model has no exported ONNX graph")
-    assert eng.choose("auto", **{**ok, "precision": "bf16"}) == ("torch", "the onnx engine computes in fp32")
+    # bf16 asked for where the CPU has no native bf16 is fp32, on the fastest fp32 engine.
+    assert eng.choose("auto", **{**ok, "precision": "bf16"})[0] == "onnx"
+    assert eng.choose("onnx", **{**ok, "precision": "bf16"}) == ("onnx", "asked for")
     assert eng.choose("auto", **{**ok, "device": "cuda"})[0] == "torch"
     assert eng.choose("auto", **ok, iters_ok=False)[0] == "torch"
     # Many pairs on a CPU with native bf16: torch bf16 (faster per pair once loaded); a single pair: onnx.
@@ -41,6 +43,11 @@ def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(tmp_path):
     assert eng.choose("auto", **amx, many=True)[0] == "torch"
     assert eng.choose("auto", **amx)[0] == "onnx"
     assert eng.choose("auto", **{**amx, "precision": "fp32"}, many=True)[0] == "onnx"
+    # bf16 asked for on a CPU with native bf16: a bf16 engine; onnx cannot.
+    assert eng.choose("auto", **{**amx, "precision": "bf16"}) == (
+        "torch", "bf16 asked for on a CPU with native bf16: torch in bf16 is faster per pair")
+    with pytest.raises(ModelError, match="--engine onnx: the onnx engine computes in fp32"):
+        eng.choose("onnx", **{**amx, "precision": "bf16"})
     assert eng.choose("auto", **ok, many=True)[0] == "onnx"
     gpu = {**ok, "host": host("avx2", gpu=True)}
     assert eng.choose("auto", **gpu) == ("torch", "the onnx engine runs on the CPU")
@@ -51,6 +58,58 @@ def test_auto_takes_onnx_only_where_it_can_do_what_is_asked(tmp_path):
         eng.choose("onnx", **bare)
     with pytest.raises(InputError, match="unknown engine"):
         eng.choose("tensorrt", **ok)
+
+
+def test_without_torch_auto_takes_onnx_and_torch_asked_for_names_the_extra(tmp_path):
+    light = host("avx2", runtimes=("onnxruntime",))
+    ok = dict(device="auto", precision="auto", onnx_file=tmp_path / "m.onnx", host=light)
+    assert eng.choose("auto", **ok)[0] == "onnx"
+    assert eng.choose("auto", **{**ok, "host": light.with_(gpu=True)})[0] == "onnx"  # no torch: no CUDA either
+    with pytest.raises(ModelError, match="--engine torch needs torch") as e:
+        eng.choose("torch", **ok)
+    assert e.value.hint == "pip install 'ihn-cli[torch]'"
+    with pytest.raises(ModelError, match="needs torch") as e:
+        eng.choose("auto", **ok, iters_ok=False)
+    assert "iterations" in e.value.message and e.value.hint == "pip install 'ihn-cli[torch]'"
+    with pytest.raises(ModelError, match="needs torch"):
+        eng.open_engine(path=tmp_path / "w.pt", host=light)
+
+
+def test_every_engine_is_an_Engine_and_open_engine_makes_each(tmp_path):
+    from ihn_cli.model import PRESETS, build_model
+
+    path, entry = _shipped("ihn-1s")
+    plain = host("avx2", runtimes=("onnxruntime", "openvino", "torch"))
+    config = {**PRESETS["ihn-1s"], "dim": 16, "n1": 16}
+    made = eng.open_engine(model=build_model(config), config=config, device="cpu", host=plain, threads=1)
+    assert isinstance(made.engine, eng.Engine) and made.engine.name == "torch" and not made.engine.fixed
+    assert made.engine.threads == 1
+    onnx = eng.open_engine("auto", name="ihn-1s", host=plain, threads=1)
+    assert isinstance(onnx.engine, eng.Engine) and onnx.engine.fixed and onnx.engine.threads == 1
+    assert (onnx.engine.name, onnx.reason, onnx.info["sha256"]) == ("onnx", "onnxruntime and the model's ONNX graph "
+                                                                     "are here", entry["sha256"])
+    assert eng.open_engine(model=onnx.engine, host=plain).engine is onnx.engine  # an engine: as it is
+    with pytest.raises(ModelError, match="unknown precision"):
+        eng.open_engine(name="ihn-1s", precision="fp16", host=plain)
+    # The one check of a graph's settings, wherever it runs.
+    with pytest.raises(InputError, match="runs 6 iterations and 1 scale"):
+        eng.check_settings(onnx.engine, 3, 1)
+    eng.check_settings(made.engine, 3, 1)  # torch runs any
+
+
+def test_bf16_without_native_bf16_is_fp32_with_one_warning_on_every_engine(caplog):
+    _shipped("ihn-1s")
+    plain = host("avx2", runtimes=("onnxruntime", "openvino", "torch"))
+    kinds = ["auto", "onnx", "torch"] + (["openvino"] if Host.probe().has("openvino") else [])
+    for kind in kinds:
+        caplog.clear()
+        opened = eng.open_engine(kind, name="ihn-1s", precision="bf16", device="cpu", host=plain)
+        assert opened.engine.name == ("onnx" if kind == "auto" else kind)
+        assert opened.engine.precision == "fp32"
+        assert opened.engine.precision_reason == ("bf16 asked for, but the CPU has no native bf16 "
+                                                  "(no amx_bf16 or avx512_bf16 flag)")
+        [warning] = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+        assert warning == opened.engine.precision_reason + f"; using fp32 on the {opened.engine.name} engine"
 
 
 def _shipped(name):
@@ -108,7 +167,7 @@ def test_the_onnx_engine_checks_its_file_before_opening_it(tmp_path):
     with pytest.raises(ModelError, match="cannot read ONNX file"):
         eng.OnnxEngine(tmp_path / "missing.onnx")
     (tmp_path / "g.onnx").write_bytes(b"not the registry's graph")
-    with pytest.raises(WeightsError, match="does not match the registry's sha256"):
+    with pytest.raises(WeightsError, match="checksum mismatch for ONNX graph"):
         eng.OnnxEngine(tmp_path / "g.onnx", expected_sha256="0" * 64)
 
 
@@ -130,8 +189,8 @@ def test_the_records_say_the_engine(tmp_path):
     _shipped("ihn-1s")
     rec = json.loads(ihn(["align", a, b, "--engine", "onnx", "--format", "json"]).stdout)
     assert (rec["engine"], rec["precision"]) == ("onnx", "fp32")
-    r = ihn(["align", a, b, "--engine", "onnx", "--precision", "bf16"])
-    assert r.exit_code == 6 and "computes in fp32" in r.stderr
+    r = ihn(["align", a, b, "--engine", "onnx", "--precision", "bf16"])  # the tests' CPU: no native bf16
+    assert r.exit_code == 0 and json.loads(r.stdout)["precision"] == "fp32"
     r = ihn(["align", a, b, "--engine", "onnx", "--iters", "3"])
     assert r.exit_code == 6 and "iterations" in r.stderr
     rec = json.loads(ihn(["align", a, b, "--iters", "3", "--passes", "1"]).stdout)

@@ -29,6 +29,7 @@ def test_auto_takes_openvino_for_many_pairs_on_a_cpu_with_native_bf16(tmp_path):
     ok = dict(device="auto", precision="auto", onnx_file=tmp_path / "m.onnx", host=host("amx_bf16"))
     assert eng.choose("auto", **ok, many=True)[0] == "openvino"
     assert eng.choose("auto", **ok)[0] == "onnx"  # a single pair starts faster on onnxruntime
+    assert eng.choose("auto", **{**ok, "precision": "bf16"})[0] == "openvino"  # bf16 asked for: a bf16 engine
     assert eng.choose("auto", **{**ok, "precision": "fp32"}, many=True)[0] == "onnx"
     assert eng.choose("auto", **ok, many=True, iters_ok=False)[0] == "torch"
     assert eng.choose("auto", **{**ok, "onnx_file": None}, many=True)[0] == "torch"
@@ -180,8 +181,8 @@ def test_precision_follows_the_cpu():
 
     path, _ = _openvino_graph()
     engine = OpenVinoEngine(path, precision="bf16")  # the session fixture: no native bf16
-    assert (engine.precision, engine.precision_reason) == ("fp32", "the CPU has no native bf16, which OpenVINO "
-                                                           "needs for bf16")
+    assert (engine.precision, engine.precision_reason) == ("fp32", "bf16 asked for, but the CPU has no native "
+                                                           "bf16 (no amx_bf16 or avx512_bf16 flag)")
     assert OpenVinoEngine(path).precision == "fp32"
     engine = OpenVinoEngine(path, host=host("avx512_bf16"))
     assert (engine.precision, engine.precision_reason) == ("bf16", "the CPU has native bf16 (avx512_bf16)")

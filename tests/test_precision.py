@@ -51,9 +51,11 @@ def test_auto_on_cuda(monkeypatch, native, expected):
     assert prec.choose("auto", "cuda").precision == expected
 
 
-def test_explicit_precision_is_kept_and_onnx_is_fp32():
-    assert prec.choose("bf16", "cpu", host=cpu()) == prec.Choice("bf16", "asked for")
-    assert prec.choose("fp32", "cpu", host=cpu()) == prec.Choice("fp32", "asked for")
+def test_bf16_asked_for_runs_only_where_native_and_onnx_is_fp32():
+    assert prec.choose("bf16", "cpu", host=cpu("avx512_bf16")) == prec.Choice("bf16", "asked for")
+    assert prec.choose("bf16", "cpu", host=cpu("avx2")) == prec.Choice(
+        "fp32", "bf16 asked for, but the CPU has no native bf16 (no amx_bf16 or avx512_bf16 flag)")
+    assert prec.choose("fp32", "cpu", host=cpu("amx_bf16")) == prec.Choice("fp32", "asked for")
     assert prec.choose("auto", "cpu", engine="onnx", host=cpu("amx_bf16")).precision == "fp32"
     with pytest.raises(ValueError):
         prec.choose("fp16", "cpu")

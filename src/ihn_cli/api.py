@@ -149,20 +149,9 @@ class Aligner:
 
     def __init__(self, model, config: dict, *, name: str = "custom", device="auto", precision: str = "auto",
                  iters: int | None = None, info: dict | None = None, pipeline: Pipeline = DEFAULT, host=None):
-        if precision not in PRECISIONS:
-            raise ModelError(f"unknown precision '{precision}'", hint="use auto, fp32 or bf16")
         self.config = dict(config)
-        if isinstance(model, eng.OnnxEngine):
-            if precision == "bf16":
-                raise ModelError("the onnx engine computes in fp32", hint="use --precision auto or fp32")
-            self.engine = model
-        elif getattr(model, "name", None) == "openvino":  # an OpenVinoEngine (its module imports OpenVINO lazily)
-            self.engine = model
-        else:
-            from .torch_engine import TorchEngine
-
-            self.engine = (model if isinstance(model, TorchEngine)
-                           else TorchEngine(model, self.config, device=device, precision=precision, host=host))
+        self.engine = eng.open_engine(model=model, config=self.config, device=device, precision=precision,
+                                      host=host).engine
         self.device, self.precision, self.precision_reason = (
             self.engine.device, self.engine.precision, self.engine.precision_reason)
         self.name = name
@@ -183,88 +172,40 @@ class Aligner:
     @classmethod
     def from_pretrained(cls, name: str = "ihn-1s", *, device="auto", precision: str = "auto",
                         iters: int | None = None, pipeline: Pipeline = DEFAULT, engine: str = "auto",
-                        many: bool = False) -> "Aligner":
+                        many: bool = False, threads: int | None = None, host=None) -> "Aligner":
         """A registered model (see ``ihn_cli.weights``), verified against the registry's sha256.
 
         ``engine``: ``auto`` (the onnx engine where onnxruntime and the model's exported graph are
-        here and it can do what is asked, openvino for many pairs on a CPU with native bf16, see
+        here and it can do what is asked, a bf16 engine for bf16 on a CPU with native bf16, see
         :func:`ihn_cli.engine.choose`; else torch), ``onnx``, ``openvino`` or ``torch``.
         ``many``: the aligner will align many pairs (a batch, a sequence), which ``auto`` weighs
-        (:func:`ihn_cli.engine.choose`) and the onnx engine plans its memory for
-        (:class:`ihn_cli.engine.OnnxEngine`). The onnx and openvino engines never import torch.
+        and the onnx engine plans its memory for. ``threads``: the engine's CPU threads.
+        The onnx and openvino engines never import torch. See :func:`ihn_cli.engine.open_engine`.
 
         Raises ModelError for an unknown or untrained name (or an engine that cannot run), WeightsError
         for a bad file.
         """
-        from .weights import resolve, resolve_onnx
-
-        _, entry = resolve(name)
-        graph = resolve_onnx(name)
-        iters_ok = iters is None or (graph is not None and int(iters) == int(graph[1].get("iters", -1)))
-        chosen, why = eng.choose(engine, device=device, precision=precision,
-                                 onnx_file=None if graph is None else graph[0], iters_ok=iters_ok, many=many)
-        if chosen in ("onnx", "openvino"):
-            path, onnx_entry = graph
-            if chosen == "onnx":
-                model = eng.OnnxEngine(path, expected_sha256=onnx_entry.get("sha256"), many=many)
-            else:
-                from .openvino_engine import OpenVinoEngine
-
-                model = OpenVinoEngine(path, expected_sha256=onnx_entry.get("sha256"), precision=precision)
-            info = {"name": name, "config": model.config, "path": str(path), "sha256": onnx_entry.get("sha256"),
-                    "meta": entry.get("provenance") or {}}
-        else:
-            from .torch_engine import resolve_device
-            from .weights import load_named
-
-            dev = resolve_device(device)
-            model, info = load_named(name, device=dev)
-            device = dev
-        aligner = cls(model, info["config"], name=name, device=device, precision=precision, iters=iters, info=info,
-                      pipeline=pipeline)
-        aligner.engine_reason = why
+        opened = eng.open_engine(engine, name=name, device=device, precision=precision, iters=iters, many=many,
+                                 threads=threads, host=host)
+        aligner = cls(opened.engine, opened.info["config"], name=name, iters=iters, info=opened.info, pipeline=pipeline)
+        aligner.engine_reason = opened.reason
         return aligner
 
     @classmethod
     def from_file(cls, path, *, device="auto", precision: str = "auto", iters: int | None = None,
-                  pipeline: Pipeline = DEFAULT, engine: str = "auto") -> "Aligner":
+                  pipeline: Pipeline = DEFAULT, engine: str = "auto", many: bool = False, threads: int | None = None,
+                  host=None) -> "Aligner":
         """A weights file (e.g. the output of ``ihn train``), or an exported ``.onnx`` graph (``ihn export``).
 
         A weights file runs on the torch engine (``engine`` ``auto`` or ``torch``), a graph on the
         onnx engine (``auto`` or ``onnx``) or the openvino engine (``openvino``). Raises WeightsError
         for a bad file, ModelError for an engine that cannot run it.
         """
-        if str(path).lower().endswith(".onnx"):
-            if engine == "torch":
-                raise ModelError("an ONNX graph runs on the onnx or openvino engine",
-                                 hint="use --engine auto, onnx or openvino")
-            runner = "openvino" if engine == "openvino" else "onnx"
-            eng.choose(runner, device="cpu" if str(device) == "auto" else device, precision=precision,
-                       onnx_file=Path(path), iters_ok=True)  # raises where the engine cannot run
-            if runner == "onnx":
-                model = eng.OnnxEngine(path)
-            else:
-                from .openvino_engine import OpenVinoEngine
-
-                model = OpenVinoEngine(path, precision=precision)
-            info = {"name": model.meta.get("ihn_name") or Path(path).stem, "config": model.config, "path": str(path),
-                    "sha256": None, "meta": {}}
-            why = "an ONNX graph"
-        else:
-            if engine in ("onnx", "openvino"):
-                raise ModelError(f"--engine {engine} needs an ONNX graph",
-                                 hint="export one with `ihn export --weights FILE`")
-            eng.choose(engine, device=device, precision=precision, onnx_file=None)  # an unknown engine raises
-            from .torch_engine import resolve_device
-            from .weights import load_weights
-
-            device = resolve_device(device)
-            model, info = load_weights(path, device=device)
-            why = "a weights file" if engine == "auto" else "asked for"
-        name = info.get("name") or Path(path).stem
-        aligner = cls(model, info["config"], name=name, device=device, precision=precision, iters=iters, info=info,
+        opened = eng.open_engine(engine, path=path, device=device, precision=precision, iters=iters, many=many,
+                                 threads=threads, host=host)
+        aligner = cls(opened.engine, opened.info["config"], name=opened.info["name"], iters=iters, info=opened.info,
                       pipeline=pipeline)
-        aligner.engine_reason = why
+        aligner.engine_reason = opened.reason
         return aligner
 
     # ------------------------------------------------------------------------------------------

@@ -18,13 +18,31 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Host", "BF16_FLAGS", "RUNTIMES", "detect", "read_cpu_flags"]
+__all__ = ["Host", "BF16_FLAGS", "EXTRAS", "RUNTIMES", "detect", "missing", "missing_module", "read_cpu_flags"]
 
 # CPU flags (as /proc/cpuinfo spells them) that mean native bf16 arithmetic: x86's AMX and
 # AVX512-BF16, ARM's bf16.
 BF16_FLAGS = ("amx_bf16", "avx512_bf16", "bf16")
 # The runtimes an engine can run on, by their import names.
 RUNTIMES = ("onnxruntime", "openvino", "torch")
+# The ``ihn-cli`` extra that installs each optional package (onnxruntime is a core dependency).
+EXTRAS = {"torch": "torch", "torchvision": "torch", "onnx": "train", "onnxscript": "train", "openvino": "openvino"}
+
+
+def missing(package: str, needed_by: str, extra: str | None = None):
+    """The ModelError (exit code 6) for ``needed_by`` without the package ``package``: one line
+    naming the extra that installs it (``extra``, else :data:`EXTRAS`'s)."""
+    from .errors import ModelError
+
+    extra = extra or EXTRAS.get(package)
+    hint = f"pip install 'ihn-cli[{extra}]'" if extra else f"pip install {package}"
+    return ModelError(f"{needed_by} needs {package}, which is not installed", hint=hint)
+
+
+def missing_module(error: ModuleNotFoundError, needed_by: str, extra: str | None = None):
+    """:func:`missing` for an ImportError of an optional package (:data:`EXTRAS`), else None."""
+    package = (error.name or "").partition(".")[0]
+    return missing(package, needed_by, extra) if package in EXTRAS else None
 
 
 def read_cpu_flags(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> frozenset[str] | None:

@@ -34,7 +34,7 @@ import numpy as np
 
 from . import engine as eng
 from . import precision as prec
-from .errors import InputError, ModelError
+from .errors import ModelError
 
 __all__ = ["OpenVinoEngine", "bf16_regions", "chunk_size", "faster_lookup", "padded_channels", "BF16_SEEDS",
            "CHANNEL_BLOCK", "FP32_ONLY", "MIN_BF16_TERMS"]
@@ -207,8 +207,7 @@ class OpenVinoEngine:
         expected_sha256: if given, the file's sha256 must equal it.
         precision: ``auto`` (bf16 where the CPU computes it natively, else fp32), ``fp32`` or
             ``bf16`` (fp32 where the CPU has no native bf16: OpenVINO does not emulate it).
-        threads: inference threads (None: those of :func:`ihn_cli.engine.set_onnx_threads`, else
-            OpenVINO's default, one per core).
+        threads: inference threads (None: OpenVINO's default, one per core).
         host: the machine's capabilities (:class:`ihn_cli.host.Host`; None: :func:`ihn_cli.host.detect`).
     Raises:
         ModelError: OpenVINO is missing, or the file cannot be read or is not an ihn-cli export.
@@ -217,6 +216,7 @@ class OpenVinoEngine:
 
     name = "openvino"
     device = "cpu"
+    fixed = True
 
     def __init__(self, path, *, expected_sha256: str | None = None, precision: str = "auto",
                  threads: int | None = None, host=None):
@@ -224,24 +224,21 @@ class OpenVinoEngine:
             import openvino as ov
         except ImportError:
             raise ModelError("the openvino engine needs OpenVINO", hint="pip install 'ihn-cli[openvino]'") from None
+        from . import host as hostinfo
         from .export import checked_metadata
-        from .errors import WeightsError
-        from .weights import sha256_file
+        from .weights import check_sha256, sha256_file
 
         self.path = Path(path)
         if expected_sha256 is not None:
-            digest = sha256_file(self.path)
-            if digest != expected_sha256:
-                raise WeightsError(f"'{self.path}' does not match the registry's sha256",
-                                   hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
-        from . import host as hostinfo
-
-        host = host or hostinfo.detect()
-        choice = prec.choose(precision, "cpu", host=host)
-        if choice.precision == "bf16" and not host.native_bf16:
-            choice = prec.Choice("fp32", "the CPU has no native bf16, which OpenVINO needs for bf16")
+            try:
+                digest = sha256_file(self.path)
+            except OSError as e:
+                raise ModelError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
+            check_sha256(digest, expected_sha256, "ONNX graph", self.path)
+        # bf16 where the CPU has native bf16 (OpenVINO does not emulate it), else fp32.
+        choice = prec.choose(precision, "cpu", host=host or hostinfo.detect())
         self.precision, self.precision_reason = choice.precision, choice.reason
-        self.threads = threads if threads is not None else eng._onnx_threads
+        self.threads = threads
         self.core = ov.Core()
         try:
             self.graph = self.core.read_model(str(self.path))
@@ -301,9 +298,7 @@ class OpenVinoEngine:
     def run(self, src: np.ndarray, tgt: np.ndarray, iters: int, scales: int):
         """``(B, 3, S, S)`` x2 -> (H ``(B, 3, 3)`` float64, mask ``(B, s, s)`` or None), in chunks of
         :func:`chunk_size`."""
-        if iters != self.iters or scales != self.scales:
-            raise InputError(f"the ONNX graph runs {self.iters} iterations and {self.scales} scale(s), "
-                             f"not {iters} and {scales}", hint="use --engine torch")
+        eng.check_settings(self, iters, scales)
         Hs, masks = [], []
         n = chunk_size(self.scales, self.threads)
         for i in range(0, len(src), n):

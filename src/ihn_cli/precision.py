@@ -1,7 +1,7 @@
-"""Which numeric precision the network runs in: ``auto`` picks bf16 only where the device computes it natively.
+"""Which numeric precision the network runs in: bf16 only where the device computes it natively.
 
 bf16 where the hardware has no bf16 arithmetic is emulated and slower than fp32 (several times on an
-AVX-512 CPU without AVX512-BF16), so ``auto`` asks the hardware:
+AVX-512 CPU without AVX512-BF16), so ``auto``, and ``bf16`` asked for, ask the hardware:
 
 * CUDA: bf16 when the GPU computes it (compute capability 8.0, Ampere, or later).
 * CPU: bf16 when the CPU has AMX-BF16 or AVX512-BF16 (ARM: bf16), as the :class:`ihn_cli.host.Host`
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from . import host as hostinfo
 from .host import Host
 
-__all__ = ["PRECISIONS", "Choice", "choose", "cuda_bf16_native"]
+__all__ = ["PRECISIONS", "Choice", "choose", "cpu_choice", "cuda_bf16_native"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -47,23 +47,31 @@ def choose(requested: str, device_type: str, *, host: Host | None = None, engine
     """Resolve ``requested`` (``auto``, ``fp32`` or ``bf16``) for a ``cpu`` or ``cuda`` device of
     ``host`` (None: :func:`ihn_cli.host.detect`).
 
-    ``fp32`` and ``bf16`` are kept as asked (bf16 without native support is emulated: slow, but
-    the user's choice). ``auto`` gives bf16 only where the device computes it natively; the onnx
-    engine always computes in fp32 (onnxruntime's CPU provider has no bf16 convolutions).
+    The rule: bf16 only where the device computes it natively. ``auto`` gives bf16 there, fp32
+    elsewhere; ``bf16`` asked for where the device has no native bf16 gives fp32 (emulated bf16 is
+    several times slower than fp32), with a reason that says so (the caller warns: see
+    :func:`ihn_cli.engine.open_engine`); ``fp32`` is kept. The onnx engine's ``auto`` is fp32
+    (onnxruntime's CPU provider has no bf16 convolutions).
 
     Raises ValueError for an unknown precision.
     """
     if requested not in PRECISIONS:
         raise ValueError(f"unknown precision '{requested}'")
-    if requested != "auto":
-        return Choice(requested, "asked for")
-    if engine == "onnx":
+    if requested == "fp32":
+        return Choice("fp32", "asked for")
+    if requested == "auto" and engine == "onnx":
         return Choice("fp32", "the onnx engine computes in fp32")
     if device_type == "cuda":
-        if cuda_bf16_native(device_index):
-            return Choice("bf16", "the GPU computes bf16 natively")
-        return Choice("fp32", "the GPU has no native bf16 (compute capability < 8.0)")
-    return cpu_choice(host or hostinfo.detect())
+        native = cuda_bf16_native(device_index)
+        auto = (Choice("bf16", "the GPU computes bf16 natively") if native
+                else Choice("fp32", "the GPU has no native bf16 (compute capability < 8.0)"))
+    else:
+        auto = cpu_choice(host or hostinfo.detect())
+    if requested == "auto":
+        return auto
+    if auto.precision == "bf16":
+        return Choice("bf16", "asked for")
+    return Choice("fp32", "bf16 asked for, but " + auto.reason)
 
 
 def cpu_choice(host: Host) -> Choice:

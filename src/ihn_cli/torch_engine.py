@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import logging
 
 import numpy as np
 import torch
@@ -16,8 +15,6 @@ from .host import Host
 from .model.packed import pack_convolutions
 
 __all__ = ["TorchEngine", "resolve_device"]
-
-log = logging.getLogger("ihn_cli")
 
 
 def resolve_device(device) -> torch.device:
@@ -35,13 +32,6 @@ def resolve_device(device) -> torch.device:
     return dev
 
 
-def _bf16_native(dev: torch.device, host: Host) -> bool:
-    """Whether ``dev`` computes bf16 natively: the GPU by torch's word, the CPU by ``host``'s flags."""
-    if dev.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return host.native_bf16
-
-
 class TorchEngine:
     """Runs an :class:`ihn_cli.model.IHN` (or a module with its interface).
 
@@ -49,22 +39,26 @@ class TorchEngine:
         model: the network; not changed (bf16 runs a copy).
         config: its ``build_model`` config (``iters``, ``scales``).
         device: ``auto``, ``cpu``, ``cuda`` or a torch device.
-        precision: ``auto``, ``fp32`` or ``bf16`` (see :mod:`ihn_cli.precision`; bf16 falls back to
-            fp32 with a logged warning where the device has no native bf16).
+        precision: ``auto``, ``fp32`` or ``bf16`` (see :mod:`ihn_cli.precision`: bf16 only where the
+            device computes it natively, else fp32).
+        threads: torch's CPU threads (per process: ``torch.set_num_threads``; None: as they are).
         host: the machine's capabilities (None: :func:`ihn_cli.host.detect`).
     """
 
     name = "torch"
+    fixed = False  # any iterations, fewer scales
 
-    def __init__(self, model, config: dict, *, device="auto", precision: str = "auto", host: Host | None = None):
-        host = host or hostinfo.detect()
+    def __init__(self, model, config: dict, *, device="auto", precision: str = "auto", threads: int | None = None,
+                 host: Host | None = None):
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        self.threads = torch.get_num_threads()
         self.torch_device = resolve_device(device)
         self.device = self.torch_device.type
-        choice = prec.choose(precision, self.device, host=host, device_index=self.torch_device.index)
-        if choice.precision == "bf16" and not _bf16_native(self.torch_device, host):
-            log.warning("bf16 is not supported on this %s; using fp32", self.device)
-            choice = prec.Choice("fp32", f"bf16 is not supported on this {self.device}")
+        choice = prec.choose(precision, self.device, host=host or hostinfo.detect(),
+                             device_index=self.torch_device.index)
         self.precision, self.precision_reason = choice.precision, choice.reason
+        self.config = dict(config)
         self.iters, self.scales = int(config.get("iters", 6)), int(config.get("scales", 1))
         if self.precision == "bf16":
             # bf16 weights rather than autocast alone: autocast re-casts every convolution's fp32

@@ -91,6 +91,16 @@ def sha256_file(path) -> str:
         return hashlib.sha256(f.read()).hexdigest()
 
 
+def check_sha256(digest: str, expected: str | None, what: str, path) -> None:
+    """The one check of a file's sha256 (``digest``) against the registry's (``expected``; None:
+    nothing to check), for weights files and ONNX graphs alike. Raises WeightsError."""
+    if expected is not None and digest != expected.strip().lower():
+        raise WeightsError(
+            f"checksum mismatch for {what} '{path}'",
+            hint=f"expected sha256 {expected[:12]}..., got {digest[:12]}...; the file is corrupt or was replaced",
+        )
+
+
 def tensors_sha256(state_dict: dict) -> str:
     """A sha256 over a state dict's tensors: for each key in sorted order its name, dtype, shape
     and raw bytes (CPU, contiguous). Equal for equal tensors, whatever file holds them."""
@@ -363,11 +373,7 @@ def read_torch_file(path, what: str, *, expected_sha256: str | None = None, fore
         raise WeightsError(f"cannot read {what} '{path}': {e.strerror or e}") from None
     digest = hashlib.sha256(data).hexdigest()
     # Check the bytes before unpickling anything, and unpickle the very bytes that were checked.
-    if expected_sha256 is not None and digest != expected_sha256.strip().lower():
-        raise WeightsError(
-            f"checksum mismatch for {what} '{path}'",
-            hint=f"expected sha256 {expected_sha256[:12]}..., got {digest[:12]}...; the file is corrupt or was replaced",
-        )
+    check_sha256(digest, expected_sha256, what, path)
     # Junk bytes fed to the weights-only unpickler mostly fail as "unsupported global", which
     # would read as a malicious pickle; only bytes that look like torch data get that far.
     if not _looks_like_torch(data):

@@ -25,6 +25,10 @@ __all__ = ["main", "run", "COMMANDS"]
 # it may have worker processes and threads to wind down, and a run of hours gains nothing.
 QUICK_EXIT = frozenset({"align", "warp", "models", "bench", "compare"})
 _quick_exit = False
+# The extra a command needs beyond the light install (the others need torch only for --engine torch,
+# --weights FILE.pt or --random-init, which say so themselves).
+COMMAND_EXTRAS = {"train": "train", "export": "train"}
+_command = None
 
 # name -> ("module:function", short help shown by `ihn --help`). The function is a click.Command.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -51,8 +55,8 @@ class LazyGroup(click.Group):
     def get_command(self, ctx, name):
         if name not in COMMANDS:
             return super().get_command(ctx, name)
-        global _quick_exit
-        _quick_exit = name in QUICK_EXIT
+        global _quick_exit, _command
+        _quick_exit, _command = name in QUICK_EXIT, name
         target, _ = COMMANDS[name]
         module_name, attr = target.split(":")
         from ..runtime import keep_freed_memory, single_threaded_numpy_blas
@@ -83,7 +87,15 @@ class LazyGroup(click.Group):
 
     def invoke(self, ctx):
         with error_edge():
-            return super().invoke(ctx)
+            try:
+                return super().invoke(ctx)
+            except ModuleNotFoundError as e:  # an optional package: one line naming its extra, exit 6
+                from ..host import missing_module
+
+                error = missing_module(e, f"ihn {_command}", COMMAND_EXTRAS.get(_command))
+                if error is None:
+                    raise
+                raise error from None
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})

@@ -100,7 +100,8 @@ def precision_option(f):
         default="auto",
         show_default=True,
         help="Numeric precision of the network: auto = bf16 where the device computes it natively "
-        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32.",
+        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32; bf16 where the device has "
+        "no native bf16 runs fp32 (with a warning) on the fastest engine.",
     )(f)
 
 
@@ -110,11 +111,11 @@ def engine_option(f):
         type=click.Choice(["auto", "onnx", "openvino", "torch"]),
         default="auto",
         show_default=True,
-        help="What runs the network: onnx = the model's exported graph in onnxruntime (fp32, CPU, starts "
-        "without torch); openvino = the same graph in OpenVINO (bf16 on a CPU with native bf16, else fp32; "
-        "the openvino extra); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters); auto = onnx where "
-        "it can do what is asked, openvino (if installed) or torch for many pairs on a CPU with native "
-        "bf16, else torch.",
+        help="What runs the network: onnx = the model's exported graph in onnxruntime (fp32, CPU, without "
+        "torch); openvino = the same graph in OpenVINO (bf16 on a CPU with native bf16, else fp32; the "
+        "openvino extra); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters; the torch extra); "
+        "auto = onnx where it can do what is asked, openvino (if installed) or torch for bf16 on a CPU "
+        "with native bf16, else torch.",
     )(f)
 
 
@@ -174,19 +175,20 @@ def estimate_options(f):
 
 
 def load_aligner(model: str | None, weights: str | None, device: str, precision: str, iters: int | None,
-                 engine: str = "auto", many: bool = False):
+                 engine: str = "auto", many: bool = False, threads: int | None = None):
     """An :class:`ihn_cli.api.Aligner` for ``--weights FILE`` (a weights file or an exported .onnx
     graph) or ``--model NAME`` (default model otherwise), on ``engine`` (``many``: for a batch, a
-    sequence or a benchmark, see :func:`ihn_cli.engine.choose`).
+    sequence or a benchmark; ``threads``: the engine's CPU threads; see :func:`ihn_cli.engine.open_engine`).
 
-    Raises ModelError (unknown or untrained name, an engine that cannot run) or WeightsError (a bad file).
+    Raises ModelError (unknown or untrained name, an engine that cannot run or is not installed) or
+    WeightsError (a bad file).
     """
     from ..api import Aligner
 
+    settings = dict(device=device, precision=precision, iters=iters, engine=engine, many=many, threads=threads)
     if weights is not None:
-        return Aligner.from_file(weights, device=device, precision=precision, iters=iters, engine=engine)
-    return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters,
-                                   engine=engine, many=many)
+        return Aligner.from_file(weights, **settings)
+    return Aligner.from_pretrained(model or DEFAULT_MODEL, **settings)
 
 
 def check_image_output(path: str | None, inputs=()) -> None:

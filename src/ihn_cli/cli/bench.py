@@ -100,14 +100,10 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
 def _threads(aligner, cv2) -> dict:
     """The threads each library runs with: ``{"torch", "onnxruntime", "openvino", "opencv"}`` (None: not loaded,
     or its default)."""
-    torch_threads = None
-    if aligner.engine.name == "torch":
-        import torch
-
-        torch_threads = torch.get_num_threads()
-    graph_threads = getattr(aligner.engine, "threads", None)
-    return {"torch": torch_threads, "onnxruntime": graph_threads if aligner.engine.name == "onnx" else None,
-            "openvino": graph_threads if aligner.engine.name == "openvino" else None, "opencv": cv2.getNumThreads()}
+    runtime = {"torch": "torch", "onnx": "onnxruntime", "openvino": "openvino"}
+    threads = {name: None for name in runtime.values()}
+    threads[runtime[aligner.engine.name]] = getattr(aligner.engine, "threads", None)
+    return {**threads, "opencv": cv2.getNumThreads()}
 
 
 def _parse_size(value):
@@ -172,17 +168,15 @@ def _load(model, weights, random_init, device, precision, iters, engine, threads
     from ..errors import ModelError
     from ._options import DEFAULT_MODEL, load_aligner
 
-    if threads is not None and engine not in ("onnx", "openvino"):
-        import torch  # the torch engine may run (auto falls back to it): its threads are set before it loads
-
-        torch.set_num_threads(threads)
-    if threads is not None:
-        from ..engine import set_onnx_threads
-
-        set_onnx_threads(threads)
     if random_init:
+        from .. import host
+
+        if not host.detect().has("torch"):
+            raise host.missing("torch", "--random-init")
         import torch
 
+        if threads is not None:
+            torch.set_num_threads(threads)
         from ..api import Aligner
         from ..model import PRESETS, build_model
 
@@ -194,7 +188,7 @@ def _load(model, weights, random_init, device, precision, iters, engine, threads
         return Aligner(build_model(config), config, name=name, device=device, precision=precision,
                        iters=iters), "random-init"
     try:
-        aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
+        aligner = load_aligner(model, weights, device, precision, iters, engine, many=True, threads=threads)
     except ModelError as e:
         if "no trained weights" in e.message:
             raise ModelError(e.message, hint=(e.hint or "") + "; or time an untrained network with --random-init")
