@@ -3,8 +3,10 @@
 #
 #   ./scripts/bootstrap.sh demo    align the example pair (writes out/warped.png, out/overlay.png)
 #   ./scripts/bootstrap.sh test    run the test suite
-#   ./scripts/bootstrap.sh setup   only install
+#   ./scripts/bootstrap.sh setup   only install (everything, as for test)
 #
+# demo installs the light set (the package alone: the onnx engine, no torch); test and setup
+# everything (torch, the train and openvino extras, the test tools).
 # Needs python3 (3.10 or later) with its venv module. torch is installed as the CPU build: from a
 # local wheel when pip is configured with a local source (find-links or a file:// index) that holds
 # torch 2.13.0+cpu, else from PyTorch's CPU index. A plain `pip install torch` would pull a
@@ -50,9 +52,11 @@ ok = any(i["metadata"]["name"].lower() == "torch" and "+cpu" in i["metadata"]["v
 sys.exit(0 if ok else 1)'
 }
 
+# install light: the package alone (no torch). install full: torch's CPU build, then every extra.
 install() {
+    local mode="$1" stamp have
     make_venv
-    if ! .venv/bin/python -c 'import torch' 2>/dev/null; then
+    if [ "$mode" = full ] && ! .venv/bin/python -c 'import torch' 2>/dev/null; then
         if local_cpu_torch; then
             echo "== installing torch $TORCH_VERSION (CPU) from the local wheel pip is configured with" >&2
             .venv/bin/pip install --quiet "torch==$TORCH_VERSION"
@@ -61,29 +65,36 @@ install() {
             .venv/bin/pip install --quiet "torch==$TORCH_VERSION" --index-url "$TORCH_CPU_INDEX"
         fi
     fi
-    # (Re)install the package whenever pyproject.toml (its dependencies) changed since the last time.
-    local stamp
+    # (Re)install the package whenever pyproject.toml (its dependencies) changed since the last time;
+    # a full install serves the light set too.
     stamp="$(sha256sum pyproject.toml | cut -d' ' -f1)"
-    if [ "$(cat .venv/.ihn-pyproject 2>/dev/null)" != "$stamp" ] || ! .venv/bin/python -c 'import ihn_cli' 2>/dev/null; then
-        echo "== installing ihn-cli (editable) and its test dependencies" >&2
-        .venv/bin/pip install --quiet -e '.[test]'
-        echo "$stamp" > .venv/.ihn-pyproject
+    have="$(cat .venv/.ihn-pyproject 2>/dev/null || true)"
+    if [ "$have" = "full $stamp" ] || { [ "$mode" = light ] && [ "$have" = "light $stamp" ]; }; then
+        .venv/bin/python -c 'import ihn_cli' 2>/dev/null && return 0
     fi
+    if [ "$mode" = full ]; then
+        echo "== installing ihn-cli (editable) with every extra and the test tools" >&2
+        .venv/bin/pip install --quiet -e '.[test]'
+    else
+        echo "== installing ihn-cli (editable), the light set: the onnx engine, no torch" >&2
+        .venv/bin/pip install --quiet -e .
+    fi
+    echo "$mode $stamp" > .venv/.ihn-pyproject
 }
 
 case "${1:-}" in
     setup)
-        install
+        install full
         ;;
     demo)
-        install
+        install light
         mkdir -p out
         .venv/bin/ihn align examples/coffee_src.jpg examples/coffee_tgt.jpg \
             -o out/warped.png --overlay out/overlay.png --format text
         echo "wrote out/warped.png and out/overlay.png; the true corners: examples/coffee_gt.json" >&2
         ;;
     test)
-        install
+        install full
         shift
         .venv/bin/python -m pytest -q "$@"
         ;;

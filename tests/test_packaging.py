@@ -5,6 +5,8 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from ihn_cli import weights as W
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -40,3 +42,70 @@ def test_weights_dir_lookup(tmp_path, monkeypatch):
     monkeypatch.delenv("IHN_WEIGHTS_DIR")
     monkeypatch.setattr(W, "__file__", str(fake / "weights.py"))
     assert W.weights_dir() == fake / "_weights"
+
+
+def test_the_light_install_has_no_torch_and_the_extras_name_it():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    core = {dep.split(">")[0].split("=")[0].split("<")[0] for dep in project["dependencies"]}
+    assert core == {"numpy", "opencv-python-headless", "onnxruntime", "click", "rich", "pillow"}
+    extras = {name: {d.split(">")[0].split("<")[0].split("=")[0] for d in deps}
+              for name, deps in project["optional-dependencies"].items()}
+    assert extras["torch"] == {"torch"}
+    assert extras["train"] == {"torch", "onnx", "onnxscript"}
+    assert extras["openvino"] == {"openvino"}
+    assert extras["test"] >= extras["torch"] | extras["train"] | extras["openvino"] | {"pytest", "hypothesis"}
+
+
+# Runs the CLI in a process where torch cannot be imported, as in a light install.
+_WITHOUT_TORCH = """
+import importlib.abc, sys
+
+class NoTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+
+sys.meta_path.insert(0, NoTorch())
+from ihn_cli.cli import main
+try:
+    main(sys.argv[1:])
+except SystemExit as e:
+    sys.exit(e.code)
+"""
+
+
+def _without_torch(args, cwd):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", _WITHOUT_TORCH, *args], capture_output=True, text=True,
+                          timeout=300, cwd=cwd, env=dict(os.environ, CUDA_VISIBLE_DEVICES=""))
+
+
+@pytest.mark.slow
+def test_without_torch_align_runs_on_onnx_and_torch_options_name_their_extra(tmp_path):
+    import json
+
+    from ihn_cli.weights import resolve_onnx
+
+    if resolve_onnx("ihn-1s") is None:
+        pytest.skip("no shipped ONNX graph for ihn-1s")
+    ex = ROOT / "examples"
+    src, tgt = str(ex / "coffee_src.jpg"), str(ex / "coffee_tgt.jpg")
+    r = _without_torch(["align", src, tgt, "-o", "w.png"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["engine"] == "onnx" and (tmp_path / "w.png").is_file()
+    (tmp_path / "pairs.txt").write_text(f"{src}\t{tgt}\n{tgt}\t{src}\n")
+    r = _without_torch(["align", "--batch", "pairs.txt"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert [json.loads(line)["engine"] for line in r.stdout.splitlines()] == ["onnx", "onnx"]
+    for args, extra in ((["align", src, tgt, "--engine", "torch"], "torch"),
+                        (["bench", "--random-init", "--pairs", "1"], "torch"),
+                        (["train", str(tmp_path), "--steps", "1"], "train"),
+                        (["export", "-o", "x.onnx"], "train")):
+        r = _without_torch(args, tmp_path)
+        assert r.returncode == 6, (args, r.stderr)
+        [line] = r.stderr.splitlines()
+        assert line.startswith("Error: ") and f"pip install 'ihn-cli[{extra}]'" in line, line

@@ -169,7 +169,7 @@ def choose(engine: str, *, device, precision: str, onnx_file: Path | None, iters
         return "onnx", "onnxruntime and the model's ONNX graph are here"
     if has_torch:
         return "torch", blockers[0][0]
-    raise hostinfo.missing("torch", f"the torch engine (needed as {blockers[0][0]})")
+    raise hostinfo.missing("torch", "the torch engine", because=blockers[0][0])
 
 
 def _torch_engine(model, config: dict, *, device, precision: str, threads: int | None, host: Host):

@@ -62,7 +62,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
         import onnx  # noqa: F401  (torch.onnx needs it, and onnxscript)
         import onnxscript  # noqa: F401
     except ImportError as e:
-        raise ModelError(f"exporting to ONNX needs {e.name}", hint="pip install 'ihn-cli[export]'") from None
+        raise ModelError(f"exporting to ONNX needs {e.name}", hint="pip install 'ihn-cli[train]'") from None
     import copy
 
     import torch

@@ -29,14 +29,15 @@ RUNTIMES = ("onnxruntime", "openvino", "torch")
 EXTRAS = {"torch": "torch", "torchvision": "torch", "onnx": "train", "onnxscript": "train", "openvino": "openvino"}
 
 
-def missing(package: str, needed_by: str, extra: str | None = None):
+def missing(package: str, needed_by: str, extra: str | None = None, *, because: str | None = None):
     """The ModelError (exit code 6) for ``needed_by`` without the package ``package``: one line
-    naming the extra that installs it (``extra``, else :data:`EXTRAS`'s)."""
+    naming the extra that installs it (``extra``, else :data:`EXTRAS`'s); ``because``: why it is needed."""
     from .errors import ModelError
 
     extra = extra or EXTRAS.get(package)
     hint = f"pip install 'ihn-cli[{extra}]'" if extra else f"pip install {package}"
-    return ModelError(f"{needed_by} needs {package}, which is not installed", hint=hint)
+    message = f"{needed_by} needs {package}, which is not installed"
+    return ModelError(f"{because}, and {message}" if because else message, hint=hint)
 
 
 def missing_module(error: ModuleNotFoundError, needed_by: str, extra: str | None = None):
@@ -111,8 +112,16 @@ class Host:
     @classmethod
     def probe(cls, cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> "Host":
         """This machine's capabilities, found now (reads ``cpuinfo``; imports no runtime)."""
-        runtimes = frozenset(r for r in RUNTIMES if importlib.util.find_spec(r) is not None)
+        runtimes = frozenset(r for r in RUNTIMES if _installed(r))
         return cls(cpu_flags=read_cpu_flags(cpuinfo), runtimes=runtimes, gpu=_gpu_present())
+
+
+def _installed(module: str) -> bool:
+    """Whether ``module`` can be found (without importing it)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # a broken install, or an import hook that refuses it
+        return False
 
 
 @functools.lru_cache(maxsize=1)

@@ -22,7 +22,7 @@ def export(model_name, model, weights, output, iters):
     size B; output H (B, 3, 3), tgt_H_src in the 128 x 128 frame, and for -mov models mask
     (B, 1, h, w). Opset 18. The file's metadata records the config, the iterations, the sha256 of
     the weights it came from and ihn-cli's version; stdout gets them as one JSON object.
-    Needs the export extra (pip install 'ihn-cli[export]'); takes a minute or more.
+    Needs the train extra (pip install 'ihn-cli[train]'); takes a minute or more.
 
     \b
       ihn export ihn-2s -o ihn-2s.onnx
