@@ -167,12 +167,15 @@ def test_cli_sequence(frames_dir, tmp_path):
     r = ihn(["align", "--sequence", frames_dir, "--weights", w, "--iters", 2, "--every", 2, "--stabilized", out,
              "--confidence", "full"])
     assert r.exit_code == 0, r.stderr
-    assert re.fullmatch(r"3 frames in \d+\.\d\d s \(\d+\.\d\d fps\)\n", r.stderr), r.stderr
+    # random-init weights: the links' answers may be doubtful, which one line says
+    assert re.fullmatch(r"3 frames in \d+\.\d\d s \(\d+\.\d\d fps\)\n"
+                        r"(Warning: (\d doubtful|\d failed|\d doubtful and \d failed) frame links of 2 \(see their \"status\"\)\n)?",
+                        r.stderr), r.stderr
     recs = [json.loads(line) for line in r.stdout.splitlines()]
     assert [rec["frame"] for rec in recs] == [0, 2, 4] and [rec["previous"] for rec in recs] == [None, 0, 2]
     assert list(recs[1]) == ["frame", "file", "time_s", "size", "reference", "previous", "H_to_reference",
-                             "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "refined",
-                             "refine_status", "elapsed_ms", "engine", "stabilized"]
+                             "H_to_previous", "anchor", "anchor_frame", "anchor_status", "confidence", "status",
+                             "refined", "refine_status", "elapsed_ms", "engine", "stabilized"]
     assert recs[0]["anchor"] is None and {rec["anchor"] for rec in recs[1:]} <= {"reference", "chain"}
     assert recs[1]["size"] == [FW, FH] and recs[1]["confidence"]["mode"] == "full"
     assert sorted(p.name for p in out.iterdir()) == ["000000.png", "000002.png", "000004.png"]
@@ -311,7 +314,9 @@ def test_anchoring_keeps_a_refinement_that_lowers_the_agreement_a_little(tmp_pat
     recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))
     assert [(r["anchor"], r["anchor_status"]) for r in recs[1:]] == [("reference", "ok")] * (n - 1)
     assert max(chain_error(recs, still)) < 0.1
-    monkeypatch.setattr(sq, "ANCHOR_NCC_TOLERANCE", 0.0)
+    import ihn_cli.anchors as anchors
+
+    monkeypatch.setattr(anchors, "ANCHOR_NCC_TOLERANCE", 0.0)
     recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))
     assert (recs[1]["anchor"], recs[1]["anchor_status"]) == ("chain", "worse")
 
