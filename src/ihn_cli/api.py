@@ -19,14 +19,13 @@ its own to the model's ``S x S`` frame (S = 128), its answer re-expressed with
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
 from . import engine as eng
 from . import precision as prec
 from . import stages
-from .errors import IHNError, InputError, ModelError
+from .errors import IHNError, InputError
 from .pair import Image, load_image, prepare_pair
 from .pipeline import CONFIDENCES, DEFAULT, INITS, REFINES, Pipeline
 from .result import AlignResult
