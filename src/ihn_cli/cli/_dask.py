@@ -31,7 +31,6 @@ _ALIGNERS: dict = {}
 def _aligner(spec: dict):
     key = tuple(sorted(spec.items()))
     if key not in _ALIGNERS:
-        from .. import engine as eng
         from ._options import load_aligner
 
         threads = spec.get("threads")
@@ -39,9 +38,7 @@ def _aligner(spec: dict):
             import cv2
 
             cv2.setNumThreads(threads)
-            eng.set_onnx_threads(threads)
-        kw = {k: v for k, v in spec.items() if k != "threads"}
-        _ALIGNERS[key] = load_aligner(**kw, many=True)
+        _ALIGNERS[key] = load_aligner(**spec, many=True)
     return _ALIGNERS[key]
 
 
