@@ -134,10 +134,7 @@ class Aligner:
         elif (isinstance(scales, bool) or not isinstance(scales, (int, np.integer))
               or not 1 <= scales <= self.max_scales):
             raise InputError(f"scales must be between 1 and {self.max_scales} for model '{self.name}'")
-        if self.engine.name != "torch" and (iters, scales) != (self.engine.iters, self.engine.scales):
-            raise InputError(f"the ONNX graph of '{self.name}' runs {self.engine.iters} iterations and "
-                             f"{self.engine.scales} scale(s), not {iters} and {scales}",
-                             hint="use --engine torch, or export a graph with those settings (ihn export)")
+        eng.check_settings(self.engine, iters, int(scales))
         return iters, int(scales)
 
     def _pipeline(self, init, passes, refine, confidence, max_side) -> Pipeline:
