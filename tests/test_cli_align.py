@@ -388,3 +388,26 @@ def test_status_follows_the_score():
     assert status_summary({"ok": 5}, 5, "answers") is None
     assert status_summary({"ok": 5, "doubtful": 2, "failed": 1}, 8, "answers") == (
         'Warning: 2 doubtful and 1 failed answers of 8 (see their "status")')
+
+
+def test_threads_option_reaches_the_engine_and_opencv(pair, weights, monkeypatch):
+    import cv2 as cv
+
+    from ihn_cli.cli import _options
+
+    seen = {}
+    real = _options.load_aligner
+
+    def spy(*args, **kw):
+        seen["threads"] = kw.get("threads")
+        return real(*args, **kw)
+
+    monkeypatch.setattr("ihn_cli.cli.align.load_aligner", spy)
+    before = cv.getNumThreads()
+    try:
+        r = _align([*pair, "--threads", "1"], weights)
+        assert r.exit_code == 0, r.stderr
+        assert seen["threads"] == 1 and cv.getNumThreads() == 1
+    finally:
+        cv.setNumThreads(before)
+    assert _align([*pair, "--threads", "-1"], weights).exit_code == 2

@@ -7,7 +7,7 @@ import click
 from ..errors import IHNError, ModelError
 from ..pipeline import DEFAULT_MAX_SIDE
 from ._command import Command
-from ._options import aligner_options, check_outputs, echo_json, estimate_options, load_aligner
+from ._options import aligner_options, check_outputs, echo_json, estimate_options, load_aligner, threads_option
 
 __all__ = ["align"]
 
@@ -17,7 +17,7 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 
 @click.command(cls=Command, sections={
     "Many pairs": ("batch", "batch_size", "dask_address", "sequence", "reference", "stabilized", "every", "anchor"),
-    "Advanced": ("iters", "scales", "device", "precision", "engine", "init", "passes", "max_side"),
+    "Advanced": ("iters", "scales", "device", "precision", "engine", "threads", "init", "passes", "max_side"),
 })
 @click.argument("src", required=False, metavar="SRC")
 @click.argument("tgt", required=False, metavar="TGT")
@@ -75,12 +75,13 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.option("--max-side", type=click.IntRange(128, 4096), default=DEFAULT_MAX_SIDE, show_default=True, metavar="PX",
               help="Align images larger than this on copies of this long side (the answer is in the full images' "
               "pixels): smaller is faster, larger keeps finer detail.")
+@threads_option("CPU threads for the engine and OpenCV (with --dask local: per worker, default 1).")
 @click.option("--dask", "dask_address", metavar="ADDRESS", default=None,
               help="With --batch: align the chunks on a Dask cluster (its scheduler's address, e.g. "
               "tcp://host:8786, or 'local' for one worker per core here); the same records, in order.")
 def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
           passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
-          anchor, max_side, dask_address):
+          anchor, max_side, threads, dask_address):
     """Estimate the homography H that maps SRC's pixels onto TGT's (tgt_H_src).
 
     Prints one JSON object on stdout: the sizes, the homography and its inverse (3x3,
@@ -113,6 +114,10 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         raise click.UsageError("--overlay-style needs --overlay FILE")
     if min_confidence is not None and confidence == "none":
         raise click.UsageError("--min-confidence needs a confidence: use --confidence fast or full")
+    if threads is not None:
+        import cv2
+
+        cv2.setNumThreads(threads)
     estimate = {"init": init, "passes": passes, "refine": refine, "confidence": confidence,
                 "max_side": max_side}
     if sequence is not None:
@@ -125,7 +130,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--sequence writes NDJSON; --format text is not available with it")
         _align_sequence(sequence, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales,
-                        device, precision, engine, estimate)
+                        device, precision, engine, estimate, threads)
         return
     for opt, value, default in (("--reference", reference, "first"), ("--stabilized", stabilized, None),
                                 ("--every", every, 1), ("--anchor", anchor, "keyframes")):
@@ -141,7 +146,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         if fmt != "json":
             raise click.UsageError("--batch writes NDJSON; --format text is not available with it")
         _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                     min_confidence, dask_address)
+                     min_confidence, threads, dask_address)
         return
     if dask_address is not None:
         raise click.UsageError("--dask needs --batch FILE")
@@ -165,7 +170,7 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
             load_image(src, side, keep_full=warped is not None or overlay is not None, what="source"),
             load_image(tgt, side, keep_full=overlay is not None, what="target")))
         try:
-            aligner = load_aligner(model, weights, device, precision, iters, engine)
+            aligner = load_aligner(model, weights, device, precision, iters, engine, threads=threads)
         except BaseException:
             reading()
             raise
@@ -227,7 +232,7 @@ def _text_summary(r: dict) -> str:
 
 
 def _align_batch(batch, batch_size, model, weights, iters, scales, device, precision, engine, estimate,
-                 min_confidence, dask_address=None) -> None:
+                 min_confidence, threads=None, dask_address=None) -> None:
     """Run ``ihn align --batch`` (see ``_batch``, and ``_dask`` with ``--dask``): one NDJSON line
     per pair, exit 1 if any failed."""
     from ._outputs import status_summary
@@ -239,12 +244,12 @@ def _align_batch(batch, batch_size, model, weights, iters, scales, device, preci
         from ._dask import run_batch_dask
 
         spec = {"model": model, "weights": weights, "device": device, "precision": precision, "iters": iters,
-                "engine": engine, "threads": 1 if dask_address == "local" else None}
+                "engine": engine, "threads": threads or (1 if dask_address == "local" else None)}
         total, failed, statuses = run_batch_dask(batch, dask_address, spec, batch_size, align_kw, min_confidence)
     else:
         from ._batch import run_batch
 
-        aligner = load_aligner(model, weights, device, precision, iters, engine, many=True)
+        aligner = load_aligner(model, weights, device, precision, iters, engine, many=True, threads=threads)
         total, failed, statuses = run_batch(batch, aligner, batch_size, align_kw, min_confidence)
     warning = status_summary(statuses, total - failed, "answers")
     if warning is not None:
@@ -264,7 +269,7 @@ def _batch_file_readable(batch: str) -> None:
 
 
 def _align_sequence(path, reference, stabilized, every, anchor, batch_size, model, weights, iters, scales, device,
-                    precision, engine, estimate) -> None:
+                    precision, engine, estimate, threads=None) -> None:
     """Run ``ihn align --sequence``: one NDJSON line per processed frame, the speed on stderr."""
     import time
 
