@@ -28,7 +28,7 @@ _quick_exit = False
 # The extra a command needs beyond the light install (the others need torch only for --engine torch,
 # --weights FILE.pt or --random-init, which say so themselves).
 COMMAND_EXTRAS = {"train": "train", "export": "train"}
-_command = None
+_command_name = None  # not `_command`: the submodule cli._command would replace it on import
 
 # name -> ("module:function", short help shown by `ihn --help`). The function is a click.Command.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -55,8 +55,8 @@ class LazyGroup(click.Group):
     def get_command(self, ctx, name):
         if name not in COMMANDS:
             return super().get_command(ctx, name)
-        global _quick_exit, _command
-        _quick_exit, _command = name in QUICK_EXIT, name
+        global _quick_exit, _command_name
+        _quick_exit, _command_name = name in QUICK_EXIT, name
         target, _ = COMMANDS[name]
         module_name, attr = target.split(":")
         from ..runtime import keep_freed_memory, single_threaded_numpy_blas
@@ -92,7 +92,7 @@ class LazyGroup(click.Group):
             except ModuleNotFoundError as e:  # an optional package: one line naming its extra, exit 6
                 from ..host import missing_module
 
-                error = missing_module(e, f"ihn {_command}", COMMAND_EXTRAS.get(_command))
+                error = missing_module(e, f"ihn {_command_name}", COMMAND_EXTRAS.get(_command_name))
                 if error is None:
                     raise
                 raise error from None
