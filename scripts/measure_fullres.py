@@ -8,7 +8,7 @@ The network (``--passes``, default 2) runs once per pair; every option then star
 * ``ecc``: OpenCV's ECC as ``--refine ecc`` (working size capped at 1024 px);
 * ``ecc-full``: ECC at the images' own size (cap 4096 px);
 * ``fullres``: :func:`ihn_cli.fullres.refine_fullres` from the network's answer;
-* ``fullres+restart``: :func:`ihn_cli.fullres_restart.refine_or_restart` (``--refine fullres``'s retries
+* ``fullres+restart``: :func:`ihn_cli.fullres.refine_or_restart` (``--refine fullres``'s retries
   from other starts where the first answer is doubtful, without their network passes);
 * ``ecc+fullres``: the full-resolution stage from ECC's answer.
 
@@ -29,8 +29,8 @@ from ihn_cli import evaluate as E
 from ihn_cli import fullres as FR
 from ihn_cli import refine as rf
 from ihn_cli.api import Aligner
-from ihn_cli.fullres_pairs import fullres_pairs
-from ihn_cli.fullres_restart import refine_or_restart
+from ihn_cli.evaluate.fullres_pairs import fullres_pairs
+from ihn_cli.fullres import refine_or_restart
 from ihn_cli.photometric import gray_float
 
 

@@ -1,5 +1,5 @@
 """The full-resolution refinement (ihn_cli.fullres): recovery, moving objects, refusal, the API's
-dispatch; and the full-resolution test pairs (ihn_cli.fullres_pairs)."""
+dispatch; and the full-resolution test pairs (ihn_cli.evaluate.fullres_pairs)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from ihn_cli import fullres as fr
-from ihn_cli import fullres_pairs as fp
 from ihn_cli import geometry as geo
+from ihn_cli.evaluate import fullres_pairs as fp
+from ihn_cli.fullres import cells as fc
+from ihn_cli.fullres import coarse_to_fine, matching, polishing
 
 from test_refine import moved, pair_with, texture
 
@@ -139,17 +141,17 @@ def test_the_finest_level_runs_until_its_update_is_small(monkeypatch):
     # pixel does): the planned runs stop short of the answer, the runs to convergence reach it.
     src, tgt = pair_with(H_TRUE, H, W, seed=2)
     start = moved(H_TRUE, 3.0, W, H)
-    exact = fr.match_patches
+    exact = matching.match_patches
 
     def short(*args, **kw):
         centres, shifts, weights = exact(*args, **kw)
         return centres, 0.6 * shifts, weights
 
-    monkeypatch.setattr(fr, "match_patches", short)
-    monkeypatch.setattr(fr, "POLISH_ITERS", 0)  # the last step would hide it
+    monkeypatch.setattr(matching, "match_patches", short)
+    monkeypatch.setattr(polishing, "POLISH_ITERS", 0)  # the last step would hide it
     converged = fr.refine_fullres(src, tgt, start)
     assert converged.refined, converged.detail
-    monkeypatch.setattr(fr, "MAX_EXTRA_RUNS", 0)
+    monkeypatch.setattr(coarse_to_fine, "MAX_EXTRA_RUNS", 0)
     planned = fr.refine_fullres(src, tgt, start)
     assert geo.corner_error(converged.tgt_H_src, H_TRUE, H, W) < 0.1 < geo.corner_error(planned.tgt_H_src, H_TRUE, H, W)
 
@@ -160,7 +162,7 @@ def test_polish_reaches_the_truth_from_half_a_pixel_off_with_objects_pasted():
     src, tgt = pair_with(H_TRUE, H, W, seed=4)
     src = src.copy()
     src[30:150, 40:90] = texture(H, W, seed=9)[30:150, 40:90]  # a block that moved: its cells disagree
-    s, t = (fr._prefilter(gray_float(a)[0]) for a in (src, tgt))
+    s, t = (fc.prefilter(gray_float(a)[0]) for a in (src, tgt))
     start = moved(H_TRUE, 0.5, W, H)
     ys, xs = np.mgrid[8:H - 24:16, 8:W - 24:16]
     cells = np.c_[xs.ravel(), ys.ravel()]
@@ -251,28 +253,13 @@ def test_bench_size_times_the_stage_next_to_sift(tiny_weights):
     assert bad.exit_code == 2 and "'200by150' is not WxH" in bad.stderr
 
 
-def test_many_points_project_as_geometry_does_also_on_the_horizon():
-    rng = np.random.default_rng(0)
-    pts = rng.uniform(-50, 400, (5000, 2))
-    np.testing.assert_allclose(fr._project_many(H_TRUE, pts), geo.project(H_TRUE, pts), rtol=1e-13, atol=1e-12)
-    # A homography whose horizon (w = 0) is the line x = 100: OpenCV's (0, 0) there is not an answer.
-    tilt = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-0.01, 0.0, 1.0]])
-    on = np.array([[100.0, 5.0], [100.0, -7.0], [3.0, 4.0]])
-    with np.errstate(all="ignore"):
-        expected = geo.project(tilt, on)
-    got = fr._project_many(tilt, on)
-    assert not np.isfinite(got[:2]).all() and np.array_equal(np.isfinite(got), np.isfinite(expected))
-    np.testing.assert_allclose(got[2], expected[2], rtol=1e-13)
-    assert fr._project_many(np.eye(3), np.zeros((1, 2))).tolist() == [[0.0, 0.0]]  # a true (0, 0) stays
-
-
 def test_cell_crops_and_grids_are_the_cells_pixels():
     img = np.arange(40 * 50, dtype=np.float32).reshape(40, 50)
     cells = np.array([[0, 0], [34, 24], [7, 3]])
-    crops = fr._crop_cells(img, cells, 16)
+    crops = fc.crop_cells(img, cells, 16)
     for crop, (x, y) in zip(crops, cells):
         np.testing.assert_array_equal(crop, img[y : y + 16, x : x + 16])
-    grid = fr._cell_grid(cells, 16).reshape(3, 16, 16, 2)
+    grid = fc.cell_grid(cells, 16).reshape(3, 16, 16, 2)
     np.testing.assert_array_equal(grid[1, 2, 5], [34 + 5, 24 + 2])  # (x, y) of row 2, column 5 of cell 1
 
 
@@ -305,10 +292,10 @@ def test_match_patches_equals_its_cell_by_cell_definition():
     from ihn_cli.photometric import gray_float
 
     src, tgt = pair_with(H_TRUE, H, W, seed=3)
-    s, t = (fr._prefilter(gray_float(a)[0]) for a in (src, tgt))
+    s, t = (fc.prefilter(gray_float(a)[0]) for a in (src, tgt))
     ys, xs = np.mgrid[8:H - 24:16, 8:W - 24:16]
     cells = np.c_[xs.ravel(), ys.ravel()]
-    templates = fr._sample(s, geo.invert(moved(H_TRUE, 1.5, W, H)), cells, 16)
+    templates = fc.sample(s, geo.invert(moved(H_TRUE, 1.5, W, H)), cells, 16)
     templates[3] = np.nan  # off the source: skipped
     templates[5] = templates[5][::-1]  # no clear peak: dropped
     centres, shifts, weights = fr.match_patches(templates, t, cells, 4)

@@ -1,4 +1,4 @@
-"""The full-resolution refinement's retries (ihn_cli.fullres_restart): recovery from a start beyond
+"""The full-resolution refinement's retries (ihn_cli.fullres.restart): recovery from a start beyond
 the search, the order of the starts, no retry for a sure answer, refusal of unrelated images."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 
 from ihn_cli import fullres as fr
 from ihn_cli import geometry as geo
-from ihn_cli.fullres_restart import SURE_INLIER_FRACTION, dense_feature_start, refine_or_restart
+from ihn_cli.fullres import SURE_INLIER_FRACTION, dense_feature_start, refine_or_restart
 
 from test_fullres import H, H_TRUE, W
 from test_refine import moved, pair_with, texture

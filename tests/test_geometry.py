@@ -190,3 +190,51 @@ def test_collapse_and_what_any_warp_needs():
     assert geo.homography_defect([[1, 2, 3], [2, 4, 6], [0, 0, 1]]) == "singular"
     assert geo.homography_defect(np.array([[1, 0, 1], [0, 1, 0], [0.01, 0, 0]]), SRC_WH) == "horizon"  # w = 0 at TL
     assert set(geo.DEFECTS) == {"shape", "non-finite", "singular", "horizon", "flip", "collapse"}
+
+
+def test_project_many_is_perspectiveTransform_and_project_also_on_the_horizon():
+    rng = np.random.default_rng(0)
+    H = geo.disp_to_H(random_disp(rng, 1)[0], 240, 320)
+    pts = rng.uniform(-50, 400, (5000, 2))
+    got = geo.project_many(H, pts)
+    np.testing.assert_allclose(got, cv2.perspectiveTransform(pts[None], H)[0], rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(got, geo.project(H, pts), rtol=1e-13, atol=1e-12)
+    # A homography whose horizon (w = 0) is the line x = 100: OpenCV's (0, 0) there is not an answer.
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-0.01, 0.0, 1.0]])
+    on = np.array([[100.0, 5.0], [100.0, -7.0], [3.0, 4.0]])
+    with np.errstate(all="ignore"):
+        expected = geo.project(tilt, on)
+    got = geo.project_many(tilt, on)
+    assert not np.isfinite(got[:2]).all() and np.array_equal(np.isfinite(got), np.isfinite(expected))
+    np.testing.assert_allclose(got[2], expected[2], rtol=1e-13)
+    assert geo.project_many(np.eye(3), np.zeros((1, 2))).tolist() == [[0.0, 0.0]]  # a true (0, 0) stays
+
+
+def test_weighted_dlt_is_findHomography_on_exact_points_and_weights_pick_the_inliers():
+    rng = np.random.default_rng(3)
+    H = geo.disp_to_H(random_disp(rng, 1)[0], 240, 320)
+    src = rng.uniform(0, 320, (40, 2))
+    dst = cv2.perspectiveTransform(src[None], H)[0]
+    ref, _ = cv2.findHomography(src, dst, 0)
+    got = geo.weighted_dlt(src, dst, np.ones(len(src)))
+    np.testing.assert_allclose(got, ref, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(got, H, rtol=1e-7, atol=1e-9)
+    assert got[2, 2] == 1.0
+    # Ten pairs moved far off: with weight 0 they do not count; with weight 1 they pull the answer off.
+    bad = dst.copy()
+    bad[:10] += rng.uniform(20, 40, (10, 2))
+    w = np.r_[np.zeros(10), np.ones(30)]
+    np.testing.assert_allclose(geo.weighted_dlt(src, bad, w), H, rtol=1e-7, atol=1e-9)
+    assert geo.corner_error(geo.weighted_dlt(src, bad, np.ones(40)), H, 240, 320) > 1.0
+
+
+def test_corner_shift_is_the_largest_corner_distance():
+    rng = np.random.default_rng(4)
+    a, b = (geo.disp_to_H(d, 240, 320) for d in random_disp(rng, 2))
+    c = geo.image_corners(240, 320)
+    expected = np.linalg.norm(cv2.perspectiveTransform(c[None], a)[0] - cv2.perspectiveTransform(c[None], b)[0],
+                              axis=1).max()
+    assert geo.corner_shift(a, b, (320, 240)) == pytest.approx(expected, rel=1e-12)
+    assert geo.corner_shift(a, a, (320, 240)) == 0.0
+    shift = np.array([[1.0, 0, 3.0], [0, 1, -4.0], [0, 0, 1]])
+    assert geo.corner_shift(geo.compose(shift, a), a, (320, 240)) == pytest.approx(5.0)

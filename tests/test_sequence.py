@@ -299,13 +299,13 @@ def test_fixed_camera_drift_stays_bounded_with_anchoring(tmp_path, refine):
 def test_anchoring_keeps_a_refinement_that_lowers_the_agreement_a_little(tmp_path, monkeypatch):
     # Under noise and JPEG blocks the agreement can peak a fraction of a pixel off the truth;
     # here it peaks where the biased links point, 0.3 px off.
-    import ihn_cli.fullres as fr
+    from ihn_cli.fullres import scoring
 
     n = 6
     still = [np.array([[1, 0, 100], [0, 1, 80], [0, 0, 1.0]])] * n
     truth = write_frames(tmp_path, still, noise=2.0)
     peak = np.array([[1, 0, 0.3], [0, 1, 0], [0, 0, 1.0]])
-    monkeypatch.setattr(fr, "cell_agreement",
+    monkeypatch.setattr(scoring, "cell_agreement",
                         lambda src, tgt, tgt_H_src, centres, patch: 1.0 - 1e-3 * geo.corner_error(
                             np.asarray(tgt_H_src), peak, AH, AW))
     recs = list(sq.run_sequence(BiasedLinks(truth, 0.3), tmp_path, refine="fullres"))

@@ -31,6 +31,8 @@ __all__ = [
     "disp_to_H",
     "H_to_disp",
     "project",
+    "project_many",
+    "weighted_dlt",
     "compose",
     "invert",
     "normalize",
@@ -39,6 +41,7 @@ __all__ = [
     "model_to_image_H",
     "image_to_model_H",
     "corner_error",
+    "corner_shift",
     "DEFECTS",
     "homography_defect",
     "is_proper",
@@ -207,6 +210,50 @@ def project(H, pts):
     return _back(out, like_np)
 
 
+def project_many(H, pts: np.ndarray) -> np.ndarray:
+    """:func:`project` of many points by OpenCV (``cv2.perspectiveTransform``), several times faster
+    for tens of thousands of points. ``H`` ``(3, 3)``, ``pts`` ``(N, 2)`` float64 (x, y) -> ``(N, 2)``
+    float64. Where a point maps to the horizon (``w`` near 0) OpenCV answers ``(0, 0)``; those points
+    are projected again by :func:`project` (inf, NaN or huge, as it gives them)."""
+    import cv2
+
+    pts = np.asarray(pts, np.float64)
+    out = cv2.perspectiveTransform(pts[None], np.asarray(H, np.float64))[0]
+    horizon = (out[:, 0] == 0) & (out[:, 1] == 0)
+    if horizon.any():
+        with np.errstate(all="ignore"):
+            out[horizon] = project(H, pts[horizon])
+    return out
+
+
+def weighted_dlt(src_pts: np.ndarray, dst_pts: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
+    """The homography ``dst ~ H @ src`` of ``N >= 4`` point pairs by weighted least squares on the
+    algebraic error (the DLT with ``h33 = 1``, each pair's two rows times ``sqrt(weight)``), numpy.
+
+    Args:
+        src_pts, dst_pts: ``(N, 2)`` float64 points (x, y).
+        weights: ``(N,)`` non-negative, each pair's weight.
+    Both point sets are normalised by one similarity, from ``src_pts`` (centroid at 0, mean distance
+    sqrt 2): the conditioning of Hartley's normalisation where the two sets are close (a residual
+    motion). With exact points and equal weights, the same answer as ``cv2.findHomography(src, dst, 0)``.
+    Returns:
+        ``(3, 3)`` float64, ``H[2, 2] = 1``, or None when the system gives no finite answer.
+    """
+    p, q, w = np.asarray(src_pts, np.float64), np.asarray(dst_pts, np.float64), np.asarray(weights, np.float64)
+    mu, sc = p.mean(axis=0), np.sqrt(2.0) / max(float(np.mean(np.linalg.norm(p - p.mean(axis=0), axis=1))), 1e-9)
+    T = np.array([[sc, 0, -sc * mu[0]], [0, sc, -sc * mu[1]], [0, 0, 1.0]])
+    pn, qn = (p - mu) * sc, (q - mu) * sc
+    x, y, u, v = pn[:, 0], pn[:, 1], qn[:, 0], qn[:, 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    A = np.concatenate([np.stack([x, y, one, zero, zero, zero, -u * x, -u * y], 1),
+                        np.stack([zero, zero, zero, x, y, one, -v * x, -v * y], 1)])
+    b = np.concatenate([u, v])
+    sw = np.sqrt(np.concatenate([w, w]))
+    h, *_ = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)
+    H = np.linalg.inv(T) @ np.append(h, 1.0).reshape(3, 3) @ T
+    return normalize(H) if np.all(np.isfinite(H)) else None
+
+
 def H_to_disp(H, h: int, w: int):
     """The corner displacement ``(B, 4, 2)`` of an ``h x w`` source frame under ``tgt_H_src``."""
     like_np = _is_np(H)
@@ -305,6 +352,13 @@ def corner_error(H_est, H_gt, h: int, w: int):
         c = c.expand(a.shape[0], 4, 2)
     err = (project(a, c) - project(b, c)).norm(dim=-1).mean(dim=-1)
     return _back(err, like_np)
+
+
+def corner_shift(H_a, H_b, src_wh) -> float:
+    """The largest distance, target pixels, between where ``H_a`` and ``H_b`` (``(3, 3)``) send the
+    four corners of a source of size ``src_wh = (w, h)``: how far one estimate is from another."""
+    c = image_corners(int(src_wh[1]), int(src_wh[0]))
+    return float(np.max(np.linalg.norm(project(H_a, c) - project(H_b, c), axis=1)))
 
 
 #: What :func:`homography_defect` may answer -> the phrase for messages ("homography ..." /

@@ -47,7 +47,7 @@ def _ecc(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
 
 
 def _fullres(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
-    from .fullres_restart import refine_or_restart
+    from .fullres import refine_or_restart
 
     # Things that moved are outliers: no mask needed. The network is one of the retries' starts.
     return refine_or_restart(src_gray, tgt_gray, tgt_H_src, network=network)

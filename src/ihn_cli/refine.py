@@ -112,12 +112,6 @@ def pyramid_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE) -> lis
     return factors
 
 
-def _corner_shift(H_a, H_b, w: int, h: int) -> float:
-    """The largest distance between where ``H_a`` and ``H_b`` send the ``w x h`` source's corners."""
-    c = geo.image_corners(h, w)
-    return float(np.max(np.linalg.norm(geo.project(H_a, c) - geo.project(H_b, c), axis=1)))
-
-
 # ----------------------------------------------------------------------------------------------
 # ECC
 
@@ -210,7 +204,7 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
         return done(H0, False, "failed", f"ECC raised: {why}", levels=len(factors))
     if not geo.is_proper(H, src_wh):
         return done(H0, False, "failed", "ECC gave a non-finite or degenerate warp", levels=len(factors))
-    shift = _corner_shift(H0, H, *src_wh)
+    shift = geo.corner_shift(H0, H, src_wh)
     if shift > max_shift_px:
         return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
                     shift_px=shift, levels=len(factors))

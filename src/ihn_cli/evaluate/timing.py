@@ -229,7 +229,7 @@ def run_bench(aligner, pairs: PairSet, *, warmup: int = 5, iters: int | None = N
 
 def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | None = None,
                       baseline: bool = True) -> dict:
-    """Time the full-resolution refinement (:func:`ihn_cli.fullres_restart.refine_or_restart`) on ``pairs``,
+    """Time the full-resolution refinement (:func:`ihn_cli.fullres.refine_or_restart`) on ``pairs``,
     and SIFT+RANSAC on the same pairs, interleaved pair by pair (so that a busy machine slows both alike).
 
     The refinement starts from the network's answer (``aligner.align``, one pass, untimed) and is
@@ -245,7 +245,7 @@ def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | 
     import cv2
 
     from .. import geometry as geo
-    from ..fullres_restart import refine_or_restart
+    from ..fullres import refine_or_restart
     from ..refine import prewarp
 
     def gray(img):

@@ -1,10 +1,10 @@
 """Retries of the full-resolution refinement for doubtful answers (what ``--refine fullres`` runs).
 
-:func:`refine_or_restart` keeps :func:`ihn_cli.fullres.refine_fullres`'s answer from the given
+:func:`refine_or_restart` keeps :func:`ihn_cli.fullres.coarse_to_fine.refine_fullres`'s answer from the given
 start when most of its cells are inliers. Otherwise it runs the stage again from several starts
 (the given one with a wider search, SIFT + RANSAC, denser SIFT + MAGSAC++, and each feature start
 after one network pass) and keeps the best by one photometric score
-(:func:`ihn_cli.fullres.agreement`) common to all of them.
+(:func:`ihn_cli.fullres.scoring.agreement`) common to all of them.
 
 Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
 target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)``.
@@ -17,10 +17,12 @@ import time
 import cv2
 import numpy as np
 
-from . import geometry as geo
-from .fullres import MAX_SIDE, FullresResult, _scaled, _wh, agreement, refine_fullres
-from .photometric import gray_float
-from .refine import feature_init
+from .. import geometry as geo
+from ..photometric import gray_float
+from ..refine import feature_init
+from .cells import scaled, wh
+from .coarse_to_fine import MAX_SIDE, FullresResult, refine_fullres
+from .scoring import agreement
 
 __all__ = ["refine_or_restart", "dense_feature_start", "SURE_INLIER_FRACTION"]
 
@@ -61,7 +63,7 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> Ful
     t0 = time.perf_counter()
     src_g, _ = gray_float(src_img, kw.get("max_side", MAX_SIDE))
     tgt_g, _ = gray_float(tgt_img, kw.get("max_side", MAX_SIDE))
-    long_side = max(_wh(np.asarray(tgt_img)))
+    long_side = max(wh(np.asarray(tgt_img)))
     wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * long_side / 128.0,
             "start_error_px": RETRY_START_ERROR_MODEL_PX, **kw}
     starts = [("given-wide", tgt_H_src), ("features", feature_init(src_img, tgt_img).tgt_H_src),
@@ -84,8 +86,8 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> Ful
         first.detail += "; from the other starts too: " + "; ".join(tried)
         first.elapsed_ms = elapsed
         return first
-    scores = [agreement(src_g, tgt_g, geo.resize_H(r.tgt_H_src, _wh(np.asarray(src_img)), _wh(src_g),
-                                                   _wh(np.asarray(tgt_img)), _wh(tgt_g))) for _, r in kept]
+    scores = [agreement(src_g, tgt_g, geo.resize_H(r.tgt_H_src, wh(np.asarray(src_img)), wh(src_g),
+                                                   wh(np.asarray(tgt_img)), wh(tgt_g))) for _, r in kept]
     best = int(np.argmax(scores))
     name, r = kept[best]
     r.start, r.elapsed_ms = name, elapsed
@@ -99,17 +101,17 @@ def dense_feature_start(src_img, tgt_img, max_side: int = 1024) -> np.ndarray | 
     """A start for hard pairs: ``sift-dense`` features (:mod:`ihn_cli.features`), the looser ratio
     :data:`RETRY_RATIO`, MAGSAC++, on 8-bit gray copies scaled to a long side of ``max_side``, small
     images enlarged by at most :data:`DENSE_MAX_ENLARGE` (SIFT finds few keypoints on them). ``tgt_H_src`` in the images' own pixels, or None."""
-    from . import features as F
+    from .. import features as F
 
     def working(img):
         g, _ = gray_float(img)
         f = min(max_side / max(g.shape), DENSE_MAX_ENLARGE)
-        g = cv2.resize(g, _scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
+        g = cv2.resize(g, scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
         return np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)
 
     s8, t8 = working(src_img), working(tgt_img)
-    W, _ = F.fit_homography(F.match(s8, t8, "sift-dense", RETRY_RATIO), _wh(s8), "magsac")
+    W, _ = F.fit_homography(F.match(s8, t8, "sift-dense", RETRY_RATIO), wh(s8), "magsac")
     if W is None:
         return None
-    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
-    return geo.resize_H(W, _wh(s8), src_wh, _wh(t8), tgt_wh)
+    src_wh, tgt_wh = wh(np.asarray(src_img)), wh(np.asarray(tgt_img))
+    return geo.resize_H(W, wh(s8), src_wh, wh(t8), tgt_wh)

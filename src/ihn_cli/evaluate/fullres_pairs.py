@@ -24,7 +24,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from . import geometry as geo
+from .. import geometry as geo
 
 __all__ = ["MOTION", "CROP", "make_fullres_pair", "fullres_pairs", "pairs_of_size"]
 

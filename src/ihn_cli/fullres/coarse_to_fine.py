@@ -1,0 +1,251 @@
+"""The full-resolution refinement's driver: coarse to fine over a pyramid, then the last polish,
+with a guard (:func:`refine_fullres`).
+
+The network sees both images at 128 x 128, so its answer is only as precise as that frame. This
+stage takes an estimate (the network's) to the precision of the images' own pixels, coarse to
+fine over a pyramid (1/4 -> 1/2 -> 1 of the working size, fewer levels for small images); at each
+level:
+
+1. the source is warped into the target's frame with the current estimate;
+2. the target's most textured cells are chosen (:mod:`.cells`);
+3. each is searched for in the warped source within ``+-radius`` px (:mod:`.matching`);
+4. one robust fit of the shifts (:mod:`.fit`) gives the residual homography ``D``, composed onto
+   the estimate. The finest level runs again, with a smaller radius, until its update moves no
+   corner by more than :data:`CONVERGED_PX`;
+
+then :func:`ihn_cli.fullres.polishing.polish` (Gauss-Newton over all the pixels of the inlier
+cells) gives the last fraction of a pixel.
+
+A guard keeps the starting estimate when the stage finds too few cells or inliers, gives a
+degenerate warp, moves a corner too far, or lowers the photometric agreement
+(:mod:`.scoring`, on the inlier cells at the working size); the result says which (``status``,
+``detail``). The finest level's statistics (cells matched, inliers, their share, the inliers'
+residual) are in the result, as evidence of how well the answer is supported.
+
+Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
+target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .. import geometry as geo
+from ..photometric import gray_float
+from ..refine import RefineResult
+# match_patches and cell_agreement are called through their modules, so that a test may replace them.
+from . import matching, scoring
+from .cells import COARSE_PATCH, MAX_PATCHES, PATCH, choose_cells, prefilter, sample, scaled, texture, wh
+from .fit import FIT_THRESHOLD_PX, MIN_INLIER_FRACTION, MIN_INLIERS, fit
+from .polishing import polish
+
+__all__ = ["MAX_SIDE", "MIN_LEVEL_SIDE", "START_ERROR_MODEL_PX", "FINE_RADIUS", "LAST_RADIUS", "CONVERGED_PX",
+           "MAX_EXTRA_RUNS", "MAX_SHIFT_MODEL_PX", "FullresResult", "level_factors", "refine_fullres"]
+
+log = logging.getLogger("ihn_cli")
+
+#: Largest long side, px, at which the stage works; bigger images are shrunk (area averaging).
+MAX_SIDE = 4096
+#: The coarsest level's long side stays at least this (and the pyramid has at most three levels).
+MIN_LEVEL_SIDE = 200
+#: The start's expected worst corner error, px of the network's 128 frame: the coarsest level's
+#: search radius covers it.
+START_ERROR_MODEL_PX = 4.0
+#: Search radius, px, at the levels after the coarsest, and at the finest level's second run.
+FINE_RADIUS = 3
+LAST_RADIUS = 2
+#: The finest level runs again (at most MAX_EXTRA_RUNS times) while its last update moved a corner
+#: by more than CONVERGED_PX px of the working size.
+CONVERGED_PX = 0.05
+MAX_EXTRA_RUNS = 4
+#: Divergence limit: a corner may move at most this far from the start, px of the 128 frame.
+MAX_SHIFT_MODEL_PX = 8.0
+
+
+@dataclass
+class FullresResult(RefineResult):
+    """What :func:`refine_fullres` did: a :class:`ihn_cli.refine.RefineResult` with the fit's evidence.
+
+    Attributes:
+        tgt_H_src: ``(3, 3)`` float64, the refined estimate, or the start when it was not kept.
+        refined: whether the refined estimate was kept.
+        status: ``"ok"`` (kept); ``"failed"`` (too few textured cells, matches or inliers, or a
+            degenerate fit); ``"diverged"`` (a corner moved more than the limit); ``"worse"``
+            (the photometric agreement went down).
+        detail: one line that says why, for logs.
+        ncc_before, ncc_after: NCC on the overlap at the working size, at the start and at the
+            refined estimate (None where not computed).
+        shift_px: the largest corner move from the start, target pixels (None where not computed).
+        patches: cells matched at the last level run; inliers: those the fit kept;
+        inlier_fraction: ``inliers / patches``; residual_px: the inliers' RMS distance to the
+            fit, target pixels (None without a fit).
+        levels: pyramid levels run; elapsed_ms: wall time.
+        start: the start of the answer: ``"given"`` (the estimate passed in), or one of
+            :func:`ihn_cli.fullres.restart.refine_or_restart`'s other candidates.
+    """
+
+    patches: int = 0
+    inliers: int = 0
+    inlier_fraction: float = 0.0
+    residual_px: float | None = None
+    start: str = "given"
+
+    def stats(self) -> dict:
+        """The finest level's evidence, JSON-able: patches, inliers, inlier_fraction, residual_px."""
+        return {"patches": int(self.patches), "inliers": int(self.inliers),
+                "inlier_fraction": float(self.inlier_fraction),
+                "residual_px": None if self.residual_px is None else float(self.residual_px)}
+
+
+def level_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE, max_levels: int = 3) -> list[float]:
+    """Pyramid scale factors, coarse to fine: halvings while the level's long side stays
+    >= ``min_level_side``, at most ``max_levels`` levels; always ends with 1.0."""
+    factors = [1.0]
+    while len(factors) < max_levels and long_side * factors[0] / 2 >= min_level_side:
+        factors.insert(0, factors[0] / 2)
+    return factors
+
+
+def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,
+                   max_patches: int | None = None, max_shift_px: float | None = None,
+                   start_error_px: float | None = None, ncc_tolerance: float = 0.0) -> FullresResult:
+    """Refine ``tgt_H_src`` at the images' own resolution (see the module's docstring), with a guard.
+
+    Args:
+        src_img, tgt_img: the images at their own size (any layout ``to_rgb_float`` takes, or
+            ``(h, w)`` float32 gray in [0, 1]).
+        tgt_H_src: ``(3, 3)`` the start, in the images' own pixels.
+        max_side: long-side cap of the working copies.
+        patch, max_patches: cell side (px at each level) and how many cells at most per level.
+        max_shift_px: the divergence limit, target pixels; None = :data:`MAX_SHIFT_MODEL_PX`
+            scaled from 128 to the target's long side.
+        start_error_px: the start's expected worst corner error, px of the network's 128 frame,
+            which the coarsest level's search covers; None = :data:`START_ERROR_MODEL_PX`.
+        ncc_tolerance: the guard keeps the start only when the cell agreement goes down by more
+            than this (0 = any drop).
+    Returns:
+        a :class:`FullresResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
+    """
+    t0 = time.perf_counter()
+    patch = PATCH if patch is None else int(patch)
+    max_patches = MAX_PATCHES if max_patches is None else int(max_patches)
+    with np.errstate(all="ignore"):  # a singular start is refused below, not warned about
+        H0 = geo.normalize(np.asarray(tgt_H_src, np.float64))
+    src_wh, tgt_wh = wh(np.asarray(src_img)), wh(np.asarray(tgt_img))
+    src_g, _ = gray_float(src_img, max_side)
+    tgt_g, _ = gray_float(tgt_img, max_side)
+    if max_shift_px is None:
+        max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
+    start_error_px = START_ERROR_MODEL_PX if start_error_px is None else float(start_error_px)
+    stats = {}
+
+    def done(H, refined, status, detail, **kw):
+        if not refined:
+            log.debug("full-resolution refinement not kept: %s", detail)
+        return FullresResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0,
+                             **stats, **kw)
+
+    if not geo.is_proper(H0, src_wh):
+        return done(H0, False, "failed", "the start is not a usable homography")
+    factors = level_factors(max(src_g.shape + tgt_g.shape), MIN_LEVEL_SIDE)
+    runs = []  # (factor, radius)
+    for k, f in enumerate(factors):
+        if k == 0:
+            side = max(tgt_g.shape) * f
+            runs.append((f, max(FINE_RADIUS, int(np.ceil(start_error_px * side / 128.0)))))
+        else:
+            runs.append((f, FINE_RADIUS))
+    runs.append((1.0, LAST_RADIUS))
+
+    H = H0
+    pyramid, textures = {}, {}
+    k, extra = 0, 0
+    while k < len(runs):
+        f, radius = runs[k]
+        if f not in pyramid:
+            s = src_g if f == 1.0 else cv2.resize(src_g, scaled(src_g, f), interpolation=cv2.INTER_AREA)
+            t = tgt_g if f == 1.0 else cv2.resize(tgt_g, scaled(tgt_g, f), interpolation=cv2.INTER_AREA)
+            pyramid[f] = (prefilter(s), prefilter(t))
+        s, t = pyramid[f]
+        last = k == len(runs) - 1
+        k += 1
+        cell = patch if f == 1.0 else COARSE_PATCH
+        if f not in textures:
+            textures[f] = texture(t, cell)
+        Hl = geo.resize_H(H, src_wh, wh(s), tgt_wh, wh(t))
+        src_H_tgt = geo.invert(Hl)
+        cells = choose_cells(textures[f], cell, radius, wh(t), wh(s), src_H_tgt, max_patches)
+        centres, shifts, weights = matching.match_patches(sample(s, src_H_tgt, cells, cell), t, cells, radius)
+        stats = {"patches": len(centres), "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
+        D, inl = fit(centres, shifts, weights, FIT_THRESHOLD_PX)
+        n_in = 0 if D is None else int(inl.sum())
+        if D is not None:
+            res = np.linalg.norm(geo.project(D, centres[inl]) - (centres[inl] + shifts[inl]), axis=1)
+            stats.update(inliers=n_in, inlier_fraction=n_in / len(centres),
+                         residual_px=float(np.sqrt(np.mean(res ** 2))) * tgt_wh[0] / wh(t)[0])
+        enough = D is not None and n_in >= MIN_INLIERS and n_in >= MIN_INLIER_FRACTION * len(centres)
+        if extra and not enough:
+            stats = kept_stats
+            break  # a further run at the working size lost its support: the run before it stands
+        if not enough:
+            if not last:
+                continue  # a coarse level without enough support: the finer ones may have it
+            why = ("too few matched cells" if D is None else f"too few inliers ({n_in} of {len(centres)} matched cells)")
+            return done(H0, False, "failed",
+                        f"{why} at 1/{round(1 / f)}; {len(cells)} textured cells in the overlap",
+                        levels=len(factors))
+        H_new = geo.resize_H(geo.compose(D, Hl), wh(s), src_wh, wh(t), tgt_wh)
+        if not geo.is_proper(H_new, src_wh):
+            if extra:
+                stats = kept_stats
+                break
+            if not last:
+                continue
+            return done(H0, False, "failed", "the fit gave a degenerate warp", levels=len(factors))
+        step = geo.corner_shift(H, H_new, src_wh)
+        H = H_new
+        support, kept_stats = centres[inl], dict(stats)  # the last run is at the working size: target pixels
+        # The finest level runs again while its update still moves a corner: NCC's subpixel peak is
+        # least biased near a zero shift, so the answer converges where the residual shifts vanish.
+        if last and step > CONVERGED_PX * tgt_wh[0] / wh(t)[0] and extra < MAX_EXTRA_RUNS:
+            runs.append((1.0, LAST_RADIUS))
+            extra += 1
+
+    # The last step: the estimate moved to the best photometric agreement of the inlier cells, all
+    # their pixels at once; kept only where neither that agreement nor the one on the target's
+    # textured cells (:func:`agreement`: a few inlier cells must not pull the rest off) goes down.
+    s, t = pyramid[1.0]
+    to_work = lambda H_: geo.resize_H(H_, src_wh, wh(s), tgt_wh, wh(t))  # noqa: E731
+    on_support = lambda H_: scoring.cell_agreement(s, t, to_work(H_), support, patch)  # noqa: E731
+    after = on_support(H)  # the answer's agreement on the inlier cells, which the guard checks below
+    cells = np.round(support - 0.5 * (patch - 1)).astype(int)
+    H_polished = polish(s, t, to_work(H), cells, patch)
+    if H_polished is not None:
+        H_polished = geo.resize_H(H_polished, wh(s), src_wh, wh(t), tgt_wh)
+        polished = on_support(H_polished)
+        if polished >= after:
+            # agreement(src_g, tgt_g, .), on the finest level's own prefiltered images and texture.
+            centres = scoring.agreement_centres(t, textures[1.0] if patch == PATCH else texture(t, PATCH), PATCH,
+                                                MAX_PATCHES)
+            on_texture = lambda H_: scoring.cell_agreement(s, t, to_work(H_), centres, PATCH)  # noqa: E731
+            if on_texture(H_polished) >= on_texture(H):
+                H, after = H_polished, polished
+    shift = geo.corner_shift(H0, H, src_wh)
+    if shift > max_shift_px:
+        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
+                    shift_px=shift, levels=len(factors))
+    # The guard's photometric check, where the static scene has texture: the inlier cells of the
+    # last run (things that moved are outliers there, so they cannot vote for a worse answer).
+    before = on_support(H0)
+    if after < before - ncc_tolerance:
+        return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})",
+                    ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
+    return done(H, True, "ok", f"cell ncc {before:.4f} -> {after:.4f}, {stats['inliers']} of {stats['patches']} "
+                f"cells inliers, corners moved up to {shift:.2f} px", ncc_before=before, ncc_after=after,
+                shift_px=shift, levels=len(factors))
+
