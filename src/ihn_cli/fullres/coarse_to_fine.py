@@ -38,10 +38,9 @@ import numpy as np
 from .. import geometry as geo
 from ..photometric import gray_float
 from ..refine import RefineResult
-# match_patches and cell_agreement are called through their modules, so that a test may replace them.
-from . import matching, scoring
+from . import matching, scoring  # called through their modules, so that a test may replace them
 from .cells import COARSE_PATCH, MAX_PATCHES, PATCH, choose_cells, prefilter, sample, scaled, texture, wh
-from .fit import FIT_THRESHOLD_PX, MIN_INLIER_FRACTION, MIN_INLIERS, fit
+from .fit import FIT_THRESHOLD_PX, enough_support, fit
 from .polishing import polish
 
 __all__ = ["MAX_SIDE", "MIN_LEVEL_SIDE", "START_ERROR_MODEL_PX", "FINE_RADIUS", "LAST_RADIUS", "CONVERGED_PX",
@@ -102,6 +101,64 @@ class FullresResult(RefineResult):
                 "residual_px": None if self.residual_px is None else float(self.residual_px)}
 
 
+def schedule(factors: list[float], tgt_long_side: int, start_error_px: float) -> list[tuple[float, int]]:
+    """The planned runs ``(factor, search radius px)``, coarse to fine: one per level of ``factors``
+    (:func:`level_factors`), the coarsest searching far enough for a start ``start_error_px`` off
+    (px of the 128 frame; at least :data:`FINE_RADIUS`), the others :data:`FINE_RADIUS`; then the
+    working size again at :data:`LAST_RADIUS`. ``tgt_long_side``: the target's at the working size."""
+    side = tgt_long_side * factors[0]
+    first = max(FINE_RADIUS, int(np.ceil(start_error_px * side / 128.0)))
+    return [(factors[0], first)] + [(f, FINE_RADIUS) for f in factors[1:]] + [(1.0, LAST_RADIUS)]
+
+
+@dataclass
+class _Level:
+    """One level of the pyramid: its scale factor from the working size, both images prefiltered,
+    the cells' side, the target's texture (:func:`ihn_cli.fullres.cells.texture`)."""
+
+    factor: float
+    src: np.ndarray
+    tgt: np.ndarray
+    cell: int
+    texture: np.ndarray
+
+
+@dataclass
+class _Run:
+    """What one run found: the new estimate (images' own pixels; None where the run gave none, and
+    ``why`` says why), the evidence (:meth:`FullresResult.stats`' keys), the inliers' centres."""
+
+    H: np.ndarray | None
+    stats: dict
+    support: np.ndarray | None = None
+    why: str = ""
+
+
+def _run(lv: _Level, H, radius: int, src_wh, tgt_wh, max_patches: int) -> _Run:
+    """One run at one level: the cells of the source warped by ``H`` matched in the target within
+    ``radius`` px, one robust fit, composed onto ``H`` (:func:`ihn_cli.fullres.fit.fit`)."""
+    s, t = lv.src, lv.tgt
+    Hl = geo.resize_H(H, src_wh, wh(s), tgt_wh, wh(t))
+    src_H_tgt = geo.invert(Hl)
+    cells = choose_cells(lv.texture, lv.cell, radius, wh(t), wh(s), src_H_tgt, max_patches)
+    centres, shifts, weights = matching.match_patches(sample(s, src_H_tgt, cells, lv.cell), t, cells, radius)
+    stats = {"patches": len(centres), "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
+    D, inl = fit(centres, shifts, weights, FIT_THRESHOLD_PX)
+    n_in = 0 if D is None else int(inl.sum())
+    if D is not None:
+        res = np.linalg.norm(geo.project(D, centres[inl]) - (centres[inl] + shifts[inl]), axis=1)
+        stats.update(inliers=n_in, inlier_fraction=n_in / len(centres),
+                     residual_px=float(np.sqrt(np.mean(res ** 2))) * tgt_wh[0] / wh(t)[0])
+    if D is None or not enough_support(n_in, len(centres)):
+        why = "too few matched cells" if D is None else f"too few inliers ({n_in} of {len(centres)} matched cells)"
+        return _Run(None, stats, why=f"{why} at 1/{round(1 / lv.factor)}; {len(cells)} textured cells "
+                    "in the overlap")
+    H_new = geo.resize_H(geo.compose(D, Hl), wh(s), src_wh, wh(t), tgt_wh)
+    if not geo.is_proper(H_new, src_wh):
+        return _Run(None, stats, why="the fit gave a degenerate warp")
+    return _Run(H_new, stats, centres[inl])
+
+
 def level_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE, max_levels: int = 3) -> list[float]:
     """Pyramid scale factors, coarse to fine: halvings while the level's long side stays
     >= ``min_level_side``, at most ``max_levels`` levels; always ends with 1.0."""
@@ -142,84 +199,54 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
     if max_shift_px is None:
         max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
     start_error_px = START_ERROR_MODEL_PX if start_error_px is None else float(start_error_px)
-    stats = {}
 
-    def done(H, refined, status, detail, **kw):
+    def done(H, refined, status, detail, stats=None, **kw):
         if not refined:
             log.debug("full-resolution refinement not kept: %s", detail)
         return FullresResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0,
-                             **stats, **kw)
+                             **(stats or {}), **kw)
 
     if not geo.is_proper(H0, src_wh):
         return done(H0, False, "failed", "the start is not a usable homography")
     factors = level_factors(max(src_g.shape + tgt_g.shape), MIN_LEVEL_SIDE)
-    runs = []  # (factor, radius)
-    for k, f in enumerate(factors):
-        if k == 0:
-            side = max(tgt_g.shape) * f
-            runs.append((f, max(FINE_RADIUS, int(np.ceil(start_error_px * side / 128.0)))))
-        else:
-            runs.append((f, FINE_RADIUS))
-    runs.append((1.0, LAST_RADIUS))
+    levels = {}
 
-    H = H0
-    pyramid, textures = {}, {}
-    k, extra = 0, 0
-    while k < len(runs):
-        f, radius = runs[k]
-        if f not in pyramid:
-            s = src_g if f == 1.0 else cv2.resize(src_g, scaled(src_g, f), interpolation=cv2.INTER_AREA)
-            t = tgt_g if f == 1.0 else cv2.resize(tgt_g, scaled(tgt_g, f), interpolation=cv2.INTER_AREA)
-            pyramid[f] = (prefilter(s), prefilter(t))
-        s, t = pyramid[f]
-        last = k == len(runs) - 1
-        k += 1
-        cell = patch if f == 1.0 else COARSE_PATCH
-        if f not in textures:
-            textures[f] = texture(t, cell)
-        Hl = geo.resize_H(H, src_wh, wh(s), tgt_wh, wh(t))
-        src_H_tgt = geo.invert(Hl)
-        cells = choose_cells(textures[f], cell, radius, wh(t), wh(s), src_H_tgt, max_patches)
-        centres, shifts, weights = matching.match_patches(sample(s, src_H_tgt, cells, cell), t, cells, radius)
-        stats = {"patches": len(centres), "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
-        D, inl = fit(centres, shifts, weights, FIT_THRESHOLD_PX)
-        n_in = 0 if D is None else int(inl.sum())
-        if D is not None:
-            res = np.linalg.norm(geo.project(D, centres[inl]) - (centres[inl] + shifts[inl]), axis=1)
-            stats.update(inliers=n_in, inlier_fraction=n_in / len(centres),
-                         residual_px=float(np.sqrt(np.mean(res ** 2))) * tgt_wh[0] / wh(t)[0])
-        enough = D is not None and n_in >= MIN_INLIERS and n_in >= MIN_INLIER_FRACTION * len(centres)
-        if extra and not enough:
-            stats = kept_stats
-            break  # a further run at the working size lost its support: the run before it stands
-        if not enough:
-            if not last:
-                continue  # a coarse level without enough support: the finer ones may have it
-            why = ("too few matched cells" if D is None else f"too few inliers ({n_in} of {len(centres)} matched cells)")
-            return done(H0, False, "failed",
-                        f"{why} at 1/{round(1 / f)}; {len(cells)} textured cells in the overlap",
-                        levels=len(factors))
-        H_new = geo.resize_H(geo.compose(D, Hl), wh(s), src_wh, wh(t), tgt_wh)
-        if not geo.is_proper(H_new, src_wh):
-            if extra:
-                stats = kept_stats
+    def level(f) -> _Level:
+        if f not in levels:
+            s, t = (prefilter(g if f == 1.0 else cv2.resize(g, scaled(g, f), interpolation=cv2.INTER_AREA))
+                    for g in (src_g, tgt_g))
+            cell = patch if f == 1.0 else COARSE_PATCH
+            levels[f] = _Level(f, s, t, cell, texture(t, cell))
+        return levels[f]
+
+    # The planned runs, then the working size again while its last update still moves a corner:
+    # NCC's subpixel peak is least biased near a zero shift, so the answer converges where the
+    # residual shifts vanish. A planned run without support is skipped (the finer levels may have
+    # it) unless it is the last planned one, whose failure refuses the refinement; a repeat without
+    # support ends the runs, the one before it standing.
+    plan = schedule(factors, max(tgt_g.shape), start_error_px)
+    repeats = [plan[-1]] * MAX_EXTRA_RUNS
+    converged_px = CONVERGED_PX * tgt_wh[0] / tgt_g.shape[1]
+    H, kept, step = H0, None, np.inf
+    for k, (f, radius) in enumerate(plan + repeats):
+        repeat = k >= len(plan)
+        if repeat and step <= converged_px:
+            break
+        run = _run(level(f), H, radius, src_wh, tgt_wh, max_patches)
+        if run.H is None:
+            if repeat:
                 break
-            if not last:
-                continue
-            return done(H0, False, "failed", "the fit gave a degenerate warp", levels=len(factors))
-        step = geo.corner_shift(H, H_new, src_wh)
-        H = H_new
-        support, kept_stats = centres[inl], dict(stats)  # the last run is at the working size: target pixels
-        # The finest level runs again while its update still moves a corner: NCC's subpixel peak is
-        # least biased near a zero shift, so the answer converges where the residual shifts vanish.
-        if last and step > CONVERGED_PX * tgt_wh[0] / wh(t)[0] and extra < MAX_EXTRA_RUNS:
-            runs.append((1.0, LAST_RADIUS))
-            extra += 1
+            if k == len(plan) - 1:
+                return done(H0, False, "failed", run.why, run.stats, levels=len(factors))
+            continue
+        step, H, kept = geo.corner_shift(H, run.H, src_wh), run.H, run
+    stats, support = kept.stats, kept.support  # the last run is at the working size: target pixels
 
     # The last step: the estimate moved to the best photometric agreement of the inlier cells, all
     # their pixels at once; kept only where neither that agreement nor the one on the target's
     # textured cells (:func:`agreement`: a few inlier cells must not pull the rest off) goes down.
-    s, t = pyramid[1.0]
+    lv = level(1.0)
+    s, t = lv.src, lv.tgt
     to_work = lambda H_: geo.resize_H(H_, src_wh, wh(s), tgt_wh, wh(t))  # noqa: E731
     on_support = lambda H_: scoring.cell_agreement(s, t, to_work(H_), support, patch)  # noqa: E731
     after = on_support(H)  # the answer's agreement on the inlier cells, which the guard checks below
@@ -230,22 +257,21 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
         polished = on_support(H_polished)
         if polished >= after:
             # agreement(src_g, tgt_g, .), on the finest level's own prefiltered images and texture.
-            centres = scoring.agreement_centres(t, textures[1.0] if patch == PATCH else texture(t, PATCH), PATCH,
+            centres = scoring.agreement_centres(t, lv.texture if patch == PATCH else texture(t, PATCH), PATCH,
                                                 MAX_PATCHES)
             on_texture = lambda H_: scoring.cell_agreement(s, t, to_work(H_), centres, PATCH)  # noqa: E731
             if on_texture(H_polished) >= on_texture(H):
                 H, after = H_polished, polished
     shift = geo.corner_shift(H0, H, src_wh)
     if shift > max_shift_px:
-        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
+        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)", stats,
                     shift_px=shift, levels=len(factors))
     # The guard's photometric check, where the static scene has texture: the inlier cells of the
     # last run (things that moved are outliers there, so they cannot vote for a worse answer).
     before = on_support(H0)
     if after < before - ncc_tolerance:
-        return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})",
+        return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})", stats,
                     ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
     return done(H, True, "ok", f"cell ncc {before:.4f} -> {after:.4f}, {stats['inliers']} of {stats['patches']} "
-                f"cells inliers, corners moved up to {shift:.2f} px", ncc_before=before, ncc_after=after,
+                f"cells inliers, corners moved up to {shift:.2f} px", stats, ncc_before=before, ncc_after=after,
                 shift_px=shift, levels=len(factors))
-
