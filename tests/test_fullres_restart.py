@@ -61,3 +61,69 @@ def test_dense_feature_start_on_a_small_pair():
     est = dense_feature_start(src, tgt)
     assert est is not None and geo.corner_error(est, H_small, h, w) < 1.0
     assert dense_feature_start(texture(h, w, seed=1), np.full((h, w, 3), 90, np.uint8)) is None
+
+
+# ----------------------------------------------------------------------------------------------
+# every start is a candidate: the choice among them
+
+
+def _candidate(name, agreement, refined, H=None):
+    from ihn_cli.fullres.restart import Candidate
+
+    r = fr.FullresResult(np.eye(3) if H is None else H, refined, "ok" if refined else "worse", "")
+    return Candidate(name, r, agreement)
+
+
+def test_an_unrefined_start_wins_only_clearly_above_the_trusted_candidate():
+    from ihn_cli.fullres.restart import UNREFINED_MARGIN, choose
+
+    m = UNREFINED_MARGIN
+    assert 0 < m < 0.2
+    # None refined: the given start is trusted; another start must beat it by the margin.
+    given = _candidate("given", 0.30, False)
+    assert choose([given, _candidate("features", 0.30 + 0.99 * m, False)])[0] is given
+    best, why = choose([given, _candidate("features", 0.30 + 1.01 * m, False), _candidate("dense", 0.31, False)])
+    assert best.name == "features" and why.startswith("unrefined") and "given" in why
+    # Some refined: the best refined one is trusted, and it takes an unrefined start (the given
+    # one included) clearly above it to beat it.
+    refined = [_candidate("given-wide", 0.60, True), _candidate("features", 0.70, True)]
+    assert choose([given] + refined + [_candidate("dense", 0.70 + 0.99 * m, False)])[0] is refined[1]
+    assert choose([given] + refined + [_candidate("dense", 0.70 + 1.01 * m, False)])[0].name == "dense"
+    assert choose([_candidate("given", 0.80, False)] + refined)[0].name == "given"
+    # Ties go to the earlier candidate; a given start that is no homography loses to any other.
+    tie = [given, _candidate("a", 0.5, True), _candidate("b", 0.5, True)]
+    assert choose(tie)[0].name == "a"
+    best, why = choose([_candidate("given", -np.inf, False), _candidate("features", -0.2, False)])
+    assert best.name == "features" and "not a proper homography" in why
+
+
+def _refuse_every_refinement(monkeypatch):
+    """Make the stage refuse every start, as it does where the agreement on its inlier cells dips."""
+    import dataclasses
+
+    from ihn_cli.fullres import restart
+
+    real = restart.refine_fullres
+
+    def refused(src, tgt, H, **kw):
+        r = real(src, tgt, H, **kw)
+        return dataclasses.replace(r, tgt_H_src=geo.normalize(np.asarray(H, np.float64)), refined=False,
+                                   status="worse", detail="agreement went down (forced)")
+
+    monkeypatch.setattr(restart, "refine_fullres", refused)
+
+
+def test_the_best_candidate_wins_when_the_refinement_of_every_start_is_refused(monkeypatch):
+    src, tgt = pair_with(H_TRUE, H, W, seed=2)
+    far = moved(H_TRUE, 25.0, W, H)  # the given start: 10 px of the 128 frame off
+    _refuse_every_refinement(monkeypatch)
+    res = refine_or_restart(src, tgt, far)
+    assert not res.refined and res.status == "worse" and res.start in ("features", "features-dense"), res.detail
+    assert res.detail.startswith(f"from the {res.start} start (agreement") and "unrefined" in res.detail
+    assert "above the best given candidate, given" in res.detail
+    assert geo.corner_error(res.tgt_H_src, H_TRUE, H, W) < 1.0  # SIFT's answer, not the far start
+    # With the feature starts no better than the given one, the given start stands.
+    near = moved(H_TRUE, 0.3, W, H)
+    res = refine_or_restart(src, tgt, near)
+    assert not res.refined and res.start == "given" and "from the other starts too" in res.detail
+    np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(near))

@@ -134,8 +134,13 @@ def start(net: Network, pairs: list, pipe: Pipeline, iters: int, scales: int, fa
         try:
             p.result = net.coarse(H[j], None if mask is None else mask[j], p.pre, p.src_wh, p.tgt_wh, iters, scales)
         except IHNError as e:
-            fail(p.index, e)
-            continue
+            if p.pre is None or not geo.is_proper(p.pre, p.src_wh):
+                fail(p.index, e)
+                continue
+            # The network's answer after the feature start is unusable, the feature start is not: it
+            # stands, with no network pass kept (passes 0), and the refinement starts from it.
+            p.result = net.result(np.eye(3), None, p.src_wh, p.tgt_wh, iters, scales)
+            p.result.tgt_H_src, p.result.passes = geo.normalize(p.pre), 0
         if full:
             try:
                 pre_back = None if p.pre is None else geo.invert(p.pre)
