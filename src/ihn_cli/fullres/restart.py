@@ -45,10 +45,10 @@ DENSE_MAX_ENLARGE = 2.0
 STARTS = ("given-wide", "features", "features-dense")
 #: A start the refinement did not keep wins only when its agreement (a mean NCC) is at least this
 #: much above the best trusted candidate's: the best refined one, or the given start when none was
-#: refined. An unrefined start is not trustworthy by itself: near the answer the agreement varies
-#: by about 0.01 between estimates that are all right; a start that is clearly better agrees by
-#: tenths more.
-UNREFINED_MARGIN = 0.05
+#: refined. An unrefined start is not trustworthy by itself: between estimates that are all about
+#: right the agreement differs by a few hundredths where the image has few textured cells (a
+#: 128 x 128 pair), and a start far off agrees by tenths less than one near the answer.
+UNREFINED_MARGIN = 0.1
 
 
 @dataclass
