@@ -85,6 +85,13 @@ def test_level_factors():
     assert fr.level_factors(4000) == [0.25, 0.5, 1.0]
 
 
+def test_the_schedule_covers_the_start_error_at_the_coarsest_level_and_ends_at_the_working_size():
+    # 4 px of the 128 frame at 1/4 of a 1000 px target: ceil(4 * 250 / 128) = 8 px.
+    assert coarse_to_fine.schedule([0.25, 0.5, 1.0], 1000, 4.0) == [(0.25, 8), (0.5, 3), (1.0, 3), (1.0, 2)]
+    assert coarse_to_fine.schedule([1.0], 160, 4.0) == [(1.0, 5), (1.0, 2)]
+    assert coarse_to_fine.schedule([1.0], 64, 4.0) == [(1.0, coarse_to_fine.FINE_RADIUS), (1.0, 2)]
+
+
 def test_aligner_dispatches_fullres_and_reports_its_evidence():
     import torch
 

@@ -83,12 +83,13 @@ def test_an_unrefined_start_wins_only_clearly_above_the_trusted_candidate():
     given = _candidate("given", 0.30, False)
     assert choose([given, _candidate("features", 0.30 + 0.99 * m, False)])[0] is given
     best, why = choose([given, _candidate("features", 0.30 + 1.01 * m, False), _candidate("dense", 0.31, False)])
-    assert best.name == "features" and why.startswith("unrefined") and "given" in why
+    assert best.name == "features" and why.startswith("unrefined") and why.endswith("above the given start")
     # Some refined: the best refined one is trusted, and it takes an unrefined start (the given
     # one included) clearly above it to beat it.
     refined = [_candidate("given-wide", 0.60, True), _candidate("features", 0.70, True)]
     assert choose([given] + refined + [_candidate("dense", 0.70 + 0.99 * m, False)])[0] is refined[1]
-    assert choose([given] + refined + [_candidate("dense", 0.70 + 1.01 * m, False)])[0].name == "dense"
+    best, why = choose([given] + refined + [_candidate("dense", 0.70 + 1.01 * m, False)])
+    assert best.name == "dense" and why.endswith("above the best refined candidate, features")
     assert choose([_candidate("given", 0.80, False)] + refined)[0].name == "given"
     # Ties go to the earlier candidate; a given start that is no homography loses to any other.
     tie = [given, _candidate("a", 0.5, True), _candidate("b", 0.5, True)]
@@ -120,7 +121,7 @@ def test_the_best_candidate_wins_when_the_refinement_of_every_start_is_refused(m
     res = refine_or_restart(src, tgt, far)
     assert not res.refined and res.status == "worse" and res.start in ("features", "features-dense"), res.detail
     assert res.detail.startswith(f"from the {res.start} start (agreement") and "unrefined" in res.detail
-    assert "above the best given candidate, given" in res.detail
+    assert "above the given start" in res.detail
     assert geo.corner_error(res.tgt_H_src, H_TRUE, H, W) < 1.0  # SIFT's answer, not the far start
     # With the feature starts no better than the given one, the given start stands.
     near = moved(H_TRUE, 0.3, W, H)

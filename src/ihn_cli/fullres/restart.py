@@ -76,9 +76,8 @@ def choose(candidates: list[Candidate]) -> tuple[Candidate, str]:
                          else "no other candidate clearly better")
     if not np.isfinite(trusted.agreement):
         return best_other, "unrefined; the given start is not a proper homography"
-    kind = "refined" if trusted.result.refined else "given"
-    return best_other, (f"unrefined, {best_other.agreement - trusted.agreement:.4f} above the best {kind} "
-                        f"candidate, {trusted.name}")
+    than = f"the best refined candidate, {trusted.name}" if trusted.result.refined else "the given start"
+    return best_other, f"unrefined, {best_other.agreement - trusted.agreement:.4f} above {than}"
 
 
 def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> FullresResult:
