@@ -8,7 +8,7 @@ What it does, every figure in its output from this run:
 1. Pairs from the photos of ``--val``, three sets:
    * ``synthetic``: the ``ihn compare`` protocol (``evaluate.synthetic_pairs``: 320x240 photos,
      128x128 crops, rho 32, seed 1234), 10 pairs per photo;
-   * ``fullres``: the ``ihn compare --protocol fullres`` pairs (``ihn_cli.evaluate.fullres_pairs``:
+   * ``fullres``: the ``ihn compare --protocol fullres`` pairs (``ihn_cli.evaluate.fullres_protocol``:
      crops at the photo's own resolution, corners moved by up to 25 %, lighting, gamma, blur,
      noise, JPEG, people-sized objects pasted on the source), 3 per photo, and 1 per photo of the
      photos upscaled 2x;
@@ -53,7 +53,7 @@ from ihn_cli import confidence as conf
 from ihn_cli import data
 from ihn_cli.api import Aligner
 from ihn_cli.evaluate import corner_errors, synthetic_pairs
-from ihn_cli.evaluate.fullres_pairs import fullres_pairs, pairs_of_size
+from ihn_cli.evaluate.fullres_protocol import fullres_pairs, pairs_of_size
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONF_PY = os.path.join(ROOT, "src", "ihn_cli", "confidence.py")

@@ -29,7 +29,7 @@ from ihn_cli import evaluate as E
 from ihn_cli import fullres as FR
 from ihn_cli import refine as rf
 from ihn_cli.api import Aligner
-from ihn_cli.evaluate.fullres_pairs import fullres_pairs
+from ihn_cli.evaluate.fullres_protocol import fullres_pairs
 from ihn_cli.fullres import refine_or_restart
 from ihn_cli.photometric import gray_float
 

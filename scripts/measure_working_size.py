@@ -6,7 +6,7 @@
 Pairs: ``ihn compare --protocol fullres`` (:func:`ihn_cli.evaluate.fullres_pair_set`, seed 1234)
 from the photos enlarged ``--upscale`` times (interpolated: no detail finer than the photo's); or,
 with ``--mosaic``, from mosaics of 3x2 of the photos with a long side of 1024 px (3072x1536, every
-pixel a photo's own; :func:`ihn_cli.evaluate.fullres_pairs.make_fullres_pair`, seed 7); or, with
+pixel a photo's own; :func:`ihn_cli.evaluate.fullres_protocol.make_fullres_pair`, seed 7); or, with
 ``--example F``, the one pair of ``examples/`` enlarged F times (bicubic: very soft pixels), its
 truth ``examples/coffee_gt.json`` scaled alike. Each pair is shrunk (area averaging, as ``ihn align``
 reads a large image) to each long side, aligned with the default pipeline, and its answer
@@ -90,7 +90,7 @@ def mosaic_pairs(folder: str, n: int) -> E.PairSet:
     """``n`` fullres-protocol pairs, each from a 3x2 mosaic of six of the photos with a long side of
     1024 px (each resized to 1024x768), with a seventh photo as the donor of the pasted objects."""
     from ihn_cli import data
-    from ihn_cli.evaluate.fullres_pairs import make_fullres_pair
+    from ihn_cli.evaluate.fullres_protocol import make_fullres_pair
 
     photos = [data._read_rgb(p) for p in data.list_images(folder)]
     big = [p for p in photos if max(p.shape[:2]) >= 1024]

@@ -1,5 +1,5 @@
 """The full-resolution refinement (ihn_cli.fullres): recovery, moving objects, refusal, the API's
-dispatch; and the full-resolution test pairs (ihn_cli.evaluate.fullres_pairs)."""
+dispatch; and the full-resolution test pairs (ihn_cli.evaluate.fullres_protocol)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from ihn_cli import fullres as fr
 from ihn_cli import geometry as geo
-from ihn_cli.evaluate import fullres_pairs as fp
+from ihn_cli.evaluate import fullres_protocol as fp
 from ihn_cli.fullres import cells as fc
 from ihn_cli.fullres import coarse_to_fine, matching, polishing
 

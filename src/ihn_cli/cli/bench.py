@@ -128,7 +128,7 @@ def _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, war
     import cv2
 
     from .. import evaluate as E
-    from ..evaluate.fullres_pairs import pairs_of_size
+    from ..evaluate.fullres_protocol import pairs_of_size
 
     src, tgt, H_gt, names = pairs_of_size(src_images, n_pairs, seed, size)
     pairs = E.PairSet(src, tgt, H_gt, names, {"protocol": "fullres"})

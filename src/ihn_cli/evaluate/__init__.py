@@ -11,6 +11,7 @@ One module per job; every public name is re-exported here (``ihn_cli.evaluate.X`
 * :mod:`.metrics`: the ACE of each pair and the summary of a set.
 * :mod:`.baselines`: SIFT/ORB + RANSAC, SIFT + MAGSAC++.
 * :mod:`.pairs`: synthetic pairs (the paper's protocol), full-resolution pairs, real pairs from a list file.
+* :mod:`.fullres_protocol`: the full-resolution pairs themselves (``ihn compare --protocol fullres``).
 * :mod:`.methods`: methods by name (``ihn-1s+ecc``, ``sift``), run and scored on the same pairs.
 * :mod:`.timing`: latency, the network's stage split, peak memory (``ihn bench``).
 * :mod:`.plot`: the cumulative ACE plot.
@@ -43,6 +44,7 @@ from .methods import (
     resolve_methods,
     run_method,
 )
+from .fullres_protocol import CROP, MOTION, fullres_pairs, make_fullres_pair, pairs_of_size
 from .metrics import corner_errors, summarize
 from .pairs import PairSet, bench_images, fullres_pair_set, random_texture, read_gt_list, synthetic_pairs
 from .plot import PALETTE, render_cdf, write_cdf_plot
@@ -70,6 +72,11 @@ __all__ = [
     "bench_images",
     "synthetic_pairs",
     "fullres_pair_set",
+    "MOTION",
+    "CROP",
+    "make_fullres_pair",
+    "fullres_pairs",
+    "pairs_of_size",
     "read_homography",
     "read_gt_list",
     "resolve_method",

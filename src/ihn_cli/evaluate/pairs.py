@@ -1,5 +1,5 @@
 """Pair sets with ground truth: synthetic pairs (the paper's protocol), full-resolution pairs
-(:mod:`ihn_cli.evaluate.fullres_pairs`), real pairs from a list file, and the images ``ihn bench`` cuts its
+(:mod:`ihn_cli.evaluate.fullres_protocol`), real pairs from a list file, and the images ``ihn bench`` cuts its
 pairs from."""
 
 from __future__ import annotations
@@ -111,14 +111,14 @@ def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho:
 
 
 def fullres_pair_set(folder: str, n_pairs: int, seed: int, *, upscale: float = 1.0) -> PairSet:
-    """The ``fullres`` protocol (:func:`ihn_cli.evaluate.fullres_pairs.fullres_pairs`): ``n_pairs`` pairs from
+    """The ``fullres`` protocol (:func:`ihn_cli.evaluate.fullres_protocol.fullres_pairs`): ``n_pairs`` pairs from
     the photos of ``folder`` at their own size (enlarged by ``upscale``), seeded.
 
     Raises:
         InputError: no readable photo in ``folder``, or one too small for the protocol.
     """
     from .. import data
-    from .fullres_pairs import fullres_pairs
+    from .fullres_protocol import fullres_pairs
 
     photos = []
     for path in data.list_images(folder):

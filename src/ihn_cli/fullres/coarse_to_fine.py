@@ -101,6 +101,15 @@ class FullresResult(RefineResult):
                 "residual_px": None if self.residual_px is None else float(self.residual_px)}
 
 
+def level_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE, max_levels: int = 3) -> list[float]:
+    """Pyramid scale factors, coarse to fine: halvings while the level's long side stays
+    >= ``min_level_side``, at most ``max_levels`` levels; always ends with 1.0."""
+    factors = [1.0]
+    while len(factors) < max_levels and long_side * factors[0] / 2 >= min_level_side:
+        factors.insert(0, factors[0] / 2)
+    return factors
+
+
 def schedule(factors: list[float], tgt_long_side: int, start_error_px: float) -> list[tuple[float, int]]:
     """The planned runs ``(factor, search radius px)``, coarse to fine: one per level of ``factors``
     (:func:`level_factors`), the coarsest searching far enough for a start ``start_error_px`` off
@@ -157,15 +166,6 @@ def _run(lv: _Level, H, radius: int, src_wh, tgt_wh, max_patches: int) -> _Run:
     if not geo.is_proper(H_new, src_wh):
         return _Run(None, stats, why="the fit gave a degenerate warp")
     return _Run(H_new, stats, centres[inl])
-
-
-def level_factors(long_side: int, min_level_side: int = MIN_LEVEL_SIDE, max_levels: int = 3) -> list[float]:
-    """Pyramid scale factors, coarse to fine: halvings while the level's long side stays
-    >= ``min_level_side``, at most ``max_levels`` levels; always ends with 1.0."""
-    factors = [1.0]
-    while len(factors) < max_levels and long_side * factors[0] / 2 >= min_level_side:
-        factors.insert(0, factors[0] / 2)
-    return factors
 
 
 def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,

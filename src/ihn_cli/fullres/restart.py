@@ -151,7 +151,8 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> Ful
 def dense_feature_start(src_img, tgt_img, max_side: int = 1024) -> np.ndarray | None:
     """A start for hard pairs: ``sift-dense`` features (:mod:`ihn_cli.features`), the looser ratio
     :data:`RETRY_RATIO`, MAGSAC++, on 8-bit gray copies scaled to a long side of ``max_side``, small
-    images enlarged by at most :data:`DENSE_MAX_ENLARGE` (SIFT finds few keypoints on them). ``tgt_H_src`` in the images' own pixels, or None."""
+    images enlarged by at most :data:`DENSE_MAX_ENLARGE` (SIFT finds few keypoints on them).
+    ``tgt_H_src`` in the images' own pixels, or None."""
     from .. import features as F
 
     def working(img):
