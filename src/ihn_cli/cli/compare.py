@@ -58,7 +58,7 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
 
     The pairs are synthetic, made from the images in DIR with the paper's protocol (each
     image resized to 320x240, a 128x128 crop, corners moved by up to --rho px, a fixed --seed),
-    or, with --protocol fullres, pairs at the photos' own resolution (see `ihn_cli.fullres_pairs`:
+    or, with --protocol fullres, pairs at the photos' own resolution (see `ihn_cli.evaluate.fullres_protocol`:
     the target a crop of the photo, the source a region whose corners move by up to 25 % of the
     size, with independent lighting, gamma, blur, noise and JPEG 60-90 on each side and 1-3
     people-sized objects pasted on the source; --pairs, --upscale, --seed), or real pairs with
