@@ -7,8 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
-from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, textured
-from ihn_cli import geometry as geo
+from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, status_line, textured
 
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
@@ -212,7 +211,7 @@ def test_batch_bad_line_in_the_middle(pair, weights):
         f.write("a.png\tb.png\tw1.png\n# a comment\n\nb.png\tnope.png\nb.png\ta.png\n")
     r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights["1s"], "--iters", 2])
     assert r.exit_code == 1
-    assert r.stderr == 'Error: 1 of 3 pairs failed (see their "error" fields)\n'
+    assert r.stderr == status_line(r.stdout) + 'Error: 1 of 3 pairs failed (see their "error" fields)\n'
     recs = [json.loads(line) for line in r.stdout.splitlines()]
     assert [rec["line"] for rec in recs] == [1, 4, 5]  # the file's own line numbers
     assert recs[1] == {"line": 4, "source": "b.png", "target": "nope.png", "error": "image not found: 'nope.png'"}
@@ -244,7 +243,7 @@ def test_batch_from_stdin_chunks_and_line_errors(pair, weights):
     ]
     for r in runs:
         assert r.exit_code == 1
-        assert r.stderr == 'Error: 4 of 6 pairs failed (see their "error" fields)\n'
+        assert r.stderr == status_line(r.stdout) + 'Error: 4 of 6 pairs failed (see their "error" fields)\n'
     recs = [[json.loads(line) for line in r.stdout.splitlines()] for r in runs]
     assert [rec["line"] for rec in recs[0]] == [1, 2, 3, 4, 5, 6]
     errors = [rec.get("error") for rec in recs[0]]
@@ -271,7 +270,7 @@ def test_batch_all_good_exits_0_and_missing_batch_file(pair, weights):
         f.write("a.png\tb.png\n")
     r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights["1s"], "--iters", 2])
     assert r.exit_code == 0, r.stderr
-    assert r.stderr == ""
+    assert r.stderr == status_line(r.stdout)
     assert json.loads(r.stdout)["line"] == 1
 
     r = ihn(["align", "--batch", "nope.tsv", "--weights", weights["1s"]])
@@ -389,3 +388,26 @@ def test_status_follows_the_score():
     assert status_summary({"ok": 5}, 5, "answers") is None
     assert status_summary({"ok": 5, "doubtful": 2, "failed": 1}, 8, "answers") == (
         'Warning: 2 doubtful and 1 failed answers of 8 (see their "status")')
+
+
+def test_threads_option_reaches_the_engine_and_opencv(pair, weights, monkeypatch):
+    import cv2 as cv
+
+    from ihn_cli.cli import _options
+
+    seen = {}
+    real = _options.load_aligner
+
+    def spy(*args, **kw):
+        seen["threads"] = kw.get("threads")
+        return real(*args, **kw)
+
+    monkeypatch.setattr("ihn_cli.cli.align.load_aligner", spy)
+    before = cv.getNumThreads()
+    try:
+        r = _align([*pair, "--threads", "1"], weights)
+        assert r.exit_code == 0, r.stderr
+        assert seen["threads"] == 1 and cv.getNumThreads() == 1
+    finally:
+        cv.setNumThreads(before)
+    assert _align([*pair, "--threads", "-1"], weights).exit_code == 2

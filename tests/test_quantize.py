@@ -145,3 +145,20 @@ def test_ihn_export_int8_usage_errors(tmp_path):
     r = ihn(["export", "--weights", str(weights), "--calibration", str(tmp_path), "-o", str(tmp_path / "m.onnx")])
     assert r.exit_code == 2 and "--precision int8" in r.stderr
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_the_shipped_int8_graph_opens_as_int8_and_auto_takes_it_on_an_avx2_cpu():
+    from ihn_cli import engine as eng
+    from ihn_cli.quantize import resolve_int8
+
+    graph = resolve_int8("ihn-1s")
+    if graph is None:
+        pytest.skip("no shipped int8 graph for ihn-1s")
+    avx2 = AVX2.with_(runtimes=frozenset({"onnxruntime", "torch"}))
+    for precision in ("auto", "int8"):
+        opened = eng.open_engine("auto", name="ihn-1s", precision=precision, host=avx2, threads=1)
+        assert (opened.engine.name, opened.engine.precision, opened.info["sha256"]) == ("onnx", "int8",
+                                                                                      graph[1]["sha256"])
+    fp32 = eng.open_engine("auto", name="ihn-1s", precision="fp32", host=avx2, threads=1)
+    assert fp32.engine.precision == "fp32"
+    assert eng.open_engine("auto", name="ihn-1s", host=OLD.with_(runtimes=avx2.runtimes)).engine.precision == "fp32"

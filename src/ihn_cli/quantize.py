@@ -198,13 +198,15 @@ def resolve_int8(name: str):
     return (path, dict(graph)) if path.is_file() else None
 
 
-def choose_graph(name: str, precision: str, *, engine: str, device, host: Host | None = None):
+def choose_graph(name: str, precision: str, *, engine: str, device, iters: int | None = None,
+                 host: Host | None = None):
     """For a registered model and ``--precision``: ``(precision, int8_graph)`` where ``int8_graph`` is
     ``(path, entry)`` of its int8 graph when that is what runs, else None (then ``precision`` is what
     the fp32 choice gets: ``auto`` kept, ``int8`` become ``fp32``).
 
     ``int8`` runs the int8 graph on the onnx engine where the CPU runs it faster (:func:`int8_speed`);
-    elsewhere (or with no int8 graph, another engine, a GPU) fp32, with one warning. ``auto`` takes
+    elsewhere (or with no int8 graph, another engine, a GPU, other ``iters`` than the graph's) fp32,
+    with one warning. ``auto`` takes
     the int8 graph only where the registry marks it ``auto`` (its accuracy measured to hold in the
     default pipeline), the engine is ``auto`` or ``onnx`` on the CPU, the CPU runs int8 faster and
     has no native bf16 (there a bf16 engine is the measured choice).
@@ -223,6 +225,10 @@ def choose_graph(name: str, precision: str, *, engine: str, device, host: Host |
         blockers.append(f"int8 graphs run on the onnx engine, not {engine}")
     if str(device).startswith("cuda") or (str(device) == "auto" and host.gpu):
         blockers.append("int8 graphs run on the CPU")
+    if not host.has("onnxruntime"):
+        blockers.append("onnxruntime is not installed")
+    if graph is not None and iters is not None and int(iters) != int(graph[1].get("iters", -1)):
+        blockers.append(f"the int8 graph runs {graph[1].get('iters')} iterations")
     if not faster:
         blockers.append(why)
     if precision == "int8":

@@ -28,7 +28,7 @@ def export(model_name, model, weights, output, iters, precision, calibration, ca
     size B; output H (B, 3, 3), tgt_H_src in the 128 x 128 frame, and for -mov models mask
     (B, 1, h, w). Opset 18. The file's metadata records the config, the iterations, the sha256 of
     the weights it came from and ihn-cli's version; stdout gets them as one JSON object.
-    Needs the export extra (pip install 'ihn-cli[export]'); takes a minute or more.
+    Needs the train extra (pip install 'ihn-cli[train]'); takes a minute or more.
     With --precision int8 the graph's convolutions are then quantized to int8 (docs/int8.md):
     faster on CPUs with AVX2, VNNI or AMX; a few minutes more for the calibration.
 
