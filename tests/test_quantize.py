@@ -144,6 +144,10 @@ def test_ihn_export_int8_usage_errors(tmp_path):
     assert r.exit_code == 2 and "--calibration" in r.stderr
     r = ihn(["export", "--weights", str(weights), "--calibration", str(tmp_path), "-o", str(tmp_path / "m.onnx")])
     assert r.exit_code == 2 and "--precision int8" in r.stderr
+    r = ihn(["export", "--weights", str(weights), "--precision", "bf16", "-o", str(tmp_path / "m.onnx")])
+    assert r.exit_code == 2 and "fp32 or int8" in r.stderr
+    r = ihn(["train", str(tmp_path), "--precision", "int8"])
+    assert r.exit_code == 2 and "training runs in fp32 or bf16" in r.stderr
     assert not (tmp_path / "m.onnx").exists()
 
 

@@ -14,8 +14,9 @@ __all__ = ["export"]
 @model_options
 @click.option("-o", "--output", required=True, metavar="FILE", help="The .onnx file to write (atomically).")
 @iters_option
-@click.option("--precision", type=click.Choice(["fp32", "int8"]), default="fp32", show_default=True,
-              help="int8: the convolutions quantized, calibrated on pairs made from --calibration's photos.")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "int8"]), default="fp32", show_default=True,
+              help="fp32 (auto: the same), or int8: the convolutions quantized, calibrated on pairs made from "
+              "--calibration's photos. bf16 graphs are not written (OpenVINO runs the fp32 graph in bf16).")
 @click.option("--calibration", metavar="DIR", default=None, type=click.Path(file_okay=False),
               help="With --precision int8: a folder of training photos (never the ones you evaluate on).")
 @click.option("--calibration-pairs", type=click.IntRange(1, 100_000), default=None, metavar="N",
@@ -45,6 +46,9 @@ def export(model_name, model, weights, output, iters, precision, calibration, ca
         raise click.UsageError("give the model once: MODEL, --model NAME or --weights FILE")
     if not output.endswith(".onnx"):
         raise click.UsageError(f"-o {output!r}: the output must end in .onnx")
+    if precision == "bf16":
+        raise click.UsageError("--precision bf16: export writes fp32 or int8 graphs (the openvino engine runs "
+                               "an fp32 graph in bf16 where the CPU has native bf16)")
     if (precision == "int8") != (calibration is not None):
         raise click.UsageError("--precision int8 needs --calibration DIR, and --calibration needs --precision int8")
     if calibration_pairs is not None and calibration is None:

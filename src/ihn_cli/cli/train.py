@@ -92,6 +92,8 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
         if not os.path.isdir(d):
             raise InputError(f"not a directory: '{d}'")
     out_dir = out_dir or os.path.join("runs", model)
+    if precision == "int8":  # the one --precision of every command; int8 is for graphs (ihn export)
+        raise click.UsageError("--precision int8: training runs in fp32 or bf16 (int8 graphs: ihn export)")
     if (resume or export_only) and not os.path.isdir(out_dir):
         from ..errors import WeightsError
 
