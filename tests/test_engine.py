@@ -223,7 +223,7 @@ def test_each_shipped_graph_equals_its_weights(name):
     path, onnx_entry = _shipped(name)
     _, entry = resolve(name)
     assert onnx_entry["source_sha256"] == entry["sha256"]
-    onnx = Aligner.from_pretrained(name, engine="onnx", pipeline=NETWORK)
+    onnx = Aligner.from_pretrained(name, engine="onnx", precision="fp32", pipeline=NETWORK)  # auto: maybe int8
     torch_ = Aligner.from_pretrained(name, engine="torch", device="cpu", precision="fp32", pipeline=NETWORK)
     assert onnx.engine.meta["ihn_source_sha256"] == entry["sha256"]
     pairs = _val_pairs(4)
