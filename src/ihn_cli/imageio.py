@@ -29,9 +29,12 @@ from PIL import Image, ImageOps
 
 from .atomic import atomic_write, check_destination, check_writable
 from .errors import InputError, OutputError, one_line, shown, stat_or_none
+from .limits import MAX_IMAGE_BYTES, MAX_PIXELS
+from .textfiles import read_limited, read_stdin_limited
 
 __all__ = [
     "MAX_PIXELS",
+    "MAX_IMAGE_BYTES",
     "MIN_SIZE",
     "JPEG_SLACK",
     "WRITE_EXTENSIONS",
@@ -45,9 +48,6 @@ __all__ = [
     "to_uint8_rgb",
     "image_size",
 ]
-
-#: Images with more pixels than this are refused before decoding (decompression bombs).
-MAX_PIXELS = 100_000_000
 
 #: Images narrower or shorter than this many pixels are refused.
 MIN_SIZE = 2
@@ -87,6 +87,10 @@ _MAGIC = (
     b"GIF87a",
     b"GIF89a",
 )
+_TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
+
+# OpenCV's own pixel limit, read once at its first decode: ours, unless the environment sets one.
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_PIXELS))
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,27 +156,20 @@ def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> 
 
 
 def _read_bytes(path) -> tuple[bytes, str]:
+    """The encoded bytes of an image and its name for messages, read within
+    :data:`~ihn_cli.limits.MAX_IMAGE_BYTES` from a regular file or standard input."""
     if isinstance(path, (bytes, bytearray, memoryview)):
         data, name = bytes(path), "<bytes>"
     elif isinstance(path, str) and path == "-":
         name = "<stdin>"
-        try:
-            data = sys.stdin.buffer.read()
-        except (OSError, AttributeError, ValueError) as e:
-            raise InputError(f"cannot read image from standard input: {one_line(e)}") from None
+        data = read_stdin_limited("image from standard input", MAX_IMAGE_BYTES)
     else:
         p = Path(os.fspath(path))
         name = str(p)
         if stat_or_none(p, name, InputError) is None:
             raise InputError(f"image not found: '{name}'")
-        if p.is_dir():
-            raise InputError(f"'{name}' is a directory, not an image")
-        try:
-            data = p.read_bytes()
-        except PermissionError:
-            raise InputError(f"cannot read '{name}': permission denied") from None
-        except OSError as e:
-            raise InputError(f"cannot read '{name}': {e.strerror or one_line(e)}") from None
+        data = read_limited(p, shown(name), MAX_IMAGE_BYTES, missing=f"image not found: '{name}'",
+                            directory=f"'{name}' is a directory, not an image")
     if not data:
         raise InputError(f"'{name}' is empty, not an image")
     return data, name
@@ -180,7 +177,10 @@ def _read_bytes(path) -> tuple[bytes, str]:
 
 def _decode(data: bytes, name: str, max_pixels: int, max_side: int | None = None):
     """``(array, full_wh)``: the decoded image (shrunk to ``max_side`` when given) and its full size."""
-    arr, full_wh = _decode_full(data, name, max_pixels, max_side)
+    try:
+        arr, full_wh = _decode_full(data, name, max_pixels, max_side)
+    except MemoryError:
+        raise InputError(f"'{name}' is too large to decode in the memory available here") from None
     if max_side is not None and max(image_size(arr)) > max_side:
         arr = _resize_to(arr, reduced_size(full_wh, max_side))
     return np.ascontiguousarray(arr), full_wh
@@ -212,18 +212,21 @@ def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
             im = None
 
         if im is None:
-            if data.startswith(_MAGIC) or (data[:4] == b"RIFF" and data[8:12] == b"WEBP"):
+            tiff = data.startswith(_TIFF_MAGIC)
+            if not tiff and (data.startswith(_MAGIC) or (data[:4] == b"RIFF" and data[8:12] == b"WEBP")):
                 raise InputError(f"'{name}' is truncated or corrupt: cannot read its header")
-            # Not a format Pillow knows; OpenCV reads a few more (EXR, HDR, PFM, ...). Here the
-            # size can only be checked after decoding (OpenCV has its own pixel limit).
-            arr = _decode_cv2(data)
+            # Not a format Pillow knows, or a TIFF layout it lacks (float RGB); OpenCV reads a few
+            # more (EXR, HDR, PFM, ...), with its pixel limit set to ours (OPENCV_IO_MAX_IMAGE_PIXELS).
+            arr = _decode_cv2(data, name, max_pixels)
             if arr is None:
+                if tiff:
+                    raise InputError(f"'{name}' is truncated or corrupt: cannot read its header")
                 raise InputError(f"'{name}' is not an image (unrecognised format)")
-            _check_size(arr.shape[1], arr.shape[0], name, max_pixels)
+            _check_size(arr.shape[1], arr.shape[0], name, max_pixels, max_side)
             return arr, image_size(arr)
 
         w, h = im.size
-        _check_size(w, h, name, max_pixels)
+        _check_size(w, h, name, max_pixels, max_side)
         full_wh = (h, w) if _orientation(im) in (5, 6, 7, 8) else (w, h)
         if max_side is not None and im.format == "JPEG":
             # libjpeg decodes straight at the smallest of 1/1, 1/2, 1/4, 1/8 that still covers
@@ -234,7 +237,7 @@ def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
                 im.draft(im.mode, (max(1, math.ceil(sw * JPEG_SLACK)), max(1, math.ceil(sh * JPEG_SLACK))))
 
         if _pillow_loses_bits(im, data):
-            arr = _decode_cv2(data)
+            arr = _decode_cv2(data, name, max_pixels)
             if arr is None:
                 raise InputError(f"'{name}' is truncated or corrupt: cannot decode its pixels")
             arr = _apply_orientation(arr, _orientation(im))
@@ -247,7 +250,7 @@ def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
                 arr = None
                 # Pillow lacks some TIFF layouts and codecs that OpenCV's libtiff reads.
                 if im.format == "TIFF" and "truncated" not in str(e):
-                    arr = _decode_cv2(data)
+                    arr = _decode_cv2(data, name, max_pixels)
                 if arr is None:
                     raise InputError(f"'{name}' is truncated or corrupt: {one_line(e)}") from None
                 arr = _apply_orientation(arr, _orientation(im))
@@ -260,11 +263,15 @@ def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
     return arr, full_wh
 
 
-def _check_size(w: int, h: int, name: str, max_pixels: int) -> None:
+def _check_size(w: int, h: int, name: str, max_pixels: int, max_side: int | None = None) -> None:
     if w * h > max_pixels:
         raise InputError(f"'{name}' is too large: {w}x{h} is {w * h} pixels, more than the limit of {max_pixels}")
     if w < MIN_SIZE or h < MIN_SIZE:
         raise InputError(f"'{name}' is too small: {w}x{h} pixels (at least {MIN_SIZE}x{MIN_SIZE} needed)")
+    if max_side is not None and min(reduced_size((w, h), max_side)) < MIN_SIZE:
+        rw, rh = reduced_size((w, h), max_side)
+        raise InputError(f"'{name}' is too narrow: {w}x{h} pixels shrink to {rw}x{rh} at a long side of "
+                         f"{max_side} (at least {MIN_SIZE}x{MIN_SIZE} needed)")
 
 
 def _pillow_loses_bits(im: Image.Image, data: bytes) -> bool:
@@ -296,12 +303,15 @@ def _quiet_cv2() -> Iterator[None]:
         log.setLogLevel(old)
 
 
-def _decode_cv2(data: bytes) -> np.ndarray | None:
-    """Decode with OpenCV, unchanged depth and channels, RGB order; None when it cannot."""
+def _decode_cv2(data: bytes, name: str, max_pixels: int) -> np.ndarray | None:
+    """Decode with OpenCV, unchanged depth and channels, RGB order; None when it cannot.
+    Raises InputError for an image over OpenCV's pixel limit (see OPENCV_IO_MAX_IMAGE_PIXELS above)."""
     with _quiet_cv2():
         try:
             arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        except cv2.error:
+        except cv2.error as e:
+            if "MAX_IMAGE_PIXELS" in str(e):
+                raise InputError(f"'{name}' is too large: more than {max_pixels} pixels (refusing to decode)") from None
             return None
     if arr is None or arr.size == 0:
         return None
@@ -315,7 +325,7 @@ def _decode_cv2(data: bytes) -> np.ndarray | None:
             arr = arr[:, :, ::-1]
         else:
             arr = arr[:, :, [2, 1, 0, 3]]
-    return _to_integer_image(np.ascontiguousarray(arr))
+    return _to_integer_image(arr)
 
 
 def _orientation(im: Image.Image) -> int:
@@ -375,23 +385,46 @@ def _to_integer_image(arr: np.ndarray) -> np.ndarray:
     """uint8 / uint16 as they are; bool as 0/255; other integers and floats as uint16.
 
     Integers already in [0, 65535] and floats in [0, 1] keep their meaning (floats are scaled
-    by 65535); anything else is stretched from its min..max to 0..65535 (non-finite -> 0).
+    by 65535); anything else is stretched from its min..max to 0..65535; non-finite values give 0.
+    Converted in blocks of rows, so that the memory on top of the input is the uint16 answer
+    (a 4000x4000 float RGB image takes 96 MB more, not several float64 copies).
     """
     if arr.dtype in (np.uint8, np.uint16):
-        return arr
+        return np.ascontiguousarray(arr)
     if arr.dtype == np.bool_:
         return arr.astype(np.uint8) * 255
-    a = arr.astype(np.float64)
-    finite = np.isfinite(a)
-    a = np.where(finite, a, 0.0)
-    lo, hi = (a[finite].min(), a[finite].max()) if finite.any() else (0.0, 0.0)
-    if np.issubdtype(arr.dtype, np.integer) and lo >= 0 and hi <= 65535:
-        return a.astype(np.uint16)
-    if np.issubdtype(arr.dtype, np.floating) and lo >= 0 and hi <= 1:
-        return np.round(a * 65535).astype(np.uint16)
-    if hi <= lo:
+    rows = max(1, _BLOCK_ELEMENTS // max(1, arr[:1].size))
+    blocks = [arr[i:i + rows] for i in range(0, arr.shape[0], rows)]
+    floating = np.issubdtype(arr.dtype, np.floating)
+    lo, hi = np.inf, -np.inf
+    for b in blocks:
+        finite = b[np.isfinite(b)] if floating else b
+        if finite.size:
+            lo, hi = min(lo, float(finite.min())), max(hi, float(finite.max()))
+    if lo > hi:  # nothing finite
+        lo = hi = 0.0
+    if not floating and lo >= 0 and hi <= 65535:
+        offset, scale = 0.0, 1.0
+    elif floating and lo >= 0 and hi <= 1:
+        offset, scale = 0.0, 65535.0
+    elif hi <= lo:
         return np.zeros(arr.shape, np.uint16)
-    return np.round((a - lo) / (hi - lo) * 65535).astype(np.uint16)
+    else:
+        offset, scale = lo, 65535.0 / (hi - lo)
+    out = np.empty(arr.shape, np.uint16)
+    for i, b in zip(range(0, arr.shape[0], rows), blocks):
+        a = b.astype(np.float64)
+        bad = ~np.isfinite(a)
+        a -= offset
+        a *= scale
+        np.round(a, out=a)
+        a[bad] = 0.0
+        out[i:i + rows] = np.clip(a, 0, 65535)
+    return out
+
+
+# Elements converted at a time by _to_integer_image (32 MB of float64).
+_BLOCK_ELEMENTS = 1 << 22
 
 
 # --------------------------------------------------------------------------------------------
