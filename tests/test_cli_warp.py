@@ -81,6 +81,12 @@ def test_ndjson_first_line_and_stdin(here):
         ("[[1, 0, 0], [0, 1, 0], [0, 0, NaN]]", "matrix '<stdin>': homography has non-finite entries (NaN or inf)"),
         ("[[1, 2, 3], [2, 4, 6], [0, 0, 1]]", "matrix '<stdin>': homography is singular or ill-conditioned (not invertible)"),
         ('{"homography": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "target_size": [0, 5]}',
+         "matrix '<stdin>': target_size 0x5: width and height must be positive"),
+        ('{"homography": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "target_size": [100000, 10]}',
+         "matrix '<stdin>': target_size 100000x10: each side must be at most 32767"),
+        ('{"homography": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "target_size": [30000, 30000]}',
+         "matrix '<stdin>': target_size 30000x30000: 900000000 pixels, more than the limit of 100000000"),
+        ('{"homography": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "target_size": [64, "48"]}',
          "matrix '<stdin>': target_size must be [width, height] in pixels"),
     ],
 )  # fmt: skip

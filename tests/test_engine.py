@@ -107,7 +107,7 @@ def test_the_onnx_engine_plans_its_memory_only_for_many_pairs():
 def test_the_onnx_engine_checks_its_file_before_opening_it(tmp_path):
     from ihn_cli.errors import WeightsError
 
-    with pytest.raises(ModelError, match="cannot read ONNX file"):
+    with pytest.raises(WeightsError, match="cannot read ONNX file"):
         eng.OnnxEngine(tmp_path / "missing.onnx")
     (tmp_path / "g.onnx").write_bytes(b"not the registry's graph")
     with pytest.raises(WeightsError, match="does not match the registry's sha256"):

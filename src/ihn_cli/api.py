@@ -234,6 +234,9 @@ class Aligner:
         for a bad file, ModelError for an engine that cannot run it.
         """
         if str(path).lower().endswith(".onnx"):
+            from .weights import check_weights_file
+
+            check_weights_file(path)
             if engine == "torch":
                 raise ModelError("an ONNX graph runs on the onnx or openvino engine",
                                  hint="use --engine auto, onnx or openvino")

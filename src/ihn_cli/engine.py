@@ -148,8 +148,8 @@ class OnnxEngine:
     ``graph_from`` says whether the InferenceSession opened the graph already optimised for this machine
     (``cached``) or optimised it now (``saved`` in the cache, or ``optimised``): see :mod:`ihn_cli.ort_cache`.
     Raises:
-        ModelError: onnxruntime is missing, the file cannot be read, or it is not an ihn-cli export.
-        WeightsError: the file's sha256 is not the expected one.
+        ModelError: onnxruntime is missing, or the file is not an ihn-cli export.
+        WeightsError: the file cannot be read or loaded, or its sha256 is not the expected one.
     """
 
     name = "onnx"
@@ -175,7 +175,7 @@ class OnnxEngine:
         try:
             digest = hashing()
         except OSError as e:
-            raise ModelError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
+            raise WeightsError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
         if expected_sha256 is not None and digest != expected_sha256:
             raise WeightsError(f"'{self.path}' does not match the registry's sha256",
                                hint=f"expected {expected_sha256[:12]}..., got {digest[:12]}...")
@@ -192,7 +192,7 @@ class OnnxEngine:
             self.ort, self.graph_from = open_session(ort, self.path, digest, so, ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ModelError(f"cannot load ONNX file '{self.path}': {first}") from None
+            raise WeightsError(f"cannot load ONNX file '{self.path}': {first}") from None
         self.meta = checked_metadata(self.ort.get_modelmeta().custom_metadata_map, self.path)
         self.config = self.meta["ihn_config"]
         self.iters, self.scales = self.meta["ihn_iters"], self.meta["ihn_scales"]

@@ -166,7 +166,7 @@ def parse_matrix(text: str, name: str = "<stdin>") -> tuple[np.ndarray, dict]:
     from .render import check_homography
 
     where = f"matrix '{name}'"
-    text = text.strip()
+    text = text.lstrip("\ufeff").strip()  # a byte-order mark, as some editors write
     if not text:
         raise MatrixError(f"{where} is empty")
     try:
@@ -195,13 +195,17 @@ def _is_number(v) -> bool:
 
 
 def _size(value, where: str):
-    if (
-        isinstance(value, list)
-        and len(value) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-    ):
-        return tuple(value)
-    raise MatrixError(f"{where} must be [width, height] in pixels")
+    """A JSON ``[width, height]`` as ``(w, h)``; MatrixError for anything else, a size
+    :func:`ihn_cli.render.size_problem` refuses included (the limits on an image written)."""
+    from .render import size_problem
+
+    if not (isinstance(value, list) and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+        raise MatrixError(f"{where} must be [width, height] in pixels")
+    problem = size_problem(*value)
+    if problem:
+        raise MatrixError(f"{where} {value[0]}x{value[1]}: {problem}")
+    return tuple(value)
 
 
 def _read_plain(text: str, p: Path) -> np.ndarray:

@@ -169,7 +169,7 @@ def _read_bytes(path) -> tuple[bytes, str]:
         if stat_or_none(p, name, InputError) is None:
             raise InputError(f"image not found: '{name}'")
         data = read_limited(p, shown(name), MAX_IMAGE_BYTES, missing=f"image not found: '{name}'",
-                            directory=f"'{name}' is a directory, not an image")
+                            directory=f"'{name}' is a directory, not an image", stdin_ok=True)
     if not data:
         raise InputError(f"'{name}' is empty, not an image")
     return data, name

@@ -15,14 +15,15 @@ import numpy as np
 from . import geometry as geo
 from .errors import InputError, MatrixError
 from .imageio import to_uint8_rgb
+from .limits import MAX_OUTPUT_SIDE, MAX_PIXELS
 
-__all__ = ["warp_image", "render_overlay", "render_mask", "parse_size", "check_homography", "OUTLINE_COLOR", "OVERLAY_STYLES"]
+__all__ = ["warp_image", "render_overlay", "render_mask", "parse_size", "size_problem", "check_homography", "OUTLINE_COLOR", "OVERLAY_STYLES"]
 
 #: Colour of the projected source outline (RGB); drawn over a dark edge so it shows on any image.
 OUTLINE_COLOR = (255, 255, 0)
 
-# OpenCV's remap limits destination sizes to below SHRT_MAX.
-_MAX_SIDE = 32767
+# OpenCV's remap limits destination sizes to below SHRT_MAX; the pixels written, to the inputs' limit.
+_MAX_SIDE = MAX_OUTPUT_SIDE
 
 _SIZE_RE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
 
@@ -56,9 +57,22 @@ def _check_wh(out_wh) -> tuple[int, int]:
         w, h = (int(v) for v in out_wh)
     except (TypeError, ValueError):
         raise InputError(f"output size must be (w, h), got {out_wh!r}") from None
-    if not (0 < w <= _MAX_SIDE and 0 < h <= _MAX_SIDE):
-        raise InputError(f"output size {w}x{h} out of range (each side 1..{_MAX_SIDE})")
+    problem = size_problem(w, h)
+    if problem:
+        raise InputError(f"output size {w}x{h} out of range: {problem}")
     return w, h
+
+
+def size_problem(w: int, h: int) -> str | None:
+    """Why ``w x h`` cannot be an output size (each side 1..:data:`~ihn_cli.limits.MAX_OUTPUT_SIDE`,
+    at most :data:`~ihn_cli.limits.MAX_PIXELS` pixels in all, as for an image read), or None."""
+    if w <= 0 or h <= 0:
+        return "width and height must be positive"
+    if w > _MAX_SIDE or h > _MAX_SIDE:
+        return f"each side must be at most {_MAX_SIDE}"
+    if w * h > MAX_PIXELS:
+        return f"{w * h} pixels, more than the limit of {MAX_PIXELS}"
+    return None
 
 
 def warp_image(src_img, tgt_H_src, out_wh, *, border_value=0) -> np.ndarray:
@@ -206,8 +220,7 @@ def parse_size(text: str) -> tuple[int, int]:
     if not m:
         raise InputError(f"invalid size '{text}': expected WxH, e.g. 640x480")
     w, h = int(m.group(1)), int(m.group(2))
-    if w <= 0 or h <= 0:
-        raise InputError(f"invalid size '{text}': width and height must be positive")
-    if w > _MAX_SIDE or h > _MAX_SIDE:
-        raise InputError(f"invalid size '{text}': each side must be at most {_MAX_SIDE}")
+    problem = size_problem(w, h)
+    if problem:
+        raise InputError(f"invalid size '{text}': {problem}")
     return w, h

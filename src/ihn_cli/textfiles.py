@@ -22,13 +22,14 @@ __all__ = ["read_text", "read_stdin_text", "open_binary", "read_limited", "read_
 _CHUNK = 1 << 20
 
 
-def read_text(path, what: str, *, limit: int = MAX_TEXT_BYTES) -> str:
+def read_text(path, what: str, *, limit: int = MAX_TEXT_BYTES, stdin_ok: bool = False) -> str:
     """The whole file as UTF-8 text (a leading byte-order mark dropped).
 
     Args:
         path: the file.
         what: what the file is, for the message ("matrix file", "ground-truth list", ...).
         limit: the most bytes read (:data:`~ihn_cli.limits.MAX_TEXT_BYTES`).
+        stdin_ok: the option also takes ``-`` (standard input): say so when refusing a FIFO.
     Raises:
         InputError: ``{what} not found: 'PATH'``, ``{what} 'PATH' is a directory``, or
         ``cannot read {what} 'PATH': WHY`` (permissions, not UTF-8, a NUL byte in the name, not a
@@ -36,7 +37,7 @@ def read_text(path, what: str, *, limit: int = MAX_TEXT_BYTES) -> str:
     """
     p = Path(path)
     try:
-        data = read_limited(p, f"{what} '{p}'", limit)
+        data = read_limited(p, f"{what} '{p}'", limit, stdin_ok=stdin_ok)
     except _Missing:
         raise InputError(f"{what} not found: '{p}'") from None
     except _Directory:
@@ -102,7 +103,8 @@ def file_kind(mode: int) -> str:
     return "not a regular file"
 
 
-def read_limited(path, label: str, limit: int, error: type = InputError, *, missing=None, directory=None) -> bytes:
+def read_limited(path, label: str, limit: int, error: type = InputError, *, missing=None, directory=None,
+                 stdin_ok: bool = False) -> bytes:
     """The bytes of the regular file ``path``, at most ``limit`` of them.
 
     The file is opened without blocking (a FIFO with no writer would block the open for ever),
@@ -115,6 +117,7 @@ def read_limited(path, label: str, limit: int, error: type = InputError, *, miss
             :class:`~ihn_cli.errors.WeightsError` for weights).
         missing, directory: the message for a file that is not there / a directory; None: raise
             the private markers :func:`read_text` maps to its own messages.
+        stdin_ok: the caller also reads ``-`` (standard input): the refusal of a FIFO says so.
     Raises:
         ``error``: ``cannot read LABEL: WHY`` (permission denied, a FIFO (named pipe), a
         character device, ..., ``N bytes, more than the limit of L bytes``, a system error).
@@ -142,7 +145,7 @@ def read_limited(path, label: str, limit: int, error: type = InputError, *, miss
             raise error(directory)
         if not stat.S_ISREG(st.st_mode):
             raise error(f"cannot read {label}: it is {file_kind(st.st_mode)}, not a regular file",
-                        hint="to read a stream, give '-' and pipe it to standard input" if limit else None)
+                        hint="to read a stream, give '-' and pipe it to standard input" if stdin_ok else None)
         if st.st_size > limit:
             raise error(f"cannot read {label}: {size_text(st.st_size)}, more than the limit of {size_text(limit)}")
         return _read_all(lambda n: os.read(fd, n), label, limit, error, st.st_size)

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import sys
-
 import click
 import numpy as np
 
 from ..errors import InputError
-from ..textfiles import read_text
+from ..textfiles import read_stdin_text, read_text
 from ._options import check_image_output
 
 __all__ = ["warp"]
@@ -69,5 +67,5 @@ def _parse_size(text: str):
 
 def _read_text(matrix: str) -> str:
     if matrix == "-":
-        return sys.stdin.read()
-    return read_text(matrix, "matrix file")
+        return read_stdin_text("matrix from standard input")
+    return read_text(matrix, "matrix file", stdin_ok=True)
