@@ -21,12 +21,12 @@ import numpy as np
 import torch
 
 from . import data as D
+from .checkpoint import CKPT_FORMAT, all_finite, load_checkpoint, load_step, remove_stale_temps, save_checkpoint_file
 from .model import PRESETS, build_model
 from .precision import choose as choose_precision
 
 log = logging.getLogger("ihn_cli")
 
-CKPT_FORMAT = "ihn-cli-checkpoint"
 
 
 @dataclass
@@ -127,58 +127,6 @@ def evaluate(model, src, tgt, gt, *, iters: int, batch: int = 32, precision: str
     return np.concatenate(errs)
 
 
-def _atomic_save(obj, path: str):
-    from .atomic import atomic_write
-
-    with atomic_write(path, "wb") as f:
-        torch.save(obj, f)
-
-
-def remove_stale_temps(ckpt_path: str) -> list[str]:
-    """Remove what interrupted checkpoint writes left next to ``ckpt_path``: ``atomic_write``'s
-    ``.checkpoint.pt.XXXXXXXX.tmp`` and the ``checkpoint.pt.<pid>.tmp`` of older runs. Returns them."""
-    from .atomic import remove_stale_temps as remove_atomic_temps
-
-    removed = remove_atomic_temps(ckpt_path)
-    folder, name = os.path.split(ckpt_path)
-    for n in os.listdir(folder or "."):
-        pid = n[len(name) + 1:-len(".tmp")] if n.startswith(name + ".") and n.endswith(".tmp") else ""
-        if pid.isdigit():
-            try:
-                os.unlink(os.path.join(folder, n))
-                removed.append(os.path.join(folder, n))
-            except OSError:
-                pass
-    removed += remove_atomic_temps(os.path.join(folder, "history.json"))
-    return removed
-
-
-# What a checkpoint holds, and the type of each entry.
-_CKPT_FIELDS = {"model": dict, "opt": dict, "sched": dict, "step": int, "torch_rng": torch.Tensor}
-
-
-def load_checkpoint(path: str) -> dict:
-    """Read a training checkpoint (``weights_only``: never runs code from the file).
-
-    Raises:
-        WeightsError: missing, empty, truncated, corrupt, foreign or malicious, not a checkpoint,
-        or model tensors that do not match their recorded checksum.
-    """
-    from .errors import WeightsError
-    from .weights import check_tensors, read_torch_file
-
-    ck, _ = read_torch_file(path, "checkpoint", foreign_hint="only ihn-cli training checkpoints are accepted")
-    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
-        raise WeightsError(f"'{path}' is not an ihn-cli training checkpoint")
-    for key, kind in _CKPT_FIELDS.items():
-        if not isinstance(ck.get(key), kind) or isinstance(ck.get(key), bool):
-            raise WeightsError(f"checkpoint '{path}' is malformed: no valid \"{key}\"")
-    if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in ck["model"].items()):
-        raise WeightsError(f"checkpoint '{path}' is malformed: its model state is not tensors")
-    check_tensors(ck["model"], ck.get("model_sha256"), f"checkpoint '{path}'")
-    return ck
-
-
 def hardware() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -262,6 +210,7 @@ class Trainer:
             self.val = D.eval_pairs(vimgs, cfg.val_per_image, seed=1234, opts=D.PairOptions(
                 rho=cfg.rho, moving_objects=cfg.moving_objects, size=self.arch["image_size"]))
         self._stop = False
+        self.diverged = False
 
     def _init_from(self, path: str):
         from .weights import load_weights
@@ -282,6 +231,18 @@ class Trainer:
             # The optimiser holds state for the trainable tensors only: another set cannot continue it.
             raise ModelError(f"the checkpoint in '{self.cfg.out_dir}' was trained with --freeze {was or 'none'}",
                              hint="resume with the same --freeze options")
+        # The one-cycle schedule was built for the run's --steps: it cannot go further.
+        was_steps = ck.get("train_config", {}).get("steps")
+        if not isinstance(was_steps, int) or isinstance(was_steps, bool):
+            total = ck["sched"].get("total_steps")
+            was_steps = total - 100 if isinstance(total, int) else None
+        if was_steps is not None and self.cfg.steps > was_steps:
+            from .errors import ModelError
+
+            raise ModelError(f"the run in '{self.cfg.out_dir}' was started with --steps {was_steps}: its one-cycle "
+                             f"learning-rate schedule ends there, so it cannot resume to --steps {self.cfg.steps}",
+                             hint=f"resume with --steps {was_steps} or fewer, or start a new run with "
+                                  f"--init {os.path.join(self.cfg.out_dir, self.cfg.model + '.pt')}")
         try:
             self.model.load_state_dict(ck["model"])
             self.opt.load_state_dict(ck["opt"])
@@ -303,13 +264,17 @@ class Trainer:
         return self.rank == 0
 
     def save_checkpoint(self):
+        """Write the checkpoint (rank 0); EstimateError, and nothing written, when the weights are
+        no longer finite (the checkpoint on disk stays the last good one)."""
         if not self.is_main:
             return
         from .atomic import atomic_write
         from .weights import tensors_sha256
 
         state = self.model.state_dict()
-        _atomic_save({
+        if not all_finite(state):
+            raise self._diverged("the weights are no longer finite")
+        save_checkpoint_file({
             "format": CKPT_FORMAT, "model": state, "model_sha256": tensors_sha256(state),
             "opt": self.opt.state_dict(), "sched": self.sched.state_dict(), "step": self.step, "config": self.arch,
             "train_config": json.loads(json.dumps(asdict(self.cfg))), "history": self.history,
@@ -329,6 +294,8 @@ class Trainer:
         with _autocast(cfg):
             out = self.net(src, tgt, iters=cfg.iters, h1_jitter=cfg.scale2_jitter)
         loss = sequence_loss(out["disps"], gt, out["scale_iters"], cfg.alpha)
+        if not torch.isfinite(loss.detach()).item():
+            raise self._diverged(f"the loss is {float(loss.detach())}")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.trainable, 1.0)
@@ -336,6 +303,17 @@ class Trainer:
         self.sched.step()
         self.step += 1
         return float(loss.detach()), float(mace(out["disp"].detach(), gt))
+
+    def _diverged(self, what: str):
+        """The EstimateError that ends a run whose training diverged, naming the checkpoint kept."""
+        from .errors import EstimateError
+
+        self.diverged = True
+        kept = load_step(self.ckpt_path)
+        return EstimateError(
+            f"training diverged at step {self.step + 1}: {what}; nothing exported",
+            hint=(f"the last good checkpoint, of step {kept}, is kept in '{self.ckpt_path}'" if kept is not None
+                  else "no checkpoint was written") + f"; lower --lr, now {self.cfg.lr:g}")
 
     def validate(self) -> float:
         src, tgt, gt = self.val
@@ -382,9 +360,12 @@ class Trainer:
                     torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
                     self._stop = bool(flag.item())
         finally:
-            self.save_checkpoint()
-            for s, h in old.items():
-                signal.signal(s, h)
+            try:
+                if not self.diverged:
+                    self.save_checkpoint()
+            finally:
+                for s, h in old.items():
+                    signal.signal(s, h)
         if self.world > 1:
             self._check_ranks_in_sync()
         return {"step": self.step, "stopped": self._stop, "history": self.history}
@@ -419,4 +400,8 @@ class Trainer:
 
         if not self.is_main:
             return None
+        if not all_finite(self.model.state_dict()):
+            from .errors import EstimateError
+
+            raise EstimateError(f"refusing to export '{path}': the weights are not finite (the training diverged)")
         return save_weights(path, self.model, self.arch, self.cfg.model, self.provenance())

@@ -8,6 +8,42 @@ import sys
 
 import click
 
+from ..limits import MAX_TRAIN_ITERS
+
+
+class FiniteFloat(click.ParamType):
+    """A float option that must be finite (never nan or inf) and within ``lo`` .. ``hi``;
+    ``lo_open``: ``lo`` itself excluded."""
+
+    name = "float"
+
+    def __init__(self, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+        self.lo, self.hi, self.lo_open = lo, hi, lo_open
+
+    def convert(self, value, param, ctx):
+        import math
+
+        if isinstance(value, float):
+            v = value
+        else:
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                self.fail(f"'{value}' is not a number", param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value} is not a finite number", param, ctx)
+        low_bad = self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo)
+        if low_bad or (self.hi is not None and v > self.hi):
+            self.fail(f"{value} is not in {self._range()}", param, ctx)
+        return v
+
+    def _range(self) -> str:
+        lo = "" if self.lo is None else f"{self.lo:g}"
+        hi = "" if self.hi is None else f"{self.hi:g}"
+        if self.hi is None:
+            return f"the range x{'>' if self.lo_open else '>='}{lo}"
+        return f"the range {lo}{'<' if self.lo_open else '<='}x<={hi}"
+
 
 @click.command("train")
 @click.argument("data", required=False, type=click.Path(file_okay=False))
@@ -17,10 +53,13 @@ import click
 @click.option("--model", "-m", default="ihn-1s", show_default=True, help="Architecture preset to train.")
 @click.option("--steps", type=click.IntRange(1), default=120_000, show_default=True, help="Optimiser steps.")
 @click.option("--batch-size", "batch", type=click.IntRange(1), default=16, show_default=True)
-@click.option("--lr", type=float, default=2.5e-4, show_default=True, help="Maximum learning rate (one-cycle).")
-@click.option("--weight-decay", type=float, default=1e-5, show_default=True)
-@click.option("--alpha", type=float, default=0.85, show_default=True, help="Loss weight decay over iterations.")
-@click.option("--iters", type=click.IntRange(1), default=6, show_default=True, help="Iterations K per scale.")
+@click.option("--lr", type=FiniteFloat(0, lo_open=True), default=2.5e-4, show_default=True,
+              help="Maximum learning rate (one-cycle).")
+@click.option("--weight-decay", type=FiniteFloat(0), default=1e-5, show_default=True)
+@click.option("--alpha", type=FiniteFloat(0, 1), default=0.85, show_default=True,
+              help="Loss weight decay over iterations (0..1).")
+@click.option("--iters", type=click.IntRange(1, MAX_TRAIN_ITERS), default=6, show_default=True,
+              help="Iterations K per scale.")
 @click.option("--rho", type=click.FloatRange(1, 64), default=32.0, show_default=True, help="Max corner shift, px.")
 @click.option("--photometric/--no-photometric", default=False, help="Independent illumination changes per side.")
 @click.option("--blur", type=click.FloatRange(0, 1), default=0.0, help="Probability of blurring each side.")
@@ -62,6 +101,8 @@ def train(data, pairs, val, model, steps, batch, lr, weight_decay, alpha, iters,
     """
     from ..errors import InputError
 
+    _check_device(device)
+    _check_distributed_env()
     if pairs:
         if data:
             raise click.UsageError("give either DATA or --pairs DIR_A DIR_B, not both")
@@ -132,6 +173,7 @@ def _check_export(path: str) -> None:
 
 def _parse_arch(items) -> dict:
     from ..model import CONFIG_KEYS
+    from ..weights import _CONFIG_RANGES  # the values a weights file may hold: what training may make
 
     out = {}
     for item in items:
@@ -143,7 +185,46 @@ def _parse_arch(items) -> dict:
             out[key] = int(value)
         except ValueError:
             raise click.BadParameter(f"'{item}': {key} must be an integer", param_hint="--arch") from None
+        lo, hi = _CONFIG_RANGES.get(key, (None, None))
+        if lo is not None and not lo <= out[key] <= hi:
+            raise click.BadParameter(f"'{item}': {key} must be from {lo} to {hi}", param_hint="--arch")
     return out
+
+
+def _check_device(device: str) -> None:
+    """A usage error unless ``--device`` is cpu, or cuda / cuda:N with that GPU here."""
+    import re
+
+    m = re.fullmatch(r"cpu|cuda(?::(\d+))?", device)
+    if m is None:
+        raise click.BadParameter(f"'{device}': expected cpu, cuda or cuda:N", param_hint="--device")
+    if device.startswith("cuda"):
+        import torch
+
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        index = int(m.group(1) or 0)
+        if index >= count:
+            raise click.BadParameter(f"'{device}': this machine has {count or 'no'} CUDA device(s)"
+                                     + ("" if count else " (or torch was built without CUDA)"), param_hint="--device")
+
+
+def _check_distributed_env() -> None:
+    """A usage error when torchrun's variables (WORLD_SIZE, RANK, LOCAL_RANK) are set but not
+    numbers that fit together."""
+    values = {}
+    for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
+        text = os.environ.get(name)
+        if text is None:
+            continue
+        try:
+            values[name] = int(text)
+        except ValueError:
+            raise click.UsageError(f"the environment variable {name}={text!r} is not an integer "
+                                   "(set by torchrun; unset it to train in one process)") from None
+    world, rank = values.get("WORLD_SIZE", 1), values.get("RANK", 0)
+    if world < 1 or not 0 <= rank < world:
+        raise click.UsageError(f"the environment has WORLD_SIZE={world} and RANK={rank}: expected "
+                               "0 <= RANK < WORLD_SIZE (set by torchrun; unset them to train in one process)")
 
 
 class _run_folder:
@@ -158,13 +239,25 @@ class _run_folder:
         self.handlers = []
 
     def __enter__(self):
+        from ..errors import OutputError, one_line, shown
+
         self.created_dir = not os.path.isdir(self.out_dir)
-        os.makedirs(self.out_dir, exist_ok=True)
+        try:
+            os.makedirs(self.out_dir, exist_ok=True)
+        except (OSError, ValueError) as e:
+            why = "permission denied" if isinstance(e, PermissionError) else getattr(e, "strerror", None) or one_line(e)
+            raise OutputError(f"cannot write the run folder {shown(self.out_dir)}: {why}") from None
         self.had_log = os.path.exists(self.log_path)
         log = logging.getLogger("ihn_cli")
         log.setLevel(logging.INFO)
         if self.main_rank:
-            fh = logging.FileHandler(self.log_path)
+            try:
+                fh = logging.FileHandler(self.log_path)
+            except OSError as e:
+                if self.created_dir:
+                    os.rmdir(self.out_dir)
+                why = "permission denied" if isinstance(e, PermissionError) else e.strerror or one_line(e)
+                raise OutputError(f"cannot write {shown(self.log_path)}: {why}") from None
             fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
             err = logging.StreamHandler(sys.stderr)
             err.setLevel(logging.WARNING)
