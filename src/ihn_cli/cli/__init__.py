@@ -9,15 +9,21 @@ Adding a command is one line in :data:`COMMANDS` plus its module ``ihn_cli/cli/<
 
 from __future__ import annotations
 
-import importlib
-import logging
-import os
-import sys
+from ._early import catch_early_ctrl_c, guard_closed_stdout, set_sigint
 
-import click
+# Ctrl-C while the modules below load: one line and 130, not a traceback from inside an import
+# (restored at the end of this module, so that a program importing the CLI keeps its own handler).
+_sigint_before_import = catch_early_ctrl_c()
 
-from .. import __version__
-from ._errors import error_edge, one_line_usage
+import importlib  # noqa: E402
+import logging  # noqa: E402
+import os  # noqa: E402
+import sys  # noqa: E402
+
+import click  # noqa: E402
+
+from .. import __version__  # noqa: E402
+from ._errors import error_edge, one_line_usage, stdout_error  # noqa: E402
 
 __all__ = ["main", "run", "COMMANDS"]
 
@@ -80,6 +86,8 @@ class LazyGroup(click.Group):
             return super().parse_args(ctx, args)
         except click.UsageError as e:  # `ihn --bogus`: one line, as inside the commands
             raise one_line_usage(e) from None
+        except OSError as e:  # `ihn --help > /dev/full`
+            raise stdout_error(e) from None
 
     def invoke(self, ctx):
         with error_edge():
@@ -110,6 +118,8 @@ def run() -> None:
     Only after the commands in :data:`QUICK_EXIT`, and never with ``IHN_NO_QUICK_EXIT=1``
     (profilers and coverage tools need their atexit hooks).
     """
+    catch_early_ctrl_c()  # until the error edge takes over, and again after it
+    guard_closed_stdout()
     try:
         main()  # standalone mode: always ends in SystemExit
         code = 0
@@ -126,6 +136,9 @@ def run() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):  # a closed pipe (`| head`) or stream: nothing left to say
+        except (OSError, ValueError, AttributeError):  # a closed pipe (`| head`) or stream: nothing left to say
             pass
     os._exit(code)
+
+
+set_sigint(_sigint_before_import)

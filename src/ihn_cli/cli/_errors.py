@@ -11,8 +11,9 @@ import threading
 import click
 
 from ..errors import IHNError
+from ._early import interrupted_early, set_sigint
 
-__all__ = ["CLIError", "Terminated", "error_edge", "one_line_usage", "BROKEN_PIPE_EXIT", "INTERRUPT_EXIT",
+__all__ = ["CLIError", "Terminated", "error_edge", "one_line_usage", "stdout_error", "BROKEN_PIPE_EXIT", "INTERRUPT_EXIT",
            "TERMINATE_EXIT"]
 
 #: Exit code after the reader of stdout went away: 128 + SIGPIPE (13), what a shell shows
@@ -51,13 +52,14 @@ def error_edge():
     quietly with exit code 141, as a shell reports a process killed by SIGPIPE.
     """
     previous = _catch_sigterm()
+    early = _python_ctrl_c()
     try:
         yield
-        _flush_stdout()
+        _flush_stdout(strict=True)
     except BrokenPipeError:
         _quiet_broken_pipe()
     except click.exceptions.Exit:  # ctx.exit(): a clean end, so flush as above
-        _flush_stdout()
+        _flush_stdout(strict=True)
         raise
     except Terminated:
         _flush_stdout()
@@ -65,6 +67,10 @@ def error_edge():
     except (KeyboardInterrupt, click.Abort):  # click turns Ctrl-C at a prompt into Abort
         _flush_stdout()
         raise CLIError("interrupted", INTERRUPT_EXIT) from None
+    except OSError as e:
+        if not _stdout_failed(e):
+            _unexpected(e)
+        raise stdout_error(e) from None
     except click.UsageError as e:
         raise one_line_usage(e) from None
     except click.ClickException:
@@ -72,14 +78,70 @@ def error_edge():
     except IHNError as e:
         raise CLIError(str(e), e.exit_code) from e
     except Exception as e:
-        if os.environ.get("IHN_DEBUG") == "1":
-            raise
-        # One line, whatever the exception's text.
-        text = " ".join(str(e).split())
-        message = f"unexpected {type(e).__name__}" + (f": {text}" if text else "")
-        raise CLIError(message + " (set IHN_DEBUG=1 for a traceback)", 1) from e
+        _unexpected(e)
     finally:
         _restore_sigterm(previous)
+        set_sigint(early)
+
+
+def _unexpected(e: Exception):
+    """Re-raise ``e`` under IHN_DEBUG=1, else raise ``Error: unexpected <Type>: <message>``, exit 1."""
+    if os.environ.get("IHN_DEBUG") == "1":
+        raise e
+    # One line, whatever the exception's text.
+    text = " ".join(str(e).split())
+    message = f"unexpected {type(e).__name__}" + (f": {text}" if text else "")
+    raise CLIError(message + " (set IHN_DEBUG=1 for a traceback)", 1) from e
+
+
+def _python_ctrl_c():
+    """While a command runs, Ctrl-C is Python's KeyboardInterrupt (so that every ``finally`` runs),
+    where the process had :func:`~ihn_cli.cli._early.interrupted_early`; returns what to restore."""
+    import signal
+
+    try:
+        if signal.getsignal(signal.SIGINT) is not interrupted_early:
+            return None
+    except (ValueError, AttributeError):
+        return None
+    return set_sigint(signal.default_int_handler)
+
+
+def _stdout_failed(e: OSError) -> bool:
+    """Whether ``e`` is standard output failing: it was closed at start, ``e`` was raised while
+    writing to it (a frame of the traceback holds it as its ``file``), or it cannot be flushed."""
+    if getattr(sys.stdout, "closed_at_start", False):
+        return True
+    tb = e.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_locals.get("file") is sys.stdout:
+            return True
+        tb = tb.tb_next
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        return True
+    return False
+
+
+def stdout_error(e: OSError) -> CLIError:
+    """``Error: cannot write standard output: WHY``, exit 4; what stdout still buffers is dropped
+    (its file descriptor pointed at /dev/null), so that the interpreter's last flush stays quiet."""
+    from ..errors import OutputError
+
+    _drop_stdout()
+    why = "it is closed" if getattr(sys.stdout, "closed_at_start", False) else (e.strerror or str(e))
+    return CLIError(f"cannot write standard output: {why}", OutputError.exit_code)
+
+
+def _drop_stdout() -> None:
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
 
 
 def one_line_usage(e: click.UsageError) -> CLIError:
@@ -116,14 +178,22 @@ def _restore_sigterm(previous) -> None:
             signal.signal(signal.SIGTERM, previous)
 
 
-def _flush_stdout():
+def _flush_stdout(strict: bool = False):
     """Push out buffered output while a closed pipe can still be handled quietly (the
-    interpreter's own flush at exit would print "Exception ignored ... BrokenPipeError")."""
+    interpreter's own flush at exit would print "Exception ignored ... BrokenPipeError").
+    Another failure (a full disk: ``> /dev/full``) is ``Error: cannot write standard output``
+    with ``strict``, else (the command ends for another reason) dropped."""
     try:
         sys.stdout.flush()
     except BrokenPipeError:
         _quiet_broken_pipe()
     except ValueError:  # stdout was closed: nothing left to flush
+        pass
+    except OSError as e:
+        if strict:
+            raise stdout_error(e) from None
+        _drop_stdout()
+    except AttributeError:  # no stdout at all
         pass
 
 
