@@ -194,12 +194,13 @@ def test_the_graph_optimised_for_this_machine_is_kept_and_gives_the_same_answers
         assert np.array_equal(e.run(src, tgt, 6, 1)[0], H)  # the same graph: bit for bit
         assert e.meta["ihn_name"] == "ihn-1s"
     assert seen == ["saved", "cached"]
-    [kept] = cache.iterdir()  # no temporary file left beside it
+    kept, record = sorted(cache.iterdir())  # the graph and its record; no temporary file left beside them
     assert kept.name.startswith(onnx_entry["sha256"][:32]) and kept.suffix == ".onnx"
+    assert record.name == kept.name + ".sha256"
     kept.write_bytes(b"not a graph")  # a damaged cached file is optimised again and replaced
     e = eng.OnnxEngine(path)
     assert e.graph_from == "saved" and np.array_equal(e.run(src, tgt, 6, 1)[0], H)
-    assert [p.name for p in cache.iterdir()] == [kept.name] and kept.stat().st_size > 1000
+    assert sorted(p.name for p in cache.iterdir()) == [kept.name, record.name] and kept.stat().st_size > 1000
 
 
 def test_an_unwritable_cache_only_costs_the_optimisation(tmp_path, monkeypatch):

@@ -8,8 +8,11 @@ file with optimisation off: the same graph, so the same answers (bit for bit, te
 third of the start-up.
 
 The cache folder: ``$IHN_CACHE_DIR``; else ``$XDG_CACHE_HOME/ihn-cli``; else ``~/.cache/ihn-cli``.
-``IHN_CACHE_DIR`` set empty turns the cache off. A folder that cannot be written, or a cached file
-that no longer opens, only costs the optimisation again.
+``IHN_CACHE_DIR`` set empty turns the cache off. Next to each cached graph a record holds its
+sha256 and its source's: a cached file used is always the one optimised from this source here (a
+file copied over it, damaged or without its record is optimised again). A folder that cannot be
+searched or written, a name too long for it, or a cached file that no longer opens, only costs
+the optimisation again.
 
 This module does not import torch; onnxruntime is imported by the caller.
 """
@@ -61,13 +64,13 @@ def open_session(ort, path: Path, source_sha256: str, options, providers):
     (optimised now, not kept: no cache). onnxruntime's exceptions propagate."""
     folder = cache_dir()
     target = None if folder is None else folder / cached_name(source_sha256, ort.__version__)
-    if target is not None and target.is_file():
+    cached = None if target is None else _read_cached(target, source_sha256)
+    if cached is not None:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         try:
-            return ort.InferenceSession(str(target), options, providers=providers), "cached"
+            return ort.InferenceSession(cached, options, providers=providers), "cached"
         except Exception:  # a damaged cached file: optimise the source again below
-            with contextlib.suppress(OSError):
-                target.unlink()
+            _forget(target)
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     tmp = None
     if target is not None:
@@ -99,11 +102,56 @@ def open_session(ort, path: Path, source_sha256: str, options, providers):
     if tmp is None:
         return inference, "optimised"
     try:
+        with open(tmp, "rb") as f:
+            digest = hashlib.sha256(f.read()).hexdigest()
         if os.path.getsize(tmp) == 0:
             raise OSError("onnxruntime wrote no optimised graph")
+        _write_record(target, f"{digest} {source_sha256}\n")
         os.replace(tmp, target)
         return inference, "saved"
     except OSError:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         return inference, "optimised"
+
+
+def _record(target: Path) -> Path:
+    """The record next to a cached graph: ``<sha256 of the cached file> <sha256 of its source>``."""
+    return target.with_name(target.name + ".sha256")
+
+
+def _read_cached(target: Path, source_sha256: str) -> bytes | None:
+    """The cached graph's bytes when its record vouches for them (the very bytes, optimised from
+    this source), else None: a cache folder that cannot be searched or read, a file missing,
+    replaced (another model's graph copied over it) or damaged; the last two are removed."""
+    try:
+        if not target.is_file():
+            return None
+        want = _record(target).read_text(encoding="ascii").split()
+        data = target.read_bytes()
+    except (OSError, ValueError):  # unreadable (permissions, a name too long), no record, not ASCII
+        return None
+    if want != [hashlib.sha256(data).hexdigest(), source_sha256]:
+        _forget(target)
+        return None
+    return data
+
+
+def _forget(target: Path) -> None:
+    for p in (target, _record(target)):
+        with contextlib.suppress(OSError):
+            p.unlink()
+
+
+def _write_record(target: Path, text: str) -> None:
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            f.write(text)
+        os.replace(tmp, _record(target))
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
