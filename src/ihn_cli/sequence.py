@@ -163,10 +163,8 @@ def read_frames(path, every: int = 1, max_side: int | None = None) -> Iterator[F
             if k % every == 0:
                 yield frame(k, read_image(f), f, None)
         return
-    cap = cv2.VideoCapture(str(p))
+    cap = _open_video(p)
     try:
-        if not cap.isOpened():
-            raise InputError(f"cannot open video '{p}'")
         fps = cap.get(cv2.CAP_PROP_FPS)
         k = 0
         while True:
@@ -181,6 +179,56 @@ def read_frames(path, every: int = 1, max_side: int | None = None) -> Iterator[F
             raise InputError(f"no frames could be read from video '{p}'")
     finally:
         cap.release()
+
+
+def _open_video(p: Path):
+    """An opened ``cv2.VideoCapture`` of the regular file ``p``; InputError when it is not a regular
+    file (a FIFO would block the open) or cannot be opened. FFmpeg's own complaints about a broken
+    file (``moov atom not found``) are kept off stderr: the one line is the InputError's."""
+    import stat
+
+    from .textfiles import file_kind
+
+    try:
+        mode = os.stat(p).st_mode
+    except OSError as e:
+        raise InputError(f"cannot open video '{p}': {e.strerror or e}") from None
+    if not stat.S_ISREG(mode):
+        raise InputError(f"cannot open video '{p}': it is {file_kind(mode)}, not a regular file")
+    with _stderr_silenced():
+        cap = cv2.VideoCapture(str(p))
+        opened = cap.isOpened()
+    if not opened:
+        cap.release()
+        raise InputError(f"cannot open video '{p}'")
+    return cap
+
+
+class _stderr_silenced:
+    """File descriptor 2 pointed at /dev/null for the block (what C libraries print there)."""
+
+    def __enter__(self):
+        import sys
+
+        self.saved = None
+        try:
+            sys.stderr.flush()
+            self.saved = os.dup(2)
+            devnull = os.open(os.devnull, os.O_WRONLY)
+        except (OSError, ValueError, AttributeError):
+            if self.saved is not None:
+                os.close(self.saved)
+                self.saved = None
+            return self
+        os.dup2(devnull, 2)
+        os.close(devnull)
+        return self
+
+    def __exit__(self, *exc):
+        if self.saved is not None:
+            os.dup2(self.saved, 2)
+            os.close(self.saved)
+        return False
 
 
 def chain_to_reference(prev_H: list, ref: int) -> list[np.ndarray]:

@@ -180,6 +180,13 @@ def read_registry() -> dict:
     for name, entry in reg["models"].items():
         if not isinstance(entry, dict):
             raise WeightsError(f"model registry '{path}': entry '{name}' is not an object")
+        onnx = entry.get("onnx")
+        if onnx is not None and not isinstance(onnx, dict):
+            raise WeightsError(f"model registry '{path}': entry '{name}': \"onnx\" is not an object")
+        for where, obj in ((name, entry), (f"{name}.onnx", onnx or {})):
+            for key in ("file", "sha256", "source_sha256"):
+                if obj.get(key) is not None and not isinstance(obj[key], str):
+                    raise WeightsError(f"model registry '{path}': entry '{where}': \"{key}\" is not a string")
     return reg
 
 

@@ -185,7 +185,7 @@ def load_aligner(model: str | None, weights: str | None, device: str, precision:
 
     if weights is not None:
         return Aligner.from_file(weights, device=device, precision=precision, iters=iters, engine=engine)
-    return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters,
+    return Aligner.from_pretrained(DEFAULT_MODEL if model is None else model, device=device, precision=precision, iters=iters,
                                    engine=engine, many=many)
 
 

@@ -290,7 +290,8 @@ def _text_summary(r: dict) -> str:
     for kind, path in r["outputs"].items():
         if path is not None:
             lines.append(f"wrote {kind:<7s} {path}")
-    return "\n".join(lines)
+    # A file or model name holding a newline or another control character stays on its line.
+    return "\n".join("".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in line) for line in lines)
 
 
 # ----------------------------------------------------------------------------------------------

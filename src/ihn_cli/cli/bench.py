@@ -186,7 +186,7 @@ def _load(model, weights, random_init, device, precision, iters, engine, threads
         from ..api import Aligner
         from ..model import PRESETS, build_model
 
-        name = model or DEFAULT_MODEL
+        name = DEFAULT_MODEL if model is None else model
         if name not in PRESETS:
             raise ModelError(f"unknown model '{name}'", hint="presets: " + ", ".join(PRESETS))
         torch.manual_seed(0)
