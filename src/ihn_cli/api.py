@@ -234,7 +234,7 @@ class Aligner:
         for a bad file, ModelError for an engine that cannot run it.
         """
         if str(path).lower().endswith(".onnx"):
-            from .weights import check_weights_file
+            from .weightfiles import check_weights_file
 
             check_weights_file(path)
             if engine == "torch":

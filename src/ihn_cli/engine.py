@@ -194,6 +194,9 @@ class OnnxEngine:
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise WeightsError(f"cannot load ONNX file '{self.path}': {first}") from None
         self.meta = checked_metadata(self.ort.get_modelmeta().custom_metadata_map, self.path)
+        from .weightfiles import check_graph_metadata
+
+        check_graph_metadata(self.meta, [i.shape for i in self.ort.get_inputs()], self.path)
         self.config = self.meta["ihn_config"]
         self.iters, self.scales = self.meta["ihn_iters"], self.meta["ihn_scales"]
         self.outputs = [o.name for o in self.ort.get_outputs()]

@@ -231,17 +231,16 @@ class Trainer:
             # The optimiser holds state for the trainable tensors only: another set cannot continue it.
             raise ModelError(f"the checkpoint in '{self.cfg.out_dir}' was trained with --freeze {was or 'none'}",
                              hint="resume with the same --freeze options")
-        # The one-cycle schedule was built for the run's --steps: it cannot go further.
-        was_steps = ck.get("train_config", {}).get("steps")
-        if not isinstance(was_steps, int) or isinstance(was_steps, bool):
-            total = ck["sched"].get("total_steps")
-            was_steps = total - 100 if isinstance(total, int) else None
-        if was_steps is not None and self.cfg.steps > was_steps:
+        # The one-cycle schedule was built for the run's --steps (and 100 more): it cannot go further.
+        total = ck["sched"].get("total_steps")
+        if isinstance(total, int) and self.cfg.steps > total:
             from .errors import ModelError
 
-            raise ModelError(f"the run in '{self.cfg.out_dir}' was started with --steps {was_steps}: its one-cycle "
-                             f"learning-rate schedule ends there, so it cannot resume to --steps {self.cfg.steps}",
-                             hint=f"resume with --steps {was_steps} or fewer, or start a new run with "
+            was = ck.get("train_config", {}).get("steps", total - 100)
+            raise ModelError(f"the run in '{self.cfg.out_dir}' was started with --steps {was}: its one-cycle "
+                             f"learning-rate schedule ends at step {total}, so it cannot resume to --steps "
+                             f"{self.cfg.steps}",
+                             hint=f"resume with --steps {total} or fewer, or start a new run with "
                                   f"--init {os.path.join(self.cfg.out_dir, self.cfg.model + '.pt')}")
         try:
             self.model.load_state_dict(ck["model"])

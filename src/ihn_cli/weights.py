@@ -342,48 +342,6 @@ def _read_blob(path: Path, expected_sha256: str | None):
                            corrupt=f"weights file '{path}' is corrupt or not an ihn-cli weights file")
 
 
-def read_weights_bytes(path, what: str = "weights file") -> bytes:
-    """The bytes of a weights file, checkpoint or ONNX graph: a regular file of at most
-    :data:`~ihn_cli.limits.MAX_WEIGHTS_BYTES` bytes.
-
-    Raises:
-        WeightsError: ``{what} 'PATH' not found``, ``... is a directory``, or
-        ``cannot read {what} 'PATH': WHY`` (permissions, a FIFO or device, over the limit).
-    """
-    from .limits import MAX_WEIGHTS_BYTES
-    from .textfiles import read_limited
-
-    path = Path(path)
-    label = f"{what} '{path}'"
-    return read_limited(path, label, MAX_WEIGHTS_BYTES, WeightsError, missing=f"{label} not found",
-                        directory=f"{label} is a directory")
-
-
-def check_weights_file(path, what: str = "ONNX graph") -> None:
-    """Refuse, before an engine opens it, a file :func:`read_weights_bytes` would refuse (missing,
-    a directory, a FIFO or device, empty, over the limit), with the same WeightsError; reads nothing."""
-    import stat
-
-    from .errors import stat_or_none
-    from .limits import MAX_WEIGHTS_BYTES, size_text
-    from .textfiles import file_kind
-
-    path = Path(path)
-    label = f"{what} '{path}'"
-    st = stat_or_none(path, str(path), WeightsError)
-    if st is None:
-        raise WeightsError(f"{label} not found")
-    if stat.S_ISDIR(st.st_mode):
-        raise WeightsError(f"{label} is a directory")
-    if not stat.S_ISREG(st.st_mode):
-        raise WeightsError(f"cannot read {label}: it is {file_kind(st.st_mode)}, not a regular file")
-    if st.st_size == 0:
-        raise WeightsError(f"{label} is empty")
-    if st.st_size > MAX_WEIGHTS_BYTES:
-        raise WeightsError(f"cannot read {label}: {size_text(st.st_size)}, more than the limit of "
-                           f"{size_text(MAX_WEIGHTS_BYTES)}")
-
-
 def read_torch_file(path, what: str, *, expected_sha256: str | None = None, foreign_hint: str = "",
                     corrupt: str | None = None):
     """Read and unpickle a ``torch.save`` file safely (``weights_only=True``: never runs code).
@@ -402,6 +360,8 @@ def read_torch_file(path, what: str, *, expected_sha256: str | None = None, fore
 
     path = Path(path)
     corrupt = corrupt or f"{what} '{path}' is corrupt or truncated"
+    from .weightfiles import read_weights_bytes
+
     data = read_weights_bytes(path, what)
     digest = hashlib.sha256(data).hexdigest()
     # Check the bytes before unpickling anything, and unpickle the very bytes that were checked.
