@@ -17,6 +17,7 @@ __all__ = [
     "MAX_WEIGHTS_BYTES",
     "MAX_ITERS",
     "MAX_TRAIN_ITERS",
+    "RENDEZVOUS_TIMEOUT_S",
     "size_text",
 ]
 
@@ -43,6 +44,11 @@ MAX_ITERS = 1000
 #: Iterations per scale in training (``ihn train --iters``): training keeps every iteration's
 #: activations for the backward pass (about 5 MB per iteration and pair at 128x128).
 MAX_TRAIN_ITERS = 32
+
+
+#: Seconds ``ihn train`` waits for the other processes of a distributed run (WORLD_SIZE > 1) to
+#: meet; then it stops with an error (WORLD_SIZE left in the environment of a single process).
+RENDEZVOUS_TIMEOUT_S = 300
 
 
 def size_text(n: int) -> str:

@@ -127,6 +127,38 @@ def evaluate(model, src, tgt, gt, *, iters: int, batch: int = 32, precision: str
     return np.concatenate(errs)
 
 
+def _join_process_group(backend: str, world: int) -> None:
+    """``torch.distributed.init_process_group(backend)`` on a thread, waited for here: Ctrl-C and
+    SIGTERM stay honoured while the rendezvous blocks (its C++ wait would hold them), and after
+    :data:`~ihn_cli.limits.RENDEZVOUS_TIMEOUT_S` without the other processes the run stops with an
+    error instead of waiting for ever. Raises IHNError on a timeout, or what the join raised."""
+    import threading
+
+    from . import limits
+    from .errors import IHNError
+
+    outcome = {}
+
+    def join():
+        try:
+            torch.distributed.init_process_group(backend)
+            outcome["ok"] = True
+        except Exception as e:  # reported from the main thread
+            outcome["error"] = e
+
+    t = threading.Thread(target=join, name="ihn-rendezvous", daemon=True)
+    t.start()
+    deadline = time.monotonic() + limits.RENDEZVOUS_TIMEOUT_S
+    while t.is_alive() and time.monotonic() < deadline:
+        t.join(0.2)
+    if "error" in outcome:
+        raise outcome["error"]
+    if "ok" not in outcome:
+        raise IHNError(f"the other {world - 1} process(es) of a distributed run (WORLD_SIZE={world}) did not "
+                         f"meet within {limits.RENDEZVOUS_TIMEOUT_S} s",
+                         hint="launch it with torchrun, or unset WORLD_SIZE, RANK and MASTER_ADDR to train in one process")
+
+
 def hardware() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -157,7 +189,7 @@ class Trainer:
         log.info("precision %s (%s)", choice.precision, choice.reason)
         if self.world > 1 and not torch.distributed.is_initialized():
             # Launched by torchrun: gloo on CPU, nccl on GPU.
-            torch.distributed.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+            _join_process_group("nccl" if self.device.type == "cuda" else "gloo", self.world)
         os.makedirs(cfg.out_dir, exist_ok=True)
         self.ckpt_path = os.path.join(cfg.out_dir, "checkpoint.pt")
         self.arch = dict(PRESETS[cfg.model]) if cfg.model in PRESETS else None
