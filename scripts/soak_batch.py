@@ -1,9 +1,10 @@
 """Soak test of ``ihn align --batch``: many lines, a tenth of them bad in every way we know.
 
     python scripts/soak_batch.py [--lines 1000] [--small 100] [--model ihn-1s] [--options '...'] [--keep DIR]
+                                 [--no-large]
 
-Writes a folder of inputs (good pairs, a large JPEG, a flat 10000x9999 PNG, and every kind of
-bad input), then:
+Writes a folder of inputs (good pairs, a float32 TIFF, a large JPEG, a flat 10000x9999 PNG, and
+every kind of bad input: a FIFO, /dev/zero and a JPEG padded to 2 GiB among them), then:
 
 1. runs ``ihn align --batch`` on a file of ``--lines`` lines and on one of ``--small`` lines of
    the same mix (each in its own process, peak RSS from ``wait4``);
@@ -74,6 +75,14 @@ def make_inputs(d: Path) -> dict:
         if not (d / a).is_symlink():
             os.symlink(b, d / a)
     (d / "out").mkdir(exist_ok=True)
+    if not (d / "pipe.png").exists():
+        os.mkfifo(d / "pipe.png")  # a FIFO nobody writes: reading it would wait for ever
+    with open(d / "padded.jpg", "wb") as f:  # a real JPEG padded to 2 GiB (sparse: no disk used)
+        f.write((d / "src.jpg").read_bytes())
+        f.truncate(2 << 30)
+    cv2.imwrite(str(d / "narrow.png"), np.zeros((3, 20000), np.uint8))
+    cv2.imwrite(str(d / "float.tif"), src.astype(np.float32) / 255)  # float32 RGB TIFF
+    (d / "garbage.tif").write_bytes(b"II*\x00" + np.random.default_rng(1).bytes(3000))
     s, t = str(d / "src.jpg"), str(d / "tgt.jpg")
     out = str(d / "out" / "w.png")
     k = {
@@ -82,6 +91,7 @@ def make_inputs(d: Path) -> dict:
         "good pair with an output": (f"{s}\t{t}\t{out}", "answer", None),
         "large JPEG (6000x4500)": (f"{d / 'big.jpg'}\t{t}", "answer", None),
         "flat 10000x9999 PNG": (f"{d / 'flat.png'}\t{t}", "record", [str(d / "flat.png"), t]),
+        "float32 RGB TIFF": (f"{d / 'float.tif'}\t{t}", "answer", [str(d / "float.tif"), t]),
         # bad
         "missing image": (f"{d / 'nope.jpg'}\t{t}", "error", [str(d / "nope.jpg"), t]),
         "truncated JPEG": (f"{d / 'trunc.jpg'}\t{t}", "error", [str(d / "trunc.jpg"), t]),
@@ -91,6 +101,11 @@ def make_inputs(d: Path) -> dict:
         "over 100 Mpx (10001x10000)": (f"{d / 'bomb.png'}\t{t}", "error", [str(d / "bomb.png"), t]),
         "a directory": (f"{d / 'folder.png'}\t{t}", "error", [str(d / "folder.png"), t]),
         "symlink loop": (f"{d / 'loop1.png'}\t{t}", "error", [str(d / "loop1.png"), t]),
+        "a FIFO": (f"{d / 'pipe.png'}\t{t}", "error", [str(d / "pipe.png"), t]),
+        "/dev/zero": (f"/dev/zero\t{t}", "error", ["/dev/zero", t]),
+        "JPEG padded to 2 GiB": (f"{d / 'padded.jpg'}\t{t}", "error", [str(d / "padded.jpg"), t]),
+        "20000x3 PNG": (f"{d / 'narrow.png'}\t{t}", "error", [str(d / "narrow.png"), t]),
+        "corrupt TIFF": (f"{d / 'garbage.tif'}\t{t}", "error", [str(d / "garbage.tif"), t]),
         "input name too long (300 bytes)": (f"{d / LONG_NAME}.png\t{t}", "error", [f"{d / LONG_NAME}.png", t]),
         "output name too long": (f"{s}\t{t}\t{d / LONG_NAME}.png", "error", [s, t, "-o", f"{d / LONG_NAME}.png"]),
         "output folder missing": (f"{s}\t{t}\t{d / 'nodir' / 'w.png'}", "error", [s, t, "-o", str(d / "nodir" / "w.png")]),
@@ -108,10 +123,10 @@ def make_inputs(d: Path) -> dict:
             for kind, (line, expect, single) in k.items()}
 
 
-def batch_lines(kinds: dict, n: int) -> list[tuple[str, bytes, str]]:
-    """``n`` lines: 90 % good (1 in 50 of them the large JPEG, 1 in 100 the flat PNG), 10 % bad,
-    the bad kinds in turn; ``[(kind, line, expect)]``."""
-    good = ["good pair", "good pair, swapped, PNG target", "good pair with an output"]
+def batch_lines(kinds: dict, n: int, large: bool = True) -> list[tuple[str, bytes, str]]:
+    """``n`` lines: 90 % good (1 in 50 of them the large JPEG, 1 in 100 the flat PNG, unless not
+    ``large``), 10 % bad, the bad kinds in turn; ``[(kind, line, expect)]``."""
+    good = ["good pair", "good pair, swapped, PNG target", "good pair with an output", "float32 RGB TIFF"]
     bad = [k for k, (_, e, _) in kinds.items() if e == "error"]
     out = []
     g = b = 0
@@ -120,8 +135,8 @@ def batch_lines(kinds: dict, n: int) -> list[tuple[str, bytes, str]]:
             kind = bad[b % len(bad)]
             b += 1
         else:
-            kind = ("flat 10000x9999 PNG" if g % 100 == 50 else "large JPEG (6000x4500)" if g % 50 == 25
-                    else good[g % len(good)])
+            kind = ("flat 10000x9999 PNG" if large and g % 100 == 50 else
+                    "large JPEG (6000x4500)" if large and g % 50 == 25 else good[g % len(good)])
             g += 1
         line, expect, _ = kinds[kind]
         out.append((kind, line, expect))
@@ -178,6 +193,8 @@ def main() -> int:
     ap.add_argument("--model", default=None, help="passed to ihn align as --model (default: its default)")
     ap.add_argument("--keep", default=None, help="build the inputs in this folder and keep them")
     ap.add_argument("--options", default="", help="more ihn align options, e.g. '--passes 1 --refine none'")
+    ap.add_argument("--no-large", action="store_true",
+                    help="good lines of small images only (no 6000x4500 JPEG, no 10000x9999 PNG): a quicker run")
     args = ap.parse_args()
 
     ihn = [sys.executable, "-m", "ihn_cli"]
@@ -188,7 +205,7 @@ def main() -> int:
         kinds = make_inputs(d)
         runs = {}
         for n in (args.small, args.lines):
-            lines = batch_lines(kinds, n)
+            lines = batch_lines(kinds, n, large=not args.no_large)
             path = d / f"batch{n}.tsv"
             path.write_bytes(b"".join(line + b"\n" for _, line, _ in lines))
             res = run_batch(ihn, model, path)
@@ -196,7 +213,7 @@ def main() -> int:
         singles = {}
         for kind, (_, expect, single) in kinds.items():
             if single is not None:
-                p = subprocess.run([*ihn, "align", *single, *model], capture_output=True, text=True)
+                p = subprocess.run([*ihn, "align", *single, *model], capture_output=True, text=True, timeout=600)
                 singles[kind] = (p.returncode, p.stderr.strip().splitlines())
 
     problems = []

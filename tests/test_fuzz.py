@@ -250,3 +250,288 @@ def test_found_by_fuzzing_an_xml_file_without_nodes(tmp_path):
     path.write_bytes(b"\r")
     with pytest.raises(MatrixError, match="has no 3x3 matrix|not a valid OpenCV FileStorage"):
         read_homography(path)
+
+
+# ----------------------------------------------------------------------------------------------
+# files that are not regular files
+
+NON_REGULAR = ["fifo", "dir", "/dev/null", "/dev/zero", "link-to-fifo", "socket"]
+
+
+def _non_regular(kind: str, folder: Path) -> str:
+    import socket
+
+    if kind.startswith("/dev/"):
+        return kind
+    path = folder / f"{kind}.png"
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "dir":
+        path.mkdir()
+    elif kind == "link-to-fifo":
+        os.mkfifo(folder / "target")
+        path.symlink_to(folder / "target")
+    else:
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(path))
+        s.close()
+    return str(path)
+
+
+class _no_hang:
+    """Fail with TimeoutError, instead of hanging for ever, after 60 s in the block."""
+
+    def __enter__(self):
+        import signal
+
+        def fail(*_):
+            raise TimeoutError("a reader waited on a file that is not a regular file")
+
+        self.old = signal.signal(signal.SIGALRM, fail)
+        signal.alarm(60)
+
+    def __exit__(self, *exc):
+        import signal
+
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, self.old)
+
+
+@FUZZ
+@given(st.sampled_from(NON_REGULAR),
+       st.sampled_from(["read_image", "read_image_reduced", "read_text", "load_weights", "check_weights_file"]))
+def test_files_that_are_not_regular_files_are_refused_at_once(tmp_path_factory, kind, reader):
+    from ihn_cli.imageio import read_image, read_image_reduced
+    from ihn_cli.textfiles import read_text
+    from ihn_cli.weightfiles import check_weights_file
+    from ihn_cli.weights import load_weights
+
+    path = _non_regular(kind, tmp_path_factory.mktemp("nonreg"))
+    fn = {"read_image": read_image, "read_image_reduced": lambda p: read_image_reduced(p, 64),
+          "read_text": lambda p: read_text(p, "matrix file"), "load_weights": load_weights,
+          "check_weights_file": check_weights_file}[reader]
+    with _no_hang():
+        out = _typed(fn, path, allowed=(InputError, WeightsError))
+    assert isinstance(out, IHNError), (kind, reader)
+    assert kind == "/dev/null" or any(w in str(out) for w in ("not a regular file", "is a directory", "socket"))
+
+
+# ----------------------------------------------------------------------------------------------
+# huge declared sizes
+
+
+def _png_header(w: int, h: int, idat: bytes) -> bytes:
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def _bmp_header(w: int, h: int, tail: bytes) -> bytes:
+    import struct
+
+    info = struct.pack("<IiiHHIIiiII", 40, w, h, 1, 24, 0, 0, 2835, 2835, 0, 0)
+    return b"BM" + struct.pack("<IHHI", 54 + len(tail), 0, 0, 54) + info + tail
+
+
+SIDES = st.one_of(st.integers(1, 64), st.integers(10_000, 50_000), st.integers(1 << 20, (1 << 31) - 1))
+
+
+@FUZZ
+@given(st.sampled_from(["png", "bmp", "pfm", "ppm"]), SIDES, SIDES, st.binary(max_size=256))
+def test_huge_declared_sizes_are_refused_before_decoding(fmt, w, h, tail):
+    import zlib
+
+    from ihn_cli.imageio import MAX_PIXELS, read_image
+
+    if fmt == "png":
+        data = _png_header(w, h, zlib.compress(tail))
+    elif fmt == "bmp":
+        data = _bmp_header(w, h, tail)
+    elif fmt == "pfm":
+        data = f"PF\n{w} {h}\n-1.0\n".encode() + tail
+    else:
+        data = f"P6\n{w} {h}\n255\n".encode() + tail
+    out = _typed(read_image, data, allowed=(InputError,))
+    if w * h > MAX_PIXELS:
+        assert isinstance(out, InputError)
+    elif not isinstance(out, IHNError):
+        assert out.shape[:2] == (h, w)
+
+
+@FUZZ
+@given(st.integers(1, 1 << 20))
+def test_files_over_the_byte_limit_are_refused_from_their_size(tmp_path_factory, extra):
+    from ihn_cli.imageio import MAX_IMAGE_BYTES, read_image
+
+    path = tmp_path_factory.mktemp("big") / "big.png"
+    with open(path, "wb") as f:
+        f.write(SEEDS["png"])
+        f.truncate(MAX_IMAGE_BYTES + extra)  # sparse: no disk, and never read
+    out = _typed(read_image, path, allowed=(InputError,))
+    assert isinstance(out, InputError) and f"more than the limit of {MAX_IMAGE_BYTES} bytes" in str(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# float formats
+
+FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
+                   st.floats(-1e6, 1e6, width=32), st.floats(0, 1, width=32))
+
+
+@FUZZ
+@given(st.integers(2, 12), st.integers(2, 12), st.sampled_from([1, 3]), st.lists(FLOATS, min_size=1, max_size=16),
+       st.sampled_from([".pfm", ".tiff"]))
+def test_float_images_read_as_uint16(h, w, c, values, ext):
+    from ihn_cli.imageio import read_image
+
+    a = np.resize(np.array(values, np.float32), (h, w, c))
+    if ext == ".pfm" and c == 1:
+        a = a[:, :, 0]
+    ok, buf = cv2.imencode(ext, a)
+    if not ok:
+        return
+    out = _typed(read_image, buf.tobytes(), allowed=(InputError,))
+    if isinstance(out, IHNError):
+        return
+    assert out.dtype == np.uint16 and out.shape[:2] == (h, w)
+    finite = np.isfinite(a)
+    if not finite.all():
+        assert (out.reshape(a.shape)[~finite] == 0).all() if out.shape == a.shape else True
+
+
+@FUZZ
+@given(st.lists(FLOATS, min_size=1, max_size=64), st.integers(1, 64))
+def test_float_to_uint16_matches_the_plain_formula(values, block):
+    from ihn_cli import imageio
+
+    a = np.array(values, np.float32).reshape(-1, 1)
+    old = imageio._BLOCK_ELEMENTS
+    imageio._BLOCK_ELEMENTS = block  # several blocks even for a small array
+    try:
+        out = imageio._to_integer_image(a)
+    finally:
+        imageio._BLOCK_ELEMENTS = old
+    finite = np.isfinite(a)
+    f = a[finite].astype(np.float64)
+    lo, hi = (f.min(), f.max()) if f.size else (0.0, 0.0)
+    if lo >= 0 and hi <= 1:
+        want = np.round(a.astype(np.float64) * 65535)
+    elif hi <= lo:
+        want = np.zeros(a.shape)
+    else:
+        want = np.round((a.astype(np.float64) - lo) * (65535.0 / (hi - lo)))
+    want[~finite] = 0
+    assert np.array_equal(out, np.clip(want, 0, 65535).astype(np.uint16))
+
+
+# ----------------------------------------------------------------------------------------------
+# tampered caches of optimised graphs
+
+
+@pytest.fixture(scope="module")
+def pristine_cache(tmp_path_factory):
+    """The shipped ihn-1s and ihn-2s graphs, a cache folder holding both optimised (with their
+    records), and ihn-1s's answer on one pair without any cache."""
+    pytest.importorskip("onnxruntime")
+    from ihn_cli.engine import OnnxEngine
+    from ihn_cli.weights import resolve_onnx
+
+    graphs = [resolve_onnx(name) for name in ("ihn-1s", "ihn-2s")]
+    if None in graphs:
+        pytest.skip("no shipped ONNX graphs")
+    one, two = (g[0] for g in graphs)
+    src = np.random.default_rng(0).random((1, 3, 128, 128), dtype=np.float32)
+    pair = (src, np.roll(src, 3, axis=3))
+    cache = tmp_path_factory.mktemp("pristine")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("IHN_CACHE_DIR", "")
+        want = OnnxEngine(one).run(*pair, 6, 1)[0]
+        mp.setenv("IHN_CACHE_DIR", str(cache))
+        OnnxEngine(two)
+        [two_graph] = [p.name for p in cache.iterdir() if p.suffix == ".onnx"]
+        OnnxEngine(one)
+    [one_graph] = [p.name for p in cache.iterdir() if p.suffix == ".onnx" and p.name != two_graph]
+    return one, cache, one_graph, two_graph, pair, want
+
+
+TAMPER = ["random bytes", "mutated", "other graph", "record removed", "record of the other", "empty", "record junk"]
+
+
+@settings(max_examples=min(EXAMPLES, 6), deadline=None, derandomize="IHN_FUZZ_EXAMPLES" not in os.environ,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.sampled_from(TAMPER), st.binary(min_size=1, max_size=64), st.integers(0, 10_000))
+def test_a_tampered_cache_is_never_used(pristine_cache, tmp_path_factory, monkeypatch, how, junk, at):
+    import shutil
+
+    from ihn_cli.engine import OnnxEngine
+
+    one, pristine, one_graph, two_graph, pair, want = pristine_cache
+    cache = tmp_path_factory.mktemp("cache") / "c"
+    shutil.copytree(pristine, cache)
+    graph, other = cache / one_graph, cache / two_graph
+    record = graph.with_name(graph.name + ".sha256")
+    if how == "random bytes":
+        graph.write_bytes(junk)
+    elif how == "mutated":
+        data = bytearray(graph.read_bytes())
+        data[at % len(data)] ^= 0xFF
+        graph.write_bytes(bytes(data))
+    elif how == "other graph":
+        graph.write_bytes(other.read_bytes())
+    elif how == "record removed":
+        record.unlink()
+    elif how == "record of the other":
+        graph.write_bytes(other.read_bytes())
+        record.write_bytes(other.with_name(other.name + ".sha256").read_bytes())
+    elif how == "empty":
+        graph.write_bytes(b"")
+    else:
+        record.write_bytes(junk)
+    monkeypatch.setenv("IHN_CACHE_DIR", str(cache))
+    e = OnnxEngine(one)
+    assert e.graph_from == "saved" and e.meta["ihn_name"] == "ihn-1s" and e.scales == 1
+    assert np.array_equal(e.run(*pair, 6, 1)[0], want)
+
+
+# ----------------------------------------------------------------------------------------------
+# training hyperparameters
+
+HYPER = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
+                  st.sampled_from(["nan", "inf", "-inf", "1e300", "-0", "abc", "", "1e-320"]))
+
+
+@FUZZ
+@given(st.sampled_from(["--lr", "--weight-decay", "--alpha", "--iters", "--arch dim", "--arch radius",
+                        "--arch image_size"]), HYPER)
+def test_training_options_are_finite_and_in_range_or_a_usage_error(option, value):
+    import math
+
+    import click
+
+    from ihn_cli.cli.train import train
+
+    text = str(value)
+    if option.startswith("--arch"):
+        args = ["--arch", f"{option.split()[1]}={text}"]
+    else:
+        args = [option, text]
+    try:
+        ctx = train.make_context("train", ["data", *args])
+    except click.UsageError as e:  # BadParameter included: exit code 2
+        assert e.exit_code == 2
+        return
+    p = ctx.params
+    assert all(math.isfinite(p[k]) for k in ("lr", "weight_decay", "alpha"))
+    assert p["lr"] > 0 and p["weight_decay"] >= 0 and 0 <= p["alpha"] <= 1 and 1 <= p["iters"] <= 32
+    if p["arch"]:
+        from ihn_cli.cli.train import _parse_arch
+
+        try:
+            _parse_arch(p["arch"])
+        except click.UsageError as e:
+            assert e.exit_code == 2

@@ -10,11 +10,12 @@ code  class                    when
 1     IHNError                 anything else the library reports (also: a batch with failures)
 2     (click usage error)      bad options or arguments
 3     InputError               a missing, unreadable, truncated, empty, tiny or oversized image
-4     OutputError              an output path that cannot be written
+4     OutputError              an output path that cannot be written, or stdout closed or full
 5     MatrixError              a malformed, non-finite or singular matrix
 6     ModelError               an unknown model name, or no trained weights for it
 7     WeightsError             a missing, corrupt, tampered or mismatched weights file
-8     EstimateError            the network produced a non-finite or degenerate estimate
+8     EstimateError            the network produced a non-finite or degenerate estimate, or
+                               training diverged (its loss or weights not finite)
 9     LowConfidenceError       the estimate's confidence is below --min-confidence
 130   (Ctrl-C)                 interrupted; what was printed so far is whole lines
 141   (SIGPIPE)                the reader of stdout went away (``| head``)

@@ -11,6 +11,7 @@ import json
 
 import click
 
+from ..limits import MAX_ITERS
 from ..pipeline import CONFIDENCES, DEFAULT, INITS, MAX_PASSES, REFINES
 
 
@@ -65,7 +66,7 @@ def iters_option(f):
     return click.option(
         "--iters",
         "-k",
-        type=click.IntRange(1, 1000),  # the paper shows IHN stable at 100
+        type=click.IntRange(1, MAX_ITERS),  # ihn_cli.limits: the paper shows IHN stable at 100
         default=None,
         metavar="K",
         help="Iterations per scale (default: the model's, usually 6).",
