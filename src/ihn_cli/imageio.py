@@ -17,7 +17,6 @@ import io
 import math
 import os
 import struct
-import sys
 import warnings
 import zlib
 from pathlib import Path
@@ -114,8 +113,10 @@ def read_image(path, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
         (integers) or ``[0, 1]`` (floats, scaled by 65535); otherwise min..max is stretched).
         Multi-frame files give their first frame.
     Raises:
-        InputError: missing file, a directory, unreadable, empty, not an image, truncated or
-            corrupt, smaller than 2x2, or more than ``max_pixels`` pixels.
+        InputError: missing file, a directory, not a regular file (a FIFO, a device), unreadable,
+            over :data:`~ihn_cli.limits.MAX_IMAGE_BYTES` bytes, empty, not an image, truncated or
+            corrupt, smaller than 2x2, more than ``max_pixels`` pixels, or too large to decode in
+            the memory available.
     """
     data, name = _read_bytes(path)
     return _decode(data, name, max_pixels)[0]
@@ -148,7 +149,7 @@ def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> 
         ``reduced_size(full_wh, max_side)`` (a JPEG possibly smaller, above), and ``(w, h)`` of the
         full image (EXIF orientation applied).
     Raises:
-        InputError: as :func:`read_image`.
+        InputError: as :func:`read_image`; also an image whose short side would shrink below 2 px.
     """
     data, name = _read_bytes(path)
     arr, full_wh = _decode(data, name, max_pixels, max_side=max_side)

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import BinaryIO
 
-from .errors import InputError, one_line, shown
+from .errors import InputError, one_line
 from .limits import MAX_TEXT_BYTES, size_text
 
 __all__ = ["read_text", "read_stdin_text", "open_binary", "read_limited", "read_stdin_limited", "file_kind"]

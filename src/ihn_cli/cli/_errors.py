@@ -13,8 +13,8 @@ import click
 from ..errors import IHNError
 from ._early import interrupted_early, set_sigint
 
-__all__ = ["CLIError", "Terminated", "error_edge", "one_line_usage", "stdout_error", "BROKEN_PIPE_EXIT", "INTERRUPT_EXIT",
-           "TERMINATE_EXIT"]
+__all__ = ["CLIError", "Terminated", "error_edge", "one_line_usage", "stdout_error", "BROKEN_PIPE_EXIT",
+           "INTERRUPT_EXIT", "TERMINATE_EXIT"]
 
 #: Exit code after the reader of stdout went away: 128 + SIGPIPE (13), what a shell shows
 #: for a process that the signal killed.
@@ -97,8 +97,6 @@ def _unexpected(e: Exception):
 def _python_ctrl_c():
     """While a command runs, Ctrl-C is Python's KeyboardInterrupt (so that every ``finally`` runs),
     where the process had :func:`~ihn_cli.cli._early.interrupted_early`; returns what to restore."""
-    import signal
-
     try:
         if signal.getsignal(signal.SIGINT) is not interrupted_early:
             return None
@@ -121,6 +119,8 @@ def _stdout_failed(e: OSError) -> bool:
         sys.stdout.flush()
     except (OSError, ValueError):
         return True
+    except AttributeError:  # no stdout at all: the error is not its
+        return False
     return False
 
 
