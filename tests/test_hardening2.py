@@ -90,6 +90,21 @@ def test_standard_input_is_read_up_to_the_limit_only(monkeypatch):
     assert len(read_stdin_limited("image from standard input", 4096)) == 4096
 
 
+def test_text_and_weights_files_over_their_limits_are_refused_from_their_size(tmp_path):
+    from ihn_cli.textfiles import read_text
+    from ihn_cli.weights import load_weights
+
+    for name, size in (("H.json", (64 << 20) + 1), ("w.pt", MAX_IMAGE_BYTES + 1)):
+        with open(tmp_path / name, "wb") as f:
+            f.truncate(size)  # sparse
+    with pytest.raises(InputError, match=r"cannot read matrix file '.*H.json': 67108865 bytes \(64 MiB\), more "
+                                         r"than the limit of 67108864 bytes \(64 MiB\)"):
+        read_text(tmp_path / "H.json", "matrix file")
+    with pytest.raises(WeightsError, match=r"cannot read weights file '.*w.pt': 1073741825 bytes \(1 GiB\), more "
+                                           r"than the limit of 1073741824 bytes"):
+        load_weights(tmp_path / "w.pt")
+
+
 def test_fifos_and_devices_are_refused_not_waited_on(tmp_path, no_hang):
     from ihn_cli.imageio import read_image, read_image_reduced
     from ihn_cli.textfiles import read_text
@@ -251,10 +266,12 @@ def test_an_empty_model_name_is_unknown(here):
 def test_a_registry_sha256_that_is_not_a_string_is_exit_7(tmp_path, monkeypatch):
     from ihn_cli.weights import read_registry
 
-    (tmp_path / "registry.json").write_text(json.dumps({"models": {"m": {"file": "m.pt", "sha256": 12}}}))
     monkeypatch.setenv("IHN_WEIGHTS_DIR", str(tmp_path))
-    with pytest.raises(WeightsError, match="entry 'm': \"sha256\" is not a string"):
-        read_registry()
+    for key, value in (("sha256", 12), ("file", ["m.pt"])):
+        entry = {"file": "m.pt", "sha256": "0" * 64, key: value}
+        (tmp_path / "registry.json").write_text(json.dumps({"models": {"m": entry}}))
+        with pytest.raises(WeightsError, match=f"entry 'm': \"{key}\" is not a string"):
+            read_registry()
 
 
 def test_text_output_keeps_a_name_with_a_newline_on_its_line(here):
@@ -318,6 +335,19 @@ def test_a_cache_folder_that_cannot_be_used_only_costs_the_optimisation(tmp_path
     one, _ = _onnx_or_skip()
     monkeypatch.setenv("IHN_CACHE_DIR", str(tmp_path / ("x" * 300)))  # a name part over 255 bytes
     assert OnnxEngine(one).graph_from == "optimised"
+    # A folder that cannot be searched (chmod 600; root searches it anyway, so the refusal is faked).
+    import pathlib
+
+    monkeypatch.setenv("IHN_CACHE_DIR", str(tmp_path / "cache"))
+    real = pathlib.Path.is_file
+
+    def is_file(p):
+        if p.parent == tmp_path / "cache":
+            raise PermissionError(13, "Permission denied")
+        return real(p)
+
+    monkeypatch.setattr(pathlib.Path, "is_file", is_file)
+    assert OnnxEngine(one).graph_from in ("optimised", "saved")
 
 
 def test_an_onnx_graph_whose_metadata_contradicts_it_is_exit_7(here):
