@@ -390,18 +390,17 @@ def test_float_images_read_as_uint16(h, w, c, values, ext):
     from ihn_cli.imageio import read_image
 
     a = np.resize(np.array(values, np.float32), (h, w, c))
-    if ext == ".pfm" and c == 1:
-        a = a[:, :, 0]
+    if c == 1:
+        a = a[:, :, 0]  # gray
     ok, buf = cv2.imencode(ext, a)
     if not ok:
         return
     out = _typed(read_image, buf.tobytes(), allowed=(InputError,))
     if isinstance(out, IHNError):
         return
-    assert out.dtype == np.uint16 and out.shape[:2] == (h, w)
-    finite = np.isfinite(a)
-    if not finite.all():
-        assert (out.reshape(a.shape)[~finite] == 0).all() if out.shape == a.shape else True
+    assert out.dtype == np.uint16 and out.shape == a.shape
+    rgb = a[:, :, ::-1] if a.ndim == 3 else a  # OpenCV wrote `a` as BGR; read_image gives RGB
+    assert (out[~np.isfinite(rgb)] == 0).all()
 
 
 @FUZZ
