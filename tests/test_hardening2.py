@@ -437,3 +437,23 @@ def test_the_limits_in_docs_are_the_codes():
     assert rows["iterations per scale, `ihn train --iters`"] == str(limits.MAX_TRAIN_ITERS)
     assert [p.type.max for p in align.params if p.name == "iters"] == [limits.MAX_ITERS]
     assert [p.type.max for p in train.params if p.name == "iters"] == [limits.MAX_TRAIN_ITERS]
+
+
+def test_an_opencv_matrix_without_cols_is_refused_without_harm(tmp_path):
+    """Found by fuzzing: OpenCV's FileNode.mat() on such a map corrupts the heap (an abort), so the
+    reader takes the map's entries itself. Run in a child process: a corrupted heap would kill it."""
+    bad = tmp_path / "H.yml"
+    bad.write_bytes(b"%YAML:1.0\n---\nH: !!opencv-matrix\n   rows: 3\n   cXls: 3\n   dt: d\n"
+                    b"   data: [ 1., 0., 0., 0., 1., 0., 0., 0., 1. ]\n")
+    script = f"""
+from ihn_cli.errors import MatrixError
+from ihn_cli.homography_files import read_homography
+for _ in range(200):
+    try:
+        read_homography({str(bad)!r})
+    except MatrixError as e:
+        message = str(e)
+print(message)
+"""
+    r = _run(["-c", script])
+    assert r.returncode == 0 and r.stdout.decode().endswith("has no 3x3 matrix\n"), r.stderr[-500:]

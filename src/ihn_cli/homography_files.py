@@ -95,11 +95,20 @@ def _read_filestorage(text: str, p: Path) -> np.ndarray:
 
 
 def _node_matrix(node) -> np.ndarray | None:
-    """A FileNode as a float64 array: an ``opencv-matrix`` map, or a sequence of 9 numbers; else None."""
+    """A FileNode as a ``(3, 3)`` float64 array: an ``opencv-matrix`` map of 3 rows, 3 columns and 9
+    numbers, or a sequence of 9 numbers; else None.
+
+    The map's entries are read one by one here, never through OpenCV's ``FileNode.mat()``: on a
+    map whose entries disagree (no ``cols``, say) that corrupts the process's heap (an abort).
+    """
     try:
         if node.isMap():
-            m = node.mat()
-            return None if m is None else np.asarray(m, np.float64).reshape(m.shape[0], -1)
+            rows, cols, dt, data = (node.getNode(k) for k in ("rows", "cols", "dt", "data"))
+            if not (rows.isInt() and cols.isInt() and int(rows.real()) == 3 and int(cols.real()) == 3):
+                return None
+            if not (dt.isString() and dt.string() in ("d", "f", "i")):
+                return None  # one channel of float64, float32 or int32
+            node = data
         if node.isSeq() and node.size() == 9:
             vals = [node.at(i) for i in range(9)]
             if all(v.isReal() or v.isInt() for v in vals):
