@@ -122,11 +122,20 @@ def _read_filestorage(text: str, where: str) -> np.ndarray:
 
 
 def _node_matrix(node) -> np.ndarray | None:
-    """A FileNode as a float64 array: an ``opencv-matrix`` map, or a sequence of 9 numbers; else None."""
+    """A FileNode as a ``(3, 3)`` float64 array: an ``opencv-matrix`` map of 3 rows, 3 columns and 9
+    numbers, or a sequence of 9 numbers; else None.
+
+    The map's entries are read one by one here, never through OpenCV's ``FileNode.mat()``: on a
+    map whose entries disagree (no ``cols``, say) that corrupts the process's heap (an abort).
+    """
     try:
         if node.isMap():
-            m = node.mat()
-            return None if m is None else np.asarray(m, np.float64).reshape(m.shape[0], -1)
+            rows, cols, dt, data = (node.getNode(k) for k in ("rows", "cols", "dt", "data"))
+            if not (rows.isInt() and cols.isInt() and int(rows.real()) == 3 and int(cols.real()) == 3):
+                return None
+            if not (dt.isString() and dt.string() in ("d", "f", "i")):
+                return None  # one channel of float64, float32 or int32
+            node = data
         if node.isSeq() and node.size() == 9:
             vals = [node.at(i) for i in range(9)]
             if all(v.isReal() or v.isInt() for v in vals):
@@ -191,13 +200,17 @@ def _is_number(v) -> bool:
 
 
 def _size(value, where: str):
-    if (
-        isinstance(value, list)
-        and len(value) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-    ):
-        return tuple(value)
-    raise MatrixError(f"{where} must be [width, height] in pixels")
+    """A JSON ``[width, height]`` as ``(w, h)``; MatrixError for anything else, a size
+    :func:`ihn_cli.render.size_problem` refuses included (the limits on an image written)."""
+    from .render import size_problem
+
+    if not (isinstance(value, list) and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+        raise MatrixError(f"{where} must be [width, height] in pixels")
+    problem = size_problem(*value)
+    if problem:
+        raise MatrixError(f"{where} {value[0]}x{value[1]}: {problem}")
+    return tuple(value)
 
 
 def _read_plain(text: str, where: str) -> np.ndarray:

@@ -190,6 +190,13 @@ def read_registry() -> dict:
     for name, entry in reg["models"].items():
         if not isinstance(entry, dict):
             raise WeightsError(f"model registry '{path}': entry '{name}' is not an object")
+        onnx = entry.get("onnx")
+        if onnx is not None and not isinstance(onnx, dict):
+            raise WeightsError(f"model registry '{path}': entry '{name}': \"onnx\" is not an object")
+        for where, obj in ((name, entry), (f"{name}.onnx", onnx or {})):
+            for key in ("file", "sha256", "source_sha256"):
+                if obj.get(key) is not None and not isinstance(obj[key], str):
+                    raise WeightsError(f"model registry '{path}': entry '{where}': \"{key}\" is not a string")
     return reg
 
 
@@ -363,14 +370,9 @@ def read_torch_file(path, what: str, *, expected_sha256: str | None = None, fore
 
     path = Path(path)
     corrupt = corrupt or f"{what} '{path}' is corrupt or truncated"
-    if not path.exists():
-        raise WeightsError(f"{what} '{path}' not found")
-    if path.is_dir():
-        raise WeightsError(f"{what} '{path}' is a directory")
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise WeightsError(f"cannot read {what} '{path}': {e.strerror or e}") from None
+    from .weightfiles import read_weights_bytes
+
+    data = read_weights_bytes(path, what)
     digest = hashlib.sha256(data).hexdigest()
     # Check the bytes before unpickling anything, and unpickle the very bytes that were checked.
     check_sha256(digest, expected_sha256, what, path)
