@@ -406,15 +406,15 @@ def test_float_images_read_as_uint16(h, w, c, values, ext):
 @FUZZ
 @given(st.lists(FLOATS, min_size=1, max_size=64), st.integers(1, 64))
 def test_float_to_uint16_matches_the_plain_formula(values, block):
-    from ihn_cli import imageio
+    from ihn_cli import decoding
 
     a = np.array(values, np.float32).reshape(-1, 1)
-    old = imageio._BLOCK_ELEMENTS
-    imageio._BLOCK_ELEMENTS = block  # several blocks even for a small array
+    old = decoding._BLOCK_ELEMENTS
+    decoding._BLOCK_ELEMENTS = block  # several blocks even for a small array
     try:
-        out = imageio._to_integer_image(a)
+        out = decoding._to_integer_image(a)
     finally:
-        imageio._BLOCK_ELEMENTS = old
+        decoding._BLOCK_ELEMENTS = old
     finite = np.isfinite(a)
     f = a[finite].astype(np.float64)
     lo, hi = (f.min(), f.max()) if f.size else (0.0, 0.0)

@@ -195,15 +195,15 @@ def test_a_float32_rgb_tiff_is_read(tmp_path):
 def test_float_images_are_converted_in_blocks(monkeypatch):
     import tracemalloc
 
-    from ihn_cli import imageio
+    from ihn_cli import decoding
 
-    monkeypatch.setattr(imageio, "_BLOCK_ELEMENTS", 1 << 16, raising=False)
+    monkeypatch.setattr(decoding, "_BLOCK_ELEMENTS", 1 << 16, raising=False)
     rng = np.random.default_rng(0)
     a = rng.uniform(-5, 20, (600, 700, 3)).astype(np.float32)
     a[0, 0, 0], a[1, 1, 1] = np.nan, np.inf
     tracemalloc.start()
     try:
-        out = imageio._to_integer_image(a)
+        out = decoding._to_integer_image(a)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -216,14 +216,14 @@ def test_float_images_are_converted_in_blocks(monkeypatch):
 
 
 def test_running_out_of_memory_while_decoding_is_an_input_error(monkeypatch, tmp_path):
-    from ihn_cli import imageio
+    from ihn_cli import decoding, imageio
 
     cv2.imwrite(str(tmp_path / "a.png"), textured(0))
 
     def no_memory(*a, **kw):
         raise MemoryError()
 
-    monkeypatch.setattr(imageio, "_decode_full", no_memory)
+    monkeypatch.setattr(decoding, "_decode_full", no_memory)
     with pytest.raises(InputError, match="too large to decode in the memory available"):
         imageio.read_image(tmp_path / "a.png")
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image, ImageOps
 
-from ihn_cli import imageio
+from ihn_cli import decoding, imageio
 from ihn_cli.errors import InputError, OutputError
 from ihn_cli.atomic import atomic_write
 from ihn_cli.imageio import (
@@ -201,7 +201,7 @@ def test_apply_orientation_matches_pillow(tmp_path, orientation):
     ex[0x0112] = orientation
     Image.fromarray(a).save(tmp_path / "o.png", exif=ex)
     expected = np.asarray(ImageOps.exif_transpose(Image.open(tmp_path / "o.png")))
-    np.testing.assert_array_equal(imageio._apply_orientation(a, orientation), expected)
+    np.testing.assert_array_equal(decoding._apply_orientation(a, orientation), expected)
     np.testing.assert_array_equal(read_image(tmp_path / "o.png"), expected)
 
 
@@ -305,7 +305,7 @@ def test_too_large_checked_before_decoding(tmp_path, monkeypatch):
         raise AssertionError("pixel data was decoded")
 
     monkeypatch.setattr(Image.Image, "load", no_decode)
-    monkeypatch.setattr(imageio, "_decode_cv2", no_decode)
+    monkeypatch.setattr(decoding, "_decode_cv2", no_decode)
     with pytest.raises(InputError, match=r"too large: 64x64 is 4096 pixels, more than the limit of 4000") as e:
         read_image(p, max_pixels=4000)
     assert_one_line(e, str(p))

@@ -88,7 +88,7 @@ def parse_matrix(text: str, name: str = "<stdin>", *, suffix: str = "", what: st
 
 
 def _read_filestorage(text: str, where: str) -> np.ndarray:
-    from .imageio import _quiet_cv2
+    from .decoding import _quiet_cv2
 
     invalid = f"{where} is not a valid OpenCV FileStorage XML/YAML/JSON file"
     with _quiet_cv2():

@@ -1,4 +1,6 @@
-"""Reading and writing images (written through :func:`ihn_cli.atomic.atomic_write`).
+"""Reading and writing images: the readers here, decoding in :mod:`ihn_cli.decoding`, writing in
+:mod:`ihn_cli.imagewrite` (atomic), conversions in :mod:`ihn_cli.pixels`; their public names
+are all importable from here.
 
 Images are numpy arrays:
 
@@ -12,24 +14,12 @@ This module does not import torch.
 
 from __future__ import annotations
 
-import contextlib
-import io
-import math
-import os
-import struct
-import warnings
-import zlib
-from pathlib import Path
-from typing import Iterator
-
-import cv2
 import numpy as np
-from PIL import Image, ImageOps
 
-from .atomic import atomic_write, check_destination, check_writable
-from .errors import InputError, OutputError, one_line, shown, stat_or_none
+from .decoding import JPEG_SLACK, MIN_SIZE, decode, read_bytes, reduced_size, resize_to
+from .imagewrite import WRITE_EXTENSIONS, check_output_path, write_image
 from .limits import MAX_IMAGE_BYTES, MAX_PIXELS
-from .textfiles import read_limited, read_stdin_limited
+from .pixels import image_size, to_rgb_float, to_uint8_rgb
 
 __all__ = [
     "MAX_PIXELS",
@@ -48,50 +38,6 @@ __all__ = [
     "to_uint8_rgb",
     "image_size",
 ]
-
-#: Images narrower or shorter than this many pixels are refused.
-MIN_SIZE = 2
-
-#: :func:`read_image_reduced`: a JPEG is decoded at the smallest DCT scale whose long side is at
-#: least this share of the working size (several times cheaper than a whole decode and a shrink,
-#: for a copy at most 10 % smaller).
-JPEG_SLACK = 0.9
-
-#: File extensions :func:`write_image` understands, mapped to the OpenCV encoder extension.
-WRITE_EXTENSIONS = {
-    ".png": ".png",
-    ".jpg": ".jpg",
-    ".jpeg": ".jpg",
-    ".tif": ".tiff",
-    ".tiff": ".tiff",
-    ".webp": ".webp",
-    ".bmp": ".bmp",
-}
-
-# Formats that keep 16 bits per sample when written.
-_SIXTEEN_BIT_EXTS = {".png", ".tiff"}
-# Formats that can store an alpha channel.
-_ALPHA_EXTS = {".png", ".tiff", ".webp", ".bmp"}
-
-# Errors Pillow raises on broken files (UnidentifiedImageError is an OSError).
-_DECODE_ERRORS = (OSError, SyntaxError, ValueError, EOFError, IndexError, struct.error, zlib.error)
-
-# Leading bytes of the formats Pillow always reads: a file that starts like one of these but
-# cannot be read is corrupt, not "some other format".
-_MAGIC = (
-    b"\x89PNG\r\n\x1a\n",
-    b"\xff\xd8\xff",
-    b"II*\x00",
-    b"MM\x00*",
-    b"BM",
-    b"GIF87a",
-    b"GIF89a",
-)
-_TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
-
-# OpenCV's own pixel limit, read once at its first decode: ours, unless the environment sets one.
-os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_PIXELS))
-
 
 # --------------------------------------------------------------------------------------------
 # Reading
@@ -119,18 +65,8 @@ def read_image(path, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
             corrupt, smaller than 2x2, more than ``max_pixels`` pixels, or too large to decode in
             the memory available.
     """
-    data, name = _read_bytes(path)
-    return _decode(data, name, max_pixels)[0]
-
-
-def reduced_size(wh: tuple[int, int], max_side: int) -> tuple[int, int]:
-    """``(w, h)`` shrunk so that the long side is at most ``max_side`` (the aspect kept, each side
-    rounded, at least 1); as it is when it already fits."""
-    w, h = wh
-    if max(w, h) <= max_side:
-        return w, h
-    f = max_side / max(w, h)
-    return max(1, round(w * f)), max(1, round(h * f))
+    data, name = read_bytes(path)
+    return decode(data, name, max_pixels)[0]
 
 
 def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, tuple[int, int]]:
@@ -152,8 +88,8 @@ def read_image_reduced(path, max_side: int, *, max_pixels: int = MAX_PIXELS) -> 
     Raises:
         InputError: as :func:`read_image`; also an image whose short side would shrink below 2 px.
     """
-    data, name = _read_bytes(path)
-    arr, full_wh = _decode(data, name, max_pixels, max_side=max_side)
+    data, name = read_bytes(path)
+    arr, full_wh = decode(data, name, max_pixels, max_side=max_side)
     return arr, full_wh
 
 
@@ -163,455 +99,17 @@ def read_image_and_working_copy(path, max_side: int | None, *,
     :func:`read_image_reduced` gives for ``max_side`` (the same pixels as without the full image:
     a large JPEG decoded a second time at its reduced DCT scale), the file read once.
     ``working_copy`` is ``image`` itself where it fits ``max_side`` (or ``max_side`` is None)."""
-    data, name = _read_bytes(path)
-    full, _ = _decode(data, name, max_pixels)
+    data, name = read_bytes(path)
+    full, _ = decode(data, name, max_pixels)
     if max_side is None or max(image_size(full)) <= max_side:
         return full, full
     if data[:3] == b"\xff\xd8\xff":  # a JPEG: its working copy is decoded at a reduced scale
-        work, _ = _decode(data, name, max_pixels, max_side=max_side)
+        work, _ = decode(data, name, max_pixels, max_side=max_side)
         return full, work
     return full, reduce_image(full, max_side)
-
-
-def _read_bytes(path) -> tuple[bytes, str]:
-    """The encoded bytes of an image and its name for messages, read within
-    :data:`~ihn_cli.limits.MAX_IMAGE_BYTES` from a regular file or standard input."""
-    if isinstance(path, (bytes, bytearray, memoryview)):
-        data, name = bytes(path), "<bytes>"
-    elif isinstance(path, str) and path == "-":
-        name = "<stdin>"
-        data = read_stdin_limited("image from standard input", MAX_IMAGE_BYTES)
-    else:
-        p = Path(os.fspath(path))
-        name = str(p)
-        if stat_or_none(p, name, InputError) is None:
-            raise InputError(f"image not found: '{name}'")
-        data = read_limited(p, shown(name), MAX_IMAGE_BYTES, missing=f"image not found: '{name}'",
-                            directory=f"'{name}' is a directory, not an image", stdin_ok=True)
-    if not data:
-        raise InputError(f"'{name}' is empty, not an image")
-    return data, name
-
-
-def _decode(data: bytes, name: str, max_pixels: int, max_side: int | None = None):
-    """``(array, full_wh)``: the decoded image (shrunk to ``max_side`` when given) and its full size."""
-    try:
-        arr, full_wh = _decode_full(data, name, max_pixels, max_side)
-    except MemoryError:
-        raise InputError(f"'{name}' is too large to decode in the memory available here") from None
-    if max_side is not None and max(image_size(arr)) > max_side:
-        arr = _resize_to(arr, reduced_size(full_wh, max_side))
-    return np.ascontiguousarray(arr), full_wh
-
-
-def _resize_to(arr: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
-    if image_size(arr) == tuple(wh):
-        return arr
-    return cv2.resize(np.ascontiguousarray(arr), tuple(wh), interpolation=cv2.INTER_AREA)
 
 
 def reduce_image(img: np.ndarray, max_side: int) -> np.ndarray:
     """An image array shrunk (area averaging) so that its long side is at most ``max_side``;
     the array itself when it already fits. Same dtype and channels."""
-    return _resize_to(np.asarray(img), reduced_size(image_size(img), max_side))
-
-
-def _decode_full(data: bytes, name: str, max_pixels: int, max_side: int | None):
-    # Pillow warns about corrupt EXIF blocks and about large images; the size check below
-    # replaces its bomb warning, and a bad EXIF block is not worth a message.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            im = Image.open(io.BytesIO(data))
-        except Image.DecompressionBombError:
-            # Pillow's own hard limit (twice Image.MAX_IMAGE_PIXELS), hit while reading the header.
-            raise InputError(f"'{name}' is too large: more than {max_pixels} pixels (refusing to decode)") from None
-        except _DECODE_ERRORS:
-            im = None
-
-        if im is None:
-            tiff = data.startswith(_TIFF_MAGIC)
-            if not tiff and (data.startswith(_MAGIC) or (data[:4] == b"RIFF" and data[8:12] == b"WEBP")):
-                raise InputError(f"'{name}' is truncated or corrupt: cannot read its header")
-            # Not a format Pillow knows, or a TIFF layout it lacks (float RGB); OpenCV reads a few
-            # more (EXR, HDR, PFM, ...), with its pixel limit set to ours (OPENCV_IO_MAX_IMAGE_PIXELS).
-            arr = _decode_cv2(data, name, max_pixels)
-            if arr is None:
-                if tiff:
-                    raise InputError(f"'{name}' is truncated or corrupt: cannot read its header")
-                raise InputError(f"'{name}' is not an image (unrecognised format)")
-            _check_size(arr.shape[1], arr.shape[0], name, max_pixels, max_side)
-            return arr, image_size(arr)
-
-        w, h = im.size
-        _check_size(w, h, name, max_pixels, max_side)
-        full_wh = (h, w) if _orientation(im) in (5, 6, 7, 8) else (w, h)
-        if max_side is not None and im.format == "JPEG":
-            # libjpeg decodes straight at the smallest of 1/1, 1/2, 1/4, 1/8 that still covers
-            # JPEG_SLACK of the working size (draft's size is in stored, not EXIF-rotated,
-            # orientation): a 4000 px photo at 1/2 for 2048 px, not whole and then shrunk.
-            sw, sh = reduced_size((w, h), max_side)
-            with contextlib.suppress(*_DECODE_ERRORS):
-                im.draft(im.mode, (max(1, math.ceil(sw * JPEG_SLACK)), max(1, math.ceil(sh * JPEG_SLACK))))
-
-        if _pillow_loses_bits(im, data):
-            arr = _decode_cv2(data, name, max_pixels)
-            if arr is None:
-                raise InputError(f"'{name}' is truncated or corrupt: cannot decode its pixels")
-            arr = _apply_orientation(arr, _orientation(im))
-        else:
-            try:
-                im.load()  # the full decode: this is where truncation shows up
-            except Image.DecompressionBombError:
-                raise InputError(f"'{name}' is too large: more than {max_pixels} pixels (refusing to decode)") from None
-            except _DECODE_ERRORS as e:
-                arr = None
-                # Pillow lacks some TIFF layouts and codecs that OpenCV's libtiff reads.
-                if im.format == "TIFF" and "truncated" not in str(e):
-                    arr = _decode_cv2(data, name, max_pixels)
-                if arr is None:
-                    raise InputError(f"'{name}' is truncated or corrupt: {one_line(e)}") from None
-                arr = _apply_orientation(arr, _orientation(im))
-            else:
-                arr = _pil_to_array(_exif_transpose(im))
-
-    if max_side is None:
-        _check_size(arr.shape[1], arr.shape[0], name, max_pixels)
-        full_wh = image_size(arr)
-    return arr, full_wh
-
-
-def _check_size(w: int, h: int, name: str, max_pixels: int, max_side: int | None = None) -> None:
-    if w * h > max_pixels:
-        raise InputError(f"'{name}' is too large: {w}x{h} is {w * h} pixels, more than the limit of {max_pixels}")
-    if w < MIN_SIZE or h < MIN_SIZE:
-        raise InputError(f"'{name}' is too small: {w}x{h} pixels (at least {MIN_SIZE}x{MIN_SIZE} needed)")
-    if max_side is not None and min(reduced_size((w, h), max_side)) < MIN_SIZE:
-        rw, rh = reduced_size((w, h), max_side)
-        raise InputError(f"'{name}' is too narrow: {w}x{h} pixels shrink to {rw}x{rh} at a long side of "
-                         f"{max_side} (at least {MIN_SIZE}x{MIN_SIZE} needed)")
-
-
-def _pillow_loses_bits(im: Image.Image, data: bytes) -> bool:
-    """True for 16-bit colour PNG / TIFF, which Pillow reduces to 8 bits (it has no 16-bit RGB mode)."""
-    if im.format == "PNG":
-        # IHDR is always the first chunk: bit depth at byte 24, colour type at byte 25.
-        return data[12:16] == b"IHDR" and data[24] == 16 and data[25] in (2, 4, 6)
-    if im.format == "TIFF":
-        tags = getattr(im, "tag_v2", {})
-        bits = tags.get(258, 8)  # BitsPerSample
-        bits = max(bits) if isinstance(bits, tuple) and bits else bits
-        samples = tags.get(277, 1)  # SamplesPerPixel
-        return isinstance(bits, int) and bits > 8 and samples > 1
-    return False
-
-
-@contextlib.contextmanager
-def _quiet_cv2() -> Iterator[None]:
-    """Silence OpenCV's own stderr logging (libtiff / libpng complaints) for the block."""
-    log = getattr(getattr(cv2, "utils", None), "logging", None)
-    if log is None:
-        yield
-        return
-    old = log.getLogLevel()
-    log.setLogLevel(log.LOG_LEVEL_SILENT)
-    try:
-        yield
-    finally:
-        log.setLogLevel(old)
-
-
-def _decode_cv2(data: bytes, name: str, max_pixels: int) -> np.ndarray | None:
-    """Decode with OpenCV, unchanged depth and channels, RGB order; None when it cannot.
-    Raises InputError for an image over OpenCV's pixel limit (see OPENCV_IO_MAX_IMAGE_PIXELS above)."""
-    with _quiet_cv2():
-        try:
-            arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        except cv2.error as e:
-            if "MAX_IMAGE_PIXELS" in str(e):
-                raise InputError(f"'{name}' is too large: more than {max_pixels} pixels (refusing to decode)") from None
-            return None
-    if arr is None or arr.size == 0:
-        return None
-    if arr.ndim == 3:
-        c = arr.shape[2]
-        if c == 1:
-            arr = arr[:, :, 0]
-        elif c == 2:  # gray + alpha
-            arr = np.dstack([arr[:, :, 0]] * 3 + [arr[:, :, 1]])
-        elif c == 3:
-            arr = arr[:, :, ::-1]
-        else:
-            arr = arr[:, :, [2, 1, 0, 3]]
-    return _to_integer_image(arr)
-
-
-def _orientation(im: Image.Image) -> int:
-    try:
-        value = im.getexif().get(0x0112, 1)
-    except _DECODE_ERRORS + (KeyError, TypeError):
-        return 1
-    return value if isinstance(value, int) and 1 <= value <= 8 else 1
-
-
-def _apply_orientation(arr: np.ndarray, orientation: int) -> np.ndarray:
-    """The numpy version of ``ImageOps.exif_transpose`` for EXIF orientation 1..8."""
-    if orientation == 2:
-        return arr[:, ::-1]
-    if orientation == 3:
-        return arr[::-1, ::-1]
-    if orientation == 4:
-        return arr[::-1]
-    if orientation == 5:
-        return arr.swapaxes(0, 1)
-    if orientation == 6:
-        return np.rot90(arr, -1)  # 90 degrees clockwise
-    if orientation == 7:
-        return arr[::-1, ::-1].swapaxes(0, 1)
-    if orientation == 8:
-        return np.rot90(arr, 1)  # 90 degrees counter-clockwise
-    return arr
-
-
-def _exif_transpose(im: Image.Image) -> Image.Image:
-    try:
-        out = ImageOps.exif_transpose(im)
-    except _DECODE_ERRORS + (KeyError, TypeError):
-        return im  # a broken EXIF block: use the pixels as stored
-    return im if out is None else out
-
-
-def _pil_to_array(im: Image.Image) -> np.ndarray:
-    mode = im.mode
-    if mode == "1":
-        return np.asarray(im.convert("L"))
-    if mode in ("L", "RGB", "RGBA"):
-        return np.asarray(im)
-    if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
-        return np.asarray(im).astype(np.uint16)
-    if mode == "I" or mode == "F" or mode.startswith("I;"):
-        return _to_integer_image(np.asarray(im))
-    if mode == "P":
-        return np.asarray(im.convert("RGBA" if "transparency" in im.info else "RGB"))
-    if mode in ("LA", "La", "PA", "RGBa"):
-        return np.asarray(im.convert("RGBA"))
-    # CMYK, YCbCr, LAB, HSV, RGBX, ...
-    return np.asarray(im.convert("RGB"))
-
-
-def _to_integer_image(arr: np.ndarray) -> np.ndarray:
-    """uint8 / uint16 as they are; bool as 0/255; other integers and floats as uint16.
-
-    Integers already in [0, 65535] and floats in [0, 1] keep their meaning (floats are scaled
-    by 65535); anything else is stretched from its min..max to 0..65535; non-finite values give 0.
-    Converted in blocks of rows, so that the memory on top of the input is the uint16 answer
-    (a 4000x4000 float RGB image takes 96 MB more, not several float64 copies).
-    """
-    if arr.dtype in (np.uint8, np.uint16):
-        return np.ascontiguousarray(arr)
-    if arr.dtype == np.bool_:
-        return arr.astype(np.uint8) * 255
-    rows = max(1, _BLOCK_ELEMENTS // max(1, arr[:1].size))
-    blocks = [arr[i:i + rows] for i in range(0, arr.shape[0], rows)]
-    floating = np.issubdtype(arr.dtype, np.floating)
-    lo, hi = np.inf, -np.inf
-    for b in blocks:
-        finite = b[np.isfinite(b)] if floating else b
-        if finite.size:
-            lo, hi = min(lo, float(finite.min())), max(hi, float(finite.max()))
-    if lo > hi:  # nothing finite
-        lo = hi = 0.0
-    if not floating and lo >= 0 and hi <= 65535:
-        offset, scale = 0.0, 1.0
-    elif floating and lo >= 0 and hi <= 1:
-        offset, scale = 0.0, 65535.0
-    elif hi <= lo:
-        return np.zeros(arr.shape, np.uint16)
-    else:
-        offset, scale = lo, 65535.0 / (hi - lo)
-    out = np.empty(arr.shape, np.uint16)
-    for i, b in zip(range(0, arr.shape[0], rows), blocks):
-        a = b.astype(np.float64)
-        bad = ~np.isfinite(a)
-        a -= offset
-        a *= scale
-        np.round(a, out=a)
-        a[bad] = 0.0
-        out[i:i + rows] = np.clip(a, 0, 65535)
-    return out
-
-
-# Elements converted at a time by _to_integer_image (32 MB of float64).
-_BLOCK_ELEMENTS = 1 << 22
-
-
-# --------------------------------------------------------------------------------------------
-# Conversions
-
-
-def _check_array(img, what: str = "image") -> np.ndarray:
-    a = np.asarray(img)
-    if a.ndim == 3 and a.shape[2] in (1, 2, 3, 4):
-        pass
-    elif a.ndim != 2:
-        raise InputError(f"{what} must be HxW or HxWxC with C in 1..4, got shape {a.shape}")
-    if a.size == 0:
-        raise InputError(f"{what} is empty (shape {a.shape})")
-    return a
-
-
-def _rgb_channels(a: np.ndarray) -> np.ndarray:
-    """(H, W) / (H, W, 1..4) -> (H, W, 3): gray replicated, alpha dropped."""
-    if a.ndim == 2:
-        return np.repeat(a[:, :, None], 3, axis=2)
-    c = a.shape[2]
-    if c <= 2:  # gray, gray + alpha
-        return np.repeat(a[:, :, :1], 3, axis=2)
-    return a[:, :, :3]
-
-
-def to_rgb_float(img) -> np.ndarray:
-    """An image as ``(H, W, 3)`` float32 RGB in ``[0, 1]``.
-
-    uint8 is divided by 255, uint16 by 65535, bool gives 0/1, floats are clipped to ``[0, 1]``
-    (non-finite -> 0). Gray is replicated to 3 channels and alpha is dropped.
-    """
-    a = _rgb_channels(_check_array(img))
-    if a.dtype == np.uint8:
-        out = a.astype(np.float32) / 255.0
-    elif a.dtype == np.uint16:
-        out = a.astype(np.float32) / 65535.0
-    elif a.dtype == np.bool_:
-        out = a.astype(np.float32)
-    elif np.issubdtype(a.dtype, np.floating):
-        out = np.clip(np.nan_to_num(a.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
-    else:
-        raise InputError(f"unsupported image dtype {a.dtype} (expected uint8, uint16 or float)")
-    return np.ascontiguousarray(out, dtype=np.float32)
-
-
-def _as_uint8(a: np.ndarray) -> np.ndarray:
-    """Any supported dtype -> uint8 with the same shape (uint16 / 257, floats in [0, 1] x 255)."""
-    if a.dtype == np.uint8:
-        return a
-    if a.dtype == np.uint16:
-        return np.round(a / 257.0).astype(np.uint8)
-    if a.dtype == np.bool_:
-        return a.astype(np.uint8) * 255
-    if np.issubdtype(a.dtype, np.floating):
-        f = np.clip(np.nan_to_num(a.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
-        return np.round(f * 255.0).astype(np.uint8)
-    raise InputError(f"unsupported image dtype {a.dtype} (expected uint8, uint16 or float)")
-
-
-def to_uint8_rgb(img) -> np.ndarray:
-    """An image as ``(H, W, 3)`` uint8 RGB (for rendering): gray replicated, alpha dropped,
-    uint16 divided by 257 (65535 -> 255), floats in ``[0, 1]`` scaled by 255."""
-    return np.ascontiguousarray(_as_uint8(_rgb_channels(_check_array(img))))
-
-
-def image_size(img) -> tuple[int, int]:
-    """``(w, h)`` of an ``(H, W[, C])`` image."""
-    shape = np.shape(img)
-    return int(shape[1]), int(shape[0])
-
-
-# --------------------------------------------------------------------------------------------
-# Writing
-
-
-def _supported() -> str:
-    return ", ".join(WRITE_EXTENSIONS)
-
-
-def check_output_path(path) -> None:
-    """Refuse, before any work, an image output path that :func:`write_image` would refuse.
-
-    Checks the extension (one of :data:`WRITE_EXTENSIONS`, case-insensitive), then the place
-    with :func:`check_writable`. Writing can still fail later (a full disk, a folder removed
-    meanwhile); this catches what can be seen up front.
-
-    Raises:
-        OutputError: with the same one-line message :func:`write_image` would give.
-    """
-    p = Path(os.fspath(path))
-    _check_extension(p)
-    check_writable(p)
-
-
-def _check_extension(p: Path) -> None:
-    if p.suffix.lower() not in WRITE_EXTENSIONS:
-        what = f"extension '{p.suffix}'" if p.suffix else "no extension"
-        raise OutputError(f"cannot write {shown(str(p))}: unknown image format ({what}); supported: {_supported()}")
-
-
-def write_image(path, img, *, quality: int = 95) -> None:
-    """Write an image atomically; the format comes from the extension.
-
-    Args:
-        path: the output file; its extension (case-insensitive) picks the format, one of
-            ``.png .jpg .jpeg .tif .tiff .webp .bmp``.
-        img: ``(H, W)``, ``(H, W, 1|3|4)`` in RGB(A) order, uint8 or uint16 (bool and floats in
-            ``[0, 1]`` are written as uint8).
-        quality: JPEG quality (1..100). WebP is written lossless.
-    uint16 is kept by PNG and TIFF and reduced to 8 bits elsewhere; alpha is dropped for JPEG.
-    The file is written to a temporary file in the same directory and renamed over ``path``,
-    so a failure leaves no partial file and an existing ``path`` untouched.
-
-    Raises:
-        OutputError: unknown extension (refused before anything is written), a bad image,
-            a missing or unwritable directory, or an encoder failure.
-    """
-    p = Path(os.fspath(path))
-    _check_extension(p)
-    check_destination(p)
-    enc = WRITE_EXTENSIONS[p.suffix.lower()]
-    try:
-        a = _check_array(img)
-    except InputError as e:
-        raise OutputError(f"cannot write '{p}': {e.message}") from None
-
-    if a.ndim == 3 and a.shape[2] == 1:
-        a = a[:, :, 0]
-    elif a.ndim == 3 and a.shape[2] == 2:  # gray + alpha -> RGBA
-        a = np.dstack([a[:, :, 0]] * 3 + [a[:, :, 1]])
-    if a.dtype != np.uint16 or enc not in _SIXTEEN_BIT_EXTS:
-        try:
-            a = _as_uint8(a)
-        except InputError as e:
-            raise OutputError(f"cannot write '{p}': {e.message}") from None
-    if a.ndim == 3 and a.shape[2] == 4 and enc not in _ALPHA_EXTS:
-        a = a[:, :, :3]
-    a = np.ascontiguousarray(a)
-
-    if enc == ".webp":
-        data = _encode_webp(p, a)
-    else:
-        data = _encode_cv2(p, enc, a, quality)
-    with atomic_write(p, "wb") as f:
-        f.write(data)
-
-
-def _encode_webp(p: Path, a: np.ndarray) -> bytes:
-    """Lossless WebP via Pillow, which (unlike OpenCV) keeps the colour of fully transparent pixels."""
-    buf = io.BytesIO()
-    try:
-        Image.fromarray(a).save(buf, "WEBP", lossless=True, exact=True)
-    except (OSError, ValueError) as e:
-        raise OutputError(f"cannot write '{p}': encoding failed ({one_line(e)})") from None
-    return buf.getvalue()
-
-
-def _encode_cv2(p: Path, enc: str, a: np.ndarray, quality: int) -> bytes:
-    """Encode with OpenCV (which keeps uint16 for PNG / TIFF); ``a`` is RGB(A) and goes in as BGR(A)."""
-    if a.ndim == 3:
-        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR if a.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if enc == ".jpg" else []
-    try:
-        with _quiet_cv2():
-            ok, buf = cv2.imencode(enc, a, params)
-    except cv2.error as e:
-        raise OutputError(f"cannot write '{p}': encoding failed ({one_line(e).split(' error: ')[-1]})") from None
-    if not ok:
-        raise OutputError(f"cannot write '{p}': encoding failed")
-    return buf.tobytes()
+    return resize_to(np.asarray(img), reduced_size(image_size(img), max_side))
