@@ -40,7 +40,9 @@ def test_weights_dir_lookup(tmp_path, monkeypatch):
     fake = tmp_path / "site-packages" / "ihn_cli"
     (fake / "_weights").mkdir(parents=True)
     monkeypatch.delenv("IHN_WEIGHTS_DIR")
-    monkeypatch.setattr(W, "__file__", str(fake / "weights.py"))
+    import ihn_cli.registry as R
+
+    monkeypatch.setattr(R, "__file__", str(fake / "registry.py"))
     assert W.weights_dir() == fake / "_weights"
 
 

@@ -18,7 +18,7 @@ from typing import IO, Iterator
 
 from .errors import OutputError, one_line, shown, stat_or_none
 
-__all__ = ["TEMP_SUFFIX", "atomic_write", "check_destination", "check_writable", "remove_stale_temps"]
+__all__ = ["TEMP_SUFFIX", "atomic_write", "write_bytes", "check_destination", "check_writable", "remove_stale_temps"]
 
 
 def check_destination(p: Path) -> None:
@@ -138,3 +138,15 @@ def remove_stale_temps(path) -> list[str]:
                 os.unlink(p.parent / n)
                 removed.append(str(p.parent / n))
     return removed
+
+
+def write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_write`), creating its folder first.
+    Raises OutputError."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot write '{path}': {e.strerror or e}") from None
+    with atomic_write(path, "wb") as f:
+        f.write(data)
