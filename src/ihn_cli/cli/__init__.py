@@ -23,7 +23,7 @@ __all__ = ["main", "run", "COMMANDS"]
 
 # Commands after which :func:`run` may skip the interpreter's teardown (see there). Not `train`:
 # it may have worker processes and threads to wind down, and a run of hours gains nothing.
-QUICK_EXIT = frozenset({"align", "warp", "models", "bench", "compare"})
+QUICK_EXIT = frozenset({"align", "warp", "models", "bench", "compare", "stitch", "stabilize"})
 _quick_exit = False
 
 # name -> ("module:function", short help shown by `ihn --help`). The function is a click.Command.
@@ -35,6 +35,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("ihn_cli.cli.bench:bench", "Measure IHN's speed here, next to SIFT+RANSAC on the same pairs."),
     "compare": ("ihn_cli.cli.compare:compare", "Compare IHN and SIFT/ORB/MAGSAC baselines: corner errors, plot."),
     "export": ("ihn_cli.cli.export:export", "Export a model as one ONNX graph (for the onnx engine)."),
+    "stitch": ("ihn_cli.cli.stitch:stitch", "Stitch overlapping images of a planar scene into one mosaic."),
+    "stabilize": ("ihn_cli.cli.stabilize:stabilize", "Stabilise a shaky video: smooth the camera path, crop."),
 }
 
 
