@@ -76,6 +76,11 @@ def stitch(inputs, output, model, weights, reference, blend, no_exposure, work_s
             raise InputError(f"no images in folder '{inputs[0]}'")
     else:
         paths = list(inputs)
+    if len(paths) < 2:
+        raise InputError(f"a mosaic needs at least two images, got {len(paths)}")
+    for p in paths:  # a missing or unreadable image fails before any work
+        if not os.path.isfile(p):
+            raise InputError(f"image not found: '{p}'")
     check_image_output(output, paths)
     ref = _reference(reference, paths)
     aligner = load_aligner(model, weights, "auto", "auto", None, engine=engine, many=True)
