@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from types import SimpleNamespace
 
 import cv2
@@ -201,3 +202,39 @@ def test_cli_bad_inputs(tmp_path):
     r = ihn(["stitch", str(a), str(a), "-o", str(tmp_path / "m.png"), "--reference", "5"])
     assert r.exit_code == 2
     assert not (tmp_path / "m.png").exists()
+
+
+def test_mosaic_error_is_zero_for_the_truth_whatever_the_mosaic_frame():
+    rng = np.random.default_rng(8)
+    ts = make_tile_set(scene(), rng, grid=(2, 3), overlap=0.3)
+    G = np.array([[0.9, 0.05, 40], [-0.02, 1.1, -7], [1e-4, -5e-5, 1.0]])  # any frame for the mosaic
+    true = [geo.project(geo.compose(G, H), geo.image_corners(t.shape[0], t.shape[1]))
+            for H, t in zip(ts.photo_H_tile, ts.tiles)]
+    assert mosaic_error(true, ts)["mean_px"] < 1e-4
+    off = [c + (np.array([3.0, 0]) if k == 2 else 0) for k, c in enumerate(true)]
+    assert 0.3 < mosaic_error(off, ts)["mean_px"] < 3.0
+    missing = mosaic_error(true[:-1] + [None], ts)
+    assert missing == {"complete": False, "placed": 5, "mean_px": None, "max_px": None}
+
+
+VAL_PHOTO = "/work/shared/photos/val/gcompris_explore_monuments_3048427.jpg"
+
+
+@pytest.mark.skipif(not os.path.isfile(VAL_PHOTO), reason=f"no validation photo {VAL_PHOTO}")
+def test_opencv_stitcher_corners_are_in_its_panorama_frame():
+    # its corners, from its cameras through its warper, place a scene point seen in two tiles at
+    # nearly the same panorama point (the error would be hundreds of px in a wrong frame)
+    from ihn_cli.evaluate.mosaic_bench import opencv_corners
+    from ihn_cli.imageio import read_image
+
+    ts = make_tile_set(read_image(VAL_PHOTO), np.random.default_rng(99), grid=(2, 2))
+    for mode in ("scans", "panorama"):
+        err = mosaic_error(opencv_corners(ts, mode), ts)
+        assert err["complete"] and 1 < err["mean_px"] < 60, (mode, err)
+
+
+def test_cli_compare_mosaic_and_shake_usage():
+    r = ihn(["compare", "--protocol", "mosaic"])
+    assert r.exit_code == 2 and "give DIR" in r.stderr
+    r = ihn(["compare", "/nonexistent-dir", "--protocol", "shake", "--methods", "ihn-1s,sift"])
+    assert r.exit_code == 2 and "fixed methods" in r.stderr

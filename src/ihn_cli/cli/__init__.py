@@ -37,8 +37,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("ihn_cli.cli.export:export", "Export a model as one ONNX graph (for the onnx engine)."),
     "stitch": ("ihn_cli.cli.stitch:stitch", "Stitch overlapping images of a planar scene into one mosaic."),
     "stabilize": ("ihn_cli.cli.stabilize:stabilize", "Stabilise a shaky video: smooth the camera path, crop."),
-    "compare-mosaic": ("ihn_cli.cli.compare_many:compare_mosaic", "Benchmark `ihn stitch` against OpenCV's Stitcher."),
-    "compare-shake": ("ihn_cli.cli.compare_many:compare_shake", "Benchmark `ihn stabilize` against a vidstab-style baseline."),
 }
 
 

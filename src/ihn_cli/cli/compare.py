@@ -20,9 +20,12 @@ DEFAULT_FULLRES_METHODS = "ihn-1s+default,ihn-1s+p2+ecc,sift,magsac"
               "A model alone is the network alone (one pass); suffixes add steps: +p2 (passes), +ecc, "
               "+fullres, +features, +auto, or +default (what `ihn align` runs), e.g. ihn-1s+p2+fullres. "
               f"[default: {DEFAULT_METHODS}; with --protocol fullres: {DEFAULT_FULLRES_METHODS}]")
-@click.option("--protocol", type=click.Choice(["synthetic", "fullres"]), default="synthetic", show_default=True,
+@click.option("--protocol", type=click.Choice(["synthetic", "fullres", "mosaic", "shake"]), default="synthetic",
+              show_default=True,
               help="Pairs from DIR: synthetic = the paper's 128x128 crops; fullres = pairs at the photos' own "
-              "resolution with corners moved up to 25 %, lighting, gamma, blur, noise, JPEG and pasted objects.")
+              "resolution with corners moved up to 25 %, lighting, gamma, blur, noise, JPEG and pasted objects. "
+              "Or many images: mosaic = tile sets for `ihn stitch` and OpenCV's Stitcher; shake = shaky "
+              "sequences for `ihn stabilize` and a vidstab-style baseline (--pairs: sets or sequences).")
 @click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=48, show_default=True, metavar="N",
               help="With --protocol fullres: how many pairs (cycling through the photos).")
 @click.option("--upscale", type=click.FloatRange(1.0, 8.0), default=1.0, show_default=True, metavar="F",
@@ -68,6 +71,10 @@ def compare(data, methods, protocol, n_pairs, upscale, pairs_per_image, seed, rh
     """
     from .. import evaluate as E
 
+    if protocol in ("mosaic", "shake"):  # many images per case: cli/compare_many.py
+        from .compare_many import compare_many
+
+        return compare_many(protocol, data, n_pairs, seed, methods, as_json)
     if (data is None) == (gt_list is None):
         raise click.UsageError("give DIR (synthetic pairs) or --gt LIST (real pairs), not both" if data
                                else "give DIR (synthetic pairs) or --gt LIST (real pairs)")

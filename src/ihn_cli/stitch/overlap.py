@@ -18,7 +18,7 @@ import numpy as np
 from .. import features as F
 from .. import geometry as geo
 
-__all__ = ["GRAPH_SIDE", "MIN_INLIERS", "MIN_INLIER_RATIO", "MIN_OVERLAP", "Candidate", "Features",
+__all__ = ["GRAPH_SIDE", "MIN_INLIERS", "MIN_INLIER_RATIO", "MIN_OVERLAP", "MAX_NEIGHBOURS", "Candidate", "Features",
            "describe", "find_overlaps", "overlap_share"]
 
 #: The long side of the copies the overlap search works on, px.
@@ -29,6 +29,10 @@ MIN_INLIERS = 20
 MIN_INLIER_RATIO = 0.15
 #: ... and the smaller of the two images, placed by the fit, covers at least this share of the other.
 MIN_OVERLAP = 0.05
+#: A pair is kept when it is among the this-many best (most inliers) of one of its two images: every
+#: image keeps its closest neighbours and the graph its cycles, without aligning every pair of a
+#: large set (Brown and Lowe's automatic panorama stitching keeps 6).
+MAX_NEIGHBOURS = 4
 
 
 @dataclass
@@ -84,8 +88,10 @@ def _match(a: Features, b: Features):
     return a.pts[[m.queryIdx for m in good]], b.pts[[m.trainIdx for m in good]]
 
 
-def find_overlaps(feats: list[Features], *, min_inliers: int = MIN_INLIERS) -> list[Candidate]:
-    """Match every two images; the pairs that overlap (``i < j``)."""
+def find_overlaps(feats: list[Features], *, min_inliers: int = MIN_INLIERS,
+                  max_neighbours: int = MAX_NEIGHBOURS) -> list[Candidate]:
+    """Match every two images; the pairs that overlap (``i < j``), each among the
+    ``max_neighbours`` best of one of its images."""
     found = []
     for i in range(len(feats)):
         for j in range(i + 1, len(feats)):
@@ -100,4 +106,8 @@ def find_overlaps(feats: list[Features], *, min_inliers: int = MIN_INLIERS) -> l
             if H is None or n_in < min_inliers or n_in < MIN_INLIER_RATIO * n_matches or share < MIN_OVERLAP:
                 continue
             found.append(Candidate(i, j, H, n_matches, int(n_in), share))
-    return found
+    best = {}
+    for k in range(len(feats)):
+        mine = sorted((c for c in found if k in (c.i, c.j)), key=lambda c: -c.inliers)
+        best[k] = {id(c) for c in mine[:max_neighbours]}
+    return [c for c in found if id(c) in best[c.i] or id(c) in best[c.j]]
