@@ -3,7 +3,8 @@
 Each set (:func:`make_tile_set`) lays a grid of 2x2 to 3x4 tiles over a photo at its own size,
 overlapping by 20-50 % (one overlap per set), each tile the photo region under its own
 homography (its corners moved by up to :data:`CORNER_JITTER` of the tile's size), with its own
-lighting (gain, gamma), blur and JPEG. The truth is every tile's ``photo_H_tile``.
+lighting (gain, gamma), blur and JPEG. The truth is every tile's ``photo_H_tile``. A set with a
+featureless tile (:func:`textured`) is drawn again.
 
 Error (:func:`mosaic_error`): every tile's corners placed in the mosaic frame by a method, one
 best-fit homography of all of them onto their true places in the photo (least squares), and the
@@ -23,7 +24,7 @@ import numpy as np
 from .. import geometry as geo
 
 __all__ = ["GRIDS", "CORNER_JITTER", "TileSet", "make_tile_set", "mosaic_error", "opencv_corners",
-           "ihn_corners", "run_mosaic_bench", "MIN_PHOTO_SIDE"]
+           "ihn_corners", "run_mosaic_bench", "MIN_PHOTO_SIDE", "textured"]
 
 #: The grids a set is laid out on (rows, columns): 4 to 12 tiles.
 GRIDS = ((2, 2), (2, 3), (3, 2), (3, 3), (3, 4))
@@ -31,6 +32,12 @@ GRIDS = ((2, 2), (2, 3), (3, 2), (3, 3), (3, 4))
 CORNER_JITTER = 0.06
 #: Photos with a shorter long side are skipped (their tiles would be too small).
 MIN_PHOTO_SIDE = 900
+#: A set is redrawn (another grid, overlap and photo) while one of its tiles is featureless:
+#: fewer than MIN_TEXTURE of its pixels with a Sobel gradient above TEXTURE_GRADIENT (a tile of
+#: plain sky, which no method can place).
+TEXTURE_GRADIENT = 40.0
+MIN_TEXTURE = 0.10
+MAX_DRAWS = 50
 
 
 @dataclass
@@ -42,6 +49,13 @@ class TileSet:
     photo_H_tile: list
     name: str
     overlap: float
+
+
+def textured(tile: np.ndarray) -> bool:
+    """Whether a tile has the texture any method needs (:data:`MIN_TEXTURE`)."""
+    g = cv2.cvtColor(tile, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+    return float(np.mean(mag > TEXTURE_GRADIENT)) >= MIN_TEXTURE
 
 
 def _degrade(img: np.ndarray, rng) -> np.ndarray:
@@ -138,20 +152,27 @@ def run_mosaic_bench(aligner, photos: list, n_sets: int, seed: int, progress=Non
     every method. Returns ``{"sets": [...], "methods": {name: summary}}``."""
     from ..imageio import read_image, to_uint8_rgb
 
+    from ..errors import InputError
+
     rng = np.random.default_rng(seed)
     usable = [p for p in photos if max(read_image(p).shape[:2]) >= MIN_PHOTO_SIDE]
     if not usable:
-        from ..errors import InputError
-
         raise InputError(f"no photo with a side of at least {MIN_PHOTO_SIDE} px")
     order = rng.permutation(len(usable))
+    draws = 0
     methods = {"ihn": lambda ts: ihn_corners(aligner, ts),
                "opencv-scans": lambda ts: opencv_corners(ts, "scans"),
                "opencv-panorama": lambda ts: opencv_corners(ts, "panorama")}
     rows = []
     for s in range(n_sets):
-        p = usable[order[s % len(usable)]]
-        ts = make_tile_set(to_uint8_rgb(read_image(p)), rng, name=p.rsplit("/", 1)[-1])
+        for _ in range(MAX_DRAWS):
+            p = usable[order[draws % len(usable)]]
+            draws += 1
+            ts = make_tile_set(to_uint8_rgb(read_image(p)), rng, name=p.rsplit("/", 1)[-1])
+            if all(textured(t) for t in ts.tiles):
+                break
+        else:
+            raise InputError(f"no tile set without a featureless tile in {MAX_DRAWS} draws")
         row = {"set": ts.name, "tiles": len(ts.tiles), "overlap": round(ts.overlap, 3)}
         for name, fn in methods.items():
             if progress:
@@ -174,4 +195,5 @@ def run_mosaic_bench(aligner, photos: list, n_sets: int, seed: int, progress=Non
     for name in methods:
         summary[name]["mean_px_on_sets_all_complete"] = (float(np.mean([r[name]["mean_px"] for r in both]))
                                                          if both else None)
-    return {"seed": seed, "sets": rows, "methods": summary, "sets_all_complete": len(both)}
+    return {"seed": seed, "sets": rows, "methods": summary, "sets_all_complete": len(both),
+            "sets_drawn": draws}

@@ -13,7 +13,9 @@ count; shake counts in full. The unstabilised input scores the shake itself.
 
 Methods: ``ihn stabilize``'s path and smoothing (:mod:`ihn_cli.stabilize`) and a vidstab-style
 baseline (:func:`vidstab_corrections`: LK tracks, ``estimateAffinePartial2D``, a moving average of
-the trajectory), both cropped by the same rule (the largest rectangle valid in every frame).
+the trajectory), both cropped by the same rule (the largest rectangle valid in every frame); and the
+L1-optimal path constrained to the crop the baseline kept (``ihn-l1-at-vidstab-crop``: a centred
+crop of at least the baseline's area, which the L1 path keeps valid in every frame).
 """
 
 from __future__ import annotations
@@ -139,7 +141,7 @@ def run_shake_bench(aligner, photos: list, n_sequences: int, seed: int, *, frame
     stabilised by ``ihn stabilize`` (gaussian and l1 when scipy is here) and the vidstab-style baseline."""
     from ..imageio import read_image, to_uint8_rgb
     from ..stabilize import camera_path, plan
-    from ..stabilize.crop import largest_valid
+    from ..stabilize.crop import centred, largest_valid
 
     rng = np.random.default_rng(seed)
     usable = [p for p in photos if min(read_image(p).shape[:2]) >= 1.3 * size[1]
@@ -177,8 +179,16 @@ def run_shake_bench(aligner, photos: list, n_sequences: int, seed: int, *, frame
         crop = largest_valid(B, size)
         row["vidstab"] = {"jitter_px": residual_jitter(B, crop, truth, smooth), "crop_kept": crop.to_dict(size)["area_kept"],
                           "seconds": round(time.perf_counter() - t0, 2)}
+        if "l1" in methods:  # the L1 path under the crop the baseline kept (or a little larger)
+            ratio = float(np.ceil(np.sqrt(row["vidstab"]["crop_kept"]) * 1000) / 1000)
+            while centred(size, ratio).to_dict(size)["area_kept"] < row["vidstab"]["crop_kept"] and ratio < 1:
+                ratio = min(1.0, ratio + 0.002)
+            pl = plan(path, method="l1", crop=ratio)
+            row["ihn-l1-at-vidstab-crop"] = {"jitter_px": residual_jitter(pl.B, pl.crop, truth, smooth),
+                                             "crop_kept": pl.crop.to_dict(size)["area_kept"], "crop_ratio": ratio,
+                                             "invalid_frames": pl.invalid_frames}
         rows.append(row)
-    names = [f"ihn-{m}" for m in methods] + ["vidstab"]
+    names = [f"ihn-{m}" for m in methods] + ["vidstab"] + (["ihn-l1-at-vidstab-crop"] if "l1" in methods else [])
     summary = {n: {"jitter_px": float(np.mean([r[n]["jitter_px"] for r in rows])),
                    "crop_kept": float(np.mean([r[n]["crop_kept"] for r in rows]))} for n in names}
     summary["input"] = {"jitter_px": float(np.mean([r["input_jitter_px"] for r in rows])), "crop_kept": 1.0}

@@ -24,9 +24,9 @@ __all__ = ["GRAPH_SIDE", "MIN_INLIERS", "MIN_INLIER_RATIO", "MIN_OVERLAP", "MAX_
 #: The long side of the copies the overlap search works on, px.
 GRAPH_SIDE = 800
 #: A pair overlaps when its robust fit keeps at least this many matches ...
-MIN_INLIERS = 20
+MIN_INLIERS = 12
 #: ... and this share of the ratio-test matches (an unrelated image gives a few scattered ones).
-MIN_INLIER_RATIO = 0.15
+MIN_INLIER_RATIO = 0.25
 #: ... and the smaller of the two images, placed by the fit, covers at least this share of the other.
 MIN_OVERLAP = 0.05
 #: A pair is kept when it is among the this-many best (most inliers) of one of its two images: every
@@ -60,9 +60,11 @@ class Candidate:
 
 
 def describe(small: np.ndarray, full_wh) -> Features:
-    """SIFT on a reduced copy (any layout :func:`ihn_cli.features.to_gray8` takes)."""
+    """SIFT on a reduced copy (any layout :func:`ihn_cli.features.to_gray8` takes), keeping the
+    weaker extrema too (:data:`ihn_cli.features.DENSE_CONTRAST`): small tiles and narrow overlaps
+    need every keypoint."""
     gray = F.to_gray8(small)
-    kp, desc = cv2.SIFT_create().detectAndCompute(gray, None)
+    kp, desc = cv2.SIFT_create(contrastThreshold=F.DENSE_CONTRAST).detectAndCompute(gray, None)
     pts = np.float32([k.pt for k in kp]).reshape(-1, 2)
     return Features(pts, desc, (gray.shape[1], gray.shape[0]), (int(full_wh[0]), int(full_wh[1])))
 
