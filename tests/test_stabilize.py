@@ -12,7 +12,11 @@ from cli_support import ihn
 from test_stitch import scene
 
 from ihn_cli import geometry as geo
-from ihn_cli.evaluate.stabilize_bench import make_shaky, residual_jitter, vidstab_corrections
+from ihn_cli.evaluate.stabilize_bench import (
+    make_shaky,
+    residual_jitter,
+    vidstab_corrections,
+)
 from ihn_cli.stabilize import CameraPath, plan
 from ihn_cli.stabilize import crop as cr
 from ihn_cli.stabilize import smooth as sm
@@ -133,7 +137,7 @@ def test_cli_stabilize_writes_a_steadier_video(tmp_path):
     assert n == 16
     assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == tuple(d["output_size"])
     before, after = np.array(d["path"]["before"])[:, :2], np.array(d["path"]["after"])[:, :2]
-    shake = lambda p: np.abs(p[1:-1] - 0.5 * (p[:-2] + p[2:])).mean()  # noqa: E731
+    shake = lambda p: np.abs(p[1:-1] - 0.5 * (p[:-2] + p[2:])).mean()
     assert shake(after) < 0.3 * shake(before)
 
 

@@ -14,7 +14,7 @@ import click
 
 from ._options import echo_json, load_aligner
 
-__all__ = ["compare_many", "DEFAULT_SETS", "DEFAULT_SEQUENCES", "SHAKE_FRAMES"]
+__all__ = ["DEFAULT_SEQUENCES", "DEFAULT_SETS", "SHAKE_FRAMES", "compare_many"]
 
 #: --pairs' meaning and default with these protocols: tile sets (mosaic), sequences (shake).
 DEFAULT_SETS = 20

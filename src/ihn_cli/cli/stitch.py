@@ -6,7 +6,7 @@ import click
 
 from ._options import check_image_output, echo_json, load_aligner, model_options
 
-__all__ = ["stitch", "status_line"]
+__all__ = ["status_line", "stitch"]
 
 
 def status_line(enabled: bool):

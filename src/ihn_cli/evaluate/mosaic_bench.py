@@ -23,8 +23,18 @@ import numpy as np
 
 from .. import geometry as geo
 
-__all__ = ["GRIDS", "CORNER_JITTER", "TileSet", "make_tile_set", "mosaic_error", "opencv_corners",
-           "ihn_corners", "run_mosaic_bench", "MIN_PHOTO_SIDE", "textured"]
+__all__ = [
+    "CORNER_JITTER",
+    "GRIDS",
+    "MIN_PHOTO_SIDE",
+    "TileSet",
+    "ihn_corners",
+    "make_tile_set",
+    "mosaic_error",
+    "opencv_corners",
+    "run_mosaic_bench",
+    "textured",
+]
 
 #: The grids a set is laid out on (rows, columns): 4 to 12 tiles.
 GRIDS = ((2, 2), (2, 3), (3, 2), (3, 3), (3, 4))
@@ -64,7 +74,7 @@ def _degrade(img: np.ndarray, rng) -> np.ndarray:
     if rng.random() < 0.5:
         x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.3, 1.0))
     out = np.round(x * 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", out[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(70, 96))])
+    _, buf = cv2.imencode(".jpg", out[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(70, 96))])
     return cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
 
 
@@ -150,9 +160,8 @@ def opencv_corners(ts: TileSet, mode: str) -> list:
 def run_mosaic_bench(aligner, photos: list, n_sets: int, seed: int, progress=None) -> dict:
     """``n_sets`` tile sets from ``photos`` (paths, cycled; too-small photos skipped), each stitched by
     every method. Returns ``{"sets": [...], "methods": {name: summary}}``."""
-    from ..imageio import read_image, to_uint8_rgb
-
     from ..errors import InputError
+    from ..imageio import read_image, to_uint8_rgb
 
     rng = np.random.default_rng(seed)
     usable = [p for p in photos if max(read_image(p).shape[:2]) >= MIN_PHOTO_SIDE]

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import geometry as geo
 
-__all__ = ["SHAKE_PX", "SHAKE_DEG", "make_shaky", "residual_jitter", "vidstab_corrections", "run_shake_bench"]
+__all__ = ["SHAKE_DEG", "SHAKE_PX", "make_shaky", "residual_jitter", "run_shake_bench", "vidstab_corrections"]
 
 #: Hand-shake: each frame's random shift (std, px of the frame) and turn (std, degrees).
 SHAKE_PX = 4.0
@@ -89,7 +89,7 @@ def make_shaky(photo: np.ndarray, rng, *, frames: int = 60, size=(640, 360), fps
                     scene[y:y + ph, x:x + pw] = patch
         img = cv2.warpPerspective(scene, geo.invert(truth[k]), (w, h), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REFLECT)
-        ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+        _, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
         out.append(cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy())
     return out, truth, smooth
 

@@ -13,8 +13,8 @@ frames warped and written (:mod:`.video`).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -23,7 +23,7 @@ from . import crop as cr
 from . import smooth as sm
 from .path import CameraPath, camera_path, video_fps
 
-__all__ = ["CameraPath", "Plan", "camera_path", "video_fps", "plan", "describe_path", "stabilize", "L1_BOUND"]
+__all__ = ["L1_BOUND", "CameraPath", "Plan", "camera_path", "describe_path", "plan", "stabilize", "video_fps"]
 
 #: With ``--method l1`` and ``--crop auto`` or ``none``: each corner may move at most this share of
 #: the frame's side (the paper's crop window of 80 %).

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import geometry as geo
 
-__all__ = ["Crop", "half_planes", "largest_valid", "centred", "invalid_frames"]
+__all__ = ["Crop", "centred", "half_planes", "invalid_frames", "largest_valid"]
 
 
 class Crop(tuple):

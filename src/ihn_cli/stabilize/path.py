@@ -10,8 +10,8 @@ source, frame ``k - 1`` as the target, so ``prev_H_k`` maps frame ``k``'s pixels
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -19,7 +19,7 @@ import numpy as np
 from .. import geometry as geo
 from ..errors import IHNError, InputError
 
-__all__ = ["CHUNK", "CameraPath", "video_fps", "camera_path"]
+__all__ = ["CHUNK", "CameraPath", "camera_path", "video_fps"]
 
 #: Links aligned per ``align_batch`` call.
 CHUNK = 8

@@ -22,7 +22,7 @@ import numpy as np
 from .. import geometry as geo
 from ..errors import ModelError
 
-__all__ = ["METHODS", "L1_WEIGHTS", "corner_path", "gaussian", "l1_optimal", "path_from_corners", "corrections"]
+__all__ = ["L1_WEIGHTS", "METHODS", "corner_path", "corrections", "gaussian", "l1_optimal", "path_from_corners"]
 
 METHODS = ("gaussian", "l1")
 L1_WEIGHTS = (10.0, 1.0, 100.0)
@@ -64,8 +64,8 @@ def gaussian(x: np.ndarray, sigma: float) -> np.ndarray:
 
 def _linprog():
     try:
-        from scipy.optimize import linprog
         from scipy import sparse
+        from scipy.optimize import linprog
     except ImportError:
         raise ModelError("--method l1 needs scipy", hint="pip install 'ihn-cli[stabilize]'") from None
     return linprog, sparse

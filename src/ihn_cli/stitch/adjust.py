@@ -22,8 +22,16 @@ import numpy as np
 
 from .. import geometry as geo
 
-__all__ = ["Edge", "GRID", "MAX_DISAGREEMENT_PX", "grid_points", "spanning_chain", "solve",
-           "disagreement", "adjust"]
+__all__ = [
+    "GRID",
+    "MAX_DISAGREEMENT_PX",
+    "Edge",
+    "adjust",
+    "disagreement",
+    "grid_points",
+    "solve",
+    "spanning_chain",
+]
 
 #: Points per side of the grid laid over image i to find the overlap's correspondences.
 GRID = 12
@@ -58,14 +66,14 @@ def grid_points(j_H_i, wh_i, wh_j, n: int = GRID) -> tuple[np.ndarray, np.ndarra
     return p[inside], q[inside]
 
 
-def spanning_chain(nodes: list[int], edges: list[Edge], ref: int) -> dict[int, np.ndarray]:
+def spanning_chain(edges: list[Edge], ref: int) -> dict[int, np.ndarray]:
     """``ref_H_k`` for every node reached from ``ref`` along the maximum-weight spanning tree
     (Prim): each image placed through its most confident pair."""
     placed = {ref: np.eye(3)}
     while True:
         best = None
         for e in edges:
-            for a, b, b_H_a in ((e.i, e.j, e.j_H_i), (e.j, e.i, None)):
+            for a, b in ((e.i, e.j), (e.j, e.i)):
                 # an edge from a placed image b to an unplaced a: ref_H_a = ref_H_b @ b_H_a
                 if b in placed and a not in placed and (best is None or e.weight > best[0]):
                     b_H_a = e.j_H_i if b == e.j else geo.invert(e.j_H_i)
@@ -170,11 +178,11 @@ def adjust(edges: list[Edge], ref: int, max_px: float = MAX_DISAGREEMENT_PX):
         the edges kept with their disagreement ``[(Edge, px)]``; the edges dropped ``[(Edge, px)]``
         (px: the pair against the adjustment made without it).
     """
-    nodes = set(spanning_chain([], edges, ref))
+    nodes = set(spanning_chain(edges, ref))
     kept = [e for e in edges if e.i in nodes and e.j in nodes]
     dropped = []
     while True:
-        Hs = solve(spanning_chain([], kept, ref), kept, ref)
+        Hs = solve(spanning_chain(kept, ref), kept, ref)
         errs = [disagreement(Hs, e) for e in kept]
         if not errs or max(errs) <= max_px:
             return Hs, list(zip(kept, errs)), dropped
@@ -183,7 +191,7 @@ def adjust(edges: list[Edge], ref: int, max_px: float = MAX_DISAGREEMENT_PX):
             rest = kept[:k] + kept[k + 1:]
             if not _connected(nodes, rest):
                 continue
-            H_rest = solve(spanning_chain([], rest, ref), rest, ref)
+            H_rest = solve(spanning_chain(rest, ref), rest, ref)
             worst = max((disagreement(H_rest, o) for o in rest), default=0.0)
             key = (worst > max_px, e.weight if worst <= max_px else worst)
             if best is None or key < best[0]:

@@ -13,7 +13,7 @@ integer coordinates), the mosaic ``(W, H)`` starting at pixel (0, 0).
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -21,7 +21,7 @@ import numpy as np
 from .. import geometry as geo
 from ..errors import InputError
 
-__all__ = ["BLENDS", "SEAM_PIXELS", "MAX_MOSAIC_PIXELS", "mosaic_frame", "composite"]
+__all__ = ["BLENDS", "MAX_MOSAIC_PIXELS", "SEAM_PIXELS", "composite", "mosaic_frame"]
 
 BLENDS = ("multiband", "feather", "none")
 #: Pixels per image at the scale where exposure and seams are estimated (cv2.Stitcher's 0.1 MP).

@@ -14,8 +14,8 @@ Images are paths (read when needed, never all at full size at once) or arrays.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from . import adjust as adj
 from . import composite as comp
 from . import overlap as ov
 
-__all__ = ["WORK_SIDE", "MIN_CONFIDENCE", "ImageRecord", "Mosaic", "plan", "render"]
+__all__ = ["MIN_CONFIDENCE", "WORK_SIDE", "ImageRecord", "Mosaic", "plan", "render"]
 
 #: The long side of the copies the pairs are aligned on, px (the images' own size when smaller).
 WORK_SIDE = 2048

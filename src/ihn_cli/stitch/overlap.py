@@ -18,8 +18,18 @@ import numpy as np
 from .. import features as F
 from .. import geometry as geo
 
-__all__ = ["GRAPH_SIDE", "MIN_INLIERS", "MIN_INLIER_RATIO", "MIN_OVERLAP", "MAX_NEIGHBOURS", "Candidate", "Features",
-           "describe", "find_overlaps", "overlap_share"]
+__all__ = [
+    "GRAPH_SIDE",
+    "MAX_NEIGHBOURS",
+    "MIN_INLIERS",
+    "MIN_INLIER_RATIO",
+    "MIN_OVERLAP",
+    "Candidate",
+    "Features",
+    "describe",
+    "find_overlaps",
+    "overlap_share",
+]
 
 #: The long side of the copies the overlap search works on, px.
 GRAPH_SIDE = 800
