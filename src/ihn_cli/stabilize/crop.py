@@ -48,10 +48,15 @@ def half_planes(B: np.ndarray, wh) -> tuple[np.ndarray, np.ndarray]:
     return n.reshape(-1, 2), d.reshape(-1)
 
 
-def _t(n, d, c, half):
-    # the largest scale t for each centre c (G, 2)
+def _t(n, d, c, half, chunk: int = 2048):
+    """The largest scale t for each centre ``c (G, 2)``: the half-planes taken ``chunk`` at a time,
+    so that memory stays flat however long the video (4 half-planes per frame)."""
     reach = np.abs(n[:, 0]) * half[0] + np.abs(n[:, 1]) * half[1]  # (P,)
-    return np.min((d[None] - c @ n.T) / reach[None], axis=1)
+    t = np.full(len(c), np.inf)
+    for s in range(0, len(n), chunk):
+        sl = slice(s, s + chunk)
+        t = np.minimum(t, np.min((d[None, sl] - c @ n[sl].T) / reach[None, sl], axis=1))
+    return t
 
 
 def _rect(left, top, right, bottom, wh) -> Crop:
