@@ -13,7 +13,6 @@ import textwrap
 import cv2
 import numpy as np
 import pytest
-from ihn_cli import geometry as geo
 from cli_support import ihn, make_pair, make_weights, textured
 
 LONG = "/tmp/" + "0" * 300 + ".png"  # one name of 300 characters: ENAMETOOLONG
@@ -54,7 +53,8 @@ def test_batch_file_bad_bytes_each_line_its_own_error(pair, weights):
         f.write(b"\n".join(lines) + b"\n")
     r = _batch(weights, "pairs.tsv")
     assert r.exit_code == 1
-    assert r.stderr == 'Error: 6 of 8 pairs failed (see their "error" fields)\n'
+    assert r.stderr.endswith('Error: 6 of 8 pairs failed (see their "error" fields)\n')
+    assert r.stderr.count("\n") <= 2  # and at most the line on the answers' status before it
     assert len(r.stdout) < 20_000
     recs = [json.loads(line) for line in r.stdout.splitlines()]
     assert [rec["line"] for rec in recs] == list(range(1, 9))
@@ -119,7 +119,7 @@ def test_usage_errors_are_one_line():
 def test_ctrl_c_in_batch_exits_130_with_valid_ndjson(pair, weights, monkeypatch):
     from ihn_cli.cli import _batch
 
-    real = _batch._run_chunk
+    real = _batch.chunk_records
     calls = []
 
     def interrupted_second_time(*args, **kw):
@@ -128,7 +128,7 @@ def test_ctrl_c_in_batch_exits_130_with_valid_ndjson(pair, weights, monkeypatch)
             raise KeyboardInterrupt
         return real(*args, **kw)
 
-    monkeypatch.setattr(_batch, "_run_chunk", interrupted_second_time)
+    monkeypatch.setattr(_batch, "chunk_records", interrupted_second_time)
     r = _batch_cli(weights, "a.png\tb.png\nb.png\ta.png\na.png\tb.png\n")
     assert r.exit_code == 130
     assert r.stderr == "Error: interrupted\n"
@@ -140,13 +140,13 @@ def test_a_chunk_is_bounded_by_its_pixels_as_well_as_its_pairs(pair, weights, mo
     from ihn_cli.cli import _batch
 
     sizes = []
-    real = _batch._run_chunk
+    real = _batch.chunk_records
 
     def count(aligner, chunk, *args):
         sizes.append(len(chunk))
         return real(aligner, chunk, *args)
 
-    monkeypatch.setattr(_batch, "_run_chunk", count)
+    monkeypatch.setattr(_batch, "chunk_records", count)
     monkeypatch.setattr(_batch, "CHUNK_BYTES", 2 * 64 * 48 * 3 * 2)  # two pairs of 64x48 RGB
     text = "a.png\tb.png\n" * 5
     r = ihn(["align", "--weights", weights, "--iters", 2, "--refine", "none", "--passes", 1, "--batch", "-",
@@ -257,18 +257,17 @@ def test_large_image_is_aligned_at_working_resolution(pair, weights, monkeypatch
 
     def spy(self, src, tgt, **kw):
         res = real(self, src, tgt, **kw)
-        seen.append((src.shape, tgt.shape, res.tgt_H_src.copy()))
+        seen.append((src.work.shape, tgt.work.shape, res.tgt_H_src.copy()))
         return res
 
     monkeypatch.setattr(Aligner, "align", spy)
     r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "--max-side", 1024])
     assert r.exit_code == 0, r.stderr
-    (src_shape, tgt_shape, H_work), = seen
+    (src_shape, tgt_shape, H), = seen
     assert (src_shape, tgt_shape) == ((MAX_SIDE * 3 // 4, MAX_SIDE, 3), (300, 400, 3))
     rec = json.loads(r.stdout)
     assert rec["source_size"] == [1600, 1200] and rec["target_size"] == [400, 300]
-    expected = geo.normalize(geo.resize_H(H_work, (MAX_SIDE, MAX_SIDE * 3 // 4), (1600, 1200), (400, 300), (400, 300)))
-    np.testing.assert_allclose(rec["homography"], expected, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(rec["homography"], H, rtol=1e-12, atol=1e-12)  # the library answers in full pixels
     # Written at full size: -o is at the target's size, warped from the full source.
     r = ihn(["align", "big.jpg", "small.png", "--weights", weights, "--iters", 2, "--passes", 1, "-o", "w.png"])
     assert r.exit_code == 0 and cv2.imread("w.png").shape == (300, 400, 3)

@@ -19,7 +19,10 @@ __all__ = [
     "model_options",
     "iters_option",
     "scales_option",
+    "DEVICE",
     "device_option",
+    "threads_option",
+    "format_option",
     "precision_option",
     "engine_option",
     "aligner_options",
@@ -83,14 +86,74 @@ def scales_option(f):
     )(f)
 
 
+class DeviceType(click.ParamType):
+    """``--device``: ``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N``."""
+
+    name = "device"
+
+    def get_metavar(self, param, ctx=None):
+        return "auto|cpu|cuda[:N]"
+
+    def convert(self, value, param, ctx):
+        text = str(value).strip().lower()
+        kind, sep, index = text.partition(":")
+        if text in ("auto", "cpu", "cuda") or (kind == "cuda" and sep and index.isdigit()):
+            return text
+        self.fail(f"'{value}' is not auto, cpu, cuda or cuda:N", param, ctx)
+
+
+#: The one type of every command's ``--device``.
+DEVICE = DeviceType()
+
+
 def device_option(f):
+    """``--device``, default ``auto`` (``ihn train`` has its own default, the same type)."""
     return click.option(
         "--device",
-        type=click.Choice(["auto", "cpu", "cuda"]),
+        type=DEVICE,
         default="auto",
         show_default=True,
-        help="Where to run the network; auto = cuda when available.",
+        help="Where to run the network: auto = cuda when available, else cpu; cuda:N = the N-th GPU.",
     )(f)
+
+
+def threads_option(what: str):
+    """``--threads T`` (0 or unset: the libraries' own defaults); passes ``threads`` (int, or None)."""
+    return click.option(
+        "--threads",
+        type=click.IntRange(0, 1024),
+        default=None,
+        metavar="T",
+        callback=lambda ctx, param, value: value or None,
+        help=what + " [default: the libraries' own]",
+    )
+
+
+def format_option(default: str, text_help: str, json_help: str):
+    """``--format text|json`` (``text_help``, ``json_help``: what each writes) and its former
+    spelling, a hidden ``--json`` flag that means ``--format json`` (a flag cannot be a former
+    name of a choice, so it is an option of its own). Passes ``fmt``."""
+
+    def deco(f):
+        f = click.option("--json", "json_flag", is_flag=True, hidden=True)(f)
+        f = click.option(
+            "--format",
+            "fmt",
+            type=click.Choice(["text", "json"]),
+            default=default,
+            show_default=True,
+            help=f"text: {text_help}; json: {json_help}",
+        )(f)
+
+        @functools.wraps(f)
+        def wrapper(*args, **kwargs):
+            if kwargs.pop("json_flag", False):
+                kwargs["fmt"] = "json"
+            return f(*args, **kwargs)
+
+        return wrapper
+
+    return deco
 
 
 def precision_option(f):
@@ -100,7 +163,8 @@ def precision_option(f):
         default="auto",
         show_default=True,
         help="Numeric precision of the network: auto = bf16 where the device computes it natively "
-        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32.",
+        "(GPUs from Ampere on, CPUs with AMX-BF16 or AVX512-BF16), else fp32; bf16 where the device has "
+        "no native bf16 runs fp32 (with a warning) on the fastest engine.",
     )(f)
 
 
@@ -110,11 +174,11 @@ def engine_option(f):
         type=click.Choice(["auto", "onnx", "openvino", "torch"]),
         default="auto",
         show_default=True,
-        help="What runs the network: onnx = the model's exported graph in onnxruntime (fp32, CPU, starts "
-        "without torch); openvino = the same graph in OpenVINO (bf16 on a CPU with native bf16, else fp32; "
-        "the openvino extra); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters); auto = onnx where "
-        "it can do what is asked, openvino (if installed) or torch for many pairs on a CPU with native "
-        "bf16, else torch.",
+        help="What runs the network: onnx = the model's exported graph in onnxruntime (fp32, CPU, without "
+        "torch); openvino = the same graph in OpenVINO (bf16 on a CPU with native bf16, else fp32; the "
+        "openvino extra); torch = PyTorch (bf16 or fp32, CPU or CUDA, any --iters; the torch extra); "
+        "auto = onnx where it can do what is asked, openvino (if installed) or torch for bf16 on a CPU "
+        "with native bf16, else torch.",
     )(f)
 
 
@@ -174,19 +238,20 @@ def estimate_options(f):
 
 
 def load_aligner(model: str | None, weights: str | None, device: str, precision: str, iters: int | None,
-                 engine: str = "auto", many: bool = False):
+                 engine: str = "auto", many: bool = False, threads: int | None = None):
     """An :class:`ihn_cli.api.Aligner` for ``--weights FILE`` (a weights file or an exported .onnx
     graph) or ``--model NAME`` (default model otherwise), on ``engine`` (``many``: for a batch, a
-    sequence or a benchmark, see :func:`ihn_cli.engine.choose`).
+    sequence or a benchmark; ``threads``: the engine's CPU threads; see :func:`ihn_cli.engine.open_engine`).
 
-    Raises ModelError (unknown or untrained name, an engine that cannot run) or WeightsError (a bad file).
+    Raises ModelError (unknown or untrained name, an engine that cannot run or is not installed) or
+    WeightsError (a bad file).
     """
     from ..api import Aligner
 
+    settings = dict(device=device, precision=precision, iters=iters, engine=engine, many=many, threads=threads)
     if weights is not None:
-        return Aligner.from_file(weights, device=device, precision=precision, iters=iters, engine=engine)
-    return Aligner.from_pretrained(model or DEFAULT_MODEL, device=device, precision=precision, iters=iters,
-                                   engine=engine, many=many)
+        return Aligner.from_file(weights, **settings)
+    return Aligner.from_pretrained(model or DEFAULT_MODEL, **settings)
 
 
 def check_image_output(path: str | None, inputs=()) -> None:
