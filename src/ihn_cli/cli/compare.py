@@ -80,7 +80,7 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
     if protocol in ("mosaic", "shake"):  # many images per case: cli/compare_many.py
         from .compare_many import compare_many
 
-        return compare_many(protocol, data, n_pairs, seed, methods, as_json)
+        return compare_many(protocol, data, n_pairs, seed, methods, fmt == "json")
     if (data is None) == (gt_list is None):
         raise click.UsageError("give DIR (synthetic pairs) or --gt LIST (real pairs), not both" if data
                                else "give DIR (synthetic pairs) or --gt LIST (real pairs)")
