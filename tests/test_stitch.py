@@ -199,7 +199,7 @@ def test_cli_bad_inputs(tmp_path):
     assert r.exit_code == 4 and r.stderr.startswith("Error: ")
     r = ihn(["stitch", str(a), str(tmp_path / "missing.png"), "-o", str(tmp_path / "m.png")])
     assert r.exit_code == 3 and "not found" in r.stderr
-    r = ihn(["stitch", str(a), str(a), "-o", str(tmp_path / "m.png"), "--reference", "5"])
+    r = ihn(["stitch", str(a), str(a), "-o", str(tmp_path / "m.png"), "--reference-image", "5"])
     assert r.exit_code == 2
     assert not (tmp_path / "m.png").exists()
 

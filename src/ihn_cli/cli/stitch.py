@@ -28,7 +28,7 @@ def status_line(enabled: bool):
 @click.argument("inputs", nargs=-1, required=True, metavar="IMAGES...|DIR")
 @click.option("-o", "--output", required=True, metavar="FILE", help="The mosaic (.png, .jpg, .tif, .webp, .bmp).")
 @model_options
-@click.option("--reference", default=None, metavar="N|PATH",
+@click.option("--reference-image", "reference", default=None, metavar="N|PATH",
               help="The image whose pixels the mosaic keeps (up to a translation): its index among the "
               "inputs or its path. Default: the best connected image.")
 @click.option("--blend", type=click.Choice(["multiband", "feather", "none"]), default="multiband", show_default=True,
@@ -61,7 +61,7 @@ def stitch(inputs, output, model, weights, reference, blend, no_exposure, work_s
 
     \b
       ihn stitch scans/ -o page.png
-      ihn stitch a.jpg b.jpg c.jpg -o mosaic.jpg --reference b.jpg
+      ihn stitch a.jpg b.jpg c.jpg -o mosaic.jpg --reference-image b.jpg
     """
     import os
 
@@ -106,9 +106,9 @@ def _reference(reference: str | None, paths: list[str]) -> int | None:
     if reference.isdigit():
         k = int(reference)
         if k >= len(paths):
-            raise click.UsageError(f"--reference {k}: there are {len(paths)} images (0..{len(paths) - 1})")
+            raise click.UsageError(f"--reference-image {k}: there are {len(paths)} images (0..{len(paths) - 1})")
         return k
     for k, p in enumerate(paths):
         if same_file(p, reference):
             return k
-    raise click.UsageError(f"--reference '{reference}' is none of the input images")
+    raise click.UsageError(f"--reference-image '{reference}' is none of the input images")
