@@ -36,7 +36,7 @@ import numpy as np
 
 from . import host as hostinfo
 from . import precision as prec
-from .errors import InputError, ModelError
+from .errors import InputError, ModelError, WeightsError
 from .host import Host
 
 __all__ = ["ENGINES", "Engine", "Opened", "OnnxEngine", "open_engine", "choose", "check_settings",
@@ -239,6 +239,9 @@ def open_engine(kind: str = "auto", *, name: str | None = None, path=None, model
     elif name is not None:
         opened = _open_named(kind, name, device=device, iters=iters, many=many, **settings)
     elif str(path).lower().endswith(".onnx"):
+        from .weightfiles import check_weights_file
+
+        check_weights_file(path)  # missing, not a regular file, too large: exit 7 like a weights file
         if kind == "torch":
             raise ModelError("an ONNX graph runs on the onnx or openvino engine", hint="use --engine auto, onnx or openvino")
         runner = "openvino" if kind == "openvino" else "onnx"
@@ -318,8 +321,8 @@ class OnnxEngine:
     ``graph_from`` says whether the InferenceSession opened the graph already optimised for this machine
     (``cached``) or optimised it now (``saved`` in the cache, or ``optimised``): see :mod:`ihn_cli.ort_cache`.
     Raises:
-        ModelError: onnxruntime is missing, the file cannot be read, or it is not an ihn-cli export.
-        WeightsError: the file's sha256 is not the expected one.
+        ModelError: onnxruntime is missing, or the file is not an ihn-cli export.
+        WeightsError: the file cannot be read or loaded, or its sha256 is not the expected one.
     """
 
     name = "onnx"
@@ -348,7 +351,7 @@ class OnnxEngine:
         try:
             digest = hashing()
         except OSError as e:
-            raise ModelError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
+            raise WeightsError(f"cannot read ONNX file '{self.path}': {e.strerror or e}") from None
         check_sha256(digest, expected_sha256, "ONNX graph", self.path)
         so = ort.SessionOptions()
         self.threads = threads
@@ -363,8 +366,11 @@ class OnnxEngine:
             self.ort, self.graph_from = open_session(ort, self.path, digest, so, ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ModelError(f"cannot load ONNX file '{self.path}': {first}") from None
+            raise WeightsError(f"cannot load ONNX file '{self.path}': {first}") from None
         self.meta = checked_metadata(self.ort.get_modelmeta().custom_metadata_map, self.path)
+        from .weightfiles import check_graph_metadata
+
+        check_graph_metadata(self.meta, [i.shape for i in self.ort.get_inputs()], self.path)
         self.config = self.meta["ihn_config"]
         self.iters, self.scales = self.meta["ihn_iters"], self.meta["ihn_scales"]
         if self.meta.get("ihn_precision") == "int8":  # its convolutions in int8 (ihn_cli.quantize)

@@ -11,6 +11,7 @@ import json
 
 import click
 
+from ..limits import MAX_ITERS
 from ..pipeline import CONFIDENCES, DEFAULT, INITS, MAX_PASSES, REFINES
 
 
@@ -68,7 +69,7 @@ def iters_option(f):
     return click.option(
         "--iters",
         "-k",
-        type=click.IntRange(1, 1000),  # the paper shows IHN stable at 100
+        type=click.IntRange(1, MAX_ITERS),  # ihn_cli.limits: the paper shows IHN stable at 100
         default=None,
         metavar="K",
         help="Iterations per scale (default: the model's, usually 6).",
@@ -252,7 +253,7 @@ def load_aligner(model: str | None, weights: str | None, device: str, precision:
     settings = dict(device=device, precision=precision, iters=iters, engine=engine, many=many, threads=threads)
     if weights is not None:
         return Aligner.from_file(weights, **settings)
-    return Aligner.from_pretrained(model or DEFAULT_MODEL, **settings)
+    return Aligner.from_pretrained(DEFAULT_MODEL if model is None else model, **settings)
 
 
 def check_image_output(path: str | None, inputs=()) -> None:
