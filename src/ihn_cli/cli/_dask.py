@@ -89,6 +89,7 @@ def run_batch_dask(batch: str, address: str, spec: dict, batch_size: int, align_
     """Run a whole batch on a Dask cluster; returns ``(pairs, failed, statuses)`` as
     :func:`ihn_cli.cli._batch.run_batch`. ``spec``: :func:`ihn_cli.cli._options.load_aligner`'s
     arguments (and ``threads``), for each worker's aligner."""
+    from ..result import error_record
     from ._batch import IDLE, MAX_LINE_BYTES, emit, open_batch, parse_line, read_lines
     from ._progress import progress
 
@@ -110,8 +111,8 @@ def run_batch_dask(batch: str, address: str, spec: dict, batch_size: int, align_
             try:
                 records = future.result()
             except Exception as e:  # a worker died or the cluster went away: the chunk's lines fail
-                records = [{"line": x["line"], "source": x["source"], "target": x["target"],
-                            "error": f"the Dask worker failed: {type(e).__name__}: {e}"} for x in chunk]
+                records = [error_record(f"the Dask worker failed: {type(e).__name__}: {e}", line=x["line"],
+                                        source=x["source"], target=x["target"]) for x in chunk]
             failed += emit(records, statuses)
             total += len(chunk)
             shown.advance(len(chunk))
