@@ -18,7 +18,8 @@ from ihn_cli.errors import InputError, ModelError
 from ihn_cli.host import Host
 
 ROOT = Path(__file__).resolve().parent.parent
-VAL = Path("/work/shared/photos/val")
+VAL = (Path(os.environ["IHN_VAL_PHOTOS"]) if os.environ.get("IHN_VAL_PHOTOS")
+       else Path(__file__).resolve().parents[2] / "shared" / "photos" / "val")  # ../shared, as CI has it
 
 
 def host(*flags, runtimes=("onnxruntime", "torch"), gpu=False):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -217,7 +218,9 @@ def test_mosaic_error_is_zero_for_the_truth_whatever_the_mosaic_frame():
     assert missing == {"complete": False, "placed": 5, "mean_px": None, "max_px": None}
 
 
-VAL_PHOTO = "/work/shared/photos/val/gcompris_explore_monuments_3048427.jpg"
+VAL_PHOTO = str((Path(os.environ["IHN_VAL_PHOTOS"]) if os.environ.get("IHN_VAL_PHOTOS")
+                 else Path(__file__).resolve().parents[2] / "shared" / "photos" / "val")
+                / "gcompris_explore_monuments_3048427.jpg")  # ../shared next to the repository, as CI has it
 
 
 @pytest.mark.skipif(not os.path.isfile(VAL_PHOTO), reason=f"no validation photo {VAL_PHOTO}")
