@@ -183,19 +183,9 @@ def resolve_int8(name: str):
     """``(path, entry)`` of a registered model's int8 graph (its registry entry's ``onnx_int8``:
     ``{"file", "sha256", "source_sha256", "auto", "recipe", ...}``), or None where there is none, or
     where it was made from other weights than the entry's (stale). ModelError for an unknown name."""
-    from .weights import list_models, weights_dir
+    from .registry import resolve_graph
 
-    models = list_models()
-    if name not in models:
-        raise ModelError(f"unknown model '{name}'", hint="known: " + ", ".join(models))
-    entry = models[name]
-    graph = entry.get("onnx_int8")
-    if not isinstance(graph, dict) or not graph.get("file") or graph.get("source_sha256") != entry.get("sha256"):
-        return None
-    path = Path(graph["file"])
-    if not path.is_absolute():
-        path = weights_dir() / path
-    return (path, dict(graph)) if path.is_file() else None
+    return resolve_graph(name, "onnx_int8")
 
 
 def choose_graph(name: str, precision: str, *, engine: str, device, iters: int | None = None,

@@ -11,7 +11,7 @@ from .atomic import write_bytes
 from .errors import ModelError, WeightsError
 
 __all__ = ["REGISTRY_NAME", "weights_dir", "registry_path", "read_registry", "list_models", "resolve", "register",
-           "resolve_onnx", "register_onnx", "plain_json"]
+           "resolve_onnx", "resolve_graph", "register_onnx", "plain_json"]
 
 REGISTRY_NAME = "registry.json"
 
@@ -153,17 +153,25 @@ def resolve_onnx(name: str):
     Raises:
         ModelError: the name is unknown.
     """
+    return resolve_graph(name, "onnx")
+
+
+def resolve_graph(name: str, key: str):
+    """``(path, graph entry)`` of the graph a registered model's entry names under ``key``
+    (``onnx``, or ``onnx_int8``: :mod:`ihn_cli.quantize`), or None where there is none, its file is
+    missing, or it was made from other weights than the entry's (stale). ModelError for an
+    unknown name."""
     models = list_models()
     if name not in models:
         raise ModelError(f"unknown model '{name}'", hint="known: " + ", ".join(models))
     entry = models[name]
-    onnx = entry.get("onnx")
-    if not isinstance(onnx, dict) or not onnx.get("file") or onnx.get("source_sha256") != entry.get("sha256"):
+    graph = entry.get(key)
+    if not isinstance(graph, dict) or not graph.get("file") or graph.get("source_sha256") != entry.get("sha256"):
         return None
-    path = Path(onnx["file"])
+    path = Path(graph["file"])
     if not path.is_absolute():
         path = weights_dir() / path
-    return (path, dict(onnx)) if path.is_file() else None
+    return (path, dict(graph)) if path.is_file() else None
 
 
 def register_onnx(name: str, *, file: str, sha256: str, source_sha256: str, iters: int) -> dict:
