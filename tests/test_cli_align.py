@@ -294,6 +294,7 @@ def test_passes_option(pair, weights):
     assert r.exit_code == 2 and "--passes" in r.stderr
 
 
+@pytest.mark.slow
 def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, weights):
     # 2300 px wide: the CLI and the library align copies with a long side of --max-side (default
     # 2048) and answer in the full images' pixels; --batch alike.
@@ -320,6 +321,7 @@ def test_large_images_are_aligned_on_copies_of_max_side(tmp_path, monkeypatch, w
     assert _align(["a.png", "b.png", "--max-side", "100"], weights).exit_code == 2
 
 
+@pytest.mark.slow
 def test_a_large_photo_gets_the_same_answer_from_the_library_and_every_output(tmp_path, monkeypatch, weights):
     """A real photo larger than --max-side: `ihn align`, with -o, with --overlay, in a batch with an
     OUTPUT column, and `Aligner.align` on the same files give one record (in the full images'

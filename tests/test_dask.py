@@ -42,6 +42,7 @@ def test_dask_needs_a_batch(tmp_path):
     assert r.exit_code == 2 and "--dask needs --batch FILE" in r.stderr
 
 
+@pytest.mark.slow
 def test_an_unreachable_scheduler_is_one_line(tmp_path):
     a, b = make_pair(tmp_path)
     w = str(tmp_path / "tiny.pt")

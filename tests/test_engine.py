@@ -180,6 +180,7 @@ def test_numpys_blas_is_left_as_set_or_as_loaded(monkeypatch):
     assert os.environ["OPENBLAS_NUM_THREADS"] == "2"  # the user's own setting stands
 
 
+@pytest.mark.slow
 def test_the_records_say_the_engine(tmp_path):
     a, b = make_pair(tmp_path)
     make_weights(tmp_path / "w.pt")
@@ -234,6 +235,7 @@ def test_each_shipped_graph_equals_its_weights(name):
             assert np.abs(a.mask - b.mask).max() < 0.01
 
 
+@pytest.mark.slow
 def test_the_graph_optimised_for_this_machine_is_kept_and_gives_the_same_answers(tmp_path, monkeypatch):
     path, onnx_entry = _shipped("ihn-1s")
     rng = np.random.default_rng(3)

@@ -221,6 +221,7 @@ def tiny_weights(tmp_path_factory):
     return str(path)
 
 
+@pytest.mark.slow
 def test_compare_fullres_protocol(photos, tiny_weights):
     import json
 

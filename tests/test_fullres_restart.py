@@ -14,6 +14,7 @@ from test_fullres import H, H_TRUE, W
 from test_refine import moved, pair_with, texture
 
 
+@pytest.mark.slow
 def test_a_start_far_beyond_the_search_is_recovered_from_the_feature_starts():
     src, tgt = pair_with(H_TRUE, H, W, seed=2)
     start = moved(H_TRUE, 25.0, W, H)  # 10 px of the 128 frame: beyond the first run's search
@@ -25,6 +26,7 @@ def test_a_start_far_beyond_the_search_is_recovered_from_the_feature_starts():
     assert geo.corner_error(res.tgt_H_src, H_TRUE, H, W) < 0.1
 
 
+@pytest.mark.slow
 def test_a_network_start_is_tried_after_a_feature_start():
     src, tgt = pair_with(H_TRUE, H, W, seed=2)
     calls = []
@@ -114,6 +116,7 @@ def _refuse_every_refinement(monkeypatch):
     monkeypatch.setattr(restart, "refine_fullres", refused)
 
 
+@pytest.mark.slow
 def test_the_best_candidate_wins_when_the_refinement_of_every_start_is_refused(monkeypatch):
     src, tgt = pair_with(H_TRUE, H, W, seed=2)
     far = moved(H_TRUE, 25.0, W, H)  # the given start: 10 px of the 128 frame off

@@ -463,6 +463,7 @@ TAMPER = ["random bytes", "mutated", "other graph", "record removed", "record of
 
 @settings(max_examples=min(EXAMPLES, 6), deadline=None, derandomize="IHN_FUZZ_EXAMPLES" not in os.environ,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@pytest.mark.slow
 @given(st.sampled_from(TAMPER), st.binary(min_size=1, max_size=64), st.integers(0, 10_000))
 def test_a_tampered_cache_is_never_used(pristine_cache, tmp_path_factory, monkeypatch, how, junk, at):
     import shutil

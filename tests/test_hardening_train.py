@@ -128,11 +128,13 @@ run()
     return subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_a_distributed_run_alone_stops_after_the_rendezvous_timeout(folder, tmp_path):
     r = _alone(folder, tmp_path, "import ihn_cli.limits as L\nL.RENDEZVOUS_TIMEOUT_S = 1\n")
     assert r.returncode == 1 and "did not meet within 1 s" in r.stderr, r.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_sigterm_during_the_rendezvous_is_honoured(folder, tmp_path):
     # SIGTERM one second into the (real) rendezvous, which blocks in C++ code.
     prelude = """

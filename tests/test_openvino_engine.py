@@ -216,6 +216,7 @@ def test_run_feeds_the_network_in_those_chunks(name, threads, chunks, monkeypatc
     assert seen == chunks and H.shape == (5, 3, 3)
 
 
+@pytest.mark.slow
 def test_the_records_say_openvino(tmp_path):
     _openvino_graph()
     a, b = make_pair(tmp_path)
@@ -272,6 +273,7 @@ def test_each_shipped_graph_on_openvino_equals_its_weights(name):
                 assert np.abs(a.mask - b.mask).max() < mask_tol, prec
 
 
+@pytest.mark.slow
 def test_compiled_graphs_are_cached_and_an_unwritable_cache_costs_only_the_compilation(tmp_path, monkeypatch):
     from ihn_cli.openvino_engine import OpenVinoEngine
 

@@ -115,6 +115,7 @@ def test_a_pair_without_another_path_is_kept():
     assert dropped == [] and set(Hs) == {0, 1, 2} and max(px for _, px in kept) < 1e-6
 
 
+@pytest.mark.slow
 def test_plan_places_shuffled_tiles_and_reports_a_contradicted_pair():
     rng = np.random.default_rng(4)
     ts = make_tile_set(scene(), rng, grid=(2, 2), overlap=0.45, degrade=False)
@@ -133,6 +134,7 @@ def test_plan_places_shuffled_tiles_and_reports_a_contradicted_pair():
     assert all(np.array(r["mosaic_H_image"]).shape == (3, 3) for r in d["images"])
 
 
+@pytest.mark.slow
 def test_an_unrelated_image_is_dropped_and_said_so():
     rng = np.random.default_rng(5)
     ts = make_tile_set(scene(), rng, grid=(1, 3), overlap=0.4, degrade=False)
