@@ -52,7 +52,8 @@ def test_no_option_name_has_two_meanings():
     assert set(meanings["--pairs"]) == {"bench", "compare"}
     assert set(meanings["--init"]) == {"align"} and set(meanings["--init-weights"]) == {"train"}
     assert set(meanings["--device"]) == {"align", "bench", "compare", "train"}
-    assert set(meanings["--size"]) == {"warp"} and set(meanings["--fullres"]) == {"bench"}
+    assert set(meanings["--size"]) == {"warp", "bench"} and set(meanings["--fullres"]) == {"bench"}
+    assert set(meanings["--protocol"]) == {"bench", "compare"}
 
 
 def test_a_short_flag_is_always_the_same_long_option():
@@ -91,13 +92,11 @@ def test_rarely_used_options_are_in_help_sections(command, section, options):
 
 
 def test_former_names_work_but_are_not_shown(tmp_path):
-    for command, former in (("bench", "--size"), ("bench", "--json"), ("compare", "--json"), ("models", "--json"),
+    for command, former in (("bench", "--json"), ("compare", "--json"), ("models", "--json"),
                             ("train", "--pairs"), ("train", "--init")):
         assert not re.search(rf"(?<![\w-]){former}(?![\w-])", ihn([command, "--help"]).stdout), (command, former)
     assert json.loads(ihn(["models", "--json"]).stdout) == json.loads(ihn(["models", "--format", "json"]).stdout)
     # Each former name is parsed as the new one: the same error further on, named by the new name.
-    r = ihn(["bench", "--size", "200by150", "--random-init"])
-    assert r.exit_code == 2 and "'--fullres'" in r.stderr and "'200by150' is not WxH" in r.stderr
     missing = str(tmp_path / "missing")
     r = ihn(["train", "--pairs", missing, missing, "--out", str(tmp_path / "run")])
     assert r.exit_code == 3 and r.stderr == f"Error: not a directory: '{missing}'\n"

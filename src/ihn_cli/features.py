@@ -26,15 +26,20 @@ __all__ = [
     "RANSAC_CONFIDENCE",
     "ORB_FEATURES",
     "MIN_MATCHES",
+    "ASIFT",
+    "ASIFT_VIEW_FEATURES",
+    "ASIFT_MAX_SIDE",
     "to_gray8",
     "match",
     "fit_homography",
 ]
 
-#: Detectors: SIFT (OpenCV's defaults, L2 matching), ORB (Hamming matching) and ``sift-dense``:
+#: Detectors: SIFT (OpenCV's defaults, L2 matching), ORB (Hamming matching), ``sift-dense``:
 #: SIFT keeping the weaker extrema too (contrast threshold :data:`DENSE_CONTRAST`, OpenCV's default
-#: 0.04), for blurred, low-contrast or small images where the default finds too few.
-KINDS = ("sift", "orb", "sift-dense")
+#: 0.04), for blurred, low-contrast or small images where the default finds too few, and ``asift``:
+#: affine-simulated SIFT (``cv2.AffineFeature`` over SIFT, :data:`ASIFT`), for views of a plane
+#: from strongly different angles, on copies of at most :data:`ASIFT_MAX_SIDE` px.
+KINDS = ("sift", "orb", "sift-dense", "asift")
 #: Robust fits: ``cv2.findHomography``'s method.
 FITS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
 
@@ -48,6 +53,18 @@ RANSAC_CONFIDENCE = 0.995
 ORB_FEATURES = 2000  # keypoints per image (OpenCV's default: 500)
 MIN_MATCHES = 4  # a homography needs 4 correspondences
 DENSE_CONTRAST = 0.02
+#: ``cv2.AffineFeature``'s settings: the image as it is and tilted by ``tiltStep ** k`` for
+#: k = 1 .. maxTilt (1.41 and 2: a camera turned by 45 and 60 degrees), each tilt at rotations
+#: ``rotateStepBase / tilt`` degrees apart: 10 simulated views of each image. As both images are
+#: simulated, views up to a tilt of 4 apart meet. A third tilt (2.83) doubles the cost and solved
+#: no more wide-baseline pairs (``ihn compare --protocol wide``).
+ASIFT = {"maxTilt": 2, "minTilt": 0, "tiltStep": 2 ** 0.5, "rotateStepBase": 72.0}
+#: SIFT keypoints kept per simulated view (the strongest): the brute-force matching of all of
+#: them (tens of thousands an image) would cost minutes a pair.
+ASIFT_VIEW_FEATURES = 1000
+#: ASIFT's cost grows with the image's area times the simulated views: it runs on copies of at
+#: most this long side, its points given back in the images' own pixels.
+ASIFT_MAX_SIDE = 1000
 
 
 def to_gray8(img) -> np.ndarray:
@@ -66,7 +83,24 @@ def _detector(kind: str):
         return cv2.ORB_create(nfeatures=ORB_FEATURES), cv2.NORM_HAMMING
     if kind == "sift-dense":
         return cv2.SIFT_create(contrastThreshold=DENSE_CONTRAST), cv2.NORM_L2
-    raise ValueError(f"unknown feature kind {kind!r} (sift or orb)")
+    if kind == "asift":
+        return cv2.AffineFeature.create(cv2.SIFT_create(nfeatures=ASIFT_VIEW_FEATURES), **ASIFT), cv2.NORM_L2
+    raise ValueError(f"unknown feature kind {kind!r} (one of {', '.join(KINDS)})")
+
+
+def _detect(detector, gray, max_side):
+    """Keypoint positions ``(K, 2)`` float32 in ``gray``'s pixels and descriptors, detected on a copy
+    of at most ``max_side`` px (area average; None: as it is)."""
+    h, w = gray.shape[:2]
+    scale = 1.0 if max_side is None else min(1.0, max_side / max(h, w))
+    small = gray if scale == 1.0 else cv2.resize(gray, (max(1, round(w * scale)), max(1, round(h * scale))),
+                                                 interpolation=cv2.INTER_AREA)
+    kp, des = detector.detectAndCompute(small, None)
+    pts = np.float32([k.pt for k in kp]).reshape(-1, 2)
+    if small is not gray:  # pixel centres: x = (x' + 0.5) * w / w' - 0.5
+        sx, sy = w / small.shape[1], h / small.shape[0]
+        pts = (pts + 0.5) * np.float32([sx, sy]) - 0.5
+    return pts, des
 
 
 def match(src_gray, tgt_gray, kind: str = "sift", ratio: float = RATIO):
@@ -78,16 +112,17 @@ def match(src_gray, tgt_gray, kind: str = "sift", ratio: float = RATIO):
         than :data:`MIN_MATCHES` pass the ratio test.
     """
     detector, norm = _detector(kind)
-    kp_s, des_s = detector.detectAndCompute(src_gray, None)
-    kp_t, des_t = detector.detectAndCompute(tgt_gray, None)
+    max_side = ASIFT_MAX_SIDE if kind == "asift" else None
+    kp_s, des_s = _detect(detector, src_gray, max_side)
+    kp_t, des_t = _detect(detector, tgt_gray, max_side)
     if des_s is None or des_t is None or len(kp_s) < MIN_MATCHES or len(kp_t) < 2:
         return None
     knn = cv2.BFMatcher(norm).knnMatch(des_s, des_t, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
     if len(good) < MIN_MATCHES:
         return None
-    src_pts = np.float32([kp_s[m.queryIdx].pt for m in good])
-    tgt_pts = np.float32([kp_t[m.trainIdx].pt for m in good])
+    src_pts = kp_s[[m.queryIdx for m in good]]
+    tgt_pts = kp_t[[m.trainIdx for m in good]]
     return src_pts, tgt_pts
 
 

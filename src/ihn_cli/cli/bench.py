@@ -1,25 +1,30 @@
-"""``ihn bench``: how fast IHN runs here, next to SIFT+RANSAC on the same pairs."""
+"""``ihn bench``: how fast IHN runs here, next to SIFT+RANSAC (the network, the refinement) or
+SIFT+MAGSAC++ (the whole default pipeline) on the same pairs."""
 
 from __future__ import annotations
 
 import click
 
-from ._command import Command, Option
+from ._command import Command
 from ._options import (device_option, echo_json, engine_option, format_option, iters_option, model_options,
                        precision_option, threads_option)
+from .compare import PROTOCOLS
 
-__all__ = ["bench"]
+__all__ = ["DEFAULT_SIZE_PAIRS", "bench"]
+
+#: --pairs' default with --size (each pair runs the whole pipeline).
+DEFAULT_SIZE_PAIRS = 10
 
 
 @click.command(cls=Command, sections={
-    "Advanced": ("iters", "warmup", "batch_size", "images", "seed", "device", "precision", "threads"),
+    "Advanced": ("iters", "warmup", "batch_size", "images", "seed", "device", "precision", "threads", "protocol"),
 })
 @model_options
 @click.option("--random-init", is_flag=True,
               help="Time an untrained network of the --model preset (speed does not depend on the weights).")
 @iters_option
 @click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=50, show_default=True, metavar="N",
-              help="Timed pairs, one at a time.")
+              help="Timed pairs, one at a time [default with --size: 10].")
 @click.option("--warmup", type=click.IntRange(0, 10_000), default=5, show_default=True, metavar="W",
               help="Untimed pairs first.")
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=1, show_default=True, metavar="B",
@@ -32,14 +37,19 @@ __all__ = ["bench"]
 @engine_option
 @threads_option("CPU threads for the engine (torch, onnxruntime or OpenVINO) and OpenCV.")
 @click.option("--no-baseline", is_flag=True, help="Skip SIFT+RANSAC.")
-@click.option("--fullres", "--size", "size", cls=Option, former=("--size",), default=None, metavar="WxH",
-              callback=lambda ctx, p, v: _parse_size(v),
-              help="Instead: time the full-resolution refinement (--refine fullres) on pairs of WxH px, "
+@click.option("--size", "size", default=None, metavar="WxH", callback=lambda ctx, p, v: _parse_size(v),
+              help="Instead: time the whole default pipeline (what `ihn align` runs) on pairs of WxH px, "
+              "next to SIFT+MAGSAC++ on the same pairs.")
+@click.option("--fullres", "fullres", default=None, metavar="WxH", callback=lambda ctx, p, v: _parse_size(v),
+              help="Instead: time the full-resolution refinement alone (--refine fullres) on pairs of WxH px, "
               "next to SIFT+RANSAC on the same pairs.")
+@click.option("--protocol", type=click.Choice(PROTOCOLS), default=None,
+              help="With --size: the pairs, fullres (the default: as most pairs look) or wide (two far-apart "
+              "viewpoints), as `ihn compare --protocol`.")
 @format_option("text", text_help="the tables on stderr",
                json_help="the tables on stderr and the figures as one JSON object on stdout")
 def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, images, seed, device, precision, engine,
-          threads, no_baseline, size, fmt):
+          threads, no_baseline, size, fullres, protocol, fmt):
     """Measure IHN's speed on synthetic 128x128 pairs, and SIFT+RANSAC's on the same pairs.
 
     After --warmup untimed pairs, each of --pairs pairs goes through the aligner one at a time
@@ -49,13 +59,20 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
     CPU, the CUDA allocator's peak on a GPU. The tables go to stderr; --format json prints the
     figures on stdout too.
 
-    With --fullres WxH, the full-resolution refinement instead: pairs of WxH px (the fullres
-    protocol of `ihn compare`, from the same images), the refinement timed on its own from the
-    network's answer, SIFT+RANSAC on the same pairs, interleaved; seconds per megapixel.
+    With --size WxH, the whole default pipeline instead (what `ihn align` runs: network passes,
+    the full-resolution refinement, the confidence), from the two arrays to the answer, on pairs
+    of WxH px (the fullres protocol of `ihn compare`, or --protocol wide, from the photos of
+    --images at their own size), SIFT+MAGSAC++ on the same pairs, interleaved: median and p90
+    seconds and their ratios.
+
+    With --fullres WxH, the full-resolution refinement alone: pairs of WxH px (the fullres
+    protocol, from the same images), the refinement timed on its own from the network's answer,
+    SIFT+RANSAC on the same pairs, interleaved; seconds per megapixel.
 
     \b
       ihn bench --random-init                     before trained weights exist
       ihn bench --model ihn-2s --device cuda --batch-size 32 --format json
+      ihn bench --size 1024x1024 --images my_photos/ --threads 2
       ihn bench --fullres 1280x800 --pairs 10
     """
     import cv2
@@ -66,12 +83,22 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         raise click.UsageError("--random-init and --weights are mutually exclusive")
     if random_init and engine in ("onnx", "openvino"):
         raise click.UsageError("--random-init runs the torch engine (an untrained network has no ONNX graph)")
+    if size is not None and fullres is not None:
+        raise click.UsageError("--size and --fullres are mutually exclusive")
+    if protocol is not None and (size is None or protocol not in ("fullres", "wide")):
+        raise click.UsageError("--protocol goes with --size: fullres or wide")
     if threads is not None:
         cv2.setNumThreads(threads)
     aligner, weights_desc = _load(model, weights, random_init, device, precision, iters, engine, threads)
-    src_images, origin = E.bench_images(images)
     if size is not None:
-        _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, warmup, seed, iters, no_baseline,
+        if click.get_current_context().get_parameter_source("n_pairs") == click.core.ParameterSource.DEFAULT:
+            n_pairs = DEFAULT_SIZE_PAIRS
+        _bench_pipeline(aligner, weights_desc, images, size, protocol or "fullres", n_pairs, warmup, seed, iters,
+                        no_baseline, fmt == "json")
+        return
+    src_images, origin = E.bench_images(images)
+    if fullres is not None:
+        _bench_fullres(aligner, weights_desc, src_images, origin, fullres, n_pairs, warmup, seed, iters, no_baseline,
                        fmt == "json")
         return
     per_image = -(-(n_pairs) // len(src_images))  # ceil
@@ -140,6 +167,61 @@ def _bench_fullres(aligner, weights_desc, src_images, origin, size, n_pairs, war
     _fullres_table(record)
     if as_json:
         echo_json(_rounded(record))
+
+
+def _bench_pipeline(aligner, weights_desc, images, size, protocol, n_pairs, warmup, seed, iters, no_baseline,
+                    as_json):
+    import cv2
+
+    from .. import evaluate as E
+    from ..evaluate.pairs import read_photos
+    from ..pipeline import DEFAULT
+
+    if images is not None:
+        photos, origin = read_photos(images), images
+    else:
+        photos, origin = E.bench_images(None)
+    if protocol == "wide":
+        src, tgt, H_gt, names, points, _ = E.wide_pairs_of_size(photos, n_pairs, seed, size)
+        pairs = E.PairSet(src, tgt, H_gt, names, {"protocol": "wide"}, points)
+    else:
+        src, tgt, H_gt, names = E.pairs_of_size(photos, n_pairs, seed, size)
+        pairs = E.PairSet(src, tgt, H_gt, names, {"protocol": "fullres"})
+    res = E.run_pipeline_bench(aligner, pairs, warmup=min(warmup, 1), iters=iters, baseline=not no_baseline)
+    record = {"model": aligner.name, "weights": weights_desc, "device": aligner.device, "engine": aligner.engine.name,
+              "precision": aligner.precision, "threads": _threads(aligner, cv2), "pairs": len(pairs),
+              "pairs_from": origin, "protocol": protocol, "seed": int(seed),
+              "pipeline": DEFAULT.describe() + f", confidence {DEFAULT.confidence}", "size_bench": res}
+    _size_table(record)
+    if as_json:
+        echo_json(_rounded(record))
+
+
+def _size_table(r: dict) -> None:
+    import numpy as np
+
+    from ._tables import console
+
+    con = console()
+    f = r["size_bench"]
+    w, h = f["size"]
+    con.print(f"[bold]ihn bench --size[/]  {r['pairs']} {r['protocol']} pairs {w}x{h} from {r['pairs_from']}; "
+              f"{r['model']} ({r['engine']}, {r['device']} {r['precision']}); threads opencv {r['threads']['opencv']}; "
+              f"default pipeline: {r['pipeline']}")
+
+    def row(label, x):
+        s, e = x["seconds"], np.asarray(x["errors_px"])
+        return [label, f"{s['median']:.2f}", f"{s['p90']:.2f}", f"{s['min']:.2f}", f"{np.median(e):.2f}",
+                f"{int(np.sum(e < 3))}/{len(e)}"]
+
+    rows = [row("default pipeline", f)]
+    if f["baseline"] is not None:
+        rows.append(row(f["baseline"]["label"], f["baseline"]))
+    _print_rows(con, "one pair at a time, interleaved",
+                ["method", "median s", "p90 s", "min s", "median px", "< 3 px"], rows)
+    if f["ratio"] is not None:
+        con.print(f"default pipeline time / SIFT+MAGSAC++ time: median {f['ratio']['median']:.3g}, "
+                  f"p90 {f['ratio']['p90']:.3g}")
 
 
 def _fullres_table(r: dict) -> None:

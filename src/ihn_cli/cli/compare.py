@@ -8,11 +8,16 @@ from ._command import Command
 from ._options import (check_image_output, device_option, echo_json, engine_option, format_option, iters_option,
                        precision_option)
 
-__all__ = ["compare"]
+__all__ = ["PROTOCOLS", "compare"]
+
+#: The sets of pairs made from photos (``--protocol``, here and in ``ihn bench``).
+PROTOCOLS = ("synthetic", "fullres", "wide", "mosaic", "shake")
 
 DEFAULT_METHODS = "ihn-1s,sift,orb,magsac"
 # With --protocol fullres: `ihn align`'s default pipeline, the same network with ECC, and the baselines.
 DEFAULT_FULLRES_METHODS = "ihn-1s+default,ihn-1s+p2+ecc,sift,magsac"
+# With --protocol wide: `ihn align`'s default pipeline and the feature baselines, ASIFT among them.
+DEFAULT_WIDE_METHODS = "ihn-1s+default,sift,magsac,asift"
 
 
 @click.command(cls=Command, sections={
@@ -21,18 +26,20 @@ DEFAULT_FULLRES_METHODS = "ihn-1s+default,ihn-1s+p2+ecc,sift,magsac"
 })
 @click.argument("data", required=False, type=click.Path(file_okay=False), metavar="[DIR]")
 @click.option("--methods", default=None,
-              help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac. "
+              help="Comma-separated: registered models (ihn-1s, ...), ihn:WEIGHTS_FILE, sift, orb, magsac, asift. "
               "A model alone is the network alone (one pass); suffixes add steps: +p2 (passes), +ecc, "
               "+fullres, +features, +auto, or +default (what `ihn align` runs), e.g. ihn-1s+p2+fullres. "
-              f"[default: {DEFAULT_METHODS}; with --protocol fullres: {DEFAULT_FULLRES_METHODS}]")
-@click.option("--protocol", type=click.Choice(["synthetic", "fullres", "mosaic", "shake"]), default="synthetic",
-              show_default=True,
+              f"[default: {DEFAULT_METHODS}; with --protocol fullres: {DEFAULT_FULLRES_METHODS}; "
+              f"with --protocol wide: {DEFAULT_WIDE_METHODS}]")
+@click.option("--protocol", type=click.Choice(PROTOCOLS), default="synthetic", show_default=True,
               help="Pairs from DIR: synthetic = the paper's 128x128 crops; fullres = pairs at the photos' own "
-              "resolution with corners moved up to 25 %, lighting, gamma, blur, noise, JPEG and pasted objects. "
+              "resolution with corners moved up to 25 %, lighting, gamma, blur, noise, JPEG and pasted objects; "
+              "wide = two viewpoints of the photo: rotation up to 180 degrees, zoom 1/3 to 3, tilt up to 60 "
+              "degrees, shift 25-60 %, the same lighting, blur, noise and JPEG. "
               "Or many images: mosaic = tile sets for `ihn stitch` and OpenCV's Stitcher; shake = shaky "
               "sequences for `ihn stabilize` and a vidstab-style baseline (--pairs: sets or sequences).")
 @click.option("--pairs", "n_pairs", type=click.IntRange(1, 100_000), default=48, show_default=True, metavar="N",
-              help="With --protocol fullres: how many pairs (cycling through the photos).")
+              help="With --protocol fullres or wide: how many pairs (cycling through the photos).")
 @click.option("--gt", "gt_list", metavar="LIST", default=None,
               help="Real pairs instead: each line SRC<TAB>TGT<TAB>H_FILE (paths relative to LIST's folder).")
 @click.option("--plot", metavar="FILE.png", default=None,
@@ -64,8 +71,13 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
     or, with --protocol fullres, pairs at the photos' own resolution (see `ihn_cli.evaluate.fullres_protocol`:
     the target a crop of the photo, the source a region whose corners move by up to 25 % of the
     size, with independent lighting, gamma, blur, noise and JPEG 60-90 on each side and 1-3
-    people-sized objects pasted on the source; --pairs, --upscale, --seed), or real pairs with
-    ground truth (--gt LIST), scored at the images' full resolution.
+    people-sized objects pasted on the source; --pairs, --upscale, --seed), or, with --protocol
+    wide, two far-apart viewpoints of each photo (`ihn_cli.evaluate.wide_protocol`: rotation up to
+    180 degrees, zoom 1/3 to 3, a camera tilted up to 60 degrees, the view shifted by 25-60 %, the
+    same lighting, blur, noise and JPEG; the error measured on a grid of the overlap, and each
+    method's pairs over 10 px, those a baseline has under 3 px and it not, those over 10 px that
+    some method has under 3 px), or real pairs with ground truth (--gt LIST), scored at the
+    images' full resolution.
     H_FILE is OpenCV FileStorage XML/YAML, plain text (9 numbers, e.g. Oxford's H1to2p) or
     JSON (a "homography" field), and maps SRC pixels to TGT pixels. A failed estimate counts
     as the identity and as a failure. Errors are the average corner error (ACE) in target pixels.
@@ -73,6 +85,7 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
     \b
       ihn compare my_photos/ --methods ihn-1s,ihn-2s,sift --plot cdf.png
       ihn compare my_photos/ --protocol fullres --pairs 24
+      ihn compare my_photos/ --protocol wide --pairs 24 --format json
       ihn compare --gt pairs.tsv --methods ihn-2s,sift --format json
     """
     from .. import evaluate as E
@@ -87,18 +100,23 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
     check_image_output(plot)
     # Methods first: a bad name fails before any pairs are made.
     if methods is None:
-        methods = DEFAULT_FULLRES_METHODS if protocol == "fullres" and gt_list is None else DEFAULT_METHODS
+        defaults = {"fullres": DEFAULT_FULLRES_METHODS, "wide": DEFAULT_WIDE_METHODS}
+        methods = defaults.get(protocol, DEFAULT_METHODS) if gt_list is None else DEFAULT_METHODS
     chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters, engine=engine)
     if gt_list is not None:
         pairs = E.read_gt_list(gt_list)
         subtitle = f"{_n_pairs(len(pairs), 'real')} from {gt_list}, full resolution"
     elif protocol == "fullres":
         pairs = E.fullres_pair_set(data, n_pairs, seed, upscale=upscale)
-        sizes = sorted({s.shape[1::-1] for s in pairs.src}, key=lambda wh: wh[0] * wh[1])
         scaled = f" upscaled {upscale:g}x" if upscale != 1 else ""
-        (w0, h0), (w1, h1) = sizes[0], sizes[-1]
+        (w0, h0), (w1, h1) = _size_range(pairs)
         subtitle = (f"{_n_pairs(len(pairs), 'full-resolution')} from {data}{scaled}: {w0}x{h0} to {w1}x{h1}, "
                     f"corners moved up to 25 %, seed {seed}")
+    elif protocol == "wide":
+        pairs = E.wide_pair_set(data, n_pairs, seed)
+        (w0, h0), (w1, h1) = _size_range(pairs)
+        subtitle = (f"{_n_pairs(len(pairs), 'wide-baseline')} from {data}: {w0}x{h0} to {w1}x{h1}, rotation up to "
+                    f"180 deg, zoom 1/3-3, tilt up to 60 deg, shift 25-60 %, seed {seed}; error on a grid of the overlap")
     else:
         from ..data import load_folder
 
@@ -109,9 +127,19 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
 
     with _Progress(len(pairs)) as factory:
         results = E.evaluate_methods(chosen, pairs, iters=iters, batch_size=batch_size, progress_factory=factory)
+    if protocol == "wide" and gt_list is None:
+        versus = E.head_to_head({r["method"]: r["ace"] for r in results},
+                                [r["method"] for r in results if r["kind"] == "baseline"])
+        for r in results:
+            r.update(versus[r["method"]])
     if plot is not None:
         E.write_cdf_plot(plot, results, subtitle=subtitle)
-    _table(results, subtitle)
+    _table(results, subtitle, _WIDE_FIGURES if "lost" in results[0] else _FIGURES)
+    if "lost" in results[0]:
+        from ._tables import console
+
+        console().print(f"lost: pairs a baseline has under {E.SOLVED_PX:g} px and the method not; missed: pairs "
+                        f"over {E.WRONG_PX:g} px that some method has under {E.SOLVED_PX:g} px")
     if fmt == "json":
         ihn = next((m.aligner for m in chosen if m.aligner is not None), None)
         echo_json({
@@ -126,6 +154,12 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
             "methods": results,
             "plot": plot,
         })
+
+
+def _size_range(pairs) -> tuple:
+    """The smallest and the largest source size ``(w, h)`` of ``pairs``, by area."""
+    sizes = sorted({s.shape[1::-1] for s in pairs.src}, key=lambda wh: wh[0] * wh[1])
+    return sizes[0], sizes[-1]
 
 
 def _n_pairs(n: int, kind: str) -> str:
@@ -171,9 +205,20 @@ _FIGURES = (
     ("failures", lambda r: f"{r['failures']}/{r['n']}"),
     ("ms/pair", lambda r: f"{r['ms_per_pair']:.2f}"),
 )
+# With --protocol wide: counts of pairs, the head-to-head counts (evaluate.head_to_head), seconds.
+_WIDE_FIGURES = (
+    ("MACE", lambda r: f"{r['mace']:.2f}"),
+    ("median", lambda r: f"{r['median']:.2f}"),
+    ("<1px", lambda r: f"{round(r['under_1px'] * r['n'])}"),
+    ("<3px", lambda r: f"{round(r['under_3px'] * r['n'])}"),
+    (">10px", lambda r: f"{r['over_10px']}"),
+    ("lost", lambda r: f"{r['lost']}"),
+    ("missed", lambda r: f"{r['missed']}"),
+    ("s/pair", lambda r: f"{r['ms_per_pair'] / 1000.0:.2f}"),
+)
 
 
-def _table(results: list, subtitle: str) -> None:
+def _table(results: list, subtitle: str, figures=_FIGURES) -> None:
     """The results on stderr in the widest layout that fits the terminal: one table with the
     pipelines; the table with the pipelines as notes below it; one block per method."""
     from rich.console import Group
@@ -183,8 +228,8 @@ def _table(results: list, subtitle: str) -> None:
 
     con = console()
     con.print(subtitle)
-    heads = [name for name, _ in _FIGURES]
-    figures = [[fmt(r) for _, fmt in _FIGURES] for r in results]
+    heads = [name for name, _ in figures]
+    figures = [[fmt(r) for _, fmt in figures] for r in results]
     wide = table(["method", "pipeline", *heads],
                  [[r["label"], r["pipeline"] or "-", *f] for r, f in zip(results, figures)], text=2)
     notes = [Text(f"{r['label']}: {r['pipeline']}", overflow="fold") for r in results if r["pipeline"]]

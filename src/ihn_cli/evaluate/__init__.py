@@ -9,11 +9,14 @@ arrays ``(h, w[, c])`` in RGB order (uint8, uint16 or float in [0, 1]).
 One module per job; every public name is re-exported here (``ihn_cli.evaluate.X``):
 
 * :mod:`.metrics`: the ACE of each pair and the summary of a set.
-* :mod:`.baselines`: SIFT/ORB + RANSAC, SIFT + MAGSAC++.
-* :mod:`.pairs`: synthetic pairs (the paper's protocol), full-resolution pairs, real pairs from a list file.
+* :mod:`.baselines`: SIFT/ORB + RANSAC, SIFT + MAGSAC++, ASIFT + MAGSAC++.
+* :mod:`.pairs`: synthetic pairs (the paper's protocol), full-resolution and wide-baseline pairs, real pairs
+  from a list file.
 * :mod:`.fullres_protocol`: the full-resolution pairs themselves (``ihn compare --protocol fullres``).
+* :mod:`.wide_protocol`: the wide-baseline pairs (``ihn compare --protocol wide``).
 * :mod:`.methods`: methods by name (``ihn-1s+ecc``, ``sift``), run and scored on the same pairs.
-* :mod:`.timing`: latency, the network's stage split, peak memory (``ihn bench``).
+* :mod:`.timing`: latency, the network's stage split, peak memory, the refinement's and the whole
+  default pipeline's time (``ihn bench``).
 * :mod:`.plot`: the cumulative ACE plot.
 
 Ground-truth homography files are read by :mod:`ihn_cli.homography_files` (shared with ``ihn warp``).
@@ -31,6 +34,7 @@ from .baselines import (
     RANSAC_MAX_ITERS,
     RANSAC_REPROJ_PX,
     RATIO,
+    asift_magsac,
     orb_ransac,
     sift_magsac,
     sift_ransac,
@@ -45,10 +49,13 @@ from .methods import (
     run_method,
 )
 from .fullres_protocol import CROP, MOTION, fullres_pairs, make_fullres_pair, pairs_of_size
-from .metrics import corner_errors, summarize
-from .pairs import PairSet, bench_images, fullres_pair_set, random_texture, read_gt_list, synthetic_pairs
+from .metrics import SOLVED_PX, WRONG_PX, corner_errors, head_to_head, point_errors, summarize
+from .pairs import (PairSet, bench_images, fullres_pair_set, random_texture, read_gt_list, read_photos, synthetic_pairs,
+                    wide_pair_set)
+from .wide_protocol import make_wide_pair, overlap_points, overlap_shares, wide_pairs, wide_pairs_of_size
 from .plot import PALETTE, render_cdf, write_cdf_plot
-from .timing import latency_stats, peak_memory, reset_peak_memory, run_bench, run_fullres_bench, stage_split
+from .timing import (latency_stats, peak_memory, reset_peak_memory, run_bench, run_fullres_bench, run_pipeline_bench,
+                     stage_split)
 
 __all__ = [
     "RATIO",
@@ -64,10 +71,15 @@ __all__ = [
     "METHOD_SUFFIXES",
     "BASE_PIPELINE",
     "corner_errors",
+    "point_errors",
     "summarize",
+    "head_to_head",
+    "SOLVED_PX",
+    "WRONG_PX",
     "sift_ransac",
     "orb_ransac",
     "sift_magsac",
+    "asift_magsac",
     "random_texture",
     "bench_images",
     "synthetic_pairs",
@@ -77,6 +89,13 @@ __all__ = [
     "make_fullres_pair",
     "fullres_pairs",
     "pairs_of_size",
+    "wide_pair_set",
+    "make_wide_pair",
+    "wide_pairs",
+    "wide_pairs_of_size",
+    "read_photos",
+    "overlap_points",
+    "overlap_shares",
     "read_homography",
     "read_gt_list",
     "resolve_method",
@@ -89,6 +108,7 @@ __all__ = [
     "reset_peak_memory",
     "run_bench",
     "run_fullres_bench",
+    "run_pipeline_bench",
     "PALETTE",
     "render_cdf",
     "write_cdf_plot",

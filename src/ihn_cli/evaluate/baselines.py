@@ -12,6 +12,10 @@ the images are converted to 8-bit gray first.
   ratio 0.75, the same RANSAC.
 * ``magsac``: SIFT+MAGSAC++. The SIFT matches above, ``cv2.findHomography(method=
   cv2.USAC_MAGSAC, ransacReprojThreshold=3.0, maxIters=2000, confidence=0.995)``.
+* ``asift``: ASIFT+MAGSAC++. Affine-simulated SIFT (``cv2.AffineFeature`` over
+  ``cv2.SIFT_create(nfeatures=1000)``, tilts 1.41 and 2 at rotations ``72 / tilt`` degrees apart:
+  :data:`ihn_cli.features.ASIFT`) on copies of at most 1000 px, the same matching and MAGSAC++:
+  for views of a plane from strongly different angles, at many times SIFT's cost.
 
 Fewer than 4 matches after the ratio test, or no usable model (:func:`ihn_cli.geometry.homography_defect`:
 finite, invertible, the whole source in front of the horizon, not mirrored, not collapsed), returns None.
@@ -36,6 +40,7 @@ __all__ = [
     "sift_ransac",
     "orb_ransac",
     "sift_magsac",
+    "asift_magsac",
 ]
 
 
@@ -61,7 +66,13 @@ def sift_magsac(src_img, tgt_img) -> np.ndarray | None:
     return _estimate("sift", "magsac", src_img, tgt_img)
 
 
+def asift_magsac(src_img, tgt_img) -> np.ndarray | None:
+    """ASIFT (``features.ASIFT``, copies of at most 1000 px) + ratio 0.75 + MAGSAC++ as :func:`sift_magsac`:
+    ``tgt_H_src`` or None."""
+    return _estimate("asift", "magsac", src_img, tgt_img)
+
+
 #: Baseline name -> function ``(src_img, tgt_img) -> tgt_H_src or None``.
-BASELINES: dict = {"sift": sift_ransac, "orb": orb_ransac, "magsac": sift_magsac}
+BASELINES: dict = {"sift": sift_ransac, "orb": orb_ransac, "magsac": sift_magsac, "asift": asift_magsac}
 #: Baseline name -> the name shown in tables and plots.
-BASELINE_LABELS = {"sift": "SIFT+RANSAC", "orb": "ORB+RANSAC", "magsac": "SIFT+MAGSAC++"}
+BASELINE_LABELS = {"sift": "SIFT+RANSAC", "orb": "ORB+RANSAC", "magsac": "SIFT+MAGSAC++", "asift": "ASIFT+MAGSAC++"}

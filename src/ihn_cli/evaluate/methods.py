@@ -13,7 +13,7 @@ import numpy as np
 from ..errors import EstimateError, IHNError, InputError, ModelError
 from ..pipeline import DEFAULT, MAX_PASSES, NETWORK, REFINES, Pipeline
 from .baselines import BASELINE_LABELS, BASELINES
-from .metrics import corner_errors, summarize
+from .metrics import corner_errors, point_errors, summarize
 from .pairs import PairSet
 
 __all__ = ["BASE_PIPELINE", "METHOD_SUFFIXES", "Method", "resolve_method", "resolve_methods", "run_method", "evaluate_methods"]
@@ -213,7 +213,7 @@ def evaluate_methods(methods: Sequence[Method], pairs: PairSet, *, iters: int | 
         progress_factory: ``(method) -> callback(n_done)`` for a progress display, or None.
     Returns:
         one dict per method: ``{"method", "label", "kind", "pipeline", **summarize(...), "ace":
-        [per-pair ACE]}`` (``pipeline``: :meth:`ihn_cli.pipeline.Pipeline.describe` of an IHN method,
+        [per-pair error]}`` (the error: the ACE, or the point error where ``pairs`` has points) (``pipeline``: :meth:`ihn_cli.pipeline.Pipeline.describe` of an IHN method,
         None for a baseline; plus ``"batch_size"`` and ``"iters"`` for IHN methods).
     """
     out = []
@@ -221,7 +221,7 @@ def evaluate_methods(methods: Sequence[Method], pairs: PairSet, *, iters: int | 
     for m in methods:
         cb = progress_factory(m) if progress_factory else None
         H, failed, seconds = run_method(m, pairs, iters=iters, batch_size=batch_size, progress=cb)
-        ace = corner_errors(H, pairs.H_gt, wh)
+        ace = corner_errors(H, pairs.H_gt, wh) if pairs.points is None else point_errors(H, pairs.H_gt, pairs.points)
         rec = {"method": m.spec, "label": m.label, "kind": m.kind,
                "pipeline": None if m.pipeline is None else m.pipeline.describe()}
         rec.update(summarize(ace, int(failed.sum()), seconds))

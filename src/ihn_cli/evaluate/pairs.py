@@ -1,6 +1,6 @@
 """Pair sets with ground truth: synthetic pairs (the paper's protocol), full-resolution pairs
-(:mod:`ihn_cli.evaluate.fullres_protocol`), real pairs from a list file, and the images ``ihn bench`` cuts its
-pairs from."""
+(:mod:`ihn_cli.evaluate.fullres_protocol`), wide-baseline pairs (:mod:`ihn_cli.evaluate.wide_protocol`), real
+pairs from a list file, and the images ``ihn bench`` cuts its pairs from."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ from ..errors import IHNError, InputError
 from ..homography_files import read_homography
 from ..textfiles import read_text
 
-__all__ = ["PairSet", "random_texture", "bench_images", "synthetic_pairs", "fullres_pair_set", "read_gt_list"]
+__all__ = ["PairSet", "random_texture", "bench_images", "synthetic_pairs", "fullres_pair_set", "wide_pair_set",
+           "read_photos", "read_gt_list"]
 
 
 @dataclass
@@ -27,6 +28,9 @@ class PairSet:
         H_gt: ``(N, 3, 3)`` float64 ground-truth ``tgt_H_src`` in the images' own pixels.
         names: one label per pair, for messages.
         info: how the set was made (JSON-able), reported as is.
+        points: None (the error is the corners' :func:`ihn_cli.evaluate.metrics.corner_errors`), or one
+            ``(K, 2)`` array of source pixels per pair, where the error is measured instead
+            (:func:`ihn_cli.evaluate.metrics.point_errors`).
     """
 
     src: list
@@ -34,6 +38,7 @@ class PairSet:
     H_gt: np.ndarray
     names: list[str]
     info: dict = field(default_factory=dict)
+    points: list | None = None
 
     def __len__(self) -> int:
         return len(self.src)
@@ -110,15 +115,13 @@ def synthetic_pairs(images: list[np.ndarray], per_image: int, seed: int, *, rho:
     return PairSet([to_u8(s) for s in src], [to_u8(t) for t in tgt], H_gt, names, info)
 
 
-def fullres_pair_set(folder: str, n_pairs: int, seed: int, *, upscale: float = 1.0) -> PairSet:
-    """The ``fullres`` protocol (:func:`ihn_cli.evaluate.fullres_protocol.fullres_pairs`): ``n_pairs`` pairs from
-    the photos of ``folder`` at their own size (enlarged by ``upscale``), seeded.
+def read_photos(folder: str, upscale: float = 1.0) -> list[np.ndarray]:
+    """The readable photos of ``folder`` (RGB uint8, at their own size).
 
     Raises:
-        InputError: no readable photo in ``folder``, or one too small for the protocol.
+        InputError: none readable, or one too small for full-resolution pairs (48 px a side after ``upscale``).
     """
     from .. import data
-    from .fullres_protocol import fullres_pairs
 
     photos = []
     for path in data.list_images(folder):
@@ -132,10 +135,39 @@ def fullres_pair_set(folder: str, n_pairs: int, seed: int, *, upscale: float = 1
     if small:
         raise InputError(f"an image of {small[0][0]}x{small[0][1]} is too small for full-resolution pairs",
                          hint="use photos at least 48 px on each side")
+    return photos
+
+
+def fullres_pair_set(folder: str, n_pairs: int, seed: int, *, upscale: float = 1.0) -> PairSet:
+    """The ``fullres`` protocol (:func:`ihn_cli.evaluate.fullres_protocol.fullres_pairs`): ``n_pairs`` pairs from
+    the photos of ``folder`` at their own size (enlarged by ``upscale``), seeded.
+
+    Raises:
+        InputError: no readable photo in ``folder``, or one too small for the protocol.
+    """
+    from .fullres_protocol import fullres_pairs
+
+    photos = read_photos(folder, upscale)
     src, tgt, H_gt, names = fullres_pairs(photos, n_pairs, seed, upscale=upscale)
     info = {"protocol": "fullres", "seed": int(seed), "upscale": float(upscale),
             "images": len(photos)}
     return PairSet(src, tgt, H_gt, names, info)
+
+
+def wide_pair_set(folder: str, n_pairs: int, seed: int) -> PairSet:
+    """The ``wide`` protocol (:func:`ihn_cli.evaluate.wide_protocol.wide_pairs`): ``n_pairs`` wide-baseline
+    pairs from the photos of ``folder`` at their own size, seeded; the error measured on a grid of
+    each pair's overlap (``points``); ``info["views"]``: each pair's name and view parameters.
+
+    Raises:
+        InputError: no readable photo in ``folder``, or one too small for the protocol.
+    """
+    from .wide_protocol import wide_pairs
+
+    photos = read_photos(folder)
+    src, tgt, H_gt, names, points, views = wide_pairs(photos, n_pairs, seed)
+    info = {"protocol": "wide", "seed": int(seed), "images": len(photos), "error": "overlap grid", "views": views}
+    return PairSet(src, tgt, H_gt, names, info, points)
 
 
 def read_gt_list(list_file) -> PairSet:

@@ -21,14 +21,15 @@ import numpy as np
 
 from ..errors import EstimateError
 from ..pipeline import NETWORK
-from .baselines import BASELINE_LABELS, sift_ransac
+from .baselines import BASELINE_LABELS, sift_magsac, sift_ransac
 from .pairs import PairSet
 
 
 # The network alone is what is timed, whatever the aligner's own pipeline.
 _NET = NETWORK.as_dict()
 
-__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench", "run_fullres_bench"]
+__all__ = ["latency_stats", "stage_split", "peak_memory", "reset_peak_memory", "run_bench", "run_fullres_bench",
+           "run_pipeline_bench"]
 
 
 def _sync(device) -> None:
@@ -291,4 +292,67 @@ def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | 
         out["baseline"] = {"method": "sift", "label": BASELINE_LABELS["sift"], "latency_ms": latency_stats(sl),
                            "failures": int(failures)}
         out["ratio"] = float(np.median(sl)) / float(np.median(lat))
+    return out
+
+
+def run_pipeline_bench(aligner, pairs: PairSet, *, warmup: int = 1, iters: int | None = None,
+                       baseline: bool = True) -> dict:
+    """Time the whole default pipeline (:data:`ihn_cli.pipeline.DEFAULT`, what ``ihn align`` runs:
+    network passes, the full-resolution refinement, the confidence) on ``pairs``, and SIFT+MAGSAC++
+    on the same pairs, interleaved pair by pair (so that a busy machine slows both alike).
+
+    Each call is timed from the two arrays to the answer (``Aligner.align``; the baseline's gray
+    conversion included), after ``warmup`` untimed pairs of each. A pair the pipeline cannot answer
+    still counts its time.
+
+    Returns:
+        a JSON-able dict: ``size`` ``[w, h]`` of the first pair, ``pairs``, ``seconds`` (the pipeline's
+        ``{"mean", "median", "p90", "min"}``), ``errors_px`` (its error on each pair:
+        :func:`ihn_cli.evaluate.metrics.corner_errors`, or the point error where ``pairs`` has points;
+        a failure scored as the identity), ``baseline`` (SIFT+MAGSAC++'s ``seconds``, ``errors_px``,
+        ``failures``) or None, ``ratio`` (``{"median", "p90"}``: the pipeline's / the baseline's) or None.
+    """
+    from ..pipeline import DEFAULT
+    from .metrics import corner_errors, point_errors
+
+    default = DEFAULT.as_dict()
+    items = list(zip(pairs.src, pairs.tgt))
+
+    def pipeline(s, t):
+        try:
+            return aligner.align(s, t, iters=iters, **default).tgt_H_src
+        except EstimateError:
+            return None
+
+    for k in range(warmup):
+        s, t = items[k % len(items)]
+        pipeline(s, t)
+        if baseline:
+            sift_magsac(s, t)
+    runs = {"pipeline": ([], []), "baseline": ([], [])}
+    for s, t in items:
+        for name, fn in (("pipeline", pipeline), ("baseline", sift_magsac)):
+            if name == "baseline" and not baseline:
+                continue
+            t0 = time.perf_counter()
+            H = fn(s, t)
+            runs[name][0].append(time.perf_counter() - t0)
+            runs[name][1].append(H)
+
+    def errors(Hs):
+        est = np.stack([np.eye(3) if H is None else H for H in Hs])
+        e = corner_errors(est, pairs.H_gt, pairs.src_wh) if pairs.points is None else \
+            point_errors(est, pairs.H_gt, pairs.points)
+        return [round(float(v), 4) for v in e]
+
+    h, w = pairs.src[0].shape[:2]
+    sec, Hs = runs["pipeline"]
+    out = {"size": [int(w), int(h)], "pairs": len(items), "seconds": latency_stats(sec), "errors_px": errors(Hs),
+           "failures": sum(H is None for H in Hs), "baseline": None, "ratio": None}
+    if baseline:
+        bsec, bHs = runs["baseline"]
+        out["baseline"] = {"method": "magsac", "label": BASELINE_LABELS["magsac"], "seconds": latency_stats(bsec),
+                           "errors_px": errors(bHs), "failures": sum(H is None for H in bHs)}
+        b = out["baseline"]["seconds"]
+        out["ratio"] = {k: out["seconds"][k] / b[k] for k in ("median", "p90")}
     return out
