@@ -227,7 +227,7 @@ def test_each_shipped_graph_equals_its_weights(name):
     assert onnx_entry["source_sha256"] == entry["sha256"]
     onnx = Aligner.from_pretrained(name, engine="onnx", precision="fp32", pipeline=NETWORK)  # auto: maybe int8
     torch_ = Aligner.from_pretrained(name, engine="torch", device="cpu", precision="fp32", pipeline=NETWORK)
-    assert onnx.engine.meta["ihn_source_sha256"] == entry["sha256"]
+    assert torch_.info["sha256"] == onnx_entry["sha256"]  # one file: the graph, and the weights it carries
     pairs = _val_pairs(4)
     for a, b in zip(onnx.align_batch(pairs), torch_.align_batch(pairs)):
         assert np.abs(a.corners - b.corners).max() < 0.01  # px, in the 128 x 128 pairs

@@ -82,6 +82,12 @@ def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
     assert meta["ihn_name"] == "tiny-mov-2s" and meta["ihn_iters"] == 1 and meta["ihn_scales"] == 2
     model, info = load_weights(weights)
     assert meta["ihn_config"] == info["config"]
+    # The graph carries the weights: the torch engine's model from it is the weights file's, exactly.
+    from_graph, graph_info = load_weights(out, expected_sha256=rec["sha256"])
+    a, b = model.state_dict(), from_graph.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert rec["ihn_tensors_sha256"] == info["tensors_sha256"] == graph_info["tensors_sha256"]
+    assert "ihn_state" not in rec  # the long list stays in the file
 
     onnx_engine = OnnxEngine(out, expected_sha256=rec["sha256"])
     torch_engine = TorchEngine(model, info["config"], device="cpu", precision="fp32")

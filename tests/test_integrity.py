@@ -65,12 +65,12 @@ def test_files_without_a_tensor_checksum_still_load(tmp_path):
 
 
 def test_shipped_weights_carry_a_checksum_that_matches():
+    pytest.importorskip("onnx")
     for name, entry in W.list_models().items():
         if not entry.get("file"):
             continue
-        path, _ = W.resolve(name)
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        assert blob.get("tensors_sha256") == W.tensors_sha256(blob["state_dict"]), name
+        model, info = W.load_named(name)  # the file's sha256 checked, then its tensors' (else WeightsError)
+        assert info["tensors_sha256"] == W.tensors_sha256(model.state_dict()), name
 
 
 def test_config_with_iters_0_is_a_weights_error(tmp_path):

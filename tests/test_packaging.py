@@ -27,8 +27,41 @@ def test_every_package_is_listed():
 def test_packaged_weights_map_onto_the_top_level_folder():
     cfg = _setuptools_config()
     assert cfg["package-dir"] == {"": "src", "ihn_cli._weights": "weights"}
-    assert cfg["package-data"]["ihn_cli._weights"] == ["registry.json", "*.pt", "*.onnx"]
+    assert cfg["package-data"]["ihn_cli._weights"] == ["registry.json", "*.onnx"]
     assert (ROOT / "weights" / "registry.json").is_file()
+
+
+def test_each_shipped_model_is_one_graph_that_carries_its_weights():
+    # One file a model: the registry's weights file is its fp32 graph (no .pt beside it).
+    assert not list((ROOT / "weights").glob("*.pt"))
+    for name, entry in W.read_registry()["models"].items():
+        assert entry["file"] == entry["onnx"]["file"] == f"{name}.onnx", name
+        assert entry["sha256"] == entry["onnx"]["sha256"] == entry["onnx"]["source_sha256"], name
+        assert (ROOT / "weights" / entry["file"]).is_file(), name
+
+
+@pytest.mark.slow
+def test_the_wheel_carries_the_graphs_and_no_pt_file(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    import zipfile
+
+    pytest.importorskip("setuptools")
+    # From a copy of the sources: setuptools reuses a build/ folder left in the tree, files since removed included.
+    tree = tmp_path / "tree"
+    for part in ("src", "weights"):
+        shutil.copytree(ROOT / part, tree / part, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    for part in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / part, tree / part)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                        "-w", str(tmp_path), str(tree)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    [wheel] = tmp_path.glob("ihn_cli-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    weights = sorted(n.rpartition("/")[2] for n in names if n.startswith("ihn_cli/_weights/"))
+    assert weights == sorted(p.name for p in (ROOT / "weights").iterdir() if p.suffix in (".onnx", ".json"))
+    assert not [n for n in names if n.endswith(".pt")]
 
 
 def test_weights_dir_lookup(tmp_path, monkeypatch):
@@ -52,7 +85,7 @@ def test_the_light_install_has_no_torch_and_the_extras_name_it():
     assert core == {"numpy", "opencv-python-headless", "onnxruntime", "click", "rich", "pillow"}
     extras = {name: {d.split(">")[0].split("<")[0].split("=")[0] for d in deps}
               for name, deps in project["optional-dependencies"].items()}
-    assert extras["torch"] == {"torch"}
+    assert extras["torch"] == {"torch", "onnx"}  # onnx: the shipped models' weights are read from their graphs
     assert extras["train"] == {"torch", "onnx", "onnxscript"}
     assert extras["openvino"] == {"openvino"}
     assert extras["test"] >= extras["torch"] | extras["train"] | extras["openvino"] | {"pytest", "hypothesis"}

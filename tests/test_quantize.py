@@ -46,6 +46,7 @@ def test_a_quantized_tiny_graph_runs_close_to_fp32(tmp_path):
     assert r.exit_code == 0, r.stderr
     meta = json.loads(r.stdout)
     assert meta["ihn_precision"] == "int8" and json.loads(meta["ihn_int8_recipe"])["pairs"] == 6
+    assert "ihn_state" not in meta and "ihn_tensors_sha256" not in meta  # quantized tensors are not the model's
     assert sorted(p.name for p in tmp_path.iterdir()) == ["int8.onnx", "photos", "w.pt"]  # no temporary left
 
     graph = onnx.load(str(out))

@@ -202,7 +202,7 @@ def open_engine(kind: str = "auto", *, name: str | None = None, path=None, model
                 threads: int | None = None, host: Host | None = None) -> Opened:
     """The engine for one of: a registered model ``name`` (its exported graph or its weights, both
     verified against the registry's sha256), a file ``path`` (an exported ``.onnx`` graph: onnx or
-    openvino; a weights file: torch), or a ``model`` (a network with the ``ihn_cli.model``
+    openvino, or torch with the weights it carries; a weights file: torch), or a ``model`` (a network with the ``ihn_cli.model``
     interface and its ``config``, run by torch; or an :class:`Engine`, returned as it is).
 
     Args:
@@ -238,12 +238,10 @@ def open_engine(kind: str = "auto", *, name: str | None = None, path=None, model
         opened = Opened(engine, {"name": "custom", "config": engine.config}, "a network")
     elif name is not None:
         opened = _open_named(kind, name, device=device, iters=iters, many=many, **settings)
-    elif str(path).lower().endswith(".onnx"):
+    elif str(path).lower().endswith(".onnx") and kind != "torch":  # torch: the weights the graph carries
         from .weightfiles import check_weights_file
 
         check_weights_file(path)  # missing, not a regular file, too large: exit 7 like a weights file
-        if kind == "torch":
-            raise ModelError("an ONNX graph runs on the onnx or openvino engine", hint="use --engine auto, onnx or openvino")
         runner = "openvino" if kind == "openvino" else "onnx"
         choose(runner, device="cpu" if str(device) == "auto" else device, precision=precision, onnx_file=Path(path),
                host=host)  # raises where the engine cannot run

@@ -7,8 +7,9 @@ scale's inlier mask. It runs a fixed number of iterations per scale and all the 
 
 The file's metadata (``metadata_props``) says what it is: ``ihn_format`` (``ihn-cli-onnx``),
 ``ihn_name``, ``ihn_config`` (JSON), ``ihn_iters``, ``ihn_scales``, ``ihn_source_sha256`` (of
-the weights file it was exported from), ``ihn_version`` (ihn-cli's). :func:`read_metadata`
-reads them back without onnx or torch.
+the weights file it was exported from), ``ihn_version`` (ihn-cli's), and the model's weights:
+``ihn_state`` and ``ihn_tensors_sha256`` (:mod:`ihn_cli.graphweights`: the torch engine can load
+the model from the graph). :func:`read_metadata` reads them back without onnx or torch.
 
 Needs torch and the ``export`` extra (onnx, onnxscript); the file is written atomically.
 """
@@ -46,7 +47,8 @@ def _graph_module(model, iters: int):
 
 def export_onnx(model, config: dict, path, *, name: str, iters: int | None = None,
                 source_sha256: str | None = None) -> dict:
-    """Write ``model`` as one ONNX graph to ``path``; returns the metadata written (a dict of str).
+    """Write ``model`` as one ONNX graph to ``path``; returns the metadata written (a dict of str;
+    but ``ihn_state``, the long list of where each tensor stands).
 
     Args:
         model: an fp32 :class:`ihn_cli.model.IHN` (on any device; exported from a CPU copy).
@@ -68,6 +70,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
     import torch
 
     from .atomic import atomic_write
+    from .graphweights import TENSORS_KEY, embed_state, strip_debug
 
     iters = int(iters if iters is not None else config.get("iters", 6))
     S = int(config.get("image_size", 128))
@@ -85,6 +88,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
     except Exception as e:  # torch.export and onnxscript raise many kinds
         raise ModelError(f"ONNX export failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from e
     proto = program.model_proto
+    strip_debug(proto)
     meta = {
         "ihn_format": FORMAT,
         "ihn_name": name,
@@ -99,6 +103,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v
     proto.producer_name, proto.producer_version = "ihn-cli", __version__
+    meta[TENSORS_KEY] = embed_state(proto, cpu.state_dict())[TENSORS_KEY]
     data = proto.SerializeToString()  # one self-contained file (the weights are a few MB)
     with atomic_write(path, "wb") as f:
         f.write(data)

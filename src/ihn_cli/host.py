@@ -26,7 +26,7 @@ BF16_FLAGS = ("amx_bf16", "avx512_bf16", "bf16")
 # The runtimes an engine can run on, by their import names.
 RUNTIMES = ("onnxruntime", "openvino", "torch")
 # The ``ihn-cli`` extra that installs each optional package (onnxruntime is a core dependency).
-EXTRAS = {"torch": "torch", "torchvision": "torch", "onnx": "train", "onnxscript": "train", "openvino": "openvino"}
+EXTRAS = {"torch": "torch", "torchvision": "torch", "onnx": "torch", "onnxscript": "train", "openvino": "openvino"}
 
 
 def missing(package: str, needed_by: str, extra: str | None = None, *, because: str | None = None):

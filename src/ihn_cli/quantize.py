@@ -130,6 +130,7 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
         raise ModelError(f"quantizing a graph needs {e.name}", hint="pip install 'ihn-cli[export]'") from None
     from .atomic import atomic_write
     from .export import checked_metadata
+    from .graphweights import STATE_KEY, TENSORS_KEY, strip_debug
     from .weights import sha256_file
 
     recipe = dict(RECIPE, pairs=int(RECIPE["pairs"] if pairs is None else pairs),
@@ -167,9 +168,12 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
                         weight_type=QuantType.QInt8, nodes_to_exclude=image_convs(fp32),
                         calibrate_method=CalibrationMethod.Percentile, calibration_cache_path=ranges)
         graph = onnx.load(q_path)
+    strip_debug(graph)
     added = {"ihn_precision": "int8", "ihn_int8_recipe": json.dumps(recipe, sort_keys=True),
              "ihn_fp32_sha256": sha256_file(fp32_path)}
-    kept = [(p.key, p.value) for p in graph.metadata_props if p.key.startswith("ihn_") and p.key not in added]
+    # The fp32 graph's weights rows do not describe quantized tensors: an int8 graph carries no weights.
+    kept = [(p.key, p.value) for p in graph.metadata_props
+            if p.key.startswith("ihn_") and p.key not in added and p.key not in (STATE_KEY, TENSORS_KEY)]
     del graph.metadata_props[:]
     for key, value in kept + list(added.items()):
         entry = graph.metadata_props.add()

@@ -21,11 +21,13 @@ Registry
 --------
 ``registry.json`` in the weights folder lists the known models::
 
-    {"models": {"ihn-1s": {"file": "ihn-1s.pt" | null, "sha256": "<hex>" | null,
+    {"models": {"ihn-1s": {"file": "ihn-1s.onnx" | null, "sha256": "<hex>" | null,
                            "config": {...}, "provenance": {...}, "accuracy": {...},
                            "description": "..."}, ...}}
 
-``file`` is relative to the weights folder, and null until the model is trained.
+``file`` is relative to the weights folder, and null until the model is trained: a weights file,
+or (the shipped models) the model's exported graph, which carries its weights
+(:mod:`ihn_cli.graphweights`) and is then also its ``onnx`` graph, so one file serves every engine.
 The weights folder is ``$IHN_WEIGHTS_DIR`` when that is set, else the repository's top-level
 ``weights/`` folder, found relative to this file (``src/ihn_cli/../../weights``). A wheel carries
 a copy of that folder as package data, ``ihn_cli/_weights/`` (pyproject.toml maps it onto
@@ -218,6 +220,25 @@ def read_torch_file(path, what: str, *, expected_sha256: str | None = None, fore
     return obj, digest
 
 
+def _read_graph(path: Path, expected_sha256: str | None):
+    """Read and verify an exported graph that carries its weights (:mod:`ihn_cli.graphweights`).
+    Returns ``(blob, sha256)``, the blob shaped like a weights file's (its tensors flat)."""
+    from .graphweights import TENSORS_KEY, read_graph_state
+    from .weightfiles import read_weights_bytes
+
+    data = read_weights_bytes(path, "ONNX graph")
+    digest = hashlib.sha256(data).hexdigest()
+    check_sha256(digest, expected_sha256, "ONNX graph", path)
+    config, state, meta = read_graph_state(data, path)
+    if not isinstance(config, dict):
+        raise WeightsError(f"ONNX graph '{path}' has metadata whose ihn_config is not an object")
+    blob = {"format": "ihn-cli-onnx", "name": meta.get("ihn_name") or path.stem, "config": config,
+            "state_dict": state, "meta": {}, "tensors_sha256": meta.get(TENSORS_KEY)}
+    if not isinstance(blob["tensors_sha256"], str):
+        raise WeightsError(f"ONNX graph '{path}' has no {TENSORS_KEY} metadata")
+    return blob, digest
+
+
 def _looks_like_torch(data: bytes) -> bool:
     """Whether ``data`` starts like a ``torch.save`` file: a zip archive (the current format)
     or a pickle of protocol 2..5 (the legacy format, and plain pickles)."""
@@ -331,11 +352,12 @@ def _check_state_dict(model, sd: dict, path: Path) -> None:
 
 
 def load_weights(path, *, expected_sha256: str | None = None, device="cpu"):
-    """Load a weights file into a freshly built model.
+    """Load a weights file, or an exported graph that carries its weights (``.onnx``:
+    :mod:`ihn_cli.graphweights`), into a freshly built model.
 
     Args:
-        path: the weights file.
-        expected_sha256: if given, the file's sha256 must equal it (checked before unpickling).
+        path: the weights file or graph.
+        expected_sha256: if given, the file's sha256 must equal it (checked before parsing).
         device: where to put the model.
     Returns:
         ``(model, info)``: the model in eval mode on ``device``, and the file's dict without
@@ -345,15 +367,22 @@ def load_weights(path, *, expected_sha256: str | None = None, device="cpu"):
         do not match the architecture their config describes.
     """
     path = Path(path)
-    blob, digest = _read_blob(path, expected_sha256)
-    _check_blob(blob, path)
+    graph = path.suffix.lower() == ".onnx"
+    blob, digest = (_read_graph if graph else _read_blob)(path, expected_sha256)
+    if not graph:
+        _check_blob(blob, path)
     from .model import LATER_KEYS
 
     config = {**LATER_KEYS, **blob["config"]}  # files written before a key existed
     blob["config"] = config
     model = _build(config, path)
     sd = blob["state_dict"]
+    if graph:  # a graph's tensors come flat: the model's shapes, then the graph's checksum of them
+        shapes = {k: v.shape for k, v in model.state_dict().items()}
+        sd = {k: v.reshape(shapes[k]) if k in shapes and v.numel() == shapes[k].numel() else v for k, v in sd.items()}
     _check_state_dict(model, sd, path)
+    if graph:
+        check_tensors(sd, blob["tensors_sha256"], f"ONNX graph '{path}'")
     try:
         model.load_state_dict(sd, strict=True)
     except RuntimeError as e:  # e.g. a dtype the parameter cannot take

@@ -1,0 +1,176 @@
+"""The weights an exported graph carries: its state dict, read back from the graph's initializers.
+
+An exported fp32 graph (:mod:`ihn_cli.export`) holds every tensor of the model it came from, but
+not all under the model's names: the exporter renames some (``val_N``), reshapes some (the
+GroupNorm affine parameters) and stores some transposed (the 1x1 heads run as a matrix product).
+:func:`embed_state` records, in the graph's metadata, where each state-dict tensor stands:
+
+* ``ihn_state``: JSON ``[[key, initializer, transposed], ...]``, one row per state-dict key:
+  the tensor is the initializer's values (transposed first where ``transposed``: a ``(n, m)``
+  matrix read as ``(m, n)``), reshaped to the key's shape;
+* ``ihn_tensors_sha256``: :func:`ihn_cli.weights.tensors_sha256` of the state dict, checked after
+  reading, so a graph gives exactly the tensors it was exported from or nothing.
+
+So one file per model serves both engines: onnxruntime runs the graph, and the torch engine (and
+``ihn train --init-weights``) builds the model from the same file. Reading parses the protobuf
+with ``onnx`` (the ``torch`` extra): data only, nothing in the file is run, and a graph whose
+tensors live in other files (ONNX external data) is refused.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ModelError, WeightsError
+
+__all__ = ["STATE_KEY", "TENSORS_KEY", "state_rows", "embed_state", "read_graph_state", "strip_debug"]
+
+STATE_KEY = "ihn_state"
+TENSORS_KEY = "ihn_tensors_sha256"
+
+
+def _initializers(proto) -> dict:
+    """``{name: ndarray}`` of a graph's initializers (its main graph: the exporter puts every weight there)."""
+    from onnx import numpy_helper
+
+    return {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer}
+
+
+def _find(key: str, value: np.ndarray, inits: dict):
+    """``(initializer, transposed)`` holding ``value`` exactly, or None. The name the exporter
+    keeps (``model.KEY``) first; else any initializer with the same values in the same order; else,
+    for a 2-D (or ``(n, m, 1, 1)``) tensor, one holding its transpose."""
+    named = inits.get(f"model.{key}")
+    if named is not None and named.dtype == value.dtype and np.array_equal(named.reshape(value.shape), value):
+        return f"model.{key}", False
+    flat = value.reshape(-1)
+    candidates = [(n, a) for n, a in inits.items() if a.dtype == value.dtype and a.size == value.size]
+    for name, a in candidates:
+        if np.array_equal(a.reshape(-1), flat):
+            return name, False
+    if value.ndim >= 2 and value.size == value.shape[0] * value.shape[1]:
+        t = value.reshape(value.shape[0], -1).T.reshape(-1)
+        for name, a in candidates:
+            if a.ndim == 2 and np.array_equal(a.reshape(-1), t):
+                return name, True
+    return None
+
+
+def state_rows(proto, state_dict: dict) -> list:
+    """The ``ihn_state`` rows locating each tensor of ``state_dict`` (``{key: torch.Tensor}``) in the
+    graph ``proto`` (an ``onnx.ModelProto``). Raises ModelError naming a tensor the graph does not hold."""
+    inits = _initializers(proto)
+    rows = []
+    for key, tensor in state_dict.items():
+        found = _find(key, tensor.detach().cpu().numpy(), inits)
+        if found is None:
+            raise ModelError(f"the exported graph does not hold the tensor '{key}' as it is")
+        rows.append([key, found[0], found[1]])
+    return rows
+
+
+def _set_metadata(proto, values: dict) -> None:
+    kept = [(p.key, p.value) for p in proto.metadata_props if p.key not in values]
+    del proto.metadata_props[:]
+    for key, value in kept + list(values.items()):
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+
+
+def embed_state(proto, state_dict: dict) -> dict:
+    """Record where ``state_dict``'s tensors stand in ``proto`` (its metadata, in place), checked by
+    reading them back. Returns the two metadata entries. ModelError where a tensor is not there."""
+    from .weights import tensors_sha256
+
+    values = {STATE_KEY: json.dumps(state_rows(proto, state_dict)), TENSORS_KEY: tensors_sha256(state_dict)}
+    _set_metadata(proto, values)
+    back = {k: v.reshape(state_dict[k].shape) for k, v in _state_from(proto, "the exported graph").items()}
+    if tensors_sha256(back) != values[TENSORS_KEY]:
+        raise ModelError("the exported graph's tensors, read back, are not the model's")
+    return values
+
+
+def strip_debug(proto) -> None:
+    """Drop what the exporter records per node for debugging (stack traces, source paths, FX names:
+    a fifth of a graph's bytes); nothing the graph computes depends on it."""
+
+    def clean(graph):
+        for node in graph.node:
+            del node.metadata_props[:]
+            node.doc_string = ""
+            for attr in node.attribute:
+                if attr.HasField("g"):
+                    clean(attr.g)
+                for sub in attr.graphs:
+                    clean(sub)
+
+    clean(proto.graph)
+
+
+def _state_from(proto, where: str) -> dict:
+    """``{key: torch.Tensor}`` from a graph's ``ihn_state`` rows; WeightsError where they do not fit it."""
+    import torch
+
+    meta = {p.key: p.value for p in proto.metadata_props}
+    if STATE_KEY not in meta:
+        raise WeightsError(f"{where} does not carry its weights (no {STATE_KEY} metadata)",
+                           hint="use its weights file, or export it again with `ihn export`")
+    try:
+        rows = json.loads(meta[STATE_KEY])
+        rows = [(str(k), str(n), bool(t)) for k, n, t in rows]
+    except (ValueError, TypeError) as e:
+        raise WeightsError(f"{where} has malformed {STATE_KEY} metadata ({type(e).__name__})") from None
+    inits = _initializers(proto)
+    state = {}
+    for key, name, transposed in rows:
+        if name not in inits:
+            raise WeightsError(f"{where}: its {STATE_KEY} names '{name}', which it does not hold")
+        a = inits[name]
+        if transposed:
+            if a.ndim != 2:
+                raise WeightsError(f"{where}: its {STATE_KEY} reads '{name}' transposed, which is not a matrix")
+            a = a.T
+        state[key] = torch.from_numpy(np.ascontiguousarray(a).reshape(-1).copy())
+    return state
+
+
+def read_graph_state(data: bytes, path) -> tuple[dict, dict, dict]:
+    """A graph's weights from its bytes (already size- and checksum-checked by the caller).
+
+    Returns:
+        ``(config, state, meta)``: the ``build_model`` config (``ihn_config``), the state dict as
+        flat tensors (each ``(n,)``: the caller reshapes it to the model's shapes and then checks
+        ``meta[TENSORS_KEY]``), and the graph's metadata map.
+    Raises:
+        ModelError: onnx is not installed (the ``torch`` extra).
+        WeightsError: not an ONNX graph, tensors in external files, not an ihn-cli export, an int8
+        graph, or no (or malformed) ``ihn_state``.
+    """
+    try:
+        import onnx
+    except ModuleNotFoundError as e:
+        from . import host
+
+        raise host.missing("onnx", "reading the weights of an ONNX graph", "torch") from e
+    from .export import checked_metadata
+
+    where = f"ONNX graph '{path}'"
+    try:
+        proto = onnx.load_model_from_string(data)
+    except Exception:  # protobuf raises DecodeError, RuntimeWarning, ... on junk
+        raise WeightsError(f"{where} is corrupt or not an ONNX graph") from None
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
+        raise WeightsError(f"{where} keeps tensors in other files (external data); only self-contained "
+                           "graphs are read")
+    meta = {p.key: p.value for p in proto.metadata_props}
+    try:
+        parsed = checked_metadata(meta, Path(path))
+    except ModelError as e:
+        raise WeightsError(e.message) from None
+    if parsed.get("ihn_precision", "fp32") != "fp32":
+        raise WeightsError(f"{where} is a {parsed['ihn_precision']} graph: its weights are not the model's",
+                           hint="use the model's fp32 graph")
+    return parsed["ihn_config"], _state_from(proto, where), meta
