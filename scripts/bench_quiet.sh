@@ -3,8 +3,8 @@
 # The 4000x3000 pair: the example pair upscaled with cv2.resize(..., (4000, 3000), INTER_CUBIC) into /tmp/big_{src,tgt}.jpg.
 # Usage: [VAL=PHOTO_DIR] bash scripts/bench_quiet.sh [IHN_1S_WEIGHTS] [IHN_MOV_1S_WEIGHTS]
 cd "$(dirname "$0")/.."
-W=${1:-weights/ihn-1s.pt}
-MOV=${2:-weights/ihn-mov-1s.pt}
+W=${1:-weights/ihn-1s.onnx}
+MOV=${2:-weights/ihn-mov-1s.onnx}
 if [ ! -f /tmp/big_src.jpg ]; then
   python -c "
 import cv2
@@ -19,7 +19,7 @@ echo "== bench ihn-1s fp32 batch 16"; ihn bench --engine torch --weights $W --it
 echo "== bench ihn-1s bf16 batch 16"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 16 --precision bf16 --format json
 echo "== bench ihn-1s bf16 batch 4"; ihn bench --engine torch --weights $W --iters 6 --pairs 50 --batch-size 4 --precision bf16 --format json --no-baseline
 echo "== bench ihn-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-2s --iters 6 --pairs 30 --batch-size 16 --precision bf16 --format json --no-baseline
-if [ -f weights/ihn-mov-2s.pt ]; then
+if [ -f weights/ihn-mov-2s.onnx ]; then
   echo "== bench ihn-mov-2s bf16 (shipped)"; ihn bench --engine torch --model ihn-mov-2s --iters 6 --pairs 20 --precision bf16 --format json --no-baseline
 fi
 echo "== training step, ihn-2s shipped recipe"; python scripts/train_step_speed.py ihn-2s --bf16-only --freeze est1. --freeze encoder.unit2. --freeze encoder.proj_q. --jitter 4

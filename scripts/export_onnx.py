@@ -1,11 +1,12 @@
-"""Export the shipped models as ONNX graphs into weights/ and link each in the registry to its weights.
+"""Export the shipped models again as the graphs in weights/ (after a change to the exporter).
 
     python scripts/export_onnx.py [NAME ...]      # default: every trained model
 
-Each ``weights/NAME.onnx`` is ``ihn export NAME`` (the model's own iterations); the registry entry's
-``onnx`` object records its file, sha256 and the sha256 of the weights file it came from
-(``weights.resolve_onnx`` ignores a graph whose source is not the entry's current weights).
-tests/test_onnx_shipped.py checks every shipped graph still gives the weights' answers.
+Each ``weights/NAME.onnx`` is ``ihn export NAME`` (the model's own iterations) written over the
+graph it was loaded from: the graph carries the weights, so it stays the model's weights file
+(``file``, ``sha256``) and its ``onnx`` graph, both recorded anew. An int8 graph made from the old
+file is then stale (not used) until it is made again. tests/test_engine.py checks that every
+shipped graph gives the torch engine's answers.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def main() -> None:
         file = f"{name}.onnx"
         meta = export_onnx(model, info["config"], W.weights_dir() / file, name=name, source_sha256=info["sha256"])
         sha = W.sha256_file(W.weights_dir() / file)
-        W.register_onnx(name, file=file, sha256=sha, source_sha256=info["sha256"], iters=int(meta["ihn_iters"]))
+        W.register(name, file=file, sha256=sha, config=info["config"])
+        W.register_onnx(name, file=file, sha256=sha, source_sha256=sha, iters=int(meta["ihn_iters"]))
         print(f"{name}: weights/{file} sha256 {sha[:12]}... from {info['sha256'][:12]}... "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
 

@@ -1,6 +1,6 @@
 """Network passes (``--passes``) on pairs beyond and within the training range; prints a Markdown table.
 
-    OMP_NUM_THREADS=1 python scripts/measure_passes.py [--weights weights/ihn-1s.pt] [--per-image 4]
+    OMP_NUM_THREADS=1 python scripts/measure_passes.py [--weights weights/ihn-1s.onnx] [--per-image 4]
 
 Pairs: ``measure_refine.large_motion_pair`` on the ../shared/photos/val photos (512x384, 128x128
 crops, corners moved by up to rho px), seed 1234; every configuration sees the same pairs.
@@ -22,13 +22,13 @@ from ihn_cli.data import load_folder  # noqa: E402
 from ihn_cli.pipeline import NETWORK  # noqa: E402
 
 ap = argparse.ArgumentParser()
-ap.add_argument("--weights", default="weights/ihn-1s.pt")
+ap.add_argument("--weights", default="weights/ihn-1s.onnx")
 ap.add_argument("--val", default="../shared/photos/val")
 ap.add_argument("--per-image", type=int, default=4)
 ap.add_argument("--rhos", default="32,48,64,96")
 args = ap.parse_args()
 torch.set_num_threads(1)
-al = Aligner.from_file(args.weights, device="cpu", precision="bf16", pipeline=NETWORK)
+al = Aligner.from_file(args.weights, engine="torch", device="cpu", precision="bf16", pipeline=NETWORK)
 images, _ = load_folder(args.val)
 base = [cv2.resize(im, (512, 384), interpolation=cv2.INTER_AREA) for im in images]
 S = 128

@@ -1,7 +1,7 @@
 """Build a starting point for ``ihn train --init-weights`` out of several weights files.
 
-    python scripts/merge_init.py OUT --model ihn-mov-2s --take weights/ihn-mov-1s.pt \
-        --take weights/ihn-2s.pt:encoder.proj_h.,est2. --rename est2.gma.units.0.0.=est2.gma.local.
+    python scripts/merge_init.py OUT --model ihn-mov-2s --take weights/ihn-mov-1s.onnx \
+        --take weights/ihn-2s.onnx:encoder.proj_h.,est2. --rename est2.gma.units.0.0.=est2.gma.local.
 
 The model is built from the preset; each ``--take FILE[:PREFIX,PREFIX...]`` then copies the tensors
 of FILE whose names (and shapes) match, only those under the prefixes when given, later ones

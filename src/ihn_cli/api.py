@@ -115,7 +115,8 @@ class Aligner:
         """A weights file (e.g. the output of ``ihn train``), or an exported ``.onnx`` graph (``ihn export``).
 
         A weights file runs on the torch engine (``engine`` ``auto`` or ``torch``), a graph on the
-        onnx engine (``auto`` or ``onnx``) or the openvino engine (``openvino``). Raises WeightsError
+        onnx engine (``auto`` or ``onnx``), the openvino engine (``openvino``), or the torch engine
+        (``torch``: the weights the graph carries, :mod:`ihn_cli.graphweights`). Raises WeightsError
         for a bad file, ModelError for an engine that cannot run it.
         """
         opened = eng.open_engine(engine, path=path, device=device, precision=precision, iters=iters, many=many,
