@@ -116,3 +116,93 @@ def test_device_takes_auto_cpu_cuda_and_cuda_n():
             DEVICE.convert(value, None, None)
     r = ihn(["align", "a.png", "b.png", "--device", "tpu"])
     assert r.exit_code == 2 and "'tpu' is not auto, cpu, cuda or cuda:N" in r.stderr
+
+
+# Every command that computes takes --threads; `models` only reads the registry.
+COMPUTING = {"align", "bench", "compare", "export", "stabilize", "stitch", "train", "warp"}
+
+
+def test_every_command_that_computes_has_the_one_threads_option():
+    from ihn_cli.cli._options import threads_option
+
+    @threads_option
+    def reference():
+        pass
+
+    [want] = reference.__click_params__
+    have = {cmd_name: p for cmd_name, p in _shown_options() if p.name == "threads"}
+    assert set(have) == COMPUTING and set(_commands()) - COMPUTING == {"models"}
+    for cmd_name, p in have.items():
+        assert (p.opts, p.help, p.callback, p.type.min, p.type.max) == (
+            want.opts, want.help, want.callback, want.type.min, want.type.max), cmd_name
+
+
+@pytest.fixture
+def opencv_threads():
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(before + 1)  # not 1 already
+    yield cv2
+    cv2.setNumThreads(before)
+
+
+def _stop(seen: dict, key: str):
+    from ihn_cli.errors import ModelError
+
+    def spy(*args, **kw):
+        seen[key] = kw.get("threads")
+        raise ModelError("stopped by the test")
+
+    return spy
+
+
+def test_threads_reach_the_engine_and_opencv_on_every_command(tmp_path, monkeypatch, opencv_threads):
+    from cli_support import make_pair
+
+    a, b = make_pair(tmp_path)
+    seen = {}
+    monkeypatch.setattr("ihn_cli.engine.open_engine", _stop(seen, "engine"))
+    runs = {
+        "align": ["align", a, b],
+        "align --batch": ["align", "--batch", str(tmp_path / "pairs.txt")],
+        "bench": ["bench", "--pairs", "1"],
+        "compare": ["compare", str(tmp_path), "--methods", "ihn-1s"],
+        "compare --protocol mosaic": ["compare", str(tmp_path), "--protocol", "mosaic"],
+        "stitch": ["stitch", a, b, "-o", str(tmp_path / "m.png")],
+        "stabilize": ["stabilize", str(tmp_path), "-o", str(tmp_path / "s.mp4")],
+    }
+    (tmp_path / "pairs.txt").write_text(f"{a}\t{b}\n")
+    for what, args in runs.items():
+        seen.clear()
+        opencv_threads.setNumThreads(3)
+        r = ihn([*args, "--threads", "1"])
+        assert (r.exit_code, r.stderr.splitlines()[-1:]) == (6, ["Error: stopped by the test"]), (what, r.stderr)
+        assert seen == {"engine": 1} and opencv_threads.getNumThreads() == 1, what
+
+
+def test_threads_on_warp_and_export(tmp_path, monkeypatch, opencv_threads):
+    import numpy as np
+
+    from cli_support import make_pair, make_weights
+
+    torch = pytest.importorskip("torch")
+
+    a, _ = make_pair(tmp_path)
+    (tmp_path / "H.txt").write_text(" ".join(map(str, np.eye(3).ravel())))
+    r = ihn(["warp", a, "--matrix", tmp_path / "H.txt", "-o", tmp_path / "w.png", "--threads", "1"])
+    assert r.exit_code == 0 and opencv_threads.getNumThreads() == 1, r.stderr
+    make_weights(tmp_path / "w.pt")
+    seen = {}
+
+    def spy(*args, **kw):
+        seen["torch"] = torch.get_num_threads()
+        raise KeyboardInterrupt
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr("ihn_cli.export.export_onnx", spy)
+    try:
+        r = ihn(["export", "--weights", tmp_path / "w.pt", "-o", tmp_path / "m.onnx", "--threads", "1"])
+    finally:
+        torch.set_num_threads(before)
+    assert seen == {"torch": 1}, r.stderr

@@ -118,16 +118,28 @@ def device_option(f):
     )(f)
 
 
-def threads_option(what: str):
-    """``--threads T`` (0 or unset: the libraries' own defaults); passes ``threads`` (int, or None)."""
+def _threads_callback(ctx, param, value):
+    """0 or unset -> None. A number is OpenCV's thread count from here on (process-wide, as OpenCV's
+    pool is); the command hands it to the engine it opens."""
+    if not value:
+        return None
+    import cv2
+
+    cv2.setNumThreads(value)
+    return value
+
+
+def threads_option(f):
+    """``--threads T``, the same on every command that computes; passes ``threads`` (int, or None)."""
     return click.option(
         "--threads",
         type=click.IntRange(0, 1024),
         default=None,
         metavar="T",
-        callback=lambda ctx, param, value: value or None,
-        help=what + " [default: the libraries' own]",
-    )
+        callback=_threads_callback,
+        help="CPU threads for the work: the network's engine (onnxruntime, OpenVINO or torch) and OpenCV "
+        "[default: the libraries' own].",
+    )(f)
 
 
 def format_option(default: str, text_help: str, json_help: str):

@@ -75,10 +75,11 @@ _BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
 @click.option("--max-side", type=click.IntRange(128, 4096), default=DEFAULT_MAX_SIDE, show_default=True, metavar="PX",
               help="Align images larger than this on copies of this long side (the answer is in the full images' "
               "pixels): smaller is faster, larger keeps finer detail.")
-@threads_option("CPU threads for the engine and OpenCV (with --dask local: per worker, default 1).")
+@threads_option
 @click.option("--dask", "dask_address", metavar="ADDRESS", default=None,
               help="With --batch: align the chunks on a Dask cluster (its scheduler's address, e.g. "
-              "tcp://host:8786, or 'local' for one worker per core here); the same records, in order.")
+              "tcp://host:8786, or 'local' for one worker per core here, each on --threads threads, default 1); the same "
+              "records, in order.")
 def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters, scales, device, precision, engine, init,
           passes, refine, confidence, min_confidence, fmt, batch, batch_size, sequence, reference, stabilized, every,
           anchor, max_side, threads, dask_address):
@@ -114,10 +115,6 @@ def align(src, tgt, warped, overlay, overlay_style, mask, model, weights, iters,
         raise click.UsageError("--overlay-style needs --overlay FILE")
     if min_confidence is not None and confidence == "none":
         raise click.UsageError("--min-confidence needs a confidence: use --confidence fast or full")
-    if threads is not None:
-        import cv2
-
-        cv2.setNumThreads(threads)
     estimate = {"init": init, "passes": passes, "refine": refine, "confidence": confidence,
                 "max_side": max_side}
     if sequence is not None:

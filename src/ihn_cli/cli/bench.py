@@ -35,7 +35,7 @@ DEFAULT_SIZE_PAIRS = 10
 @device_option
 @precision_option
 @engine_option
-@threads_option("CPU threads for the engine (torch, onnxruntime or OpenVINO) and OpenCV.")
+@threads_option
 @click.option("--no-baseline", is_flag=True, help="Skip SIFT+RANSAC.")
 @click.option("--size", "size", default=None, metavar="WxH", callback=lambda ctx, p, v: _parse_size(v),
               help="Instead: time the whole default pipeline (what `ihn align` runs) on pairs of WxH px, "
@@ -87,8 +87,6 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
         raise click.UsageError("--size and --fullres are mutually exclusive")
     if protocol is not None and (size is None or protocol not in ("fullres", "wide")):
         raise click.UsageError("--protocol goes with --size: fullres or wide")
-    if threads is not None:
-        cv2.setNumThreads(threads)
     aligner, weights_desc = _load(model, weights, random_init, device, precision, iters, engine, threads)
     if size is not None:
         if click.get_current_context().get_parameter_source("n_pairs") == click.core.ParameterSource.DEFAULT:

@@ -6,7 +6,7 @@ import click
 
 from ._command import Command
 from ._options import (check_image_output, device_option, echo_json, engine_option, format_option, iters_option,
-                       precision_option)
+                       precision_option, threads_option)
 
 __all__ = ["PROTOCOLS", "compare"]
 
@@ -22,7 +22,7 @@ DEFAULT_WIDE_METHODS = "ihn-1s+default,sift,magsac,asift"
 
 @click.command(cls=Command, sections={
     "Pairs made from DIR": ("upscale", "pairs_per_image", "seed", "rho", "moving_objects"),
-    "Network": ("iters", "batch_size", "device", "precision", "engine"),
+    "Network": ("iters", "batch_size", "device", "precision", "engine", "threads"),
 })
 @click.argument("data", required=False, type=click.Path(file_okay=False), metavar="[DIR]")
 @click.option("--methods", default=None,
@@ -62,8 +62,9 @@ DEFAULT_WIDE_METHODS = "ihn-1s+default,sift,magsac,asift"
 @device_option
 @precision_option
 @engine_option
+@threads_option
 def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs_per_image, seed, rho, moving_objects,
-            iters, batch_size, device, precision, engine):
+            iters, batch_size, device, precision, engine, threads):
     """Compare methods on the same pairs: MACE, median, p90, < 1 px, < 3 px, failures, ms per pair.
 
     The pairs are synthetic, made from the images in DIR with the paper's protocol (each
@@ -93,7 +94,7 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
     if protocol in ("mosaic", "shake"):  # many images per case: cli/compare_many.py
         from .compare_many import compare_many
 
-        return compare_many(protocol, data, n_pairs, seed, methods, fmt == "json")
+        return compare_many(protocol, data, n_pairs, seed, methods, fmt == "json", threads)
     if (data is None) == (gt_list is None):
         raise click.UsageError("give DIR (synthetic pairs) or --gt LIST (real pairs), not both" if data
                                else "give DIR (synthetic pairs) or --gt LIST (real pairs)")
@@ -102,7 +103,8 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
     if methods is None:
         defaults = {"fullres": DEFAULT_FULLRES_METHODS, "wide": DEFAULT_WIDE_METHODS}
         methods = defaults.get(protocol, DEFAULT_METHODS) if gt_list is None else DEFAULT_METHODS
-    chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters, engine=engine)
+    chosen = E.resolve_methods(methods, device=device, precision=precision, iters=iters, engine=engine,
+                               threads=threads)
     if gt_list is not None:
         pairs = E.read_gt_list(gt_list)
         subtitle = f"{_n_pairs(len(pairs), 'real')} from {gt_list}, full resolution"

@@ -38,7 +38,8 @@ def _fmt(v, spec=".3f"):
     return "-" if v is None else format(v, spec)
 
 
-def compare_many(protocol: str, data, n, seed: int, methods: str | None, as_json: bool) -> None:
+def compare_many(protocol: str, data, n, seed: int, methods: str | None, as_json: bool,
+                 threads: int | None = None) -> None:
     """Run the ``mosaic`` or ``shake`` benchmark on ``n`` cases (None or --pairs' default: the
     protocol's own), the model ``methods`` names (one registered model; default ihn-1s)."""
     from rich.console import Console
@@ -51,7 +52,7 @@ def compare_many(protocol: str, data, n, seed: int, methods: str | None, as_json
     if methods is not None and ("," in methods or "+" in methods or methods in ("sift", "orb", "magsac")):
         raise click.UsageError(f"--protocol {protocol} compares fixed methods; --methods may name one model only")
     photos = _photos(data)
-    aligner = load_aligner(methods, None, "auto", "auto", None, many=True)
+    aligner = load_aligner(methods, None, "auto", "auto", None, many=True, threads=threads)
     say = status_line(True)
     console = Console(stderr=True)
     try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import echo_json, iters_option, model_options
+from ._options import echo_json, iters_option, model_options, threads_option
 
 __all__ = ["export"]
 
@@ -21,7 +21,8 @@ __all__ = ["export"]
               help="With --precision int8: a folder of training photos (never the ones you evaluate on).")
 @click.option("--calibration-pairs", type=click.IntRange(1, 100_000), default=None, metavar="N",
               help="With --precision int8: how many calibration pairs [default: 200].")
-def export(model_name, model, weights, output, iters, precision, calibration, calibration_pairs):
+@threads_option
+def export(model_name, model, weights, output, iters, precision, calibration, calibration_pairs, threads):
     """Export a model (MODEL, --model NAME or --weights FILE) as one ONNX graph.
 
     The graph holds the whole network: encoder, correlation volume, every iteration and the
@@ -54,6 +55,10 @@ def export(model_name, model, weights, output, iters, precision, calibration, ca
     if calibration_pairs is not None and calibration is None:
         raise click.UsageError("--calibration-pairs needs --calibration DIR")
     check_writable(output)  # before the minute of work
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
     name = model_name or model
     if weights is not None:
         net, info = load_weights(weights)

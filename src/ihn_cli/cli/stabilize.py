@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import echo_json, load_aligner, model_options
+from ._options import echo_json, load_aligner, model_options, threads_option
 
 __all__ = ["stabilize"]
 
@@ -41,8 +41,9 @@ def _crop(value: str):
 @model_options
 @click.option("--engine", type=click.Choice(["auto", "onnx", "openvino", "torch"]), default="auto", show_default=True,
               help="What runs the network (see `ihn align --help`).")
+@threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress line on stderr.")
-def stabilize(source, output, method, smooth_s, crop, fps, work_side, model, weights, engine, quiet):
+def stabilize(source, output, method, smooth_s, crop, fps, work_side, model, weights, engine, threads, quiet):
     """Stabilise a video (or a folder of frames): the camera path from frame-to-frame homographies,
     smoothed, each frame warped by the correction and cropped to what stays valid in every frame,
     written at the input's frame rate.
@@ -65,7 +66,7 @@ def stabilize(source, output, method, smooth_s, crop, fps, work_side, model, wei
         from ..stabilize.smooth import _linprog
 
         _linprog()  # a missing scipy fails before any work
-    aligner = load_aligner(model, weights, "auto", "auto", None, engine=engine, many=True)
+    aligner = load_aligner(model, weights, "auto", "auto", None, engine=engine, many=True, threads=threads)
     say = status_line(not quiet)
     try:
         record = run(aligner, source, output, method=method, smooth_s=smooth_s, crop=crop, max_side=work_side,

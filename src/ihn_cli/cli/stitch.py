@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import check_image_output, echo_json, load_aligner, model_options
+from ._options import check_image_output, echo_json, load_aligner, model_options, threads_option
 
 __all__ = ["status_line", "stitch"]
 
@@ -43,9 +43,10 @@ def status_line(enabled: bool):
               "is dropped where the images stay connected without it.")
 @click.option("--engine", type=click.Choice(["auto", "onnx", "openvino", "torch"]), default="auto", show_default=True,
               help="What runs the network (see `ihn align --help`).")
+@threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress line on stderr.")
 def stitch(inputs, output, model, weights, reference, blend, no_exposure, work_side, min_confidence,
-           max_disagreement, engine, quiet):
+           max_disagreement, engine, threads, quiet):
     """Stitch overlapping images of a planar scene into one mosaic (documents, whiteboards, murals,
     slides, the ground seen from above).
 
@@ -83,7 +84,7 @@ def stitch(inputs, output, model, weights, reference, blend, no_exposure, work_s
             raise InputError(f"image not found: '{p}'")
     check_image_output(output, paths)
     ref = _reference(reference, paths)
-    aligner = load_aligner(model, weights, "auto", "auto", None, engine=engine, many=True)
+    aligner = load_aligner(model, weights, "auto", "auto", None, engine=engine, many=True, threads=threads)
     say = status_line(not quiet)
     try:
         m = S.plan(aligner, paths, reference=ref, work_side=work_side, min_confidence=min_confidence,

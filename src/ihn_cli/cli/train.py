@@ -89,7 +89,7 @@ class FiniteFloat(click.ParamType):
 @precision_option
 @click.option("--device", type=DEVICE, default="cpu", show_default=True, callback=lambda ctx, p, v: _auto_device(v),
               help="Where to train: cpu, cuda, cuda:N = the N-th GPU, or auto = cuda when available.")
-@threads_option("Torch CPU threads.")
+@threads_option
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Run folder for checkpoint, log and history [default: runs/MODEL].")
 @click.option("--ckpt-every", type=click.IntRange(1), default=200, show_default=True, metavar="N")

@@ -7,7 +7,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..textfiles import read_stdin_text, read_text
-from ._options import check_image_output
+from ._options import check_image_output, threads_option
 
 __all__ = ["warp"]
 
@@ -24,7 +24,8 @@ __all__ = ["warp"]
 @click.option("--size", metavar="WxH", help="Output size (default: the JSON's target_size, else SRC's size).")
 @click.option("--like", metavar="IMAGE", help="Output size = this image's size.")
 @click.option("--inverse", is_flag=True, help="Warp with the inverse matrix (the target back into the source frame).")
-def warp(src, matrix, output, size, like, inverse):
+@threads_option
+def warp(src, matrix, output, size, like, inverse, threads):
     """Warp SRC with a homography H (tgt_H_src: a SRC pixel to an output pixel).
 
     The matrix file is any that `ihn compare --gt` reads: ihn align's JSON (its "homography",
@@ -39,6 +40,7 @@ def warp(src, matrix, output, size, like, inverse):
       ihn warp b.jpg --matrix result.json --inverse -o b_in_a.png
       ihn warp img1.ppm --matrix H1to2p --like img2.ppm -o img1_in_2.png
     """
+    del threads  # OpenCV's, set by the option itself: the warp is OpenCV's
     if size is not None and like is not None:
         raise click.UsageError("--size and --like are mutually exclusive")
     if src == "-" and matrix == "-":

@@ -63,7 +63,7 @@ METHOD_SUFFIXES = {
 
 
 def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: int | None = None,
-                   engine: str = "auto") -> Method:
+                   engine: str = "auto", threads: int | None = None) -> Method:
     """A method from its name: a baseline (``sift``, ``orb``, ``magsac``), a registered model
     (``ihn-1s``, ... see ``ihn models``: the network alone) or ``ihn:PATH`` (a weights file); an IHN
     method may end in suffixes (:data:`METHOD_SUFFIXES`): ``+ecc`` (refine with ECC), ``+features``
@@ -85,7 +85,7 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
         base, suffix = base.rsplit("+", 1)
         suffixes.insert(0, suffix)
     if suffixes:
-        method = resolve_method(base, device=device, precision=precision, iters=iters, engine=engine)
+        method = resolve_method(base, device=device, precision=precision, iters=iters, engine=engine, threads=threads)
         if method.aligner is None:
             raise ModelError(f"'{spec}': the suffixes +ecc, +features, +auto, +pN, +default apply to IHN methods only")
         pipeline = method.pipeline
@@ -96,7 +96,8 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
         path = spec[len("ihn:"):]
         if not path:
             raise ModelError("method 'ihn:' needs a weights file: ihn:PATH")
-        aligner = Aligner.from_file(path, device=device, precision=precision, iters=iters, engine=engine)
+        aligner = Aligner.from_file(path, device=device, precision=precision, iters=iters, engine=engine,
+                                    threads=threads)
         return Method(spec, Path(path).stem, aligner=aligner, pipeline=BASE_PIPELINE)
     from ..weights import list_models
 
@@ -104,7 +105,7 @@ def resolve_method(spec: str, *, device="auto", precision: str = "auto", iters: 
         raise ModelError(f"unknown method '{spec}'", hint=_methods_hint())
     try:
         aligner = Aligner.from_pretrained(spec, device=device, precision=precision, iters=iters, engine=engine,
-                                          many=True)
+                                          many=True, threads=threads)
     except ModelError as e:
         if "no trained weights" not in e.message:
             raise
