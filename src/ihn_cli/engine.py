@@ -202,8 +202,9 @@ def open_engine(kind: str = "auto", *, name: str | None = None, path=None, model
                 threads: int | None = None, host: Host | None = None) -> Opened:
     """The engine for one of: a registered model ``name`` (its exported graph or its weights, both
     verified against the registry's sha256), a file ``path`` (an exported ``.onnx`` graph: onnx or
-    openvino, or torch with the weights it carries; a weights file: torch), or a ``model`` (a network with the ``ihn_cli.model``
-    interface and its ``config``, run by torch; or an :class:`Engine`, returned as it is).
+    openvino, or torch with the weights it carries; a weights file: torch), or a ``model`` (a network
+    with the ``ihn_cli.model`` interface and its ``config``, run by torch; or an :class:`Engine`,
+    returned as it is).
 
     Args:
         kind: ``auto``, ``onnx``, ``openvino`` or ``torch`` (see :func:`choose`).

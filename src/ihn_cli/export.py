@@ -70,7 +70,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
     import torch
 
     from .atomic import atomic_write
-    from .graphweights import TENSORS_KEY, embed_state, strip_debug
+    from .graphweights import TENSORS_KEY, embed_state, set_metadata, strip_debug
 
     iters = int(iters if iters is not None else config.get("iters", 6))
     S = int(config.get("image_size", 128))
@@ -98,10 +98,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
         "ihn_source_sha256": source_sha256 or "",
         "ihn_version": __version__,
     }
-    del proto.metadata_props[:]
-    for k, v in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = k, v
+    set_metadata(proto, meta)
     proto.producer_name, proto.producer_version = "ihn-cli", __version__
     meta[TENSORS_KEY] = embed_state(proto, cpu.state_dict())[TENSORS_KEY]
     data = proto.SerializeToString()  # one self-contained file (the weights are a few MB)

@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import ModelError, WeightsError
 
-__all__ = ["STATE_KEY", "TENSORS_KEY", "state_rows", "embed_state", "read_graph_state", "strip_debug"]
+__all__ = ["STATE_KEY", "TENSORS_KEY", "state_rows", "embed_state", "read_graph_state", "strip_debug", "set_metadata"]
 
 STATE_KEY = "ihn_state"
 TENSORS_KEY = "ihn_tensors_sha256"
@@ -72,10 +72,10 @@ def state_rows(proto, state_dict: dict) -> list:
     return rows
 
 
-def _set_metadata(proto, values: dict) -> None:
-    kept = [(p.key, p.value) for p in proto.metadata_props if p.key not in values]
+def set_metadata(proto, values: dict) -> None:
+    """Make ``values`` (str -> str, in order) a graph's whole metadata map (``metadata_props``)."""
     del proto.metadata_props[:]
-    for key, value in kept + list(values.items()):
+    for key, value in values.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
 
@@ -86,7 +86,7 @@ def embed_state(proto, state_dict: dict) -> dict:
     from .weights import tensors_sha256
 
     values = {STATE_KEY: json.dumps(state_rows(proto, state_dict)), TENSORS_KEY: tensors_sha256(state_dict)}
-    _set_metadata(proto, values)
+    set_metadata(proto, {**{p.key: p.value for p in proto.metadata_props}, **values})
     back = {k: v.reshape(state_dict[k].shape) for k, v in _state_from(proto, "the exported graph").items()}
     if tensors_sha256(back) != values[TENSORS_KEY]:
         raise ModelError("the exported graph's tensors, read back, are not the model's")

@@ -130,7 +130,7 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
         raise ModelError(f"quantizing a graph needs {e.name}", hint="pip install 'ihn-cli[export]'") from None
     from .atomic import atomic_write
     from .export import checked_metadata
-    from .graphweights import STATE_KEY, TENSORS_KEY, strip_debug
+    from .graphweights import STATE_KEY, TENSORS_KEY, set_metadata, strip_debug
     from .weights import sha256_file
 
     recipe = dict(RECIPE, pairs=int(RECIPE["pairs"] if pairs is None else pairs),
@@ -172,15 +172,13 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
     added = {"ihn_precision": "int8", "ihn_int8_recipe": json.dumps(recipe, sort_keys=True),
              "ihn_fp32_sha256": sha256_file(fp32_path)}
     # The fp32 graph's weights rows do not describe quantized tensors: an int8 graph carries no weights.
-    kept = [(p.key, p.value) for p in graph.metadata_props
-            if p.key.startswith("ihn_") and p.key not in added and p.key not in (STATE_KEY, TENSORS_KEY)]
-    del graph.metadata_props[:]
-    for key, value in kept + list(added.items()):
-        entry = graph.metadata_props.add()
-        entry.key, entry.value = key, value
+    written = {p.key: p.value for p in graph.metadata_props
+               if p.key.startswith("ihn_") and p.key not in added and p.key not in (STATE_KEY, TENSORS_KEY)}
+    written.update(added)
+    set_metadata(graph, written)
     with atomic_write(out_path, "wb") as f:
         f.write(graph.SerializeToString())
-    return dict(kept + list(added.items()))
+    return written
 
 
 def resolve_int8(name: str):

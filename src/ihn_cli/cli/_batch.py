@@ -21,8 +21,8 @@ from ..errors import IHNError, InputError
 from ._options import check_image_output, echo_json
 from ._progress import progress
 
-__all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "IDLE", "run_batch", "open_batch",
-           "read_lines", "parse_line", "load_entry", "chunk_records", "emit"]
+__all__ = ["BATCH_LINE", "MAX_LINE_BYTES", "CHUNK_BYTES", "IDLE_FLUSH_S", "IDLE", "run_batch", "run_chunks", "chunks",
+           "open_batch", "read_lines", "parse_line", "load_entry", "chunk_records", "emit"]
 
 #: One line of a batch file.
 BATCH_LINE = "SOURCE<TAB>TARGET[<TAB>OUTPUT]"
@@ -44,41 +44,54 @@ def run_batch(batch: str, aligner, batch_size: int, align_kw: dict, min_confiden
     ``align_kw``: ``Aligner.align``'s settings (``max_side`` among them: the images are read with
     their long side at most that). A record is exactly ``ihn align``'s for the pair plus its ``"line"``.
     """
+    side = align_kw.get("max_side") or aligner.pipeline.max_side
+    return run_chunks(batch, batch_size, side,
+                      lambda chunks: (chunk_records(aligner, chunk, align_kw, min_confidence) for chunk in chunks))
+
+
+def run_chunks(batch: str, batch_size: int, side: int | None, records_of) -> tuple[int, int, dict]:
+    """Read a batch in :func:`chunks` and print the records ``records_of`` makes of them; returns
+    ``(pairs, failed, statuses)`` as :func:`run_batch`.
+
+    ``records_of(chunks)`` takes the iterator of chunks and yields each chunk's records (one a line),
+    chunk after chunk in input order: here (:func:`chunk_records`) or on a cluster (:mod:`._dask`).
+    """
     f = open_batch(batch)
     total = failed = 0
     statuses: dict = {}
-    chunk, alignable, nbytes = [], 0, 0
-    side = align_kw.get("max_side") or aligner.pipeline.max_side
-
-    def flush():
-        nonlocal chunk, alignable, nbytes, total, failed
-        failed += emit(chunk_records(aligner, chunk, align_kw, min_confidence), statuses)
-        total += len(chunk)
-        shown.advance(len(chunk))
-        chunk, alignable, nbytes = [], 0, 0
-
     try:
         with progress("aligned", "pairs") as shown:
-            for item in read_lines(f, MAX_LINE_BYTES, IDLE_FLUSH_S):
-                if item is IDLE:
-                    if chunk:
-                        flush()
-                    continue
-                entry = parse_line(*item)
-                if entry is None:
-                    continue
-                if "error" not in entry:
-                    nbytes += load_entry(entry, side)
-                chunk.append(entry)
-                alignable += "error" not in entry
-                if alignable >= batch_size or nbytes >= CHUNK_BYTES:
-                    flush()
-            if chunk:
-                flush()
+            for records in records_of(chunks(f, batch_size, side)):
+                failed += emit(records, statuses)
+                total += len(records)
+                shown.advance(len(records))
     finally:
         if batch != "-":
             f.close()
     return total, failed, statuses
+
+
+def chunks(f, batch_size: int, side: int | None) -> Iterator[list]:
+    """The entries (:func:`parse_line`) of the batch stream ``f`` in chunks, in input order. A chunk
+    is complete once it holds ``batch_size`` pairs to align, or :data:`CHUNK_BYTES` of pixels, or
+    when a slow input (a pipe) has been quiet for :data:`IDLE_FLUSH_S`, and at the end.
+
+    ``side``: each entry's images are read as it comes (:func:`load_entry`, long side at most
+    ``side``); None: they are not read here (a Dask worker reads them).
+    """
+    chunk, alignable, nbytes = [], 0, 0
+    for item in read_lines(f, MAX_LINE_BYTES, IDLE_FLUSH_S):
+        entry = None if item is IDLE else parse_line(*item)
+        if entry is not None:
+            if side is not None and "error" not in entry:
+                nbytes += load_entry(entry, side)
+            chunk.append(entry)
+            alignable += "error" not in entry
+        if chunk and (item is IDLE or alignable >= batch_size or nbytes >= CHUNK_BYTES):
+            yield chunk
+            chunk, alignable, nbytes = [], 0, 0
+    if chunk:
+        yield chunk
 
 
 def open_batch(batch: str):

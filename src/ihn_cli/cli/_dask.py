@@ -89,9 +89,7 @@ def run_batch_dask(batch: str, address: str, spec: dict, batch_size: int, align_
     """Run a whole batch on a Dask cluster; returns ``(pairs, failed, statuses)`` as
     :func:`ihn_cli.cli._batch.run_batch`. ``spec``: :func:`ihn_cli.cli._options.load_aligner`'s
     arguments (and ``threads``), for each worker's aligner."""
-    from ..result import error_record
-    from ._batch import IDLE, MAX_LINE_BYTES, emit, open_batch, parse_line, read_lines
-    from ._progress import progress
+    from ._batch import run_chunks
 
     client, cluster = open_client(address)
     try:
@@ -99,49 +97,32 @@ def run_batch_dask(batch: str, address: str, spec: dict, batch_size: int, align_
         if errors:  # every worker loads the same model: one message says it
             code, message = errors[0]
             raise (ModelError if code == ModelError.exit_code else IHNError)(message)
-        workers = max(1, len(client.scheduler_info()["workers"]))
-        f = open_batch(batch)
-        total = failed = 0
-        statuses: dict = {}
-        pending: deque = deque()
+        ahead = IN_FLIGHT_PER_WORKER * max(1, len(client.scheduler_info()["workers"]))
 
-        def collect():
-            nonlocal total, failed
-            chunk, future = pending.popleft()
-            try:
-                records = future.result()
-            except Exception as e:  # a worker died or the cluster went away: the chunk's lines fail
-                records = [error_record(f"the Dask worker failed: {type(e).__name__}: {e}", line=x["line"],
-                                        source=x["source"], target=x["target"]) for x in chunk]
-            failed += emit(records, statuses)
-            total += len(chunk)
-            shown.advance(len(chunk))
+        def records_of(chunks):
+            """Each chunk submitted as it is read, at most ``ahead`` of the one whose records come next."""
+            pending: deque = deque()
+            for chunk in chunks:
+                pending.append((chunk, client.submit(_remote_chunk, spec, chunk, align_kw, min_confidence,
+                                                     pure=False)))
+                while len(pending) > ahead:
+                    yield _records(*pending.popleft())
+            while pending:
+                yield _records(*pending.popleft())
 
-        with progress("aligned", "pairs") as shown:
-            chunk, alignable = [], 0
-            try:
-                for item in read_lines(f, MAX_LINE_BYTES, None):
-                    entry = None if item is IDLE else parse_line(*item)
-                    if entry is None:
-                        continue
-                    chunk.append(entry)
-                    alignable += "error" not in entry
-                    if alignable >= batch_size:
-                        pending.append((chunk, client.submit(_remote_chunk, spec, chunk, align_kw, min_confidence,
-                                                             pure=False)))
-                        chunk, alignable = [], 0
-                        while len(pending) > IN_FLIGHT_PER_WORKER * workers:
-                            collect()
-                if chunk:
-                    pending.append((chunk, client.submit(_remote_chunk, spec, chunk, align_kw, min_confidence,
-                                                         pure=False)))
-                while pending:
-                    collect()
-            finally:
-                if batch != "-":
-                    f.close()
-        return total, failed, statuses
+        return run_chunks(batch, batch_size, None, records_of)
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _records(chunk: list, future) -> list:
+    """A submitted chunk's records; where a worker died or the cluster went away, each line's error record."""
+    from ..result import error_record
+
+    try:
+        return future.result()
+    except Exception as e:  # whatever the worker or the connection raised: the chunk's lines fail
+        return [error_record(f"the Dask worker failed: {type(e).__name__}: {e}", line=x["line"], source=x["source"],
+                             target=x["target"]) for x in chunk]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import echo_json, load_aligner, model_options, threads_option
+from ._options import echo_json, engine_option, load_aligner, model_options, threads_option
 
 __all__ = ["stabilize"]
 
@@ -39,8 +39,7 @@ def _crop(value: str):
 @click.option("--work-side", type=click.IntRange(128, 4096), default=640, show_default=True, metavar="PX",
               help="Frames are aligned on copies of at most this long side (warped at full size).")
 @model_options
-@click.option("--engine", type=click.Choice(["auto", "onnx", "openvino", "torch"]), default="auto", show_default=True,
-              help="What runs the network (see `ihn align --help`).")
+@engine_option
 @threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress line on stderr.")
 def stabilize(source, output, method, smooth_s, crop, fps, work_side, model, weights, engine, threads, quiet):

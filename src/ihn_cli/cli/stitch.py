@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._options import check_image_output, echo_json, load_aligner, model_options, threads_option
+from ._options import check_image_output, echo_json, engine_option, load_aligner, model_options, threads_option
 
 __all__ = ["status_line", "stitch"]
 
@@ -41,8 +41,7 @@ def status_line(enabled: bool):
 @click.option("--max-disagreement", type=click.FloatRange(0.1, 1000.0), default=3.0, show_default=True, metavar="PX",
               help="A pair that disagrees with the others by more than PX (after the global adjustment) "
               "is dropped where the images stay connected without it.")
-@click.option("--engine", type=click.Choice(["auto", "onnx", "openvino", "torch"]), default="auto", show_default=True,
-              help="What runs the network (see `ihn align --help`).")
+@engine_option
 @threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress line on stderr.")
 def stitch(inputs, output, model, weights, reference, blend, no_exposure, work_side, min_confidence,
