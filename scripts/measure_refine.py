@@ -344,7 +344,7 @@ def main(argv=None):
 
     images, _ = data.load_folder(args.val)
     if args.weights:
-        aligner = Aligner.from_file(args.weights, device="cpu", pipeline=NETWORK)
+        aligner = Aligner.from_file(args.weights, engine="torch", device="cpu", pipeline=NETWORK)
         model_note = f"trained weights `{args.weights}`"
     else:
         torch.manual_seed(0)
