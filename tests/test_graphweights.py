@@ -29,9 +29,10 @@ def _model(seed=0):
     return model
 
 
-def _graph(model, *, precision=None):
+def _graph(model, *, precision=None, config=None):
     """A stand-in for an exported graph: the model's tensors as the exporter leaves them (most under
     ``model.KEY``, some renamed, reshaped or transposed), one node, the ``ihn_*`` metadata."""
+    config = config or tiny_config("ihn-1s")
     inits = []
     for i, (key, t) in enumerate(model.state_dict().items()):
         a = t.numpy()
@@ -43,9 +44,10 @@ def _graph(model, *, precision=None):
             inits.append(numpy_helper.from_array(a, f"model.{key}"))
     node = helper.make_node("Identity", ["src"], ["H"])
     node.metadata_props.add(key="pkg.torch.onnx.stack_trace", value='File "/somewhere/export.py", line 39')
-    io = [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, [None, 3, 64, 64]) for n in ("src", "H")]
+    size = config["image_size"]
+    io = [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, [None, 3, size, size]) for n in ("src", "H")]
     proto = helper.make_model(helper.make_graph([node], "g", io[:1], io[1:], initializer=inits))
-    meta = {"ihn_format": FORMAT, "ihn_name": "tiny-1s", "ihn_config": json.dumps(tiny_config("ihn-1s")),
+    meta = {"ihn_format": FORMAT, "ihn_name": "tiny-1s", "ihn_config": json.dumps(config),
             "ihn_iters": "2", "ihn_scales": "1"}
     if precision:
         meta["ihn_precision"] = precision

@@ -249,3 +249,22 @@ def test_resume_with_another_freeze_set_is_refused(folder, tmp_path):
         Trainer(_cfg(folder, out, steps=2, model="ihn-2s"), resume=True)
     t = Trainer(_cfg(folder, out, steps=2, model="ihn-2s", freeze=["est1."]), resume=True)
     assert t.step == 1
+
+
+def test_init_weights_from_a_graph_that_carries_them(folder, tmp_path):
+    # The shipped models are graphs: --init-weights takes one, every tensor exactly.
+    pytest.importorskip("onnx")
+    from test_graphweights import _graph
+
+    from ihn_cli.graphweights import embed_state
+
+    trainer = Trainer(_cfg(folder, tmp_path / "a"))
+    source = trainer.model
+    for p in source.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    proto = _graph(source, config=trainer.arch)
+    embed_state(proto, source.state_dict())
+    (tmp_path / "m.onnx").write_bytes(proto.SerializeToString())
+    t = Trainer(_cfg(folder, tmp_path / "b", init=str(tmp_path / "m.onnx")))
+    a, b = source.state_dict(), t.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
