@@ -65,12 +65,16 @@ def test_files_without_a_tensor_checksum_still_load(tmp_path):
 
 
 def test_shipped_weights_carry_a_checksum_that_matches():
-    pytest.importorskip("onnx")
+    onnx = pytest.importorskip("onnx")
     for name, entry in W.list_models().items():
         if not entry.get("file"):
             continue
         model, info = W.load_named(name)  # the file's sha256 checked, then its tensors' (else WeightsError)
         assert info["tensors_sha256"] == W.tensors_sha256(model.state_dict()), name
+        graphs = [entry["file"]] + [entry[k]["file"] for k in ("onnx_int8",) if k in entry]
+        for file in graphs:  # no exporter's debugging records (stack traces, the exporting machine's paths)
+            proto = onnx.load(str(W.weights_dir() / file))
+            assert not any(n.metadata_props or n.doc_string for n in proto.graph.node), file
 
 
 def test_config_with_iters_0_is_a_weights_error(tmp_path):
