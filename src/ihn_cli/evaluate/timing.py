@@ -306,11 +306,12 @@ def run_pipeline_bench(aligner, pairs: PairSet, *, warmup: int = 1, iters: int |
     still counts its time.
 
     Returns:
-        a JSON-able dict: ``size`` ``[w, h]`` of the first pair, ``pairs``, ``seconds`` (the pipeline's
-        ``{"mean", "median", "p90", "min"}``), ``errors_px`` (its error on each pair:
-        :func:`ihn_cli.evaluate.metrics.corner_errors`, or the point error where ``pairs`` has points;
-        a failure scored as the identity), ``baseline`` (SIFT+MAGSAC++'s ``seconds``, ``errors_px``,
-        ``failures``) or None, ``ratio`` (``{"median", "p90"}``: the pipeline's / the baseline's) or None.
+        a JSON-able dict: ``size`` ``[w, h]`` of the first pair, ``pairs``, ``seconds`` (the
+        pipeline's ``{"mean", "median", "p90", "min"}``), ``seconds_each`` (per pair), ``errors_px``
+        (its error on each pair: :func:`ihn_cli.evaluate.metrics.corner_errors`, or the point error
+        where ``pairs`` has points; a failure scored as the identity), ``failures``, ``baseline``
+        (SIFT+MAGSAC++'s ``seconds``, ``seconds_each``, ``errors_px``, ``failures``) or None,
+        ``ratio`` (``{"median", "p90"}``: the pipeline's / the baseline's) or None.
     """
     from ..pipeline import DEFAULT
     from .metrics import corner_errors, point_errors
@@ -347,12 +348,12 @@ def run_pipeline_bench(aligner, pairs: PairSet, *, warmup: int = 1, iters: int |
 
     h, w = pairs.src[0].shape[:2]
     sec, Hs = runs["pipeline"]
-    out = {"size": [int(w), int(h)], "pairs": len(items), "seconds": latency_stats(sec), "errors_px": errors(Hs),
-           "failures": sum(H is None for H in Hs), "baseline": None, "ratio": None}
+    out = {"size": [int(w), int(h)], "pairs": len(items), "seconds": latency_stats(sec), "seconds_each": sec,
+           "errors_px": errors(Hs), "failures": sum(H is None for H in Hs), "baseline": None, "ratio": None}
     if baseline:
         bsec, bHs = runs["baseline"]
         out["baseline"] = {"method": "magsac", "label": BASELINE_LABELS["magsac"], "seconds": latency_stats(bsec),
-                           "errors_px": errors(bHs), "failures": sum(H is None for H in bHs)}
+                           "seconds_each": bsec, "errors_px": errors(bHs), "failures": sum(H is None for H in bHs)}
         b = out["baseline"]["seconds"]
         out["ratio"] = {k: out["seconds"][k] / b[k] for k in ("median", "p90")}
     return out
