@@ -99,9 +99,11 @@ def test_asift_solves_a_strong_tilt_that_sift_does_not():
 def test_compare_protocol_wide_table_and_json(tmp_path, photos):
     for i, p in enumerate(photos[1:]):
         cv2.imwrite(str(tmp_path / f"p{i}.png"), p[:, :, ::-1])
+    plot = tmp_path / "cdf.png"
     r = ihn(["compare", tmp_path, "--protocol", "wide", "--pairs", 2, "--seed", 3, "--methods", "sift,magsac",
-             "--format", "json"], env={"COLUMNS": "120"})
+             "--plot", plot, "--format", "json"], env={"COLUMNS": "120"})
     assert r.exit_code == 0, r.stderr
+    assert cv2.imread(str(plot)).shape == (800, 1200, 3)
     rec = json.loads(r.stdout)
     assert rec["protocol"] == "wide" and rec["pairs"] == 2 and rec["seed"] == 3 and rec["error"] == "overlap grid"
     assert [v["name"] for v in rec["views"]] == ["photo 0 pair 0", "photo 0 pair 1"]

@@ -129,15 +129,17 @@ def compare(data, methods, protocol, n_pairs, gt_list, plot, fmt, upscale, pairs
 
     with _Progress(len(pairs)) as factory:
         results = E.evaluate_methods(chosen, pairs, iters=iters, batch_size=batch_size, progress_factory=factory)
-    if protocol == "wide" and gt_list is None:
+    wide = protocol == "wide" and gt_list is None
+    if wide:  # the pair-by-pair counts against the baselines
         versus = E.head_to_head({r["method"]: r["ace"] for r in results},
                                 [r["method"] for r in results if r["kind"] == "baseline"])
         for r in results:
             r.update(versus[r["method"]])
     if plot is not None:
-        E.write_cdf_plot(plot, results, subtitle=subtitle)
-    _table(results, subtitle, _WIDE_FIGURES if "lost" in results[0] else _FIGURES)
-    if "lost" in results[0]:
+        E.write_cdf_plot(plot, results, subtitle=subtitle,
+                         error="mean error over the overlap" if wide else "average corner error")
+    _table(results, subtitle, _WIDE_FIGURES if wide else _FIGURES)
+    if wide:
         from ._tables import console
 
         console().print(f"lost: pairs a baseline has under {E.SOLVED_PX:g} px and the method not; missed: pairs "

@@ -18,7 +18,7 @@ _X_MIN, _X_MAX = 0.1, 100.0  # the plot's ACE range, px (log scale)
 
 
 def render_cdf(curves: Sequence[tuple[str, Sequence[float]]], *, size=(1200, 800), title: str | None = None,
-               subtitle: str | None = None) -> np.ndarray:
+               subtitle: str | None = None, error: str = "average corner error") -> np.ndarray:
     """The cumulative distribution of ACE, one curve per method, as an image.
 
     Args:
@@ -26,6 +26,7 @@ def render_cdf(curves: Sequence[tuple[str, Sequence[float]]], *, size=(1200, 800
             ACE <= x. ACEs below 0.1 px count from the left edge; above 100 px the curve stays below 1.
         size: ``(w, h)`` of the image.
         title, subtitle: drawn above the plot.
+        error: what the errors are, for the x axis' label.
     Returns:
         ``(h, w, 3)`` uint8 RGB, white background, drawn at twice the size and reduced (smooth edges).
     """
@@ -73,7 +74,7 @@ def render_cdf(curves: Sequence[tuple[str, Sequence[float]]], *, size=(1200, 800
     cv2.rectangle(img, (x0, y0), (x1, y1), (60, 60, 60), ss, cv2.LINE_AA)
 
     # Axis labels; the y label is drawn on its own strip and turned a quarter.
-    text("average corner error (px, log scale)", ((x0 + x1) / 2, H - 22 * ss), 0.7, anchor="c")
+    text(f"{error} (px, log scale)", ((x0 + x1) / 2, H - 22 * ss), 0.7, anchor="c")
     label = "fraction of pairs"
     (tw, th), base = cv2.getTextSize(label, font, 0.7 * ss, ss)
     strip = np.full((th + base + 8 * ss, tw + 8 * ss, 3), 255, np.uint8)
@@ -136,12 +137,14 @@ def render_cdf(curves: Sequence[tuple[str, Sequence[float]]], *, size=(1200, 800
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
-def write_cdf_plot(path, results: Sequence[dict], *, subtitle: str | None = None, size=(1200, 800)) -> None:
+def write_cdf_plot(path, results: Sequence[dict], *, subtitle: str | None = None, size=(1200, 800),
+                   error: str = "average corner error") -> None:
     """Write the ACE plot of :func:`evaluate_methods`' results (legend: label and MACE) as an image
-    file, atomically (``imageio.write_image``). Raises OutputError."""
+    file, atomically (``imageio.write_image``); ``error`` says what the errors are (the wide
+    protocol's: the mean error over the overlap). Raises OutputError."""
     from ..imageio import write_image
 
     curves = [(f"{r['label']}  (MACE {r['mace']:.2f} px)", r["ace"]) for r in results]
-    img = render_cdf(curves, size=size, title="Cumulative distribution of the average corner error",
-                     subtitle=subtitle)
+    img = render_cdf(curves, size=size, title=f"Cumulative distribution of the {error}", subtitle=subtitle,
+                     error=error)
     write_image(path, img)
