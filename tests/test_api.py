@@ -226,35 +226,50 @@ def test_two_scale_iters_and_scales():
 def test_non_finite_and_degenerate_estimates():
     img = _img(64, 64, 1)
     cfg = dict(PRESETS["ihn-1s"])
+    # The network's answer alone: the default refinement's other candidates may answer instead (below).
+    net_only = DEFAULT.with_(refine="ecc")
     with pytest.raises(EstimateError) as e:
-        Aligner(FixedH(nan_items=[0]), cfg, name="m", device="cpu").align(img, img)
+        Aligner(FixedH(nan_items=[0]), cfg, name="m", device="cpu", pipeline=net_only).align(img, img)
     assert e.value.message == "the network's estimate has non-finite entries (NaN or inf)" and e.value.hint == "model 'm'"
     assert e.value.exit_code == 8
     flipped = np.array([[-1, 0, 127], [0, 1, 0], [0, 0, 1]], np.float32)  # a mirror image
     with pytest.raises(EstimateError, match=r"^the network's estimate is degenerate \(it flips the source over\)"):
-        Aligner(FixedH(H=flipped), cfg, device="cpu").align(img, img)
+        Aligner(FixedH(H=flipped), cfg, device="cpu", pipeline=net_only).align(img, img)
     # A corner pushed across the others (a bow-tie): only a homography whose horizon crosses the
     # image can do that, and so can a plain perspective that is too strong.
     bowtie = geo.disp_to_H(np.array([[0, 0], [0, 0], [-140.0, 0], [0, 0]]), S, S)
     beyond = np.array([[1, 0, 0], [0, 1, 0], [-0.01, 0, 1]], np.float32)
     for H in (bowtie, beyond):
         with pytest.raises(EstimateError, match="the horizon crosses the source image"):
-            Aligner(FixedH(H=H), cfg, device="cpu").align(img, img)
+            Aligner(FixedH(H=H), cfg, device="cpu", pipeline=net_only).align(img, img)
     # H is defined up to scale: -H is the same estimate.
-    res = Aligner(FixedH(H=-H_MODEL), cfg, device="cpu").align(img, img)
-    np.testing.assert_allclose(res.tgt_H_src, Aligner(FixedH(), cfg, device="cpu").align(img, img).tgt_H_src,
+    res = Aligner(FixedH(H=-H_MODEL), cfg, device="cpu", pipeline=net_only).align(img, img)
+    np.testing.assert_allclose(res.tgt_H_src, Aligner(FixedH(), cfg, device="cpu", pipeline=net_only).align(img, img).tgt_H_src,
                                atol=1e-12)
     collapsed = np.array([[1e-4, 0, 60], [0, 1e-4, 60], [0, 0, 1]], np.float32)
     with pytest.raises(EstimateError, match="collapses to a point"):
-        Aligner(FixedH(H=collapsed), cfg, device="cpu").align(img, img)
+        Aligner(FixedH(H=collapsed), cfg, device="cpu", pipeline=net_only).align(img, img)
 
     # In a batch: raise names the pair; "return" keeps the good ones.
-    al = Aligner(FixedH(nan_items=[1]), cfg, device="cpu")
+    al = Aligner(FixedH(nan_items=[1]), cfg, device="cpu", pipeline=net_only)
     with pytest.raises(EstimateError) as e:
         al.align_batch([(img, img)] * 3)
     assert "pair 1" in e.value.hint
     out = al.align_batch([(img, img), (img, img), (np.zeros((3, 3, 7)), img)], on_error="return")
     assert isinstance(out[0], AlignResult) and isinstance(out[1], EstimateError) and isinstance(out[2], InputError)
+
+    # With the default refinement, the other candidates answer where the network's answers are
+    # unusable (every one of them here); the pair fails only where none does (two flat images).
+    from test_refine import pair_with
+
+    shift = np.array([[1, 0, 25.0], [0, 1, -15.0], [0, 0, 1]])  # beyond the search from the identity
+    src, tgt = pair_with(shift, 96, 128, seed=3)
+    res = Aligner(FixedH(nan_items=range(16)), cfg, device="cpu").align(src, tgt)
+    assert res.refine_start.split("+")[0] in ("features", "features-dense") and res.passes == 0, res.refine_detail
+    assert geo.corner_error(res.tgt_H_src, shift, 96, 128) < 0.1
+    flat = np.full((96, 128, 3), 90, np.uint8)
+    with pytest.raises(EstimateError, match="non-finite"):
+        Aligner(FixedH(nan_items=range(16)), cfg, device="cpu").align(flat, flat)
 
 
 def test_to_dict_is_json():
@@ -263,9 +278,9 @@ def test_to_dict_is_json():
     d = json.loads(json.dumps(res.to_dict()))
     assert set(d) == {"homography", "inverse", "corners", "model", "iters", "scales", "elapsed_ms", "source_size",
                       "target_size", "device", "precision", "precision_reason", "engine", "init", "passes", "refined",
-                      "refine_status", "refine_detail", "refine_stats", "confidence", "status"}
+                      "refine_status", "refine_start", "refine_detail", "refine_stats", "confidence", "status"}
     assert d["init"] == {"mode": "identity", "used": "identity", "inliers": None, "motion_px": None}
-    assert d["refined"] is False and d["refine_status"] == "off"
+    assert d["refined"] is False and d["refine_status"] == "off" and d["refine_start"] is None
     assert d["confidence"] is None and d["status"] is None  # the network alone
     d = al.align(_img(200, 300, 1), _img(400, 150, 2), confidence="full").to_dict()
     assert set(d["confidence"]) == {"mode", "score", "evidence", "ncc", "ncc_highpass", "ncc_fine", "ncc_fine_peak",
@@ -383,7 +398,8 @@ def test_a_refine_mode_is_one_entry_of_the_registry(monkeypatch):
         seen.append((src_gray.shape, tgt_gray.shape, src_mask))
         # One more network pass from an estimate (an identity network here): the estimate itself.
         start = geo.compose(np.array([[1, 0, 3.0], [0, 1, -2.0], [0, 0, 1]]), tgt_H_src)
-        np.testing.assert_allclose(network(start), geo.normalize(start), atol=1e-9)
+        [again] = network([start])
+        np.testing.assert_allclose(again, geo.normalize(start), atol=1e-9)
         H = geo.compose(np.array([[1, 0, 0.5], [0, 1, 0], [0, 0, 1]]), tgt_H_src)
         return RefineResult(H, True, "ok", "moved half a pixel")
 
@@ -393,6 +409,6 @@ def test_a_refine_mode_is_one_entry_of_the_registry(monkeypatch):
     assert seen == [((40, 60), (50, 70), None)] and res.refined and res.refine_status == "ok"
     assert res.tgt_H_src[0, 2] == pytest.approx(0.5 + al.align(_img(40, 60, 1), _img(50, 70, 2)).tgt_H_src[0, 2])
     assert Pipeline(refine="nudge").describe() == "2 passes + nudge"
-    assert NETWORK.describe() == "1 pass" and DEFAULT.describe() == "2 passes + fullres"
+    assert NETWORK.describe() == "1 pass" and DEFAULT.describe() == "2 passes + best"
     assert Pipeline(init="auto", passes=1, refine="none").describe() == "auto start + 1 pass"
     assert DEFAULT.with_(passes=None, refine="none") == Pipeline(refine="none")  # None keeps a step

@@ -12,7 +12,7 @@ from cli_support import CORNERS, H, W, ihn, make_pair, make_weights, read_rgb, s
 FIELDS = [
     "source", "target", "source_size", "target_size", "homography", "inverse", "corners",
     "model", "iters", "scales", "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes",
-    "refined", "refine_status", "refine_detail", "refine_stats", "confidence", "status", "outputs",
+    "refined", "refine_status", "refine_start", "refine_detail", "refine_stats", "confidence", "status", "outputs",
 ]  # fmt: skip
 
 

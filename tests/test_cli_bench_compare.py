@@ -246,7 +246,7 @@ def test_compare_method_suffixes(weights, image_dir):
     # A bare name is the network alone; +default is what `ihn align` runs, without the confidence.
     assert resolve_method(f"ihn:{weights}", device="cpu").pipeline == NETWORK
     assert resolve_method(f"ihn:{weights}+default", device="cpu").pipeline == DEFAULT.with_(confidence="none")
-    assert resolve_method(f"ihn:{weights}+default+p1", device="cpu").pipeline.describe() == "1 pass + fullres"
+    assert resolve_method(f"ihn:{weights}+default+p1", device="cpu").pipeline.describe() == "1 pass + best"
     with pytest.raises(ModelError, match="apply to IHN methods only"):
         resolve_method("sift+ecc")
     r = ihn(["compare", image_dir, "--methods", f"ihn:{weights},ihn:{weights}+ecc", "--pairs-per-image", 1,

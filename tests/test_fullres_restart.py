@@ -31,9 +31,9 @@ def test_a_network_start_is_tried_after_a_feature_start():
     src, tgt = pair_with(H_TRUE, H, W, seed=2)
     calls = []
 
-    def network(tgt_H_src):
-        calls.append(np.array(tgt_H_src))
-        return None  # a degenerate answer: no start
+    def network(starts):
+        calls.extend(np.array(H_) for H_ in starts)
+        return [None] * len(starts)  # degenerate answers: no start
 
     res = refine_or_restart(src, tgt, moved(H_TRUE, 25.0, W, H), network=network)
     assert res.refined and not res.start.endswith("+network")
@@ -44,14 +44,14 @@ def test_a_network_start_is_tried_after_a_feature_start():
 def test_a_sure_first_answer_is_not_retried():
     src, tgt = pair_with(H_TRUE, H, W, seed=2)
     res = refine_or_restart(src, tgt, moved(H_TRUE, 3.0, W, H),
-                               network=lambda H_: pytest.fail("no retry for a sure answer"))
+                               network=lambda Hs: pytest.fail("no retry for a sure answer"))
     assert res.refined and res.start == "given" and res.inlier_fraction >= SURE_INLIER_FRACTION
 
 
 def test_unrelated_images_are_refused_from_every_start():
     src, tgt = texture(H, W, seed=5), texture(H, W, seed=6)
     start = moved(H_TRUE, 2.0, W, H)
-    res = refine_or_restart(src, tgt, start, network=lambda H_: H_)
+    res = refine_or_restart(src, tgt, start, network=lambda Hs: list(Hs))
     assert not res.refined and res.start == "given" and "from the other starts too" in res.detail
     np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(start))
 

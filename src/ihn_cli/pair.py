@@ -113,6 +113,8 @@ class Pair:
         pre: the feature start's ``tgt_H_src`` (working frames) that pre-warps the source, or None.
         init: the result's ``init`` record (see :class:`ihn_cli.result.AlignResult`), once known.
         result: the answer so far in the working frames; None until the network has answered.
+        network_error: why the network's first answer was unusable, where the refinement's other
+            candidates may still answer (the result then holds the network's frame change alone).
         own_s: seconds spent on this pair alone (the stages that run pair by pair).
     ``src_gray``, ``tgt_gray`` (``(h, w)`` float32) are made on first use and kept.
     """
@@ -125,6 +127,7 @@ class Pair:
     pre: np.ndarray | None = field(default=None, repr=False)
     init: dict | None = None
     result: object | None = None
+    network_error: Exception | None = None
     own_s: float = 0.0
 
     @property

@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, replace
 
 from .errors import InputError
 
-__all__ = ["INITS", "REFINES", "CONFIDENCES", "MAX_PASSES", "MAX_SIDES", "DEFAULT_MAX_SIDE", "Pipeline", "DEFAULT", "NETWORK"]
+__all__ = ["INITS", "REFINES", "SEARCHING_REFINES", "CONFIDENCES", "MAX_PASSES", "MAX_SIDES", "DEFAULT_MAX_SIDE", "Pipeline", "DEFAULT", "NETWORK"]
 
 INITS = ("identity", "features", "auto")
 CONFIDENCES = ("none", "fast", "full")
@@ -53,17 +53,37 @@ def _fullres(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
     return refine_or_restart(src_gray, tgt_gray, tgt_H_src, network=network)
 
 
+def _best(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None):
+    from .fullres import refine_or_restart
+    from .fullres.restart import ECC_NCC_TOLERANCE
+    from .refine import refine_ecc
+
+    def ecc(H, prepared, max_shift_px):  # ECC, unlike the full-resolution stage, needs the -mov mask
+        return refine_ecc(src_gray, tgt_gray, H, src_mask=src_mask, max_shift_px=max_shift_px, prepared=prepared,
+                          ncc_tolerance=ECC_NCC_TOLERANCE)
+
+    return refine_or_restart(src_gray, tgt_gray, tgt_H_src, network=network, ecc=ecc)
+
+
 #: Refinement modes: name -> ``f(src_gray, tgt_gray, tgt_H_src, *, src_mask=None, network=None) ->``
 #: :class:`ihn_cli.refine.RefineResult` or :class:`ihn_cli.fullres.FullresResult` (images ``(h, w)``
 #: float32 gray at their own size; the mask an -mov model's, at the source's size, or None;
-#: ``network(tgt_H_src) -> tgt_H_src or None`` one more network pass from an estimate, or None),
-#: or None for no refinement.
+#: ``network([tgt_H_src, ...]) -> [tgt_H_src or None, ...]`` one more network pass from each
+#: estimate, in one forward, or None), or None for no refinement. ``fullres``: the full-resolution
+#: stage and its candidates (:func:`ihn_cli.fullres.refine_or_restart`); ``best``: the same, and
+#: ECC from the chosen answer where it applies, kept where the candidates' score does not go down.
 #: A new mode is one line here; ``ihn align --refine`` and ``ihn compare``'s suffixes follow.
 REFINES = {
     "none": None,
     "ecc": _ecc,
     "fullres": _fullres,
+    "best": _best,
 }
+
+
+#: The refinements that try other starts than the network's answer: with them, a pair whose
+#: network answer is unusable still gets an answer where another candidate gives one.
+SEARCHING_REFINES = ("fullres", "best")
 
 
 @dataclass(frozen=True)
@@ -72,7 +92,7 @@ class Pipeline:
 
     init: str = "identity"
     passes: int = 2
-    refine: str = "fullres"
+    refine: str = "best"
     confidence: str = "fast"
     max_side: int | None = DEFAULT_MAX_SIDE
 

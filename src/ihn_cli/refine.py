@@ -45,6 +45,7 @@ import numpy as np
 from . import features as F
 from . import geometry as geo
 from .photometric import gray_float, ncc
+from .prepared import PreparedPair, begin
 
 __all__ = [
     "MAX_SIDE",
@@ -150,7 +151,8 @@ MIN_MASK_PIXELS = 64  # fewer valid pixels than this and the mask is ignored
 
 def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_level_side: int = MIN_LEVEL_SIDE,
                iters: int = ECC_ITERS, eps: float = ECC_EPS, gauss_filt_size: int = GAUSS_FILT_SIZE,
-               max_shift_px: float | None = None, src_mask=None, ncc_tolerance: float = 0.0) -> RefineResult:
+               max_shift_px: float | None = None, src_mask=None, ncc_tolerance: float = 0.0,
+               prepared=None) -> RefineResult:
     """Refine ``tgt_H_src`` with ECC (``MOTION_HOMOGRAPHY``), coarse to fine, with a guard.
 
     Args:
@@ -168,28 +170,22 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
         ncc_tolerance: the guard keeps the start only when the agreement goes down by more than
             this (0 = any drop; a start already within a fraction of a pixel has the same ncc as
             ECC's answer to 4 digits, and rounding then decides).
+        prepared: the :class:`ihn_cli.prepared.PreparedPair` of these images, whose working
+            copies and levels other runs share (None: made here).
     Returns:
         a :class:`RefineResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
     """
-    t0 = time.perf_counter()
-    H0 = geo.normalize(np.asarray(tgt_H_src, np.float64))
-    src_wh, tgt_wh = _wh(np.asarray(src_img)), _wh(np.asarray(tgt_img))
-    src_g, _ = gray_float(src_img, max_side)
-    tgt_g, _ = gray_float(tgt_img, max_side)
-    if max_shift_px is None:
-        max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
-
-    def done(H, refined, status, detail, **kw):
-        if not refined:
-            log.debug("ECC refinement not kept: %s", detail)
-        return RefineResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0, **kw)
-
+    prep = PreparedPair.of(src_img, tgt_img, prepared)
+    run = begin(prep, tgt_H_src, max_side=max_side, max_shift_px=max_shift_px, max_shift_model_px=MAX_SHIFT_MODEL_PX,
+                what="ECC refinement", result_type=RefineResult)
+    H0, src_wh, tgt_wh, src_g, tgt_g, done = run.H0, run.src_wh, run.tgt_wh, run.src_g, run.tgt_g, run.done
+    level = lambda f: prep.made(("ecc level", max_side, f), lambda: (_resized(src_g, f), _resized(tgt_g, f)))
     factors = pyramid_factors(max(src_g.shape + tgt_g.shape), min_level_side)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iters), float(eps))
     H = H0  # in the images' own pixels between levels
     try:
         for f in factors:
-            s, t = _resized(src_g, f), _resized(tgt_g, f)
+            s, t = level(f)
             W0 = geo.resize_H(H, src_wh, _wh(s), tgt_wh, _wh(t)).astype(np.float32)
             valid = None
             if src_mask is not None:  # ECC's mask marks valid pixels of its input image, the target
@@ -205,8 +201,8 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
     if not geo.is_proper(H, src_wh):
         return done(H0, False, "failed", "ECC gave a non-finite or degenerate warp", levels=len(factors))
     shift = geo.corner_shift(H0, H, src_wh)
-    if shift > max_shift_px:
-        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)",
+    if shift > run.max_shift_px:
+        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {run.max_shift_px:.1f} px)",
                     shift_px=shift, levels=len(factors))
 
     # The guard's photometric check, on the finest level as ECC saw it (same pre-filter).

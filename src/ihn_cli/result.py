@@ -43,6 +43,9 @@ class AlignResult:
         refined: whether the refinement was kept; refine_status: ``off`` (not asked), ``ok``,
             ``failed``, ``diverged`` or ``worse`` (see :class:`ihn_cli.refine.RefineResult` and
             :class:`ihn_cli.fullres.FullresResult`); refine_detail: one line on why.
+        refine_start: the candidate the answer came from (``given``: the network's answer;
+            ``features``, ``turn180+network``, ``given+ecc``, ...: see
+            :func:`ihn_cli.fullres.refine_or_restart`); None without a refinement.
         refine_stats: with ``refine="fullres"``, the evidence of its last level
             (:meth:`ihn_cli.fullres.FullresResult.stats`: ``patches``, ``inliers``,
             ``inlier_fraction``, ``residual_px``), else None.
@@ -67,6 +70,7 @@ class AlignResult:
     refined: bool = False
     refine_status: str = "off"
     refine_detail: str = field(default="", repr=False)
+    refine_start: str | None = None
     refine_stats: dict | None = field(default=None, repr=False)
     confidence: conf.Confidence | None = None
     passes: int = 1
@@ -108,6 +112,7 @@ class AlignResult:
             "passes": int(self.passes),
             "refined": bool(self.refined),
             "refine_status": self.refine_status,
+            "refine_start": self.refine_start,
             "refine_detail": self.refine_detail,
             "refine_stats": None if self.refine_stats is None else dict(self.refine_stats),
             "confidence": None if self.confidence is None else self.confidence.to_dict(),
@@ -118,7 +123,7 @@ class AlignResult:
 #: The fields of an answer in a record, in their order (see docs/cli.md's schema).
 ANSWER_FIELDS = ("source_size", "target_size", "homography", "inverse", "corners", "model", "iters", "scales",
                  "elapsed_ms", "device", "precision", "precision_reason", "engine", "init", "passes", "refined",
-                 "refine_status", "refine_detail", "refine_stats", "confidence", "status")
+                 "refine_status", "refine_start", "refine_detail", "refine_stats", "confidence", "status")
 
 
 def answer_fields(result: AlignResult, fields=ANSWER_FIELDS) -> dict:

@@ -22,8 +22,9 @@ from . import confidence as conf
 from . import geometry as geo
 from . import refine as rf
 from .errors import EstimateError, IHNError
+from .fullres.restart import from_given
 from .photometric import ncc
-from .pipeline import REFINES, Pipeline
+from .pipeline import REFINES, SEARCHING_REFINES, Pipeline
 from .result import AlignResult, init_info
 
 __all__ = ["Network", "run", "start", "more_passes", "finish", "PASS_NCC_SIDE"]
@@ -93,14 +94,20 @@ class Network:
         res.tgt_H_src, res.src_wh = H, tuple(src_wh)
         return res
 
-    def pass_from(self, p, tgt_H_src, tgt_tensor: np.ndarray, iters, scales) -> np.ndarray | None:
-        """One network pass on ``p``'s source pre-warped by ``tgt_H_src``, composed with it: a
-        start the refinement may try. None where the answer is degenerate."""
-        H, _ = self.forward(self.tensor(rf.prewarp(p.src, tgt_H_src, p.tgt_wh))[None], tgt_tensor[None], iters, scales)
-        try:
-            return self.coarse(H[0], None, tgt_H_src, p.src_wh, p.tgt_wh, iters, scales).tgt_H_src
-        except IHNError:
-            return None
+    def passes_from(self, p, starts: list, tgt_tensor: np.ndarray, iters, scales) -> list:
+        """One network pass on ``p``'s source pre-warped by each ``tgt_H_src`` of ``starts``, composed
+        with it, all in one forward: starts the refinement may try. None where an answer is degenerate."""
+        if not starts:
+            return []
+        srcs = np.stack([self.tensor(rf.prewarp(p.src, H, p.tgt_wh)) for H in starts])
+        H_model, _ = self.forward(srcs, np.repeat(tgt_tensor[None], len(starts), axis=0), iters, scales)
+        out = []
+        for Hm, pre in zip(H_model, starts):
+            try:
+                out.append(self.coarse(Hm, None, pre, p.src_wh, p.tgt_wh, iters, scales).tgt_H_src)
+            except IHNError:
+                out.append(None)
+        return out
 
 
 def _feature_start(p, mode: str):
@@ -134,13 +141,20 @@ def start(net: Network, pairs: list, pipe: Pipeline, iters: int, scales: int, fa
         try:
             p.result = net.coarse(H[j], None if mask is None else mask[j], p.pre, p.src_wh, p.tgt_wh, iters, scales)
         except IHNError as e:
-            if p.pre is None or not geo.is_proper(p.pre, p.src_wh):
+            usable_pre = p.pre is not None and geo.is_proper(p.pre, p.src_wh)
+            if not usable_pre and pipe.refine not in SEARCHING_REFINES:
                 fail(p.index, e)
                 continue
-            # The network's answer after the feature start is unusable, the feature start is not: it
-            # stands, with no network pass kept (passes 0), and the refinement starts from it.
+            # The network's answer is unusable: the feature start stands where there is one, with no
+            # network pass kept (passes 0), and the refinement starts from it. Without one, the
+            # refinement's other candidates may still answer; the start is the network's frame
+            # change alone, and the pair fails where the answer is still that (see `run`).
             p.result = net.result(np.eye(3), None, p.src_wh, p.tgt_wh, iters, scales)
-            p.result.tgt_H_src, p.result.passes = geo.normalize(p.pre), 0
+            p.result.passes = 0
+            if usable_pre:
+                p.result.tgt_H_src = geo.normalize(p.pre)
+            else:
+                p.network_error = e
         if full:
             try:
                 pre_back = None if p.pre is None else geo.invert(p.pre)
@@ -185,8 +199,9 @@ def finish(net: Network, p, pipe: Pipeline, tgt_tensor: np.ndarray, back, iters:
     refiner = REFINES[pipe.refine]
     if refiner is not None:
         r = refiner(p.src_gray, p.tgt_gray, res.tgt_H_src, src_mask=res.mask,  # -mov: moving objects ignored
-                    network=lambda H_: net.pass_from(p, H_, tgt_tensor, iters, scales))
+                    network=lambda Hs: net.passes_from(p, Hs, tgt_tensor, iters, scales))
         res.tgt_H_src, res.refined, res.refine_status, res.refine_detail = r.tgt_H_src, r.refined, r.status, r.detail
+        res.refine_start = getattr(r, "start", "given")
         stats = getattr(r, "stats", None)  # the full-resolution stage's evidence
         res.refine_stats = stats() if stats is not None else None
     if pipe.confidence != "none":
@@ -213,7 +228,11 @@ def run(net: Network, pairs: list, pipe: Pipeline, iters: int, scales: int, fail
     for p in pairs:
         if p.result is None:
             continue
-        res = p.to_full(finish(net, p, pipe, tgt_tensors[p.index], backward.get(p.index), iters, scales))
+        res = finish(net, p, pipe, tgt_tensors[p.index], backward.get(p.index), iters, scales)
+        if p.network_error is not None and from_given(res.refine_start):
+            fail(p.index, p.network_error)  # no candidate but the network's own, unusable answer
+            continue
+        res = p.to_full(res)
         res.elapsed_ms = (p.own_s + shared_s / len(pairs)) * 1000.0
         done[p.index] = res
     return done

@@ -227,9 +227,11 @@ def estimate_options(f):
         type=click.Choice(list(REFINES)),
         default=DEFAULT.refine,
         show_default=True,
-        help="fullres: refine the network's estimate at the images' own resolution (patch shifts by "
-        "subpixel NCC, one robust fit; things that moved are outliers); ecc: OpenCV's ECC (capped at "
-        "1024 px); either is kept only when it finds enough support and improves the agreement.",
+        help="best: fullres, then ECC from its answer on images up to 256 px, kept where the agreement "
+        "holds; fullres: refine the network's estimate at the images' own resolution (patch shifts by "
+        "subpixel NCC, one robust fit; things that moved are outliers), from other starts where it is "
+        "unsure (feature matches, the source turned and zoomed); ecc: OpenCV's ECC (capped at 1024 px); "
+        "each is kept only when it finds enough support and improves the agreement.",
     )(f)
     f = click.option(
         "--passes",

@@ -206,7 +206,9 @@ def _text_summary(r: dict) -> str:
         motion = "-" if init["motion_px"] is None else f"{init['motion_px']:.1f} px"
         lines.append(f"init        {init['mode']}: used {init['used']} "
                      f"(feature inliers {init['inliers'] if init['inliers'] is not None else '-'}, motion {motion})")
-    lines.append(f"refine      {r['refine_status']}" + (" (refined)" if r["refined"] else ""))
+    start = r["refine_start"]
+    lines.append(f"refine      {r['refine_status']}" + (" (refined)" if r["refined"] else "")
+                 + ("" if start in (None, "given") else f", from the {start} start"))
     c = r["confidence"]
     if c is not None:
         fb = "" if c["fb_error_px"] is None else f", forward-backward {c['fb_error_px']:.2f} px"

@@ -253,12 +253,16 @@ def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | 
         return cv2.cvtColor(np.ascontiguousarray(img, np.float32) / 255.0, cv2.COLOR_RGB2GRAY)
 
     def refine(s, t, H):
-        def network(H_):  # one network pass from an estimate, as the aligner gives the refinement
-            try:
-                H_net = aligner.align(prewarp(s, H_, (t.shape[1], t.shape[0])), t, iters=iters, **_NET).tgt_H_src
-            except EstimateError:
-                return None
-            return geo.compose(H_net, H_)
+        def network(starts):  # one network pass from each estimate, as the aligner gives the refinement
+            out = []
+            for H_ in starts:
+                try:
+                    H_net = aligner.align(prewarp(s, H_, (t.shape[1], t.shape[0])), t, iters=iters, **_NET).tgt_H_src
+                except EstimateError:
+                    out.append(None)
+                    continue
+                out.append(geo.compose(H_net, H_))
+            return out
 
         return refine_or_restart(gray(s), gray(t), H, network=network)
 

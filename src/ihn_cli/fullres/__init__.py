@@ -9,15 +9,17 @@ One stage per module:
 * :mod:`.polishing`: Gauss-Newton on all the inlier cells' pixels (:func:`polish`);
 * :mod:`.scoring`: the photometric agreement the guard and the choice use (:func:`agreement`);
 * :mod:`.coarse_to_fine`: the driver over a pyramid, with its guard (:func:`refine_fullres`);
-* :mod:`.restart`: the candidates (the given start, feature starts, each after one network pass)
-  and the choice among them (:func:`refine_or_restart`).
+* :mod:`.starts`: the other starts (feature estimates, the source turned and zoomed);
+* :mod:`.restart`: the candidates from them, tier by tier, and the one choice among them
+  (:func:`refine_or_restart`).
 
 Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
 target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)``.
 """
 
 from .cells import MAX_PATCHES, PATCH, median, percentile
-from .coarse_to_fine import MAX_SIDE, START_ERROR_MODEL_PX, FullresResult, level_factors, refine_fullres
+from .coarse_to_fine import (MAX_SIDE, START_ERROR_MODEL_PX, FullresResult, agreement_of, level_factors,
+                             refine_fullres)
 from .fit import MIN_INLIER_FRACTION, MIN_INLIERS
 from .matching import MIN_PATCH_NCC, match_patches
 from .polishing import polish
@@ -38,6 +40,7 @@ __all__ = [
     "match_patches",
     "refine_fullres",
     "refine_or_restart",
+    "agreement_of",
     "dense_feature_start",
     "agreement",
     "cell_agreement",

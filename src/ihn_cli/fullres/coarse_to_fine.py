@@ -28,15 +28,13 @@ target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)
 
 from __future__ import annotations
 
-import logging
-import time
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .. import geometry as geo
-from ..photometric import gray_float
+from ..prepared import PreparedPair, begin
 from ..refine import RefineResult
 from . import matching, scoring  # called through their modules, so that a test may replace them
 from .cells import COARSE_PATCH, MAX_PATCHES, PATCH, choose_cells, prefilter, sample, scaled, texture, wh
@@ -44,9 +42,9 @@ from .fit import FIT_THRESHOLD_PX, enough_support, fit
 from .polishing import polish
 
 __all__ = ["MAX_SIDE", "MIN_LEVEL_SIDE", "START_ERROR_MODEL_PX", "FINE_RADIUS", "LAST_RADIUS", "CONVERGED_PX",
-           "MAX_EXTRA_RUNS", "MAX_SHIFT_MODEL_PX", "FullresResult", "level_factors", "refine_fullres"]
+           "MAX_EXTRA_RUNS", "MAX_SHIFT_MODEL_PX", "FullresResult", "level_factors", "pyramid_level", "agreement_of",
+           "refine_fullres"]
 
-log = logging.getLogger("ihn_cli")
 
 #: Largest long side, px, at which the stage works; bigger images are shrunk (area averaging).
 MAX_SIDE = 4096
@@ -168,9 +166,37 @@ def _run(lv: _Level, H, radius: int, src_wh, tgt_wh, max_patches: int) -> _Run:
     return _Run(H_new, stats, centres[inl])
 
 
+def pyramid_level(prepared: PreparedPair, max_side: int, factor: float, patch: int) -> _Level:
+    """The level ``factor`` of the working copies at ``max_side``, with cells of ``patch`` px at
+    the working size (:data:`COARSE_PATCH` at the coarser levels), made once per pair."""
+    def make():
+        s, t = (prefilter(g if factor == 1.0 else cv2.resize(g, scaled(g, factor), interpolation=cv2.INTER_AREA))
+                for g in prepared.gray(max_side))
+        cell = patch if factor == 1.0 else COARSE_PATCH
+        return _Level(factor, s, t, cell, texture(t, cell))
+
+    return prepared.made(("fullres level", max_side, factor, patch), make)
+
+
+def agreement_of(prepared: PreparedPair, max_side: int = MAX_SIDE):
+    """:func:`ihn_cli.fullres.scoring.agreement` of the working copies at ``max_side``, for any
+    estimate between the images' own pixels: ``score(tgt_H_src) -> float``; the finest level's
+    prefiltered images and cells, made once per pair. The one score of the stage's last guard and
+    of the choice among candidates."""
+    def make():
+        lv = pyramid_level(prepared, max_side, 1.0, PATCH)
+        centres = scoring.agreement_centres(lv.tgt, lv.texture, PATCH, MAX_PATCHES)
+        src_wh, tgt_wh = prepared.src_wh, prepared.tgt_wh
+        return lambda H: scoring.cell_agreement(lv.src, lv.tgt, geo.resize_H(H, src_wh, wh(lv.src), tgt_wh, wh(lv.tgt)),
+                                                centres, PATCH)
+
+    return prepared.made(("agreement", max_side), make)
+
+
 def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,
                    max_patches: int | None = None, max_shift_px: float | None = None,
-                   start_error_px: float | None = None, ncc_tolerance: float = 0.0) -> FullresResult:
+                   start_error_px: float | None = None, ncc_tolerance: float = 0.0,
+                   prepared: PreparedPair | None = None) -> FullresResult:
     """Refine ``tgt_H_src`` at the images' own resolution (see the module's docstring), with a guard.
 
     Args:
@@ -185,39 +211,26 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             which the coarsest level's search covers; None = :data:`START_ERROR_MODEL_PX`.
         ncc_tolerance: the guard keeps the start only when the cell agreement goes down by more
             than this (0 = any drop).
+        prepared: the :class:`ihn_cli.prepared.PreparedPair` of these images, whose working
+            copies, pyramid and agreement cells other runs share (None: made here).
     Returns:
         a :class:`FullresResult`; its ``tgt_H_src`` is the start whenever ``refined`` is False.
     """
-    t0 = time.perf_counter()
     patch = PATCH if patch is None else int(patch)
     max_patches = MAX_PATCHES if max_patches is None else int(max_patches)
-    with np.errstate(all="ignore"):  # a singular start is refused below, not warned about
-        H0 = geo.normalize(np.asarray(tgt_H_src, np.float64))
-    src_wh, tgt_wh = wh(np.asarray(src_img)), wh(np.asarray(tgt_img))
-    src_g, _ = gray_float(src_img, max_side)
-    tgt_g, _ = gray_float(tgt_img, max_side)
-    if max_shift_px is None:
-        max_shift_px = MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0
+    prep = PreparedPair.of(src_img, tgt_img, prepared)
+    run0 = begin(prep, tgt_H_src, max_side=max_side, max_shift_px=max_shift_px, max_shift_model_px=MAX_SHIFT_MODEL_PX,
+                 what="full-resolution refinement", result_type=FullresResult)
+    H0, src_wh, tgt_wh, src_g, tgt_g = run0.H0, run0.src_wh, run0.tgt_wh, run0.src_g, run0.tgt_g
     start_error_px = START_ERROR_MODEL_PX if start_error_px is None else float(start_error_px)
 
     def done(H, refined, status, detail, stats=None, **kw):
-        if not refined:
-            log.debug("full-resolution refinement not kept: %s", detail)
-        return FullresResult(H, refined, status, detail, elapsed_ms=(time.perf_counter() - t0) * 1000.0,
-                             **(stats or {}), **kw)
+        return run0.done(H, refined, status, detail, **(stats or {}), **kw)
 
     if not geo.is_proper(H0, src_wh):
         return done(H0, False, "failed", "the start is not a usable homography")
     factors = level_factors(max(src_g.shape + tgt_g.shape), MIN_LEVEL_SIDE)
-    levels = {}
-
-    def level(f) -> _Level:
-        if f not in levels:
-            s, t = (prefilter(g if f == 1.0 else cv2.resize(g, scaled(g, f), interpolation=cv2.INTER_AREA))
-                    for g in (src_g, tgt_g))
-            cell = patch if f == 1.0 else COARSE_PATCH
-            levels[f] = _Level(f, s, t, cell, texture(t, cell))
-        return levels[f]
+    level = lambda f: pyramid_level(prep, max_side, f, patch)
 
     # The planned runs, then the working size again while its last update still moves a corner:
     # NCC's subpixel peak is least biased near a zero shift, so the answer converges where the
@@ -256,15 +269,12 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
         H_polished = geo.resize_H(H_polished, wh(s), src_wh, wh(t), tgt_wh)
         polished = on_support(H_polished)
         if polished >= after:
-            # agreement(src_g, tgt_g, .), on the finest level's own prefiltered images and texture.
-            centres = scoring.agreement_centres(t, lv.texture if patch == PATCH else texture(t, PATCH), PATCH,
-                                                MAX_PATCHES)
-            on_texture = lambda H_: scoring.cell_agreement(s, t, to_work(H_), centres, PATCH)  # noqa: E731
+            on_texture = agreement_of(prep, max_side)
             if on_texture(H_polished) >= on_texture(H):
                 H, after = H_polished, polished
     shift = geo.corner_shift(H0, H, src_wh)
-    if shift > max_shift_px:
-        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {max_shift_px:.1f} px)", stats,
+    if shift > run0.max_shift_px:
+        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {run0.max_shift_px:.1f} px)", stats,
                     shift_px=shift, levels=len(factors))
     # The guard's photometric check, where the static scene has texture: the inlier cells of the
     # last run (things that moved are outliers there, so they cannot vote for a worse answer).

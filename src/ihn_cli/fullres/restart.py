@@ -1,12 +1,25 @@
-"""Restarts of the full-resolution refinement for doubtful answers, and the choice among the
-candidates (what ``--refine fullres`` runs).
+"""The candidates for one pair's answer and the one choice among them (what ``--refine fullres``
+and ``--refine best`` run).
 
-:func:`refine_or_restart` keeps :func:`ihn_cli.fullres.coarse_to_fine.refine_fullres`'s answer
-from the given start when most of its cells are inliers. Otherwise every start is a candidate
-(:data:`STARTS`: the given one with a wider search, SIFT + RANSAC, denser SIFT + MAGSAC++, and each
-feature start after one network pass), refined where the stage keeps it, unrefined otherwise; one
-photometric score common to all (:func:`ihn_cli.fullres.scoring.agreement`, on one fixed set of
-target cells) chooses among them (:func:`choose`).
+:func:`refine_or_restart` refines the given start (the network's answer) with
+:func:`ihn_cli.fullres.coarse_to_fine.refine_fullres`; that answer stands when it is *sure*
+(:func:`sure`: kept, with most of its cells inliers). Otherwise more starts are tried, cheap ones
+first, a tier at a time, until one of them gives a sure answer (:data:`TIERS`):
+
+1. ``restarts``: the given start with a wider search, SIFT + RANSAC, denser SIFT + MAGSAC++, and
+   each feature start after one network pass (``features+network``);
+2. ``turns``: the network from the source turned by quarter turns and zoomed by 1/2 and 2
+   (:func:`ihn_cli.fullres.starts.turn_zoom_starts`, one network forward for all of them); the
+   :data:`TURNS_REFINED` that agree best are refined;
+3. ``late``: affine-covariant SIFT + MAGSAC++ (:func:`ihn_cli.fullres.starts.affine_feature_start`),
+   the slowest, for strong tilt.
+
+Every start that is a proper homography is a candidate, refined where the stage keeps it,
+unrefined otherwise; one photometric score common to all (:func:`ihn_cli.fullres.coarse_to_fine.
+agreement_of`, on one fixed set of target cells) chooses among them (:func:`choose`). With ``ecc``
+(``--refine best``), ECC then refines the chosen answer where the images are small enough for it
+to work at their own size (:data:`ECC_MAX_SIDE`), and its answer replaces the chosen one where the
+same score does not go down.
 
 Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
 target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)``.
@@ -14,35 +27,71 @@ target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from .. import geometry as geo
-from ..photometric import gray_float
-from ..refine import feature_init
-from .cells import scaled, wh
-from .coarse_to_fine import MAX_SIDE, FullresResult, refine_fullres
-from .scoring import agreement_scorer
+from ..photometric import highpass, ncc
+from ..prepared import PreparedPair
+from . import starts as S
+from .coarse_to_fine import MAX_SIDE, FullresResult, agreement_of, refine_fullres
+from .starts import dense_feature_start
 
-__all__ = ["refine_or_restart", "dense_feature_start", "choose", "Candidate", "STARTS", "SURE_INLIER_FRACTION",
-           "UNREFINED_MARGIN"]
+__all__ = [
+    "ECC_AGREEMENT_TOLERANCE",
+    "ECC_FINE_TOLERANCE",
+    "ECC_MAX_SHIFT_MODEL_PX",
+    "ECC_MAX_SIDE",
+    "ECC_NCC_TOLERANCE",
+    "FINE_SIGMA_PX",
+    "RETRY_MAX_SHIFT_MODEL_PX",
+    "RETRY_START_ERROR_MODEL_PX",
+    "STARTS",
+    "SURE_INLIER_FRACTION",
+    "TIERS",
+    "TURNS_REFINED",
+    "UNREFINED_MARGIN",
+    "Candidate",
+    "choose",
+    "dense_feature_start",
+    "refine_or_restart",
+    "sure",
+]
 
-#: refine_or_restart: the first answer stands when it keeps at least this share of its cells as
-#: inliers; otherwise the retries search START/SHIFT px of the 128 frame, and the denser feature
-#: start uses this ratio test.
+#: An answer is *sure* when the stage kept it with at least this share of its cells inliers: no
+#: further start is tried. The retries search START/SHIFT px of the 128 frame.
 SURE_INLIER_FRACTION = 0.5
 RETRY_START_ERROR_MODEL_PX = 8.0
 RETRY_MAX_SHIFT_MODEL_PX = 32.0
-RETRY_RATIO = 0.85
-#: The denser feature start enlarges a small image by at most this factor.
-DENSE_MAX_ENLARGE = 2.0
-#: The starts tried after a doubtful first answer, in order (the given one again with the wider
-#: search, then the feature starts); with a network, each feature start after one network pass
-#: too (``NAME+network``).
+#: The first tier's starts, in order (the given one again with the wider search, then the feature
+#: starts); with a network, each feature start after one network pass too (``NAME+network``).
 STARTS = ("given-wide", "features", "features-dense")
+#: The tiers of starts after a doubtful first answer, cheap first (see the module's docstring).
+TIERS = ("restarts", "turns", "late")
+#: Of the network's answers from the turned and zoomed source, this many (those with the highest
+#: agreement) are refined and become candidates.
+TURNS_REFINED = 3
+#: ECC refines the chosen answer where both images are at most ECC_MAX_SIDE px: there the stage's
+#: 16 px cells are few (a few dozen textured on a 128 px image) and its fit of eight parameters
+#: rests on them, while ECC fits every pixel; on larger images the stage's fit is well determined,
+#: and ECC's cost grows with the pixels. ECC polishes, it does not search: its answer is kept where
+#: its own guard keeps it (ECC_NCC_TOLERANCE; a corner moved at most ECC_MAX_SHIFT_MODEL_PX px of
+#: the 128 frame), the fine agreement (:func:`fine_agreement`) does not go down by more than
+#: ECC_FINE_TOLERANCE and the candidates' agreement by more than ECC_AGREEMENT_TOLERANCE. The fine
+#: agreement decides because, that near the answer, the candidates' agreement no longer tells two
+#: estimates apart (the stage's last step maximises it on its own cells) and ECC's own NCC favours
+#: ECC, pulled by lighting that varies across the image and things that moved; an NCC of the
+#: high-passed images over every pixel is neither method's objective and ignores slow lighting.
+ECC_MAX_SIDE = 256
+ECC_NCC_TOLERANCE = 1e-3
+ECC_MAX_SHIFT_MODEL_PX = 2.0
+ECC_FINE_TOLERANCE = 1e-3
+ECC_AGREEMENT_TOLERANCE = 0.02
+#: The fine agreement's high-pass: the image minus its Gaussian blur of this sigma, px.
+FINE_SIGMA_PX = 1.0
 #: A start the refinement did not keep wins only when its agreement (a mean NCC) is at least this
 #: much above the best trusted candidate's: the best refined one, or the given start when none was
 #: refined. An unrefined start is not trustworthy by itself: between estimates that are all about
@@ -60,6 +109,17 @@ class Candidate:
     name: str
     result: FullresResult
     agreement: float
+
+
+def sure(result: FullresResult) -> bool:
+    """Whether the stage kept ``result`` with at least :data:`SURE_INLIER_FRACTION` of its cells inliers."""
+    return bool(result.refined and result.inlier_fraction >= SURE_INLIER_FRACTION)
+
+
+def from_given(start: str | None) -> bool:
+    """Whether an answer's ``start`` is the given estimate's (refined or not, with the wider search,
+    or then by ECC), or None (no refinement): no other candidate answered."""
+    return start is None or start.split("+")[0] in ("given", "given-wide")
 
 
 def choose(candidates: list[Candidate]) -> tuple[Candidate, str]:
@@ -80,90 +140,116 @@ def choose(candidates: list[Candidate]) -> tuple[Candidate, str]:
     return best_other, f"unrefined, {best_other.agreement - trusted.agreement:.4f} above {than}"
 
 
-def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, **kw) -> FullresResult:
+def _tier_starts(tier: str, prep: PreparedPair, tgt_H_src, network, score) -> list[tuple[str, np.ndarray | None]]:
+    """The starts of one tier, ``(name, tgt_H_src or None)``."""
+    if tier == "restarts":
+        found = [("given-wide", tgt_H_src), ("features", S.feature_start(prep)),
+                 ("features-dense", S.dense_feature_start(prep.src_img, prep.tgt_img, prepared=prep))]
+        if network is None:
+            return found
+        feats = [(name, H) for name, H in found if H is not None and name != "given-wide"]
+        return found + [(f"{name}+network", H) for (name, _), H in zip(feats, network([H for _, H in feats]))]
+    if tier == "turns":
+        if network is None:
+            return []
+        turned = S.turn_zoom_starts(prep.src_wh, prep.tgt_wh)
+        answers = [(f"{name}+network", H) for (name, _), H in zip(turned, network([H for _, H in turned]))
+                   if H is not None and geo.is_proper(H, prep.src_wh)]
+        return sorted(answers, key=lambda c: -score(c[1]))[:TURNS_REFINED]  # sorted: the first of equals first
+    return [("asift", S.affine_feature_start(prep))]
+
+
+def fine_agreement(prep: PreparedPair, tgt_H_src) -> float:
+    """The NCC (:func:`ihn_cli.photometric.ncc`, on the overlap) of the images high-passed at
+    :data:`FINE_SIGMA_PX` (:func:`ihn_cli.photometric.highpass`), at their own size, under ``tgt_H_src``."""
+    s, t = prep.made(("fine", FINE_SIGMA_PX), lambda: tuple(highpass(g, FINE_SIGMA_PX) for g in prep.gray(None)))
+    return ncc(s, t, tgt_H_src)[0]
+
+
+def _then_ecc(best: Candidate, ecc, prep: PreparedPair, score) -> tuple[Candidate, str]:
+    """``best``, or ECC's refinement of it (:data:`ECC_MAX_SIDE`'s rule), and what ECC did."""
+    e = ecc(best.result.tgt_H_src, prep, ECC_MAX_SHIFT_MODEL_PX * max(prep.tgt_wh) / 128.0)
+    if not e.refined:
+        return best, f"; ECC not kept: {e.detail}"
+    fine_before, fine_after = fine_agreement(prep, best.result.tgt_H_src), fine_agreement(prep, e.tgt_H_src)
+    after = score(e.tgt_H_src)
+    if not fine_after >= fine_before - ECC_FINE_TOLERANCE:
+        return best, f"; ECC not kept: fine agreement went down ({fine_before:.4f} -> {fine_after:.4f})"
+    if not after >= best.agreement - ECC_AGREEMENT_TOLERANCE:
+        return best, f"; ECC not kept: agreement went down ({best.agreement:.4f} -> {after:.4f})"
+    r = best.result
+    # ECC's answer stands on the stage's evidence only where the stage kept its own answer.
+    stats = {} if r.refined else {"patches": 0, "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
+    r = dataclasses.replace(r, tgt_H_src=e.tgt_H_src, refined=True, status="ok", **stats)
+    why = (f"; then ECC (fine agreement {fine_before:.4f} -> {fine_after:.4f}, agreement {best.agreement:.4f} -> "
+           f"{after:.4f}): {e.detail}")
+    return Candidate(f"{best.name}+ecc", r, after), why
+
+
+def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, prepared=None, **kw) -> FullresResult:
     """:func:`refine_fullres` from ``tgt_H_src``, and from other starts when that answer is doubtful.
 
-    The answer from ``tgt_H_src`` stands when the stage keeps it with most of its cells inliers
-    (:data:`SURE_INLIER_FRACTION`). Otherwise the stage runs again from each of :data:`STARTS` with
-    a wider search (:data:`RETRY_START_ERROR_MODEL_PX`) and divergence limit
-    (:data:`RETRY_MAX_SHIFT_MODEL_PX`): the given start, SIFT + RANSAC
-    (:func:`ihn_cli.refine.feature_init`), denser SIFT + MAGSAC++ (:func:`dense_feature_start`),
-    and, with ``network``, each feature start after one network pass. Every start that is a proper
-    homography is a candidate, refined where the stage kept it; all are scored by one agreement on
-    one fixed set of target cells, and :func:`choose` picks the answer. Its ``start`` says which
-    (``given``, ``given-wide``, ``features``, ``features-dense``, ``features+network``,
-    ``features-dense+network``), its ``detail`` why; ``refined`` is False where the answer is a
-    start the stage did not keep.
+    The answer from ``tgt_H_src`` stands when it is :func:`sure`. Otherwise the stage runs from each
+    start of each tier of :data:`TIERS` in turn, with a wider search
+    (:data:`RETRY_START_ERROR_MODEL_PX`) and divergence limit (:data:`RETRY_MAX_SHIFT_MODEL_PX`),
+    until a tier gives a sure answer. Every start that is a proper homography is a candidate, refined
+    where the stage kept it; all are scored by one agreement on one fixed set of target cells, and
+    :func:`choose` picks the answer; then ``ecc`` refines it where it applies. The answer's ``start``
+    says which candidate won (``given``, ``given-wide``, ``features``, ``features-dense``,
+    ``features+network``, ``turn90+network``, ``zoom0.5+network``, ``asift``, ..., each ending in
+    ``+ecc`` where ECC's refinement was kept), its ``detail`` why; ``refined`` is False where the
+    answer is a start no refinement kept.
 
     Args:
-        network: None, or ``f(tgt_H_src) -> tgt_H_src or None``: the network's answer on the source
-            pre-warped by an estimate, composed with it (images' own pixels).
+        network: None, or ``f([tgt_H_src, ...]) -> [tgt_H_src or None, ...]``: the network's answer
+            on the source pre-warped by each estimate, composed with it (images' own pixels), all
+            in one forward.
+        ecc: None, or ``f(tgt_H_src, prepared, max_shift_px) -> RefineResult``
+            (:func:`ihn_cli.refine.refine_ecc` on these images): tried from the chosen answer
+            where both images' long sides are at most :data:`ECC_MAX_SIDE`.
+        prepared: the :class:`ihn_cli.prepared.PreparedPair` of these images (None: made here).
         kw: as :func:`refine_fullres` (a ``max_shift_px`` or ``start_error_px`` given is used for
             every run).
     """
-    first = refine_fullres(src_img, tgt_img, tgt_H_src, **kw)
-    if first.refined and first.inlier_fraction >= SURE_INLIER_FRACTION:
-        return first
     t0 = time.perf_counter()
-    src_wh, tgt_wh = wh(np.asarray(src_img)), wh(np.asarray(tgt_img))
-    wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0,
-            "start_error_px": RETRY_START_ERROR_MODEL_PX, **kw}
-    make = {"given-wide": lambda: tgt_H_src, "features": lambda: feature_init(src_img, tgt_img).tgt_H_src,
-            "features-dense": lambda: dense_feature_start(src_img, tgt_img)}
-    starts = [(name, make[name]()) for name in STARTS]
-    if network is not None:
-        starts += [(f"{name}+network", network(H)) for name, H in starts if H is not None and name != "given-wide"]
-    results = [("given", first)]
-    tried = []
-    for name, H in starts:
-        if H is None:
-            tried.append(f"{name}: no estimate")
-            continue
-        r = refine_fullres(src_img, tgt_img, H, **wide)
-        results.append((name, r))
-        if not r.refined:
-            tried.append(f"{name}: {r.detail}")
-    src_g, _ = gray_float(src_img, kw.get("max_side", MAX_SIDE))
-    tgt_g, _ = gray_float(tgt_img, kw.get("max_side", MAX_SIDE))
-    score = agreement_scorer(src_g, tgt_g)
-    agreement = lambda H: score(geo.resize_H(H, src_wh, wh(src_g), tgt_wh, wh(tgt_g)))  # noqa: E731
+    prep = PreparedPair.of(src_img, tgt_img, prepared)
+    src_wh, tgt_wh = prep.src_wh, prep.tgt_wh
+    score = agreement_of(prep, kw.get("max_side", MAX_SIDE))
+    first = refine_fullres(src_img, tgt_img, tgt_H_src, prepared=prep, **kw)
     # The given start is always the first candidate (-inf where it is not a proper homography);
     # another start the stage did not keep is one only where it is proper, and once.
-    given = Candidate("given", first, agreement(first.tgt_H_src) if geo.is_proper(first.tgt_H_src, src_wh)
-                      else -np.inf)
-    candidates = [given] + [Candidate(name, r, agreement(r.tgt_H_src)) for name, r in results[1:]
-                            if r.refined or (name != "given-wide" and geo.is_proper(r.tgt_H_src, src_wh))]
+    given = Candidate("given", first, score(first.tgt_H_src) if geo.is_proper(first.tgt_H_src, src_wh) else -np.inf)
+    candidates, tried = [given], []
+    wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0,
+            "start_error_px": RETRY_START_ERROR_MODEL_PX, **kw}
+    for tier in () if sure(first) else TIERS:
+        for name, H in _tier_starts(tier, prep, tgt_H_src, network, score):
+            if H is None:
+                tried.append(f"{name}: no estimate")
+                continue
+            r = refine_fullres(src_img, tgt_img, H, prepared=prep, **wide)
+            if not r.refined:
+                tried.append(f"{name}: {r.detail}")
+            if r.refined or (name != "given-wide" and geo.is_proper(r.tgt_H_src, src_wh)):
+                candidates.append(Candidate(name, r, score(r.tgt_H_src)))
+        if any(sure(c.result) for c in candidates):
+            break
     best, why = choose(candidates)
-    r = best.result
-    r.start, r.elapsed_ms = best.name, first.elapsed_ms + (time.perf_counter() - t0) * 1000.0
+    then = ""
+    if ecc is not None and max(src_wh + tgt_wh) <= ECC_MAX_SIDE and np.isfinite(best.agreement):
+        best, then = _then_ecc(best, ecc, prep, score)
+    r = dataclasses.replace(best.result, start=best.name, elapsed_ms=(time.perf_counter() - t0) * 1000.0)
+    if sure(first):  # no other start tried
+        r.detail += then
+        return r
     listed = ", ".join(f"{c.name} {c.agreement:.4f}" + ("" if c.result.refined else " unrefined")
-                       for c in candidates if c is not best and np.isfinite(c.agreement))
-    if best is given and not any(c.result.refined for c in candidates):  # nothing clearly better than it
+                       for c in candidates if c.name != best.name.removesuffix("+ecc") and np.isfinite(c.agreement))
+    if best.name == "given" and not any(c.result.refined for c in candidates):  # nothing clearly better
         r.detail += "; from the other starts too: " + "; ".join(tried)
         if listed:
             r.detail += f" (agreement: given {best.agreement:.4f}; {listed})"
+        r.detail += then
         return r
     r.detail = (f"from the {best.name} start (agreement {best.agreement:.4f}; {why}"
-                + (f"; {listed}" if listed else "") + f"): {r.detail}")
+                + (f"; {listed}" if listed else "") + f"): {r.detail}{then}")
     return r
-
-
-def dense_feature_start(src_img, tgt_img, max_side: int = 1024) -> np.ndarray | None:
-    """A start for hard pairs: ``sift-dense`` features (:mod:`ihn_cli.features`), the looser ratio
-    :data:`RETRY_RATIO`, MAGSAC++, on 8-bit gray copies scaled to a long side of ``max_side``, small
-    images enlarged by at most :data:`DENSE_MAX_ENLARGE` (SIFT finds few keypoints on them).
-    ``tgt_H_src`` in the images' own pixels, or None."""
-    from .. import features as F
-
-    def working(img):
-        g, _ = gray_float(img)
-        f = min(max_side / max(g.shape), DENSE_MAX_ENLARGE)
-        g = cv2.resize(g, scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
-        return np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)
-
-    s8, t8 = working(src_img), working(tgt_img)
-    W, _ = F.fit_homography(F.match(s8, t8, "sift-dense", RETRY_RATIO), wh(s8), "magsac")
-    if W is None:
-        return None
-    src_wh, tgt_wh = wh(np.asarray(src_img)), wh(np.asarray(tgt_img))
-    return geo.resize_H(W, wh(s8), src_wh, wh(t8), tgt_wh)
