@@ -301,10 +301,11 @@ def test_device_and_precision(real_aligner):
         Aligner(FixedH(), dict(PRESETS["ihn-1s"]), device="cpu", precision="fp8")
     al = Aligner(real_aligner.model, real_aligner.config, device="cpu", precision="bf16")
     img, img2 = _img(100, 100, 1), _img(100, 100, 2)
-    res = al.align(img, img2, iters=2)
+    res = al.align(img, img2, iters=2, refine="none")
     assert res.precision == al.precision and np.all(np.isfinite(res.tgt_H_src))
-    # bf16 answers near fp32 (a random network's small steps: within a pixel at the corners).
-    ref = real_aligner.align(img, img2, iters=2)
+    # bf16 answers near fp32 (a random network's small steps: within a pixel at the corners; the
+    # network's answers: on unrelated images the refinement's candidates may each win by a hair).
+    ref = real_aligner.align(img, img2, iters=2, refine="none")
     assert np.abs(res.corners - ref.corners).max() < 1.0
 
 
