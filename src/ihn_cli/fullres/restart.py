@@ -72,7 +72,8 @@ STARTS = ("given-wide", "features", "features-dense")
 #: The tiers of starts after a doubtful first answer, cheap first (see the module's docstring).
 TIERS = ("restarts", "turns", "late")
 #: Of the network's answers from the turned and zoomed source, this many (those with the highest
-#: agreement) are refined and become candidates.
+#: agreement) are refined; each is a candidate where the stage keeps it (of so many guesses, one
+#: agrees by chance with a few textured cells better than the network's answer does).
 TURNS_REFINED = 3
 #: ECC refines the chosen answer where both images are at most ECC_MAX_SIDE px: there the stage's
 #: 16 px cells are few (a few dozen textured on a 128 px image) and its fit of eight parameters
@@ -217,7 +218,8 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
     score = agreement_of(prep, kw.get("max_side", MAX_SIDE))
     first = refine_fullres(src_img, tgt_img, tgt_H_src, prepared=prep, **kw)
     # The given start is always the first candidate (-inf where it is not a proper homography);
-    # another start the stage did not keep is one only where it is proper, and once.
+    # another start the stage did not keep is one only where it is proper, and once, and not from
+    # the turned and zoomed source (TURNS_REFINED).
     given = Candidate("given", first, score(first.tgt_H_src) if geo.is_proper(first.tgt_H_src, src_wh) else -np.inf)
     candidates, tried = [given], []
     wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0,
@@ -230,7 +232,7 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
             r = refine_fullres(src_img, tgt_img, H, prepared=prep, **wide)
             if not r.refined:
                 tried.append(f"{name}: {r.detail}")
-            if r.refined or (name != "given-wide" and geo.is_proper(r.tgt_H_src, src_wh)):
+            if r.refined or (tier != "turns" and name != "given-wide" and geo.is_proper(r.tgt_H_src, src_wh)):
                 candidates.append(Candidate(name, r, score(r.tgt_H_src)))
         if any(sure(c.result) for c in candidates):
             break
