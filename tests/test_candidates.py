@@ -140,3 +140,33 @@ def test_a_pair_turned_half_round_is_solved_by_the_network_over_the_turned_sourc
     res = Aligner.from_pretrained("ihn-1s", device="cpu").align(src, tgt)
     assert res.refine_start.startswith("turn180"), res.refine_detail
     assert res.refined and geo.corner_error(res.tgt_H_src, truth, h, w) < 0.5
+
+
+@pytest.mark.slow
+def test_a_strongly_tilted_pair_is_solved_by_the_affine_features():
+    import os
+
+    from ihn_cli import features as F
+    from ihn_cli.api import Aligner
+
+    if "asift" not in F.KINDS:
+        pytest.skip("no affine-covariant feature kind (asift) in ihn_cli.features")
+    folder = Path(os.environ.get("IHN_VAL_PHOTOS", VAL))
+    photo = folder / "gcompris_explore_monuments_326398.jpg"
+    if not photo.is_file():
+        pytest.skip(f"no validation photos at {folder}")
+    w, h = 360, 270
+    tgt = cv2.resize(cv2.cvtColor(cv2.imread(str(photo)), cv2.COLOR_BGR2RGB), (w, h), interpolation=cv2.INTER_AREA)
+    # The target seen by a camera turned far to the side: squeezed 3x across, turned 40 degrees,
+    # with some perspective; SIFT finds no model on it, nor does the network from any start.
+    centre = np.array([[1, 0, -(w - 1) / 2], [0, 1, -(h - 1) / 2], [0, 0, 1.0]])
+    a = np.deg2rad(40.0)
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    src_H_tgt = np.linalg.inv(centre) @ np.array([[1, 0, 0], [0, 1, 0], [8e-4, 0, 1]]) @ np.diag([1 / 3, 1, 1]) @ turn @ centre
+    src = cv2.warpPerspective(tgt, src_H_tgt, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    res = Aligner.from_pretrained("ihn-1s", device="cpu").align(src, tgt)
+    assert res.refine_start.startswith("asift") and res.refined, res.refine_detail
+    # The error where both images show the scene: target pixels sent back to the source and forth.
+    grid = np.stack(np.meshgrid(np.linspace(40, w - 40, 8), np.linspace(30, h - 30, 6)), -1).reshape(-1, 2)
+    back = geo.project(src_H_tgt, grid)
+    assert np.mean(np.linalg.norm(geo.project(res.tgt_H_src, back) - grid, axis=1)) < 1.0
