@@ -146,11 +146,8 @@ def test_a_pair_turned_half_round_is_solved_by_the_network_over_the_turned_sourc
 def test_a_strongly_tilted_pair_is_solved_by_the_affine_features():
     import os
 
-    from ihn_cli import features as F
     from ihn_cli.api import Aligner
 
-    if "asift" not in F.KINDS:
-        pytest.skip("no affine-covariant feature kind (asift) in ihn_cli.features")
     folder = Path(os.environ.get("IHN_VAL_PHOTOS", VAL))
     photo = folder / "gcompris_explore_monuments_326398.jpg"
     if not photo.is_file():

@@ -20,7 +20,6 @@ from ..refine import feature_init
 from .cells import scaled, wh
 
 __all__ = [
-    "AFFINE_MAX_SIDE",
     "DENSE_MAX_ENLARGE",
     "RETRY_RATIO",
     "TURNS",
@@ -35,9 +34,6 @@ __all__ = [
 #: The denser feature start's ratio test, and how much it enlarges a small image at most.
 RETRY_RATIO = 0.85
 DENSE_MAX_ENLARGE = 2.0
-#: The affine-covariant start works on copies of at most this long side (it detects on many
-#: affine-warped copies of each image: its cost grows with their area).
-AFFINE_MAX_SIDE = 1000
 #: The network's starts over the source turned by these angles (degrees, counter-clockwise as seen
 #: in the image) and zoomed by these factors, all their combinations but no turn and no zoom.
 TURNS = (0, 90, 180, 270)
@@ -76,12 +72,10 @@ def dense_feature_start(src_img, tgt_img, max_side: int = 1024, prepared: Prepar
 
 
 def affine_feature_start(prepared: PreparedPair) -> np.ndarray | None:
-    """The late start for strong tilt: affine-covariant SIFT (``asift``, OpenCV's ``AffineFeature``)
-    + MAGSAC++ on copies of at most :data:`AFFINE_MAX_SIDE` px; None where the feature kind is not
-    available or finds no model."""
-    if "asift" not in F.KINDS:
-        return None
-    return _fit(prepared, "asift", F.RATIO, AFFINE_MAX_SIDE)
+    """The late start for strong tilt: affine-covariant SIFT (``asift``, OpenCV's ``AffineFeature``;
+    :mod:`ihn_cli.features`) + MAGSAC++ on copies of at most ``features.ASIFT_MAX_SIDE`` px, as the
+    ``asift`` baseline; None where it finds no model."""
+    return _fit(prepared, "asift", F.RATIO, F.ASIFT_MAX_SIDE)
 
 
 def similarity(src_wh, tgt_wh, turn_deg: float, zoom: float) -> np.ndarray:
