@@ -130,6 +130,8 @@ def test_compare_protocol_wide_table_and_json(tmp_path, photos):
 def test_bench_size_times_the_default_pipeline_next_to_magsac(tmp_path, photos):
     from cli_support import make_weights
 
+    from ihn_cli.pipeline import DEFAULT
+
     weights = tmp_path / "tiny.pt"
     make_weights(weights)
     cv2.imwrite(str(tmp_path / "p.png"), photos[1][:, :, ::-1])
@@ -141,7 +143,7 @@ def test_bench_size_times_the_default_pipeline_next_to_magsac(tmp_path, photos):
         rec = json.loads(r.stdout)
         f = rec["size_bench"]
         assert rec["protocol"] == protocol and rec["pairs"] == 2 and rec["threads"]["opencv"] == 1
-        assert rec["pipeline"] == "2 passes + fullres, confidence fast"
+        assert rec["pipeline"] == f"{DEFAULT.describe()}, confidence {DEFAULT.confidence}"  # what ihn align runs
         assert f["size"] == [200, 150] and f["pairs"] == 2 and len(f["errors_px"]) == 2
         assert 0 < f["seconds"]["min"] <= f["seconds"]["median"] <= f["seconds"]["p90"]
         b = f["baseline"]

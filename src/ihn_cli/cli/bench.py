@@ -60,7 +60,7 @@ def bench(model, weights, random_init, iters, n_pairs, warmup, batch_size, image
     figures on stdout too.
 
     With --size WxH, the whole default pipeline instead (what `ihn align` runs: network passes,
-    the full-resolution refinement, the confidence), from the two arrays to the answer, on pairs
+    the refinement and its other candidates, the confidence), from the two arrays to the answer, on pairs
     of WxH px (the fullres protocol of `ihn compare`, or --protocol wide, from the photos of
     --images at their own size), SIFT+MAGSAC++ on the same pairs, interleaved: median and p90
     seconds and their ratios.

@@ -302,7 +302,7 @@ def run_fullres_bench(aligner, pairs: PairSet, *, warmup: int = 2, iters: int | 
 def run_pipeline_bench(aligner, pairs: PairSet, *, warmup: int = 1, iters: int | None = None,
                        baseline: bool = True) -> dict:
     """Time the whole default pipeline (:data:`ihn_cli.pipeline.DEFAULT`, what ``ihn align`` runs:
-    network passes, the full-resolution refinement, the confidence) on ``pairs``, and SIFT+MAGSAC++
+    network passes, the refinement and its other candidates, the confidence) on ``pairs``, and SIFT+MAGSAC++
     on the same pairs, interleaved pair by pair (so that a busy machine slows both alike).
 
     Each call is timed from the two arrays to the answer (``Aligner.align``; the baseline's gray
