@@ -15,6 +15,8 @@ from ihn_cli import geometry as geo
 from ihn_cli.evaluate.stabilize_bench import (
     make_shaky,
     residual_jitter,
+    shaky_frames,
+    shaky_shot,
     vidstab_corrections,
 )
 from ihn_cli.stabilize import CameraPath, plan
@@ -103,6 +105,17 @@ def test_smoothed_path_of_a_shaky_sequence_follows_the_smooth_truth():
     p = plan(path, method="gaussian", crop=0.8)
     assert p.crop == cr.centred((240, 160), 0.8)
     assert np.abs(sm.corner_path(p.S, (240, 160)) - sm.corner_path(path.H, (240, 160))).max() <= 24 + 1e-6
+
+
+def test_a_shaky_shot_is_filmed_one_frame_at_a_time():
+    # a long video for the memory check is written as it is filmed: the same frames as make_shaky's
+    photo = scene(720, 480)
+    frames, truth, smooth = make_shaky(photo, np.random.default_rng(9), frames=6, size=(240, 160), walkers=photo)
+    shot = shaky_shot((720, 480), np.random.default_rng(9), frames=6, size=(240, 160), walkers=photo)
+    assert np.array_equal(shot["truth"], truth) and np.array_equal(shot["smooth"], smooth)
+    stream = shaky_frames(photo, shot)
+    assert np.array_equal(next(stream), frames[0])
+    assert all(np.array_equal(a, b) for a, b in zip(stream, frames[1:]))
 
 
 def test_vidstab_baseline_reduces_the_shake():

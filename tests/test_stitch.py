@@ -36,21 +36,34 @@ def scene(w: int = 720, h: int = 480, seed: int = 0) -> np.ndarray:
 
 
 class TruthAligner:
-    """Answers every pair with its true homography (tiles recognised by their bytes); ``corrupt``:
-    pairs ``(i, j)`` whose answer is moved by 25 px."""
+    """Answers every pair with its true homography; ``corrupt``: pairs ``(i, j)`` whose answer is
+    moved by 25 px. The images it is given are parts of the tiles (the plan aligns the boxes of
+    each overlap): each is found in its tile, and the answer is between the parts' pixels."""
 
     name = "truth"
 
     def __init__(self, tiles, photo_H_tile, corrupt=()):
-        self.index = {t.tobytes(): k for k, t in enumerate(tiles)}
+        self.tiles = tiles
         self.truth, self.corrupt, self.calls = photo_H_tile, set(corrupt), []
 
+    def locate(self, part):
+        """``(tile index, tile_H_part)``: the tile ``part`` was cut from, and the offset."""
+        for k, t in enumerate(self.tiles):
+            if t.shape[0] < part.shape[0] or t.shape[1] < part.shape[1]:
+                continue
+            d = cv2.matchTemplate(t, np.ascontiguousarray(part), cv2.TM_SQDIFF)
+            y, x = np.unravel_index(int(np.argmin(d)), d.shape)
+            if np.array_equal(t[y:y + part.shape[0], x:x + part.shape[1]], part):
+                return k, np.array([[1, 0, x], [0, 1, y], [0, 0, 1]], np.float64)
+        raise AssertionError("an image that is no part of a tile")
+
     def align(self, a, b, init=None):
-        i, j = self.index[np.ascontiguousarray(a).tobytes()], self.index[np.ascontiguousarray(b).tobytes()]
+        (i, tile_H_a), (j, tile_H_b) = self.locate(a), self.locate(b)
         self.calls.append((i, j))
         H = geo.compose(geo.invert(self.truth[j]), self.truth[i])
         if (i, j) in self.corrupt:
             H = geo.compose(np.array([[1, 0, 25.0], [0, 1, 0], [0, 0, 1]]), H)
+        H = geo.compose(geo.invert(tile_H_b), geo.compose(H, tile_H_a))
         return SimpleNamespace(tgt_H_src=H, confidence=SimpleNamespace(score=0.9), refine_status="ok")
 
 
@@ -113,6 +126,33 @@ def test_a_pair_without_another_path_is_kept():
     edges = _grid_edges(ts.photo_H_tile, whs, chain, corrupt=chain[0])
     Hs, kept, dropped = adj.adjust(edges, chain[0][0])
     assert dropped == [] and set(Hs) == {0, 1, 2} and max(px for _, px in kept) < 1e-6
+
+
+def test_overlap_box_is_the_part_of_an_image_the_other_shows():
+    from ihn_cli.stitch.mosaic import MIN_CROP, overlap_box
+
+    shift = np.array([[1, 0, -300.0], [0, 1, -20.0], [0, 0, 1]])  # image j starts at x = 300, y = 20 of i
+    assert overlap_box(shift, (400, 300), (400, 300), margin=0.0) == (300, 20, 400, 300)
+    assert overlap_box(shift, (400, 300), (400, 300), margin=0.05) == (280, 5, 400, 300)
+    # a sliver is widened to MIN_CROP px, inside the image
+    sliver = np.array([[1, 0, -390.0], [0, 1, 0], [0, 0, 1]])
+    x0, y0, x1, y1 = overlap_box(sliver, (400, 300), (400, 300), margin=0.0)
+    assert (x1, y0, y1) == (400, 0, 300) and x1 - x0 == MIN_CROP
+    far = np.array([[1, 0, -1000.0], [0, 1, 0], [0, 0, 1]])  # no overlap: the whole image
+    assert overlap_box(far, (400, 300), (400, 300)) == (0, 0, 400, 300)
+
+
+def test_pair_points_are_the_keypoints_inside_the_other_image():
+    H = np.array([[1, 0, -300.0], [0, 1, 0], [0, 0, 1]])
+    pts = np.array([[310.0, 10], [350, 100], [399, 299], [100, 50]] + [[320 + k, 150] for k in range(10)])
+    p, q = adj.pair_points(H, pts, (400, 300), (400, 300))
+    assert len(p) == 13 and not (p == [100, 50]).all(1).any() and np.allclose(q, p - [300, 0])
+    p, q = adj.pair_points(H, pts, (400, 300), (400, 300), max_points=8)
+    assert len(p) == 8 and np.allclose(q, p - [300, 0])
+    # too few keypoints: the grid over the overlap
+    p, q = adj.pair_points(H, pts[:3], (400, 300), (400, 300))
+    g = adj.grid_points(H, (400, 300), (400, 300))
+    assert np.array_equal(p, g[0]) and np.array_equal(q, g[1])
 
 
 @pytest.mark.slow

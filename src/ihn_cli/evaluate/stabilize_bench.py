@@ -29,7 +29,8 @@ import numpy as np
 
 from .. import geometry as geo
 
-__all__ = ["SHAKE_DEG", "SHAKE_PX", "make_shaky", "residual_jitter", "run_shake_bench", "vidstab_corrections"]
+__all__ = ["SHAKE_DEG", "SHAKE_PX", "make_shaky", "residual_jitter", "run_shake_bench", "shaky_frames", "shaky_shot",
+           "vidstab_corrections"]
 
 #: Hand-shake: each frame's random shift (std, px of the frame) and turn (std, degrees).
 SHAKE_PX = 4.0
@@ -50,7 +51,16 @@ def make_shaky(photo: np.ndarray, rng, *, frames: int = 60, size=(640, 360), fps
     Returns ``(frames [(h, w, 3) uint8 RGB], photo_H_frame (T, 3, 3), photo_H_smooth (T, 3, 3))``.
     ``walkers``: an image the walking objects are cut from (None: no objects).
     """
-    H, W = photo.shape[:2]
+    shot = shaky_shot(photo.shape[1::-1], rng, frames=frames, size=size, fps=fps, walkers=walkers)
+    return list(shaky_frames(photo, shot)), shot["truth"], shot["smooth"]
+
+
+def shaky_shot(photo_wh, rng, *, frames: int = 60, size=(640, 360), fps: float = 30.0,
+               walkers: np.ndarray | None = None) -> dict:
+    """The camera of a shaky sequence over a photo of ``photo_wh`` (w, h), without its pixels:
+    ``{"truth": photo_H_frame (T, 3, 3), "smooth": photo_H_smooth (T, 3, 3), "objects", "size",
+    "fps"}``; :func:`shaky_frames` films it (one frame at a time)."""
+    W, H = photo_wh
     w, h = size
     T = frames
     t = np.arange(T) / fps
@@ -73,25 +83,30 @@ def make_shaky(photo: np.ndarray, rng, *, frames: int = 60, size=(640, 360), fps
         for _ in range(int(rng.integers(1, 3))):
             ow, oh = int(rng.integers(40, 70)), int(rng.integers(80, 130))
             y0, x0 = int(rng.integers(0, walkers.shape[0] - oh)), int(rng.integers(0, walkers.shape[1] - ow))
-            patch = walkers[y0:y0 + oh, x0:x0 + ow]
+            patch = walkers[y0:y0 + oh, x0:x0 + ow].copy()
             p0 = centre[0] + rng.uniform(-0.4, 0.4, 2) * np.array([w, h])
             v = rng.uniform(-1, 1, 2) * np.array([40.0, 10.0])  # px of the photo per second
             objs.append((patch, p0, v))
-    out = []
-    for k in range(T):
+    return {"truth": truth, "smooth": smooth, "objects": objs, "size": tuple(size), "fps": float(fps)}
+
+
+def shaky_frames(photo: np.ndarray, shot: dict):
+    """The frames of ``shot`` (:func:`shaky_shot`) filmed over ``photo``, one at a time:
+    ``(h, w, 3)`` uint8 RGB, each through JPEG (quality 90)."""
+    H, W = photo.shape[:2]
+    for k, M in enumerate(shot["truth"]):
         scene = photo
-        if objs:
+        if shot["objects"]:
             scene = photo.copy()
-            for patch, p0, v in objs:
-                x, y = (p0 + v * t[k]).astype(int)
+            for patch, p0, v in shot["objects"]:
+                x, y = (p0 + v * k / shot["fps"]).astype(int)
                 ph, pw = patch.shape[:2]
                 if 0 <= x and 0 <= y and x + pw <= W and y + ph <= H:
                     scene[y:y + ph, x:x + pw] = patch
-        img = cv2.warpPerspective(scene, geo.invert(truth[k]), (w, h), flags=cv2.INTER_LINEAR,
+        img = cv2.warpPerspective(scene, geo.invert(M), shot["size"], flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REFLECT)
         _, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-        out.append(cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy())
-    return out, truth, smooth
+        yield cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
 
 
 def residual_jitter(B: np.ndarray, crop, photo_H_frame: np.ndarray, photo_H_smooth: np.ndarray) -> float:

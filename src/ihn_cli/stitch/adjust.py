@@ -2,8 +2,8 @@
 
 Unknowns: ``ref_H_k`` for every image ``k`` of the component (the reference's is the identity),
 8 parameters each (``H[2, 2] = 1``). Data: for every pair ``(i, j)`` with its estimate ``j_H_i``,
-points ``p`` on a grid of image ``i`` that land inside image ``j`` and their images
-``q = j_H_i p``. Cost: ``sum |proj(ref_H_i p) - proj(ref_H_j q)|^2`` in the reference's pixels,
+points ``p`` of image ``i`` that land inside image ``j`` (the overlap search's keypoints, where the
+scene has texture; a grid where there are too few) and their images ``q = j_H_i p``. Cost: ``sum |proj(ref_H_i p) - proj(ref_H_j q)|^2`` in the reference's pixels,
 minimised by Levenberg-Marquardt (analytic Jacobian, coordinates scaled to about 1) from the
 chain of the most confident pairs (a maximum spanning tree).
 
@@ -25,16 +25,20 @@ from .. import geometry as geo
 __all__ = [
     "GRID",
     "MAX_DISAGREEMENT_PX",
+    "MAX_POINTS",
     "Edge",
     "adjust",
     "disagreement",
     "grid_points",
+    "pair_points",
     "solve",
     "spanning_chain",
 ]
 
 #: Points per side of the grid laid over image i to find the overlap's correspondences.
 GRID = 12
+#: At most this many of a pair's keypoints are used by the adjustment.
+MAX_POINTS = 150
 #: A pair disagreeing with the adjustment by more than this (px of its target image) is suspect.
 MAX_DISAGREEMENT_PX = 3.0
 
@@ -50,6 +54,27 @@ class Edge:
     weight: float
     p: np.ndarray
     q: np.ndarray
+
+
+def pair_points(j_H_i, points, wh_i, wh_j, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """The correspondences a pair gives the adjustment: ``points`` (N, 2) of image i (where the
+    pair's alignment has texture to rest on) that ``j_H_i`` sends inside image j, at most
+    ``max_points`` of them (evenly taken), and their images: ``(p, q)``, each ``(M, 2)``. Fewer
+    than 8 (or no points): :func:`grid_points`.
+
+    A homography fitted to an overlap's textured part may be far off over its plain part; points
+    spread there would let that extrapolation pull the images' placements."""
+    if points is not None and len(points):
+        p = np.asarray(points, np.float64)
+        q = geo.project(np.asarray(j_H_i, np.float64), p)
+        inside = (q[:, 0] >= 0) & (q[:, 0] <= wh_j[0] - 1) & (q[:, 1] >= 0) & (q[:, 1] <= wh_j[1] - 1)
+        p, q = p[inside], q[inside]
+        if len(p) > max_points:
+            keep = np.linspace(0, len(p) - 1, max_points).round().astype(int)
+            p, q = p[keep], q[keep]
+        if len(p) >= 8:
+            return p, q
+    return grid_points(j_H_i, wh_i, wh_j)
 
 
 def grid_points(j_H_i, wh_i, wh_j, n: int = GRID) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from .. import geometry as geo
@@ -25,12 +26,17 @@ from . import adjust as adj
 from . import composite as comp
 from . import overlap as ov
 
-__all__ = ["MIN_CONFIDENCE", "WORK_SIDE", "ImageRecord", "Mosaic", "plan", "render"]
+__all__ = ["MIN_CONFIDENCE", "MIN_CROP", "OVERLAP_MARGIN", "WORK_SIDE", "ImageRecord", "Mosaic", "overlap_box", "plan",
+           "render"]
 
 #: The long side of the copies the pairs are aligned on, px (the images' own size when smaller).
 WORK_SIDE = 2048
 #: A pair whose alignment scores below this confidence is not used.
 MIN_CONFIDENCE = 0.2
+#: A pair is aligned on the boxes of its overlap grown by this share of each image's sides ...
+OVERLAP_MARGIN = 0.0
+#: ... and at least this many px a side.
+MIN_CROP = 96
 
 
 @dataclass
@@ -89,8 +95,36 @@ def _read(source, max_side: int | None):
     return to_uint8_rgb(img), tuple(full)
 
 
+def overlap_box(j_H_i, wh_i, wh_j, margin: float = OVERLAP_MARGIN) -> tuple[int, int, int, int]:
+    """The part of image i that image j shows under ``j_H_i``: the bounding box of the two images'
+    intersection in image i's pixels, grown by ``margin`` of image i's sides (at least
+    :data:`MIN_CROP` px a side where the image has them), ``(x0, y0, x1, y1)``, ``x1``/``y1`` exclusive;
+    the whole image where the intersection is empty."""
+    w, h = wh_i
+    quad = geo.project(geo.invert(np.asarray(j_H_i, np.float64)), geo.image_corners(wh_j[1], wh_j[0]))
+    box = geo.image_corners(h, w)
+    area, poly = cv2.intersectConvexConvex(quad.astype(np.float32), box.astype(np.float32))
+    if poly is None or area <= 0:
+        return 0, 0, w, h
+    poly = poly.reshape(-1, 2)
+    lo = np.maximum(poly.min(0) - margin * np.array([w, h]), 0)
+    hi = np.minimum(poly.max(0) + margin * np.array([w, h]) + 1, [w, h])
+    for d, side in ((0, w), (1, h)):  # at least MIN_CROP px (the whole side where it is shorter)
+        need = min(MIN_CROP, side)
+        if hi[d] - lo[d] < need:
+            mid = min(max((lo[d] + hi[d]) / 2, need / 2), side - need / 2)
+            lo[d], hi[d] = mid - need / 2, mid + need / 2
+    x0, y0 = (max(0, int(np.floor(v))) for v in lo)
+    x1, y1 = min(w, int(np.ceil(hi[0]))), min(h, int(np.ceil(hi[1])))
+    return x0, y0, x1, y1
+
+
 def _align_pair(aligner, sources, c: ov.Candidate, whs, work_side: int, cache: dict):
-    """The pipeline's ``j_H_i`` (images' own pixels) and its result, for candidate ``c``."""
+    """The pipeline's ``j_H_i`` (images' own pixels) and its result, for candidate ``c``.
+
+    The pair is aligned on the parts of its working copies that the other image shows
+    (:func:`overlap_box` of the overlap search's estimate): the network and the refinement then
+    see the shared scene, not mostly the rest of each image, and do less work."""
     def get(k):
         if k not in cache:
             if len(cache) >= 4:
@@ -99,9 +133,16 @@ def _align_pair(aligner, sources, c: ov.Candidate, whs, work_side: int, cache: d
         return cache[k]
 
     a, b = get(c.i), get(c.j)
-    res = aligner.align(a, b, init="features")
-    H = geo.resize_H(res.tgt_H_src, (a.shape[1], a.shape[0]), whs[c.i], (b.shape[1], b.shape[0]), whs[c.j])
-    return H, res
+    wh_a, wh_b = (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
+    H0 = geo.resize_H(c.j_H_i, whs[c.i], wh_a, whs[c.j], wh_b)  # the search's estimate, working pixels
+    ax0, ay0, ax1, ay1 = overlap_box(H0, wh_a, wh_b)
+    bx0, by0, bx1, by1 = overlap_box(geo.invert(H0), wh_b, wh_a)
+    res = aligner.align(a[ay0:ay1, ax0:ax1], b[by0:by1, bx0:bx1], init="features")
+    # crop pixel = working pixel - the crop's corner, on both sides
+    T_a = np.array([[1, 0, -ax0], [0, 1, -ay0], [0, 0, 1]], np.float64)
+    T_b_inv = np.array([[1, 0, bx0], [0, 1, by0], [0, 0, 1]], np.float64)
+    H = geo.compose(T_b_inv, geo.compose(res.tgt_H_src, T_a))
+    return geo.resize_H(H, wh_a, whs[c.i], wh_b, whs[c.j]), res
 
 
 def _components(n: int, edges: list[adj.Edge]) -> list[set]:
@@ -154,7 +195,7 @@ def plan(aligner, sources: list, *, reference: int | None = None, graph_side: in
             dropped.append({"images": [c.i, c.j], "reason": f"confidence {score:.2f} below {min_confidence:g}",
                             "confidence": score})
             continue
-        p, q = adj.grid_points(H, whs[c.i], whs[c.j])
+        p, q = adj.pair_points(H, c.points, whs[c.i], whs[c.j])
         if len(p) < 8:
             dropped.append({"images": [c.i, c.j], "reason": "the aligned images barely overlap", "confidence": score})
             continue

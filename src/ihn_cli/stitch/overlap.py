@@ -59,7 +59,9 @@ class Features:
 @dataclass
 class Candidate:
     """An overlapping pair found by features: ``j_H_i`` (3, 3) in the images' own pixels, the
-    ratio-test matches and the fit's inliers, and the overlap share (:func:`overlap_share`)."""
+    ratio-test matches and the fit's inliers, the overlap share (:func:`overlap_share`) and
+    ``points`` (inliers, 2): the inliers' keypoints in image i's own pixels (where the scene both
+    images show has texture)."""
 
     i: int
     j: int
@@ -67,6 +69,7 @@ class Candidate:
     matches: int
     inliers: int
     overlap: float
+    points: np.ndarray | None = None
 
 
 def describe(small: np.ndarray, full_wh) -> Features:
@@ -110,14 +113,17 @@ def find_overlaps(feats: list[Features], *, min_inliers: int = MIN_INLIERS,
             a, b = feats[i], feats[j]
             m = _match(a, b)
             n_matches = 0 if m is None else len(m[0])
-            H, n_in = F.fit_homography(m, a.small_wh)
+            H_small, n_in = F.fit_homography(m, a.small_wh)
             share = 0.0
-            if H is not None:
-                H = geo.resize_H(H, a.small_wh, a.full_wh, b.small_wh, b.full_wh)
+            if H_small is not None:
+                H = geo.resize_H(H_small, a.small_wh, a.full_wh, b.small_wh, b.full_wh)
                 share = overlap_share(H, a.full_wh, b.full_wh)
-            if H is None or n_in < min_inliers or n_in < MIN_INLIER_RATIO * n_matches or share < MIN_OVERLAP:
+            if H_small is None or n_in < min_inliers or n_in < MIN_INLIER_RATIO * n_matches or share < MIN_OVERLAP:
                 continue
-            found.append(Candidate(i, j, H, n_matches, int(n_in), share))
+            src, tgt = m
+            inlier = np.linalg.norm(geo.project(H_small, src.astype(np.float64)) - tgt, axis=1) <= F.RANSAC_REPROJ_PX
+            points = geo.project(geo.frame_scale(a.small_wh, a.full_wh), src[inlier].astype(np.float64))
+            found.append(Candidate(i, j, H, n_matches, int(n_in), share, points))
     best = {}
     for k in range(len(feats)):
         mine = sorted((c for c in found if k in (c.i, c.j)), key=lambda c: -c.inliers)
