@@ -133,26 +133,29 @@ def solve(start: dict[int, np.ndarray], edges: list[Edge], ref: int, iters: int 
     Hs = {k: geo.normalize(N @ H @ Ni) for k, H in start.items()}
     data = [(e, e.p / s, e.q / s) for e in edges]
 
-    def residual(Hs, with_jac):
-        rs, Js = [], []
+    def residual(Hs, with_normal):
+        """The residuals, and with ``with_normal`` the normal equations ``(J^T J, J^T r)``, summed
+        pair by pair: a pair's rows touch only its two images' 8 columns each, so the Jacobian
+        itself (rows: all the pairs' points) is never held."""
+        rs = []
+        A, g = np.zeros((8 * len(nodes), 8 * len(nodes))), np.zeros(8 * len(nodes))
         for e, p, q in data:
             ui, Ji = _jac(Hs[e.i], p)
             uj, Jj = _jac(Hs[e.j], q)
-            rs.append((ui - uj).reshape(-1))
-            if with_jac:
-                J = np.zeros((2 * len(p), 8 * len(nodes)))
-                if e.i != ref:
-                    J[:, col[e.i]:col[e.i] + 8] += Ji.reshape(-1, 8)
-                if e.j != ref:
-                    J[:, col[e.j]:col[e.j] + 8] -= Jj.reshape(-1, 8)
-                Js.append(J)
-        return np.concatenate(rs), (np.concatenate(Js) if with_jac else None)
+            r = (ui - uj).reshape(-1)
+            rs.append(r)
+            if with_normal:
+                blocks = [(col[k], sign * Jk.reshape(-1, 8)) for k, sign, Jk in ((e.i, 1, Ji), (e.j, -1, Jj)) if k != ref]
+                for a, Ja in blocks:
+                    g[a:a + 8] += Ja.T @ r
+                    for b, Jb in blocks:
+                        A[a:a + 8, b:b + 8] += Ja.T @ Jb
+        return np.concatenate(rs), ((A, g) if with_normal else None)
 
     lam = 1e-3
-    r, J = residual(Hs, True)
+    r, (A, g) = residual(Hs, True)
     cost = float(r @ r)
     for _ in range(iters):
-        A, g = J.T @ J, J.T @ r
         step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
         trial = dict(Hs)
         for k in nodes:
@@ -163,7 +166,7 @@ def solve(start: dict[int, np.ndarray], edges: list[Edge], ref: int, iters: int 
         if cost_t < cost:
             done = cost - cost_t < 1e-12 * max(cost, 1e-30)
             Hs, cost, lam = trial, cost_t, lam / 3
-            r, J = residual(Hs, True)
+            r, (A, g) = residual(Hs, True)
             if done:
                 break
         else:
