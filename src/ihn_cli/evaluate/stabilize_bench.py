@@ -20,6 +20,7 @@ crop of at least the baseline's area, which the L1 path keeps valid in every fra
 
 from __future__ import annotations
 
+import itertools
 import os
 import tempfile
 import time
@@ -127,7 +128,7 @@ def vidstab_corrections(frames: list, radius: int = 15) -> np.ndarray:
     Returns ``B (T, 3, 3)``: frame k's pixel -> the output's."""
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
     steps = [np.zeros(3)]
-    for a, b in zip(gray[:-1], gray[1:]):
+    for a, b in itertools.pairwise(gray):
         pts = cv2.goodFeaturesToTrack(a, maxCorners=200, qualityLevel=0.01, minDistance=30, blockSize=3)
         step = np.zeros(3)
         if pts is not None and len(pts) >= 3:

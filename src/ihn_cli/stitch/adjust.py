@@ -2,10 +2,12 @@
 
 Unknowns: ``ref_H_k`` for every image ``k`` of the component (the reference's is the identity),
 8 parameters each (``H[2, 2] = 1``). Data: for every pair ``(i, j)`` with its estimate ``j_H_i``,
-points ``p`` of image ``i`` that land inside image ``j`` (the overlap search's keypoints, where the
-scene has texture; a grid where there are too few) and their images ``q = j_H_i p``. Cost: ``sum |proj(ref_H_i p) - proj(ref_H_j q)|^2`` in the reference's pixels,
-minimised by Levenberg-Marquardt (analytic Jacobian, coordinates scaled to about 1) from the
-chain of the most confident pairs (a maximum spanning tree).
+points ``p`` of image ``i`` that land inside image ``j`` (:func:`pair_points`: the overlap
+search's keypoints, where the scene has texture; a grid where there are too few) and their images
+``q = j_H_i p``. Cost: ``sum |proj(ref_H_i p) - proj(ref_H_j q)|^2`` in the reference's pixels,
+minimised by Levenberg-Marquardt (analytic Jacobian, coordinates scaled to about 1, the normal
+equations summed pair by pair) from the chain of the most confident pairs (a maximum spanning
+tree).
 
 Robust to one bad pair (and a few): a pair's disagreement is the RMS distance, in image ``j``'s
 pixels, between ``j_H_i p`` and what the adjusted homographies say (``inv(ref_H_j) ref_H_i p``).
@@ -145,7 +147,8 @@ def solve(start: dict[int, np.ndarray], edges: list[Edge], ref: int, iters: int 
             r = (ui - uj).reshape(-1)
             rs.append(r)
             if with_normal:
-                blocks = [(col[k], sign * Jk.reshape(-1, 8)) for k, sign, Jk in ((e.i, 1, Ji), (e.j, -1, Jj)) if k != ref]
+                blocks = [(col[k], sign * Jk.reshape(-1, 8))
+                          for k, sign, Jk in ((e.i, 1, Ji), (e.j, -1, Jj)) if k != ref]
                 for a, Ja in blocks:
                     g[a:a + 8] += Ja.T @ r
                     for b, Jb in blocks:

@@ -1,12 +1,13 @@
 """A planar mosaic from images in any order: overlap graph, pairs aligned, one adjustment, pixels.
 
 :func:`plan` finds the overlapping pairs (:mod:`.overlap`, SIFT on copies of
-:data:`~.overlap.GRAPH_SIDE` px), aligns each with the full pipeline
-(``Aligner.align(a, b, init="features")`` on copies of at most ``work_side`` px: the feature
-estimate pre-warps the source, so that the network sees the moderate motion it was trained on,
-and the full-resolution refinement finishes), keeps the largest connected group of images and
-adjusts every homography to the reference image (:mod:`.adjust`, which drops a pair the others
-contradict). :func:`render` then warps the images at full size and blends them (:mod:`.composite`).
+:data:`~.overlap.GRAPH_SIDE` px), aligns each with the full pipeline on the part of each image
+that the other shows (:func:`overlap_box`, cut from copies of at most ``work_side`` px;
+``Aligner.align(a, b, init="features")``: the feature estimate pre-warps the source, so that the
+network sees the moderate motion it was trained on, and the full-resolution refinement finishes),
+keeps the largest connected group of images and adjusts every homography to the reference image
+over the pairs' keypoints (:mod:`.adjust`, which drops a pair the others contradict).
+:func:`render` then warps the images at full size and blends them (:mod:`.composite`).
 
 Images are paths (read when needed, never all at full size at once) or arrays.
 """
@@ -26,14 +27,16 @@ from . import adjust as adj
 from . import composite as comp
 from . import overlap as ov
 
-__all__ = ["MIN_CONFIDENCE", "MIN_CROP", "OVERLAP_MARGIN", "WORK_SIDE", "ImageRecord", "Mosaic", "overlap_box", "plan",
-           "render"]
+__all__ = ["MIN_CONFIDENCE", "MIN_CROP", "OVERLAP_MARGIN", "WORK_SIDE", "ImageRecord", "Mosaic", "overlap_box",
+           "plan", "render"]
 
 #: The long side of the copies the pairs are aligned on, px (the images' own size when smaller).
 WORK_SIDE = 2048
 #: A pair whose alignment scores below this confidence is not used.
 MIN_CONFIDENCE = 0.2
-#: A pair is aligned on the boxes of its overlap grown by this share of each image's sides ...
+#: A pair is aligned on the bounding boxes of its overlap in its two images, grown by this share
+#: of each image's sides: none, so that the two boxes show about the same scene (a margin that one
+#: image's edge cuts and the other's does not shifts one box against the other) ...
 OVERLAP_MARGIN = 0.0
 #: ... and at least this many px a side.
 MIN_CROP = 96
