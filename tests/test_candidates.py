@@ -87,6 +87,20 @@ def test_the_pair_is_prepared_once_for_every_start(monkeypatch):
     assert len(made) == len(set(made)) == levels  # ... on one pyramid
 
 
+def test_the_score_looks_both_ways_where_one_image_shows_a_small_part_of_the_other():
+    from test_refine import texture
+
+    from ihn_cli.fullres.coarse_to_fine import agreement_of, two_way_agreement_of
+
+    tgt = texture(240, 320, seed=7)
+    tgt_H_src = np.array([[1 / 3, 0, 110.0], [0, 1 / 3, 80.0], [0, 0, 1]])  # the target's middle ninth, 3x
+    src = cv2.warpPerspective(tgt, tgt_H_src, (320, 240), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
+    prep = PreparedPair(_gray(src), _gray(tgt))
+    # The truth covers a ninth of the target's cells, all of the source's.
+    assert agreement_of(prep)(tgt_H_src) < 0.2 and two_way_agreement_of(prep)(tgt_H_src) > 0.4
+    assert two_way_agreement_of(prep)(np.eye(3)) < 0.1
+
+
 def test_a_prepared_pair_holds_its_own_images():
     a, b = np.zeros((8, 8), np.float32), np.ones((8, 8), np.float32)
     prep = PreparedPair(a, b)

@@ -7,7 +7,8 @@ One stage per module:
 * :mod:`.matching`: each cell searched for by NCC, its peak to subpixel (:func:`match_patches`);
 * :mod:`.fit`: the shifts -> one residual homography by MAGSAC++ and weighted least squares;
 * :mod:`.polishing`: Gauss-Newton on all the inlier cells' pixels (:func:`polish`);
-* :mod:`.scoring`: the photometric agreement the guard and the choice use (:func:`agreement`);
+* :mod:`.scoring`: the photometric agreement the guard and the choice use (:func:`agreement`; the
+  choice's looks both ways, :func:`ihn_cli.fullres.coarse_to_fine.two_way_agreement_of`);
 * :mod:`.coarse_to_fine`: the driver over a pyramid, with its guard (:func:`refine_fullres`);
 * :mod:`.starts`: the other starts (feature estimates, the source turned and zoomed);
 * :mod:`.restart`: the candidates from them, tier by tier, and the one choice among them

@@ -43,7 +43,7 @@ from .polishing import polish
 
 __all__ = ["MAX_SIDE", "MIN_LEVEL_SIDE", "START_ERROR_MODEL_PX", "FINE_RADIUS", "LAST_RADIUS", "CONVERGED_PX",
            "MAX_EXTRA_RUNS", "MAX_SHIFT_MODEL_PX", "FullresResult", "level_factors", "pyramid_level", "agreement_of",
-           "refine_fullres"]
+           "two_way_agreement_of", "refine_fullres"]
 
 
 #: Largest long side, px, at which the stage works; bigger images are shrunk (area averaging).
@@ -191,6 +191,26 @@ def agreement_of(prepared: PreparedPair, max_side: int = MAX_SIDE):
                                                 centres, PATCH)
 
     return prepared.made(("agreement", max_side), make)
+
+
+def two_way_agreement_of(prepared: PreparedPair, max_side: int = MAX_SIDE):
+    """:func:`agreement_of` both ways: ``score(tgt_H_src) -> float``, the mean of the agreement on
+    the target's most textured cells and that on the source's (the target seen through
+    ``src_H_tgt``). Where one image shows a small part of the other (a zoom), the right answer
+    covers few of that one's cells, all of the other's."""
+    def make():
+        lv = pyramid_level(prepared, max_side, 1.0, PATCH)
+        src_centres = scoring.agreement_centres(lv.src, texture(lv.src, PATCH), PATCH, MAX_PATCHES)
+        src_wh, tgt_wh = prepared.src_wh, prepared.tgt_wh
+        forward = agreement_of(prepared, max_side)
+
+        def score(H):
+            back = geo.invert(geo.resize_H(H, src_wh, wh(lv.src), tgt_wh, wh(lv.tgt)))
+            return 0.5 * (forward(H) + scoring.cell_agreement(lv.tgt, lv.src, back, src_centres, PATCH))
+
+        return score
+
+    return prepared.made(("two-way agreement", max_side), make)
 
 
 def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, patch: int | None = None,

@@ -10,16 +10,16 @@ first, a tier at a time, until one of them gives a sure answer (:data:`TIERS`):
    each feature start after one network pass (``features+network``);
 2. ``turns``: the network from the source turned by quarter turns and zoomed by 1/2 and 2
    (:func:`ihn_cli.fullres.starts.turn_zoom_starts`, one network forward for all of them); the
-   :data:`TURNS_REFINED` that agree best are refined;
+   :data:`TURNS_REFINED` that agree best are refined and are candidates where the stage keeps them;
 3. ``late``: affine-covariant SIFT + MAGSAC++ (:func:`ihn_cli.fullres.starts.affine_feature_start`),
    the slowest, for strong tilt.
 
 Every start that is a proper homography is a candidate, refined where the stage keeps it,
-unrefined otherwise; one photometric score common to all (:func:`ihn_cli.fullres.coarse_to_fine.
-agreement_of`, on one fixed set of target cells) chooses among them (:func:`choose`). With ``ecc``
-(``--refine best``), ECC then refines the chosen answer where the images are small enough for it
-to work at their own size (:data:`ECC_MAX_SIDE`), and its answer replaces the chosen one where the
-same score does not go down.
+unrefined otherwise (the turned and zoomed ones only where refined); one photometric score common
+to all (:func:`ihn_cli.fullres.coarse_to_fine.two_way_agreement_of`: the mean NCC on one fixed set
+of the target's cells and one of the source's) chooses among them (:func:`choose`). With ``ecc``
+(``--refine best``), ECC then polishes the chosen answer on small images (:data:`ECC_MAX_SIDE`),
+its answer kept where the images' fine detail agrees at least as well and the score holds.
 
 Conventions are :mod:`ihn_cli.geometry`'s: ``tgt_H_src`` maps a source pixel ``(x, y, 1)`` to the
 target pixel that shows it; pixel centres at integer coordinates; sizes ``(w, h)``.
@@ -37,7 +37,7 @@ from .. import geometry as geo
 from ..photometric import highpass, ncc
 from ..prepared import PreparedPair
 from . import starts as S
-from .coarse_to_fine import MAX_SIDE, FullresResult, agreement_of, refine_fullres
+from .coarse_to_fine import MAX_SIDE, FullresResult, refine_fullres, two_way_agreement_of
 from .starts import dense_feature_start
 
 __all__ = [
@@ -105,7 +105,7 @@ UNREFINED_MARGIN = 0.1
 class Candidate:
     """One answer :func:`refine_or_restart` may return: ``result`` (its ``tgt_H_src`` the refined
     estimate, or the start where ``result.refined`` is False), from the start ``name``, and its
-    agreement (:func:`ihn_cli.fullres.scoring.agreement`)."""
+    agreement (:func:`ihn_cli.fullres.coarse_to_fine.two_way_agreement_of`)."""
 
     name: str
     result: FullresResult
@@ -194,7 +194,7 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
     start of each tier of :data:`TIERS` in turn, with a wider search
     (:data:`RETRY_START_ERROR_MODEL_PX`) and divergence limit (:data:`RETRY_MAX_SHIFT_MODEL_PX`),
     until a tier gives a sure answer. Every start that is a proper homography is a candidate, refined
-    where the stage kept it; all are scored by one agreement on one fixed set of target cells, and
+    where the stage kept it; all are scored by one agreement on fixed sets of cells of both images, and
     :func:`choose` picks the answer; then ``ecc`` refines it where it applies. The answer's ``start``
     says which candidate won (``given``, ``given-wide``, ``features``, ``features-dense``,
     ``features+network``, ``turn90+network``, ``zoom0.5+network``, ``asift``, ..., each ending in
@@ -215,7 +215,7 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
     t0 = time.perf_counter()
     prep = PreparedPair.of(src_img, tgt_img, prepared)
     src_wh, tgt_wh = prep.src_wh, prep.tgt_wh
-    score = agreement_of(prep, kw.get("max_side", MAX_SIDE))
+    score = two_way_agreement_of(prep, kw.get("max_side", MAX_SIDE))
     first = refine_fullres(src_img, tgt_img, tgt_H_src, prepared=prep, **kw)
     # The given start is always the first candidate (-inf where it is not a proper homography);
     # another start the stage did not keep is one only where it is proper, and once, and not from
