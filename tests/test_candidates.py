@@ -84,7 +84,7 @@ def test_the_pair_is_prepared_once_for_every_start(monkeypatch):
     res = refine_or_restart(src, tgt, moved(H_TRUE, 25.0, W, H))  # far: the restarts run
     assert res.start != "given" and "given-wide" in res.detail  # several starts were refined ...
     levels = len(coarse_to_fine.level_factors(max(W, H)))
-    assert len(made) == len(set(made)) == levels  # ... on one pyramid
+    assert len(made) == levels + 1  # ... on one pyramid, and the source's cells for the score once
 
 
 def test_the_score_looks_both_ways_where_one_image_shows_a_small_part_of_the_other():

@@ -239,13 +239,16 @@ def _run_cli(args, quick: bool, tmp_path):
 def test_align_through_the_entry_point_writes_everything_and_keeps_the_status(tmp_path, quick):
     a, b = make_pair(tmp_path)
     make_weights(tmp_path / "w.pt")
-    # fp32 asked for: the subprocess sees the real CPU, where --precision auto may pick bf16.
-    ok = _run_cli(["align", a, b, "--weights", "w.pt", "--precision", "fp32", "-o", "warped.png"], quick, tmp_path)
+    # fp32 asked for: the subprocess sees the real CPU, where --precision auto may pick bf16. The
+    # network's answer alone: a random network's answer leaves the refinement's choice to feature
+    # starts, whose MAGSAC++ on this nearly flat pair is not the same from one process to the next.
+    ok = _run_cli(["align", a, b, "--weights", "w.pt", "--precision", "fp32", "--refine", "none", "-o", "warped.png"],
+                  quick, tmp_path)
     assert ok.returncode == 0, ok.stderr
     record = json.loads(ok.stdout)
     assert record["outputs"]["warped"].endswith("warped.png") and (tmp_path / "warped.png").is_file()
     assert read_rgb(tmp_path / "warped.png").shape == (H, W, 3)
-    inproc = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt"), "--precision", "fp32"])
+    inproc = ihn(["align", a, b, "--weights", str(tmp_path / "w.pt"), "--precision", "fp32", "--refine", "none"])
     assert record["homography"] == json.loads(inproc.stdout)["homography"]
     bad = _run_cli(["align", a, "missing.png", "--weights", "w.pt"], quick, tmp_path)
     assert (bad.returncode, bad.stdout) == (3, "")
