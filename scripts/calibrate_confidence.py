@@ -1,7 +1,7 @@
 """Calibrate the confidence score: P(mean corner error < 1 px in the target's pixels) from its evidence.
 
     OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val DIR --write [--model ihn-1s]
-        [--cache FILE]
+        [--cache FILE] [--check-wide SEED]
 
 What it does, every figure in its output from this run:
 
@@ -12,6 +12,9 @@ What it does, every figure in its output from this run:
      crops at the photo's own resolution, corners moved by up to 25 %, lighting, gamma, blur,
      noise, JPEG, people-sized objects pasted on the source), 3 per photo, and 1 per photo of the
      photos upscaled 2x;
+   * ``wide``: the ``ihn compare --protocol wide`` pairs (``ihn_cli.evaluate.wide_protocol``: two
+     viewpoints, rotation up to 180 degrees, zoom 1/3 to 3, tilt up to 60 degrees), 24 of seed 2027,
+     the error on the grid of the overlap as that protocol measures it;
    * ``unrelated``: the target of a ``fullres`` pair and the source of another photo's pair
      (resized to the target's size), 1 per photo.
 2. Every pair aligned twice with ``--model``: as ``ihn align`` does by default
@@ -28,8 +31,11 @@ What it does, every figure in its output from this run:
    rule (keep >= 99 % of the answers under 1 px, reject >= 95 % of those worse than 3 px); what
    other measurements would add (cross-validated log-loss); the score's cost on a 1024x768 pair.
 
-``--write`` puts the coefficients into ``src/ihn_cli/confidence.py`` (``CALIBRATION``), the
-report into ``docs/confidence.md`` and the diagram into ``docs/confidence_reliability.png``.
+``--check-wide SEED``: 24 wide pairs of another seed, never fitted on, scored by the fitted
+coefficients and judged by the chosen threshold (the status ``ok`` or not).
+
+``--write`` puts the coefficients and the threshold into ``src/ihn_cli/confidence.py``
+(``CALIBRATION``, ``OK_SCORE``), the report into ``docs/confidence.md`` and the diagram into ``docs/confidence_reliability.png``.
 No network is trained here.
 """
 
@@ -52,8 +58,9 @@ cv2.setNumThreads(1)  # the pairs are measured one at a time; OpenCV's threads o
 from ihn_cli import confidence as conf
 from ihn_cli import data
 from ihn_cli.api import Aligner
-from ihn_cli.evaluate import corner_errors, synthetic_pairs
+from ihn_cli.evaluate import corner_errors, point_errors, synthetic_pairs
 from ihn_cli.evaluate.fullres_protocol import fullres_pairs, pairs_of_size
+from ihn_cli.evaluate.wide_protocol import wide_pairs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONF_PY = os.path.join(ROOT, "src", "ihn_cli", "confidence.py")
@@ -64,6 +71,9 @@ PLOT = os.path.join(ROOT, "docs", "confidence_reliability.png")
 CONFIGS = {"default": {}, "network": dict(passes=1, refine="none")}
 SYNTHETIC_PER_PHOTO, SYNTHETIC_SEED = 10, 1234
 FULLRES_PER_PHOTO, UPSCALED_PER_PHOTO, FULLRES_SEED = 3, 1, 7
+#: The wide protocol's pairs in the fit: its development seed (the held-out seed is only checked, ``--check-wide``).
+WIDE_PAIRS, WIDE_SEED = 24, 2027
+SETS = ("synthetic", "fullres", "wide", "unrelated")
 FOLDS, FOLD_SEED = 6, 0
 RIDGE = 0.1
 #: The rule: keep >= KEEP of the answers under 1 px, reject >= REJECT of those worse than 3 px.
@@ -75,7 +85,7 @@ SIGNS = {"fullres": (1, -1, 1, 1), "photometric": (1, 1, 1)}
 
 
 # ----------------------------------------------------------------------------------------------
-# pairs: (set, photo index, src RGB uint8, tgt, tgt_H_src)
+# pairs: (set, photo index, src RGB uint8, tgt, tgt_H_src, the source points of the error or None: the corners)
 
 
 def photo_of(name: str) -> int:
@@ -87,20 +97,27 @@ def all_pairs(val: str) -> list:
     photos = [data._read_rgb(f) for f in data.list_images(val)]
     small, _ = data.load_folder(val)
     syn = synthetic_pairs(small, SYNTHETIC_PER_PHOTO, SYNTHETIC_SEED)
-    pairs = [("synthetic", k // SYNTHETIC_PER_PHOTO, s, t, H)
+    pairs = [("synthetic", k // SYNTHETIC_PER_PHOTO, s, t, H, None)
              for k, (s, t, H) in enumerate(zip(syn.src, syn.tgt, syn.H_gt))]
     n = len(photos)
     src, tgt, Hs, names = fullres_pairs(photos, FULLRES_PER_PHOTO * n, FULLRES_SEED)
-    pairs += [("fullres", photo_of(nm), s, t, H) for s, t, H, nm in zip(src, tgt, Hs, names)]
+    pairs += [("fullres", photo_of(nm), s, t, H, None) for s, t, H, nm in zip(src, tgt, Hs, names)]
     up = fullres_pairs(photos, UPSCALED_PER_PHOTO * n, FULLRES_SEED + 1, upscale=2.0)
-    pairs += [("fullres", photo_of(nm), s, t, H) for s, t, H, nm in zip(*up)]
+    pairs += [("fullres", photo_of(nm), s, t, H, None) for s, t, H, nm in zip(*up)]
+    pairs += wide_set(photos, WIDE_PAIRS, WIDE_SEED)
     # Unrelated: each photo's first target with the next photo's first source (the first n pairs
     # are n different photos, in a seeded order).
     for k in range(n):
         t, other = tgt[k], src[(k + 1) % n]
         s = cv2.resize(other, (t.shape[1], t.shape[0]), interpolation=cv2.INTER_AREA)
-        pairs.append(("unrelated", photo_of(names[k]), s, t, Hs[k]))
+        pairs.append(("unrelated", photo_of(names[k]), s, t, Hs[k], None))
     return pairs
+
+
+def wide_set(photos: list, n: int, seed: int) -> list:
+    """The ``ihn compare --protocol wide`` pairs, their error on the grid of the overlap, as that protocol's."""
+    src, tgt, Hs, names, points, _ = wide_pairs(photos, n, seed)
+    return [("wide", photo_of(nm), s, t, H, p) for s, t, H, nm, p in zip(src, tgt, Hs, names, points)]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -110,7 +127,7 @@ def all_pairs(val: str) -> list:
 def measure(aligner: Aligner, pairs: list, cache) -> list[dict]:
     rows = []
     t0 = time.perf_counter()
-    for n, (kind, photo, src, tgt, H) in enumerate(pairs):
+    for n, (kind, photo, src, tgt, H, points) in enumerate(pairs):
         src_gray, tgt_gray = cv2.cvtColor(src, cv2.COLOR_RGB2GRAY), cv2.cvtColor(tgt, cv2.COLOR_RGB2GRAY)
         for cfg, kw in CONFIGS.items():
             try:
@@ -118,13 +135,15 @@ def measure(aligner: Aligner, pairs: list, cache) -> list[dict]:
             except Exception as e:  # an estimate that fails is not scored
                 print(f"pair {n} ({kind}) {cfg}: {e}", file=sys.stderr)
                 continue
-            err = float(corner_errors(res.tgt_H_src, H, (src.shape[1], src.shape[0]))[0])
+            err = float(corner_errors(res.tgt_H_src, H, (src.shape[1], src.shape[0]))[0] if points is None
+                        else point_errors(res.tgt_H_src[None], H[None], [points])[0])
             m = conf.measure(src_gray, tgt_gray, res.tgt_H_src, fine=True)  # every measurement, whatever the evidence
             m["fb_error_px"] = res.confidence.fb_error_px
             m["tgt_H_src"] = res.tgt_H_src.tolist()
             rows.append({"set": kind, "photo": photo, "config": cfg, "error": err,
                          "tgt_wh": [tgt.shape[1], tgt.shape[0]],
-                         "refine_status": res.refine_status, "refine_stats": res.refine_stats, **m})
+                         "refine_status": res.refine_status, "refine_stats": res.refine_stats,
+                         "score": res.confidence.score, "status": res.status, **m})
             cache.write(json.dumps(rows[-1]) + "\n")
             cache.flush()
         if n % 50 == 0:
@@ -314,7 +333,9 @@ def pct(a: int, n: int) -> str:
     return f"{100 * a / n:.1f} % of {n}" if n else "-"
 
 
-def report(rows: list, args) -> tuple[list, dict, dict]:
+def report(rows: list, args, held: list) -> tuple[list, dict, dict, float]:
+    """The page's lines, the coefficients, the reliability curves and the threshold; ``held``: the
+    rows of ``--check-wide`` (scored, never fitted)."""
     err = np.array([r["error"] for r in rows])
     y = (err < 1.0).astype(np.float64)
     kinds = np.array([evidence(r) for r in rows])
@@ -354,7 +375,7 @@ def report(rows: list, args) -> tuple[list, dict, dict]:
          "the target's pixels.", "",
          "| set | answers of | answers | under 1 px | 1-3 px | over 3 px | fullres evidence |",
          "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
-    for name in ("synthetic", "fullres", "unrelated"):
+    for name in SETS:
         for cfg in CONFIGS:
             m = (sets == name) & (configs == cfg)
             e = err[m]
@@ -385,6 +406,7 @@ def report(rows: list, args) -> tuple[list, dict, dict]:
             L.append(f"| {part} | {how} | {pct(kept, good.sum())} | {pct(rej, bad.sum())} | "
                      f"{'yes' if holds else 'no'} |")
             figures[(part, how)] = (kept, int(good.sum()), rej, int(bad.sum()), holds)
+    L += wide_section(rows, in_sample, cv, cv_tau, tau, held, coefs)
     L += ["", f"Log-loss of the score: {log_loss(in_sample, y):.3f} in sample, {log_loss(cv, y):.3f} cross-validated "
           f"(mean score {cv.mean():.3f}, share under 1 px {y.mean():.3f}).", "",
           "Reliability of the cross-validated scores (bin: answers, mean score, share under 1 px); the diagram: "
@@ -424,20 +446,71 @@ def report(rows: list, args) -> tuple[list, dict, dict]:
           "(the fine-scale peak: five warps at up to 1024 px). `--confidence full` adds the backward direction "
           "to the network's batch (a second network direction per pair) and reports `fb_error_px`; it does not "
           "change the score.", ""]
-    return L, coefs, curves
+    return L, coefs, curves, tau
 
 
-def write_coefficients(coefs: dict) -> None:
-    """``CALIBRATION = {...}`` in src/ihn_cli/confidence.py replaced by ``coefs``."""
+def wide_section(rows: list, in_sample, cv, cv_tau, tau: float, held: list, coefs: dict) -> list:
+    """The rule on the wide pairs alone, the default's answers and the network's: the fitted seed
+    (in sample and cross-validated) and the ``--check-wide`` seed (scored by ``coefs``, judged by
+    ``tau``); ``ok``: the score at least the threshold, the status ``ok``."""
+    L = ["", "## The wide pairs", "",
+         "The rule on the `wide` pairs alone (`ihn compare --protocol wide`, 24 pairs a seed). Seed "
+         f"{WIDE_SEED} is in the fit; the other seed's pairs were never fitted on, scored by the coefficients "
+         f"above and judged by `--min-confidence {tau:.2f}` (an answer at or above it is `ok`).", "",
+         "| seed | answers of | scores | answers | under 1 px | over 3 px | over 3 px and ok | kept under 1 px | "
+         "rejected over 3 px | holds |", "| --- | --- | --- | ---: | ---: | ---: | ---: | --- | --- | --- |"]
+    parts = []
+    sets = np.array([r["set"] for r in rows])
+    configs = np.array([r["config"] for r in rows])
+    err = np.array([r["error"] for r in rows])
+    for cfg in CONFIGS:
+        m = (sets == "wide") & (configs == cfg)
+        parts.append((WIDE_SEED, cfg, "in sample", err[m], in_sample[m], np.full(m.sum(), tau)))
+        parts.append((WIDE_SEED, cfg, "cross-validated", err[m], cv[m], cv_tau[m]))
+    if held:
+        e = np.array([r["error"] for r in held])
+        kinds = np.array([evidence(r) for r in held])
+        X = [conf.features(inputs(r), k) for r, k in zip(held, kinds)]
+        s = score_all(coefs, X, kinds, np.array([r["overlap"] >= conf.MIN_OVERLAP for r in held]))
+        cfgs = np.array([r["config"] for r in held])
+        for cfg in CONFIGS:
+            m = cfgs == cfg
+            parts.append((held[0]["seed"], cfg, "held out", e[m], s[m], np.full(m.sum(), tau)))
+    for seed, cfg, how, e, s, t in parts:
+        good, bad = e < 1, e > 3
+        kept, rej = int((s >= t)[good].sum()), int((s < t)[bad].sum())
+        holds = kept >= KEEP * good.sum() and rej >= REJECT * bad.sum()
+        L.append(f"| {seed} | {cfg} | {how} | {len(e)} | {good.sum()} | {bad.sum()} | {bad.sum() - rej} | "
+                 f"{pct(kept, good.sum())} | {pct(rej, bad.sum())} | {'yes' if holds else 'no'} |")
+    return L
+
+
+def write_coefficients(coefs: dict, tau: float) -> None:
+    """``CALIBRATION = {...}`` and ``OK_SCORE = ...`` in src/ihn_cli/confidence.py replaced by
+    ``coefs`` and ``tau``."""
     text = open(CONF_PY).read()
     body = "CALIBRATION = {\n" + "".join(f'    "{e}": {tuple(round(float(v), 4) for v in coefs[e])},\n'
                                          for e in conf.EVIDENCE) + "}"
     new, n = re.subn(r"CALIBRATION = \{\n(?:    .*\n)*\}", body, text)
-    if n != 1:
-        raise SystemExit("CALIBRATION block not found in " + CONF_PY)
+    new, n_ok = re.subn(r"^OK_SCORE = .*$", f"OK_SCORE = {tau:.2f}", new, flags=re.M)
+    if n != 1 or n_ok != 1:
+        raise SystemExit("CALIBRATION or OK_SCORE not found in " + CONF_PY)
     with open(CONF_PY + ".tmp", "w") as f:
         f.write(new)
     os.replace(CONF_PY + ".tmp", CONF_PY)
+
+
+def cached(path: str | None, make_pairs, model: str) -> list[dict]:
+    """The measurements of the pairs ``make_pairs()``, read from ``path`` when it exists, else
+    measured (and written there, when a path is given)."""
+    if path and os.path.exists(path):
+        return [json.loads(line) for line in open(path)]
+    aligner = Aligner.from_pretrained(model)
+    with open(path + ".part" if path else os.devnull, "w") as f:
+        rows = measure(aligner, make_pairs(), f)
+    if path:
+        os.replace(path + ".part", path)
+    return rows
 
 
 def main():
@@ -445,23 +518,23 @@ def main():
     ap.add_argument("--val", required=True)
     ap.add_argument("--model", default="ihn-1s")
     ap.add_argument("--cache", default=None, help="measurements as JSON lines (read when it exists, else written)")
+    ap.add_argument("--check-wide", type=int, default=None, metavar="SEED",
+                    help="also score 24 wide pairs of this seed, never fitted on")
     ap.add_argument("--write", action="store_true", help="write the coefficients, docs/confidence.md and the diagram")
     args = ap.parse_args()
-    if args.cache and os.path.exists(args.cache):
-        rows = [json.loads(line) for line in open(args.cache)]
-    else:
-        aligner = Aligner.from_pretrained(args.model)
-        pairs = all_pairs(args.val)
-        with open(args.cache + ".part" if args.cache else os.devnull, "w") as f:
-            rows = measure(aligner, pairs, f)
-        if args.cache:
-            os.replace(args.cache + ".part", args.cache)
-    lines, coefs, curves = report(rows, args)
+    rows = cached(args.cache, lambda: all_pairs(args.val), args.model)
+    held = []
+    if args.check_wide is not None:
+        photos = [data._read_rgb(f) for f in data.list_images(args.val)]
+        held = cached(args.cache and f"{args.cache}.wide{args.check_wide}",
+                      lambda: wide_set(photos, WIDE_PAIRS, args.check_wide), args.model)
+        held = [{**r, "seed": args.check_wide} for r in held]
+    lines, coefs, curves, tau = report(rows, args, held)
     print("\n".join(lines))
     print("CALIBRATION = {" + ", ".join(f'"{e}": {tuple(round(float(v), 4) for v in b)}' for e, b in coefs.items())
           + "}")
     if args.write:
-        write_coefficients(coefs)
+        write_coefficients(coefs, tau)
         with open(DOC + ".tmp", "w") as f:
             f.write("\n".join(lines) + "\n")
         os.replace(DOC + ".tmp", DOC)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -235,3 +236,23 @@ def test_cli_batch_low_confidence_is_that_pair_error(pair, weights, tmp_path):
     r = ihn(["align", "--batch", "pairs.tsv", "--weights", weights, "--iters", 2, "--min-confidence", "0"])
     assert r.exit_code == 0, r.stderr
     assert (tmp_path / "w1.png").exists() and (tmp_path / "w2.png").exists()
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_a_wrong_answer_on_a_wide_pair_is_not_ok(seed):
+    """Two viewpoints (zoom, rotation, tilt; the wide protocol's lighting and camera): the truth is
+    ``ok``; an answer a few pixels off, turned half a turn, or the identity is not, whatever the
+    refinement said (a refused refinement leaves the images' agreement as the evidence)."""
+    from ihn_cli.evaluate import wide_protocol as wp
+    from ihn_cli.evaluate.pairs import random_texture
+
+    src, tgt, H_gt, _, _ = wp.make_wide_pair(random_texture(240, 320, seed=seed), np.random.default_rng(seed))
+    src, tgt = (cv2.cvtColor(a, cv2.COLOR_RGB2GRAY) for a in (src, tgt))
+    w, h = tgt.shape[1], tgt.shape[0]
+    half_turn = T((w - 1) / 2, (h - 1) / 2) @ np.diag([-1.0, -1.0, 1.0]) @ T(-(w - 1) / 2, -(h - 1) / 2)
+    assert conf.status(conf.assess(src, tgt, H_gt, "fast").score) == "ok"
+    refused = {"status": "failed", "patches": 40, "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
+    for wrong in (T(4.0, -3.0) @ H_gt, half_turn @ H_gt, np.eye(3)):
+        for refine in (None, refused):
+            c = conf.assess(src, tgt, wrong, "fast", refine=refine)
+            assert c.evidence == "photometric" and conf.status(c.score) != "ok", c

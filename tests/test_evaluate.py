@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from ihn_cli import confidence as conf
 from ihn_cli import data as D
 from ihn_cli import evaluate as E
 from ihn_cli.features import fit_homography
@@ -127,6 +128,9 @@ def test_ihn_estimate_error_is_a_failure_scored_as_identity():
     res = E.evaluate_methods([E.Method("fake", "fake", aligner=_FakeAligner())], pairs, batch_size=3)[0]
     assert res["failures"] == 2 and res["ace"] == [0.0, 2.0, 0.0, 2.0]
     assert res["kind"] == "ihn" and res["batch_size"] == 3 and res["iters"] == 6
+    # Per pair, what ihn align would report of the answer: black images agree with nothing.
+    assert res["score"][1] is None and res["status"][1] is None and len(res["score"]) == 4
+    assert res["score"][0] < conf.OK_SCORE and res["status"][0] == conf.status(res["score"][0]) != "ok"
 
 
 def test_unknown_and_duplicate_methods():

@@ -10,6 +10,7 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from .. import confidence as conf
 from ..errors import EstimateError, IHNError, InputError, ModelError
 from ..pipeline import DEFAULT, MAX_PASSES, NETWORK, REFINES, Pipeline
 from .baselines import BASELINE_LABELS, BASELINES
@@ -150,7 +151,7 @@ def _estimate_once(method: Method, src, tgt, iters) -> None:
 
 
 def run_method(method: Method, pairs: PairSet, *, iters: int | None = None, batch_size: int = 1,
-               progress: Callable[[int], None] | None = None, warmup: bool = True):
+               progress: Callable[[int], None] | None = None, warmup: bool = True, evidence: list | None = None):
     """Estimate every pair of ``pairs`` with ``method``.
 
     Args:
@@ -158,6 +159,8 @@ def run_method(method: Method, pairs: PairSet, *, iters: int | None = None, batc
         batch_size: pairs per network forward (IHN only).
         progress: called with the number of pairs just finished.
         warmup: estimate the first pair once, untimed, before the timed run.
+        evidence: a list that receives, per pair of an IHN method, what the refinement said of its
+            answer (``refine`` of :func:`ihn_cli.confidence.assess`; None: nothing, or a failure).
     Returns:
         ``(H (N, 3, 3) float64 with failures as the identity, failed (N,) bool, seconds)``:
         ``seconds`` is the wall time of the estimates alone (IHN: preprocessing, network and
@@ -187,6 +190,9 @@ def run_method(method: Method, pairs: PairSet, *, iters: int | None = None, batc
                     raise type(r)(f"{pairs.names[i]}: {r.message}", hint=r.hint)
                 else:
                     H[i] = r.tgt_H_src
+                if evidence is not None:
+                    stats = None if failed[i] else getattr(r, "refine_stats", None)
+                    evidence.append(None if stats is None else {"status": r.refine_status, **stats})
             if progress:
                 progress(len(idx))
     else:
@@ -215,13 +221,16 @@ def evaluate_methods(methods: Sequence[Method], pairs: PairSet, *, iters: int | 
     Returns:
         one dict per method: ``{"method", "label", "kind", "pipeline", **summarize(...), "ace":
         [per-pair error]}`` (the error: the ACE, or the point error where ``pairs`` has points) (``pipeline``: :meth:`ihn_cli.pipeline.Pipeline.describe` of an IHN method,
-        None for a baseline; plus ``"batch_size"`` and ``"iters"`` for IHN methods).
+        None for a baseline; plus ``"batch_size"``, ``"iters"``, and per pair ``"score"`` and
+        ``"status"`` for IHN methods: what ``ihn align`` would report of that answer, measured after
+        the timed run; None for a failure).
     """
     out = []
     wh = pairs.src_wh
     for m in methods:
         cb = progress_factory(m) if progress_factory else None
-        H, failed, seconds = run_method(m, pairs, iters=iters, batch_size=batch_size, progress=cb)
+        evidence = [] if m.aligner is not None else None
+        H, failed, seconds = run_method(m, pairs, iters=iters, batch_size=batch_size, progress=cb, evidence=evidence)
         ace = corner_errors(H, pairs.H_gt, wh) if pairs.points is None else point_errors(H, pairs.H_gt, pairs.points)
         rec = {"method": m.spec, "label": m.label, "kind": m.kind,
                "pipeline": None if m.pipeline is None else m.pipeline.describe()}
@@ -230,5 +239,15 @@ def evaluate_methods(methods: Sequence[Method], pairs: PairSet, *, iters: int | 
             rec["batch_size"] = int(batch_size)
             rec["iters"] = int(iters if iters is not None else m.aligner.iters)
         rec["ace"] = [round(float(v), 5) for v in ace]
+        if m.aligner is not None:
+            scores = [None if f else _score(pairs.src[i], pairs.tgt[i], H[i], evidence[i]) for i, f in enumerate(failed)]
+            rec["score"] = [None if s is None else round(s, 5) for s in scores]
+            rec["status"] = [conf.status(s) for s in scores]
         out.append(rec)
     return out
+
+
+def _score(src, tgt, H, refine: dict | None) -> float:
+    """The confidence score of the answer ``H`` (``tgt_H_src``) as ``ihn align`` computes it."""
+    src, tgt = (cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img for img in (src, tgt))
+    return conf.assess(src, tgt, H, "fast", refine=refine).score
