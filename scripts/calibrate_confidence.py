@@ -80,6 +80,9 @@ RIDGE = 0.1
 KEEP, REJECT = 0.99, 0.95
 #: The threshold is chosen to keep this share of the fit pairs' answers under 1 px (a margin over KEEP).
 KEEP_CHOOSE = 0.997
+#: A kind of evidence is fitted only with at least this many answers on each side of 1 px; else its
+#: coefficients stay as shipped (a fit with no wrong answer would trust every such answer alike).
+MIN_EACH = 5
 #: The sign each feature's weight must have (the score rises with the evidence of a good answer).
 SIGNS = {"fullres": (1, -1, 1, 1), "photometric": (1, 1, 1)}
 
@@ -221,13 +224,22 @@ def log_loss(p, y) -> float:
 
 
 def fit_all(X: list, kinds: np.ndarray, y: np.ndarray, use: np.ndarray, signed: bool = True) -> dict:
-    """Coefficients per kind of evidence, fitted on the rows ``use``."""
+    """Coefficients per kind of evidence, fitted on the rows ``use`` (the shipped ones, ``confidence.CALIBRATION``,
+    for a kind with fewer than :data:`MIN_EACH` answers on one side of 1 px: see :func:`fittable`)."""
     out = {}
     for e in conf.EVIDENCE:
         m = use & (kinds == e)
+        if not fittable(y[m]):
+            out[e] = np.asarray(conf.CALIBRATION[e], np.float64)
+            continue
         Xe = np.array([x for x, k in zip(X, m) if k])
         out[e] = fit_signed(Xe, y[m], SIGNS[e]) if signed else fit_logistic(Xe, y[m])
     return out
+
+
+def fittable(y: np.ndarray) -> bool:
+    """Whether answers labelled ``y`` (1: under 1 px) have :data:`MIN_EACH` on each side."""
+    return min(int(y.sum()), int(len(y) - y.sum())) >= MIN_EACH
 
 
 def score_all(coefs: dict, X: list, kinds: np.ndarray, overlap_ok: np.ndarray) -> np.ndarray:
@@ -360,9 +372,11 @@ def report(rows: list, args, held: list) -> tuple[list, dict, dict, float]:
     cv_kept = cv >= cv_tau  # each answer judged by a threshold chosen without its photo
 
     cpu = cpu_name()
-    cmd = "OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val VAL --write"
+    cmd = "OMP_NUM_THREADS=1 python scripts/calibrate_confidence.py --val VAL --write" + (
+        f" --check-wide {held[0]['seed']}" if held else "")
     L = ["# Confidence calibration", "",
-         "Regenerate this page, the diagram and the coefficients in `src/ihn_cli/confidence.py`:", "",
+         "Regenerate this page, the diagram, the coefficients and the threshold (`OK_SCORE`) in "
+         "`src/ihn_cli/confidence.py`:", "",
          f"    {cmd}", "",
          "(VAL: the validation photos; every figure below is from that run.) The score "
          "(`confidence.score` in every answer) is the estimated probability that the answer's mean corner "
@@ -372,7 +386,8 @@ def report(rows: list, args, held: list) -> tuple[list, dict, dict, float]:
          "here trains the network; the few coefficients are fitted on the pairs below.", "",
          f"{len(rows)} answers of model {args.model} on {len(photos)} photos, each pair aligned as `ihn align` "
          "does by default and by the network alone (`--passes 1 --refine none`); error = mean corner error in "
-         "the target's pixels.", "",
+         "the target's pixels (the wide pairs: on a grid of the overlap, as `ihn compare --protocol wide` "
+         "measures it).", "",
          "| set | answers of | answers | under 1 px | 1-3 px | over 3 px | fullres evidence |",
          "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for name in SETS:
@@ -387,7 +402,8 @@ def report(rows: list, args, held: list) -> tuple[list, dict, dict, float]:
           "| evidence | answers (under 1 px) | intercept, weights | features |", "| --- | --- | --- | --- |"]
     for e in conf.EVIDENCE:
         m = kinds == e
-        L.append(f"| {e} | {m.sum()} ({int(y[m].sum())}) | `{tuple(round(float(v), 4) for v in coefs[e])}` | "
+        kept = "" if fittable(y[m]) else f" (fewer than {MIN_EACH} answers on one side of 1 px: not refitted, those of confidence.py kept)"
+        L.append(f"| {e} | {m.sum()} ({int(y[m].sum())}) | `{tuple(round(float(v), 4) for v in coefs[e])}`{kept} | "
                  f"{', '.join(conf.FEATURES[e])} |")
     L += ["", "## The `--min-confidence` rule", "",
           f"`--min-confidence {tau:.2f}`: the highest threshold that keeps {100 * KEEP_CHOOSE:.1f} % of the "
@@ -431,7 +447,8 @@ def report(rows: list, args, held: list) -> tuple[list, dict, dict, float]:
     for name, fn in CANDIDATES.items():
         extra = [fn(r) for r in rows]
         # The feature joins the evidence for which it is measured on every answer.
-        joins = {e: all(v is not None for v, k in zip(extra, kinds) if k == e) for e in conf.EVIDENCE}
+        joins = {e: fittable(y[kinds == e]) and all(v is not None for v, k in zip(extra, kinds) if k == e)
+                 for e in conf.EVIDENCE}
         X2 = [list(x) + [v] if joins[k] else list(x) for x, v, k in zip(X, extra, kinds)]
         s2 = np.zeros(len(rows))
         for f in range(FOLDS):

@@ -386,7 +386,7 @@ def test_status_follows_the_score():
         None, "failed", "doubtful", "doubtful", "ok", "ok"]
     assert status_warning({"status": "ok"}) is None and status_warning({"status": None}) is None
     assert status_warning({"status": "doubtful", "confidence": {"score": 0.1234}}) == (
-        "Warning: doubtful answer (confidence 0.123, ok from 0.28); --min-confidence rejects such answers")
+        "Warning: doubtful answer (confidence 0.123, ok from 0.32); --min-confidence rejects such answers")
     assert status_summary({"ok": 5}, 5, "answers") is None
     assert status_summary({"ok": 5, "doubtful": 2, "failed": 1}, 8, "answers") == (
         'Warning: 2 doubtful and 1 failed answers of 8 (see their "status")')

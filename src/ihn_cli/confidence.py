@@ -4,8 +4,9 @@
 error is under 1 px in the target's pixels: a logistic function of the answer's evidence
 (:func:`features`) with the coefficients :data:`CALIBRATION`, fitted by
 ``scripts/calibrate_confidence.py`` on validation pairs (128 x 128 pairs of the ``ihn compare``
-protocol, pairs of the ``fullres`` protocol, unrelated pairs; docs/confidence.md measures how well
-it is calibrated, in and out of sample, and what ``--min-confidence`` keeps and rejects). The
+protocol, pairs of the ``fullres`` and ``wide`` protocols, unrelated pairs; docs/confidence.md
+measures how well it is calibrated, in and out of sample, and what ``--min-confidence`` keeps and
+rejects). The
 evidence is of one of two kinds (``evidence`` in the record):
 
 * ``fullres``: the full-resolution refinement (:mod:`ihn_cli.fullres`) kept its answer. Its last
@@ -111,7 +112,7 @@ FEATURES = {
 #: fitted by ``scripts/calibrate_confidence.py`` (docs/confidence.md).
 CALIBRATION = {
     "fullres": (-10.3503, 0.1171, -3.5461, 1.2385, 2.9546),
-    "photometric": (-3.8472, 4.1466, 6.5064, 10.8374),
+    "photometric": (-4.2553, 4.6611, 5.7342, 10.6601),
 }
 
 
@@ -120,7 +121,7 @@ STATUSES = ("ok", "doubtful", "failed")
 #: An answer scoring at least this is ``ok``: the calibrated ``--min-confidence`` of
 #: docs/confidence.md (it kept 99.7 % of the validation answers under 1 px and rejected most of
 #: those worse than 3 px).
-OK_SCORE = 0.28
+OK_SCORE = 0.32
 #: An answer scoring under this is ``failed``: under 2 % likely to be within a pixel (unrelated
 #: images, or a start the refinement could not rescue).
 FAILED_SCORE = 0.02
