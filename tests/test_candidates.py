@@ -181,3 +181,48 @@ def test_a_strongly_tilted_pair_is_solved_by_the_affine_features():
     grid = np.stack(np.meshgrid(np.linspace(40, w - 40, 8), np.linspace(30, h - 30, 6)), -1).reshape(-1, 2)
     back = geo.project(src_H_tgt, grid)
     assert np.mean(np.linalg.norm(geo.project(res.tgt_H_src, back) - grid, axis=1)) < 1.0
+
+
+def _magnified_detail(img, zoom: float, turn_deg: float, centre_xy, wh):
+    """A ``wh`` view of ``img`` magnified ``zoom`` times and turned ``turn_deg``, centred on the
+    image's point ``centre_xy`` (the scene goes on as its mirror image); its ``img_H_view``."""
+    w, h = wh
+    a = np.deg2rad(turn_deg)
+    R = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1.0]]) / zoom
+    R[2, 2] = 1.0
+    img_H_view = (np.array([[1, 0, centre_xy[0]], [0, 1, centre_xy[1]], [0, 0, 1.0]]) @ R
+                  @ np.array([[1, 0, -(w - 1) / 2], [0, 1, -(h - 1) / 2], [0, 0, 1.0]]))
+    view = cv2.warpPerspective(img, img_H_view, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REFLECT)
+    return view, img_H_view
+
+
+@pytest.mark.slow
+def test_a_magnified_detail_of_the_target_is_placed(monkeypatch):
+    import os
+
+    folder = Path(os.environ.get("IHN_VAL_PHOTOS", VAL))
+    photo = folder / "gcompris_explore_monuments_326398.jpg"
+    if not photo.is_file():
+        pytest.skip(f"no validation photos at {folder}")
+    w, h = 480, 360
+    tgt = cv2.resize(cv2.cvtColor(cv2.imread(str(photo)), cv2.COLOR_BGR2RGB), (w, h), interpolation=cv2.INTER_AREA)
+    # The source: a part of the target magnified 2.5 times and turned 30 degrees, near its corner
+    # (some of the source beyond the target's edge): about a seventh of the target overlaps.
+    src, truth = _magnified_detail(tgt, 2.5, 30.0, (w - 120, 120), (w, h))
+    # Without features (as on a pair they cannot match) nothing else comes near the answer.
+    for name in ("feature_start", "affine_feature_start"):
+        monkeypatch.setattr(S, name, lambda prep: None)
+    monkeypatch.setattr(S, "dense_feature_start", lambda *a, **k: None)
+    src_g, tgt_g = _gray(src), _gray(tgt)
+    res = refine_or_restart(src_g, tgt_g, np.eye(3))
+    assert res.start.startswith("placed-src") and res.refined, res.detail
+    grid = np.stack(np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7)), -1).reshape(-1, 2)
+    inside = grid[np.all((geo.project(truth, grid) >= 0) & (geo.project(truth, grid) <= [w - 1, h - 1]), axis=1)]
+    assert len(inside) >= 10
+    err = np.linalg.norm(geo.project(res.tgt_H_src, inside) - geo.project(truth, inside), axis=1)
+    assert err.mean() < 0.5, err.mean()
+    # Where the first answer is sure, no placement is searched for.
+    monkeypatch.setattr(restart, "placement_starts", lambda prep: pytest.fail("placement searched"))
+    again = refine_or_restart(src_g, tgt_g, truth)
+    assert again.start == "given" and again.refined

@@ -12,10 +12,14 @@ first, a tier at a time, until one of them gives a sure answer (:data:`TIERS`):
    (:func:`ihn_cli.fullres.starts.turn_zoom_starts`, one network forward for all of them); the
    :data:`TURNS_REFINED` that agree best are refined and are candidates where the stage keeps them;
 3. ``late``: affine-covariant SIFT + MAGSAC++ (:func:`ihn_cli.fullres.starts.affine_feature_start`),
-   the slowest, for strong tilt.
+   for strong tilt;
+4. ``placed``: where one image is a magnified detail of the other, a low-resolution copy of each
+   shrunk and turned and placed where it best correlates with the other
+   (:func:`ihn_cli.fullres.placement.placement_starts`), each placement and the network's
+   :data:`TURNS_REFINED` best answers from them (one forward).
 
 Every start that is a proper homography is a candidate, refined where the stage keeps it,
-unrefined otherwise (the turned and zoomed ones only where refined); one photometric score common
+unrefined otherwise (the network's from the turned and zoomed source only where refined); one photometric score common
 to all (:func:`ihn_cli.fullres.coarse_to_fine.two_way_agreement_of`: the mean NCC on one fixed set
 of the target's cells and one of the source's) chooses among them (:func:`choose`). With ``ecc``
 (``--refine best``), ECC then polishes the chosen answer on small images (:data:`ECC_MAX_SIDE`),
@@ -38,6 +42,7 @@ from ..photometric import highpass, ncc
 from ..prepared import PreparedPair
 from . import starts as S
 from .coarse_to_fine import MAX_SIDE, FullresResult, refine_fullres, two_way_agreement_of
+from .placement import placement_starts
 from .starts import dense_feature_start
 
 __all__ = [
@@ -70,7 +75,7 @@ RETRY_MAX_SHIFT_MODEL_PX = 32.0
 #: starts); with a network, each feature start after one network pass too (``NAME+network``).
 STARTS = ("given-wide", "features", "features-dense")
 #: The tiers of starts after a doubtful first answer, cheap first (see the module's docstring).
-TIERS = ("restarts", "turns", "late")
+TIERS = ("restarts", "turns", "late", "placed")
 #: Of the network's answers from the turned and zoomed source, this many (those with the highest
 #: agreement) are refined; each is a candidate where the stage keeps it (of so many guesses, one
 #: agrees by chance with a few textured cells better than the network's answer does).
@@ -151,13 +156,20 @@ def _tier_starts(tier: str, prep: PreparedPair, tgt_H_src, network, score) -> li
         feats = [(name, H) for name, H in found if H is not None and name != "given-wide"]
         return found + [(f"{name}+network", H) for (name, _), H in zip(feats, network([H for _, H in feats]))]
     if tier == "turns":
-        if network is None:
-            return []
-        turned = S.turn_zoom_starts(prep.src_wh, prep.tgt_wh)
-        answers = [(f"{name}+network", H) for (name, _), H in zip(turned, network([H for _, H in turned]))
-                   if H is not None and geo.is_proper(H, prep.src_wh)]
-        return sorted(answers, key=lambda c: -score(c[1]))[:TURNS_REFINED]  # sorted: the first of equals first
+        return [] if network is None else _best_network_answers(S.turn_zoom_starts(prep.src_wh, prep.tgt_wh),
+                                                                prep, network, score)
+    if tier == "placed":
+        placed = placement_starts(prep)
+        return placed if network is None else placed + _best_network_answers(placed, prep, network, score)
     return [("asift", S.affine_feature_start(prep))]
+
+
+def _best_network_answers(guesses, prep: PreparedPair, network, score) -> list[tuple[str, np.ndarray]]:
+    """Of the network's answers from ``guesses`` (``(name, tgt_H_src)``, one forward), the
+    :data:`TURNS_REFINED` proper ones with the highest agreement, ``(NAME+network, tgt_H_src)``."""
+    answers = [(f"{name}+network", H) for (name, _), H in zip(guesses, network([H for _, H in guesses]))
+               if H is not None and geo.is_proper(H, prep.src_wh)]
+    return sorted(answers, key=lambda c: -score(c[1]))[:TURNS_REFINED]  # sorted: the first of equals first
 
 
 def fine_agreement(prep: PreparedPair, tgt_H_src) -> float:
@@ -197,7 +209,8 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
     where the stage kept it; all are scored by one agreement on fixed sets of cells of both images, and
     :func:`choose` picks the answer; then ``ecc`` refines it where it applies. The answer's ``start``
     says which candidate won (``given``, ``given-wide``, ``features``, ``features-dense``,
-    ``features+network``, ``turn90+network``, ``zoom0.5+network``, ``asift``, ..., each ending in
+    ``features+network``, ``turn90+network``, ``zoom0.5+network``, ``asift``, ``placed-src1``,
+    ``placed-tgt2+network``, ..., each ending in
     ``+ecc`` where ECC's refinement was kept), its ``detail`` why; ``refined`` is False where the
     answer is a start no refinement kept.
 
