@@ -226,3 +226,22 @@ def test_a_magnified_detail_of_the_target_is_placed(monkeypatch):
     monkeypatch.setattr(restart, "placement_starts", lambda prep: pytest.fail("placement searched"))
     again = refine_or_restart(src_g, tgt_g, truth)
     assert again.start == "given" and again.refined
+
+
+def test_masked_ncc_is_matchtemplates_ncc_where_the_template_lies_inside():
+    from ihn_cli.fullres.placement import masked_ncc
+
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.random((40, 50)).astype(np.float32), (0, 0), 1.5).astype(np.float64)
+    tpl = img[7:16, 12:23].copy()
+    r = masked_ncc(img, tpl, np.ones_like(tpl), 0.5 * tpl.size)
+    h, w = tpl.shape
+    inside = r[h - 1:img.shape[0], w - 1:img.shape[1]]  # offsets that keep the template on the image
+    want = cv2.matchTemplate(img.astype(np.float32), tpl.astype(np.float32), cv2.TM_CCOEFF_NORMED)
+    assert np.allclose(inside, want, atol=1e-4)
+    assert np.unravel_index(np.argmax(r), r.shape) == (7 + h - 1, 12 + w - 1)
+    # half the template off the image's left edge: still its own place, over the pixels both hold
+    part = np.zeros_like(tpl)
+    part[:, 5:] = 1.0
+    shifted = masked_ncc(img[:, 17:], tpl, part, 0.3 * tpl.size)
+    assert np.unravel_index(np.argmax(shifted), shifted.shape) == (7 + h - 1, 12 - 17 + w - 1)

@@ -39,9 +39,9 @@ PLACE_SCALES = (1 / 3, 1 / 2.5, 1 / 2)
 PLACE_ANGLES = tuple(range(0, 360, 45))
 #: A placement counts only where at least this share of the shrunk detail lies on the wider image.
 PLACE_MIN_OVERLAP = 0.4
-#: The placements kept each way, those with the highest correlation (one per scale and turn at most), each
-#: then searched again near its scale and turn, in steps (degrees, scale factors) of PLACE_LOCAL:
-#: the cells of the full-resolution stage match only an estimate turned and scaled about right.
+#: The placements kept each way, those with the highest correlation (one per scale and turn at
+#: most), each then searched again near its scale and turn, in steps (degrees, scale factors) of
+#: PLACE_LOCAL: the full-resolution stage's cells match only an estimate turned and scaled about right.
 PLACE_TOP = 4
 PLACE_LOCAL = (((-15.0, -7.5, 0.0, 7.5, 15.0), (0.88, 1.0, 1.13)),
                ((-3.75, 0.0, 3.75), (0.94, 1.0, 1.06)))
