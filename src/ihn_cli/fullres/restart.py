@@ -19,7 +19,7 @@ first, a tier at a time, until one of them gives a sure answer (:data:`TIERS`):
    :data:`TURNS_REFINED` best answers from them (one forward).
 
 Every start that is a proper homography is a candidate, refined where the stage keeps it,
-unrefined otherwise (the network's from the turned and zoomed source only where refined); one photometric score common
+unrefined otherwise (those of the turns and the placements only where refined: :data:`GUESS_TIERS`); one photometric score common
 to all (:func:`ihn_cli.fullres.coarse_to_fine.two_way_agreement_of`: the mean NCC on one fixed set
 of the target's cells and one of the source's) chooses among them (:func:`choose`). With ``ecc``
 (``--refine best``), ECC then polishes the chosen answer on small images (:data:`ECC_MAX_SIDE`),
@@ -52,6 +52,7 @@ __all__ = [
     "ECC_MAX_SIDE",
     "ECC_NCC_TOLERANCE",
     "FINE_SIGMA_PX",
+    "GUESS_TIERS",
     "RETRY_MAX_SHIFT_MODEL_PX",
     "RETRY_START_ERROR_MODEL_PX",
     "STARTS",
@@ -80,6 +81,9 @@ TIERS = ("restarts", "turns", "late", "placed")
 #: agreement) are refined; each is a candidate where the stage keeps it (of so many guesses, one
 #: agrees by chance with a few textured cells better than the network's answer does).
 TURNS_REFINED = 3
+#: The tiers of many guesses (the turned and zoomed source, the placements): their starts are
+#: candidates only where the stage keeps them, for the same reason.
+GUESS_TIERS = ("turns", "placed")
 #: ECC refines the chosen answer where both images are at most ECC_MAX_SIDE px: there the stage's
 #: 16 px cells are few (a few dozen textured on a 128 px image) and its fit of eight parameters
 #: rests on them, while ECC fits every pixel; on larger images the stage's fit is well determined,
@@ -231,8 +235,8 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
     score = two_way_agreement_of(prep, kw.get("max_side", MAX_SIDE))
     first = refine_fullres(src_img, tgt_img, tgt_H_src, prepared=prep, **kw)
     # The given start is always the first candidate (-inf where it is not a proper homography);
-    # another start the stage did not keep is one only where it is proper, and once, and not from
-    # the turned and zoomed source (TURNS_REFINED).
+    # another start the stage did not keep is one only where it is proper, and once, and not one of
+    # the many guesses (GUESS_TIERS).
     given = Candidate("given", first, score(first.tgt_H_src) if geo.is_proper(first.tgt_H_src, src_wh) else -np.inf)
     candidates, tried = [given], []
     wide = {"max_shift_px": RETRY_MAX_SHIFT_MODEL_PX * max(tgt_wh) / 128.0,
@@ -245,7 +249,7 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
             r = refine_fullres(src_img, tgt_img, H, prepared=prep, **wide)
             if not r.refined:
                 tried.append(f"{name}: {r.detail}")
-            if r.refined or (tier != "turns" and name != "given-wide" and geo.is_proper(r.tgt_H_src, src_wh)):
+            if r.refined or (tier not in GUESS_TIERS and name != "given-wide" and geo.is_proper(r.tgt_H_src, src_wh)):
                 candidates.append(Candidate(name, r, score(r.tgt_H_src)))
         if any(sure(c.result) for c in candidates):
             break
