@@ -2,13 +2,28 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import cv2
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from ihn_cli.cli import main
 
 W, H = 64, 48  # test image size
+
+#: The validation photos: ``IHN_VAL_PHOTOS``, else ``../shared/photos/val`` beside the repository (as CI has them).
+VAL = Path(os.environ.get("IHN_VAL_PHOTOS") or Path(__file__).resolve().parents[2] / "shared" / "photos" / "val")
+
+
+def val_photo(name: str) -> Path:
+    """The validation photo ``name``; the calling test is skipped where it is missing."""
+    path = VAL / name
+    if not path.is_file():
+        pytest.skip(f"no validation photo {path} (CI has them at ../shared/photos/val)")
+    return path
 
 # The corner pixel centres of a W x H source, TL, TR, BR, BL, as cv2.perspectiveTransform wants them.
 CORNERS = np.array([[[0, 0], [W - 1, 0], [W - 1, H - 1], [0, H - 1]]], dtype=np.float64)

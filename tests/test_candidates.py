@@ -4,11 +4,10 @@ network over the turned and zoomed source, nothing more run where the first answ
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
+from cli_support import val_photo
 from test_refine import moved, pair_with
 
 from ihn_cli import geometry as geo
@@ -126,19 +125,13 @@ def test_from_given():
     assert not from_given("features") and not from_given("turn180+network") and not from_given("asift+ecc")
 
 
-VAL = Path(__file__).resolve().parents[2] / "shared" / "photos" / "val"
 
 
 @pytest.mark.slow
 def test_a_pair_turned_half_round_is_solved_by_the_network_over_the_turned_source(monkeypatch):
-    import os
-
     from ihn_cli.api import Aligner
 
-    folder = Path(os.environ.get("IHN_VAL_PHOTOS", VAL))
-    photo = folder / "gcompris_explore_monuments_326398.jpg"
-    if not photo.is_file():
-        pytest.skip(f"no validation photos at {folder}")
+    photo = val_photo("gcompris_explore_monuments_326398.jpg")
     img = cv2.cvtColor(cv2.imread(str(photo)), cv2.COLOR_BGR2RGB)
     w, h, x0, y0 = 400, 300, 300, 200
     tgt = np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w])
@@ -158,14 +151,9 @@ def test_a_pair_turned_half_round_is_solved_by_the_network_over_the_turned_sourc
 
 @pytest.mark.slow
 def test_a_strongly_tilted_pair_is_solved_by_the_affine_features():
-    import os
-
     from ihn_cli.api import Aligner
 
-    folder = Path(os.environ.get("IHN_VAL_PHOTOS", VAL))
-    photo = folder / "gcompris_explore_monuments_326398.jpg"
-    if not photo.is_file():
-        pytest.skip(f"no validation photos at {folder}")
+    photo = val_photo("gcompris_explore_monuments_326398.jpg")
     w, h = 360, 270
     tgt = cv2.resize(cv2.cvtColor(cv2.imread(str(photo)), cv2.COLOR_BGR2RGB), (w, h), interpolation=cv2.INTER_AREA)
     # The target seen by a camera turned far to the side: squeezed 3x across, turned 40 degrees,
@@ -199,12 +187,7 @@ def _magnified_detail(img, zoom: float, turn_deg: float, centre_xy, wh):
 
 @pytest.mark.slow
 def test_a_magnified_detail_of_the_target_is_placed(monkeypatch):
-    import os
-
-    folder = Path(os.environ.get("IHN_VAL_PHOTOS", VAL))
-    photo = folder / "gcompris_explore_monuments_326398.jpg"
-    if not photo.is_file():
-        pytest.skip(f"no validation photos at {folder}")
+    photo = val_photo("gcompris_explore_monuments_326398.jpg")
     w, h = 480, 360
     tgt = cv2.resize(cv2.cvtColor(cv2.imread(str(photo)), cv2.COLOR_BGR2RGB), (w, h), interpolation=cv2.INTER_AREA)
     # The source: a part of the target magnified 2.5 times and turned 30 degrees, near its corner

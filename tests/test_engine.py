@@ -12,14 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli_support import ihn, make_pair, make_weights
+from cli_support import VAL, ihn, make_pair, make_weights
 from ihn_cli import engine as eng
 from ihn_cli.errors import InputError, ModelError
 from ihn_cli.host import Host
 
 ROOT = Path(__file__).resolve().parent.parent
-VAL = (Path(os.environ["IHN_VAL_PHOTOS"]) if os.environ.get("IHN_VAL_PHOTOS")
-       else Path(__file__).resolve().parents[2] / "shared" / "photos" / "val")  # ../shared, as CI has it
 
 
 def host(*flags, runtimes=("onnxruntime", "torch"), gpu=False):

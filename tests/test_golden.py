@@ -5,11 +5,12 @@ photos no model was trained on (``../shared/photos/val`` next to the repository,
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from cli_support import VAL
 
 from ihn_cli import Aligner
 from ihn_cli import evaluate as E
@@ -19,7 +20,6 @@ from ihn_cli.pipeline import NETWORK
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
-VAL = Path(os.environ.get("IHN_VAL_PHOTOS") or ROOT.parent / "shared" / "photos" / "val")
 
 
 @pytest.fixture(scope="module")

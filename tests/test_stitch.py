@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
-from cli_support import ihn
+from cli_support import ihn, val_photo
 
 from ihn_cli import geometry as geo
 from ihn_cli.evaluate.mosaic_bench import make_tile_set, mosaic_error
@@ -260,19 +258,14 @@ def test_mosaic_error_is_zero_for_the_truth_whatever_the_mosaic_frame():
     assert missing == {"complete": False, "placed": 5, "mean_px": None, "max_px": None}
 
 
-VAL_PHOTO = str((Path(os.environ["IHN_VAL_PHOTOS"]) if os.environ.get("IHN_VAL_PHOTOS")
-                 else Path(__file__).resolve().parents[2] / "shared" / "photos" / "val")
-                / "gcompris_explore_monuments_3048427.jpg")  # ../shared next to the repository, as CI has it
-
-
-@pytest.mark.skipif(not os.path.isfile(VAL_PHOTO), reason=f"no validation photo {VAL_PHOTO}")
 def test_opencv_stitcher_corners_are_in_its_panorama_frame():
     # its corners, from its cameras through its warper, place a scene point seen in two tiles at
     # nearly the same panorama point (the error would be hundreds of px in a wrong frame)
     from ihn_cli.evaluate.mosaic_bench import opencv_corners
     from ihn_cli.imageio import read_image
 
-    ts = make_tile_set(read_image(VAL_PHOTO), np.random.default_rng(99), grid=(2, 2))
+    ts = make_tile_set(read_image(str(val_photo("gcompris_explore_monuments_3048427.jpg"))),
+                       np.random.default_rng(99), grid=(2, 2))
     err = mosaic_error(opencv_corners(ts, "scans"), ts)
     assert err["complete"] and 1 < err["mean_px"] < 60, err
     # PANORAMA's own answer on these tiles depends on OpenCV's thread count (18 px with two
