@@ -238,3 +238,23 @@ def test_corner_shift_is_the_largest_corner_distance():
     assert geo.corner_shift(a, a, (320, 240)) == 0.0
     shift = np.array([[1.0, 0, 3.0], [0, 1, -4.0], [0, 0, 1]])
     assert geo.corner_shift(geo.compose(shift, a), a, (320, 240)) == pytest.approx(5.0)
+
+
+def test_overlap_shift_measures_the_part_both_images_show():
+    shift = np.array([[1.0, 0, 3.0], [0, 1, -4.0], [0, 0, 1]])
+    assert geo.overlap_shift(shift, np.eye(3), (320, 240), (320, 240)) == pytest.approx(5.0)
+    # A source zoomed 4x about the target's centre: its corners land far outside the target.
+    to_c = np.array([[1.0, 0, -159.5], [0, 1, -119.5], [0, 0, 1]])
+    from_c = np.linalg.inv(to_c)
+    zoom = from_c @ np.diag([4.0, 4.0, 1.0]) @ to_c
+    c, s = np.cos(0.01), np.sin(0.01)
+    turned = zoom @ from_c @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ to_c  # about the centre
+    g = np.stack(np.meshgrid(np.linspace(0, 319, 16), np.linspace(0, 239, 16)), -1).reshape(-1, 2)
+    a, b = cv2.perspectiveTransform(g[None], zoom)[0], cv2.perspectiveTransform(g[None], turned)[0]
+    inside = (a[:, 0] >= -0.5) & (a[:, 0] <= 319.5) & (a[:, 1] >= -0.5) & (a[:, 1] <= 239.5)
+    expected = np.linalg.norm(a[inside] - b[inside], axis=1).max()
+    assert geo.overlap_shift(zoom, turned, (320, 240), (320, 240)) == pytest.approx(expected, rel=1e-9)
+    assert expected < 0.3 * geo.corner_shift(zoom, turned, (320, 240))
+    # No overlap: the corners.
+    away = np.array([[1.0, 0, 1000.0], [0, 1, 0], [0, 0, 1]])
+    assert geo.overlap_shift(away, np.eye(3), (320, 240), (320, 240)) == pytest.approx(1000.0)

@@ -59,7 +59,8 @@ def test_ecc_direction_and_recovery_from_a_perturbed_start():
         res = rf.refine_ecc(src, tgt, start)
         assert res.refined and res.status == "ok", res.detail
         assert geo.corner_error(res.tgt_H_src, H_TRUE, H_, W_) < 0.05
-        assert res.ncc_after > res.ncc_before and res.shift_px == pytest.approx(r, abs=0.1)
+        moved_by = geo.overlap_shift(start, H_TRUE, (W_, H_), (W_, H_))
+        assert res.ncc_after > res.ncc_before and res.shift_px == pytest.approx(moved_by, abs=0.1)
         assert res.levels == 1 and res.tgt_H_src[2, 2] == 1.0
 
 
@@ -101,7 +102,7 @@ def test_guard_diverged_and_worse(monkeypatch):
     start = moved(H_TRUE, 3.0, W_, H_)
     res = rf.refine_ecc(src, tgt, start, max_shift_px=1.0)  # the true answer is 3 px away
     assert res.status == "diverged" and not res.refined
-    assert res.detail == f"a corner moved {res.shift_px:.1f} px (limit 1.0 px)"
+    assert res.detail == f"the overlap moved {res.shift_px:.1f} px (limit 1.0 px)"
     np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(start))
     # The default limit: 8 px of the 128 frame, scaled to the target's long side.
     far = moved(H_TRUE, 20.0, W_, H_)

@@ -42,6 +42,7 @@ __all__ = [
     "image_to_model_H",
     "corner_error",
     "corner_shift",
+    "overlap_shift",
     "DEFECTS",
     "homography_defect",
     "is_proper",
@@ -359,6 +360,24 @@ def corner_shift(H_a, H_b, src_wh) -> float:
     four corners of a source of size ``src_wh = (w, h)``: how far one estimate is from another."""
     c = image_corners(int(src_wh[1]), int(src_wh[0]))
     return float(np.max(np.linalg.norm(project(H_a, c) - project(H_b, c), axis=1)))
+
+
+def overlap_shift(H_a, H_b, src_wh, tgt_wh, n: int = 16) -> float:
+    """As :func:`corner_shift`, over the points of an ``n x n`` grid of the source that ``H_a``
+    sends inside the target (``tgt_wh = (w, h)``): how far the part both images show moves. With a
+    strong tilt or zoom the corners land far outside the target and their distance measures
+    extrapolation. The four corners where fewer than four grid points land inside."""
+    w, h = int(src_wh[0]), int(src_wh[1])
+    g = np.stack(np.meshgrid(np.linspace(0, w - 1, n), np.linspace(0, h - 1, n)), -1).reshape(-1, 2)
+    ph = np.c_[g, np.ones(len(g))] @ np.asarray(H_a, np.float64).T
+    with np.errstate(all="ignore"):
+        a = ph[:, :2] / ph[:, 2:3]
+    tw, th = tgt_wh
+    inside = (ph[:, 2] > 0) & np.all(np.isfinite(a), 1) & (a[:, 0] >= -0.5) & (a[:, 0] <= tw - 0.5) \
+        & (a[:, 1] >= -0.5) & (a[:, 1] <= th - 0.5)
+    if inside.sum() < 4:
+        return corner_shift(H_a, H_b, src_wh)
+    return float(np.max(np.linalg.norm(a[inside] - project(H_b, g[inside]), axis=1)))
 
 
 #: What :func:`homography_defect` may answer -> the phrase for messages ("homography ..." /

@@ -79,7 +79,7 @@ ECC_EPS = 1e-6
 #: ECC's Gaussian pre-filter (kernel size, odd; 1 = none). Not OpenCV's default of 5: the blur
 #: takes away the fine detail that sets the sub-pixel answer, most on small images (docs/refine.md).
 GAUSS_FILT_SIZE = 1
-#: Divergence guard: ECC may move a corner at most this far from the start, in px of the
+#: Divergence guard: ECC may move the overlap at most this far from the start, in px of the
 #: network's 128 px frame (scaled to the target's long side: 64 px on a 1024 px target).
 MAX_SHIFT_MODEL_PX = 8.0
 #: A feature estimate is trusted with at least this many RANSAC inliers (and 25 % of the matches).
@@ -125,13 +125,14 @@ class RefineResult:
         tgt_H_src: ``(3, 3)`` float64, the refined estimate, or the start when it was not kept.
         refined: whether the ECC result was kept.
         status: ``"ok"`` (kept); ``"failed"`` (ECC raised, or gave a non-finite or degenerate
-            warp); ``"diverged"`` (a corner moved more than the limit from the start);
+            warp); ``"diverged"`` (the overlap moved more than the limit from the start:
+            :func:`ihn_cli.geometry.overlap_shift`);
             ``"worse"`` (the photometric agreement went down).
         detail: one line that says why, for logs.
         ncc_before, ncc_after: zero-mean normalised cross-correlation on the overlap at the
             working size (Gaussian pre-filtered as ECC sees it), at the start and at the ECC
             result (None where not computed).
-        shift_px: the largest corner move from the start, target pixels (None when ECC failed).
+        shift_px: how far the overlap moved from the start, target pixels (None when ECC failed).
         levels: pyramid levels run; elapsed_ms: wall time.
     """
 
@@ -200,9 +201,9 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
         return done(H0, False, "failed", f"ECC raised: {why}", levels=len(factors))
     if not geo.is_proper(H, src_wh):
         return done(H0, False, "failed", "ECC gave a non-finite or degenerate warp", levels=len(factors))
-    shift = geo.corner_shift(H0, H, src_wh)
+    shift = geo.overlap_shift(H0, H, src_wh, tgt_wh)
     if shift > run.max_shift_px:
-        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {run.max_shift_px:.1f} px)",
+        return done(H0, False, "diverged", f"the overlap moved {shift:.1f} px (limit {run.max_shift_px:.1f} px)",
                     shift_px=shift, levels=len(factors))
 
     # The guard's photometric check, on the finest level as ECC saw it (same pre-filter).
@@ -214,7 +215,7 @@ def refine_ecc(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, min_lev
     if after < before - ncc_tolerance:
         return done(H0, False, "worse", f"agreement went down (ncc {before:.4f} -> {after:.4f})",
                     ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
-    return done(H, True, "ok", f"ncc {before:.4f} -> {after:.4f}, corners moved up to {shift:.2f} px",
+    return done(H, True, "ok", f"ncc {before:.4f} -> {after:.4f}, the overlap moved up to {shift:.2f} px",
                 ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
 
 

@@ -17,7 +17,7 @@ then :func:`ihn_cli.fullres.polishing.polish` (Gauss-Newton over all the pixels 
 cells) gives the last fraction of a pixel.
 
 A guard keeps the starting estimate when the stage finds too few cells or inliers, gives a
-degenerate warp, moves a corner too far, or lowers the photometric agreement
+degenerate warp, moves the overlap too far, or lowers the photometric agreement
 (:mod:`.scoring`, on the inlier cells at the working size); the result says which (``status``,
 ``detail``). The finest level's statistics (cells matched, inliers, their share, the inliers'
 residual) are in the result, as evidence of how well the answer is supported.
@@ -60,7 +60,8 @@ LAST_RADIUS = 2
 #: by more than CONVERGED_PX px of the working size.
 CONVERGED_PX = 0.05
 MAX_EXTRA_RUNS = 4
-#: Divergence limit: a corner may move at most this far from the start, px of the 128 frame.
+#: Divergence limit: the overlap (:func:`ihn_cli.geometry.overlap_shift`) may move at most this
+#: far from the start, px of the 128 frame.
 MAX_SHIFT_MODEL_PX = 8.0
 
 
@@ -72,12 +73,13 @@ class FullresResult(RefineResult):
         tgt_H_src: ``(3, 3)`` float64, the refined estimate, or the start when it was not kept.
         refined: whether the refined estimate was kept.
         status: ``"ok"`` (kept); ``"failed"`` (too few textured cells, matches or inliers, or a
-            degenerate fit); ``"diverged"`` (a corner moved more than the limit); ``"worse"``
+            degenerate fit); ``"diverged"`` (the overlap moved more than the limit:
+            :func:`ihn_cli.geometry.overlap_shift`); ``"worse"``
             (the photometric agreement went down).
         detail: one line that says why, for logs.
         ncc_before, ncc_after: NCC on the overlap at the working size, at the start and at the
             refined estimate (None where not computed).
-        shift_px: the largest corner move from the start, target pixels (None where not computed).
+        shift_px: how far the overlap moved from the start, target pixels (None where not computed).
         patches: cells matched at the last level run; inliers: those the fit kept;
         inlier_fraction: ``inliers / patches``; residual_px: the inliers' RMS distance to the
             fit, target pixels (None without a fit).
@@ -292,9 +294,10 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
             on_texture = agreement_of(prep, max_side)
             if on_texture(H_polished) >= on_texture(H):
                 H, after = H_polished, polished
-    shift = geo.corner_shift(H0, H, src_wh)
+    shift = geo.overlap_shift(H0, H, src_wh, tgt_wh)
     if shift > run0.max_shift_px:
-        return done(H0, False, "diverged", f"a corner moved {shift:.1f} px (limit {run0.max_shift_px:.1f} px)", stats,
+        why = f"the overlap moved {shift:.1f} px (limit {run0.max_shift_px:.1f} px)"
+        return done(H0, False, "diverged", why, stats,
                     shift_px=shift, levels=len(factors))
     # The guard's photometric check, where the static scene has texture: the inlier cells of the
     # last run (things that moved are outliers there, so they cannot vote for a worse answer).
@@ -303,5 +306,5 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
         return done(H0, False, "worse", f"agreement went down (cell ncc {before:.4f} -> {after:.4f})", stats,
                     ncc_before=before, ncc_after=after, shift_px=shift, levels=len(factors))
     return done(H, True, "ok", f"cell ncc {before:.4f} -> {after:.4f}, {stats['inliers']} of {stats['patches']} "
-                f"cells inliers, corners moved up to {shift:.2f} px", stats, ncc_before=before, ncc_after=after,
+                f"cells inliers, the overlap moved up to {shift:.2f} px", stats, ncc_before=before, ncc_after=after,
                 shift_px=shift, levels=len(factors))

@@ -88,7 +88,7 @@ GUESS_TIERS = ("turns", "placed")
 #: 16 px cells are few (a few dozen textured on a 128 px image) and its fit of eight parameters
 #: rests on them, while ECC fits every pixel; on larger images the stage's fit is well determined,
 #: and ECC's cost grows with the pixels. ECC polishes, it does not search: its answer is kept where
-#: its own guard keeps it (ECC_NCC_TOLERANCE; a corner moved at most ECC_MAX_SHIFT_MODEL_PX px of
+#: its own guard keeps it (ECC_NCC_TOLERANCE; the overlap moved at most ECC_MAX_SHIFT_MODEL_PX px of
 #: the 128 frame), the fine agreement (:func:`fine_agreement`) does not go down by more than
 #: ECC_FINE_TOLERANCE and the candidates' agreement by more than ECC_AGREEMENT_TOLERANCE. The fine
 #: agreement decides because, that near the answer, the candidates' agreement no longer tells two

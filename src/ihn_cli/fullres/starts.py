@@ -14,7 +14,6 @@ import numpy as np
 
 from .. import features as F
 from .. import geometry as geo
-from ..photometric import gray_float
 from ..prepared import PreparedPair
 from ..refine import feature_init
 from .cells import scaled, wh
@@ -40,18 +39,24 @@ TURNS = (0, 90, 180, 270)
 ZOOMS = (1.0, 0.5, 2.0)
 
 
-def _gray8(img, max_side: int, max_enlarge: float = 1.0) -> np.ndarray:
-    """An 8-bit gray copy scaled to a long side of ``max_side`` (enlarged by at most ``max_enlarge``)."""
-    g = gray_float(img)[0]
-    f = min(max_side / max(g.shape), max_enlarge)
-    if f != 1.0:
-        g = cv2.resize(g, scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
-    return np.round(np.clip(g, 0, 1) * 255).astype(np.uint8)
+def _gray8(prepared: PreparedPair, max_side: int, max_enlarge: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(src, tgt)`` 8-bit gray copies scaled to a long side of ``max_side`` (enlarged by at most
+    ``max_enlarge``), from the pair's gray copies at their own size; made once per pair and size."""
+
+    def make():
+        out = []
+        for g in prepared.gray(None):
+            f = min(max_side / max(g.shape), max_enlarge)
+            if f != 1.0:
+                g = cv2.resize(g, scaled(g, f), interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_CUBIC)
+            out.append(np.round(np.clip(g, 0, 1) * 255).astype(np.uint8))
+        return tuple(out)
+
+    return prepared.made(("starts gray8", max_side, max_enlarge), make)
 
 
 def _fit(prepared: PreparedPair, kind: str, ratio: float, max_side: int, max_enlarge: float = 1.0):
-    s8 = _gray8(prepared.src_img, max_side, max_enlarge)
-    t8 = _gray8(prepared.tgt_img, max_side, max_enlarge)
+    s8, t8 = _gray8(prepared, max_side, max_enlarge)
     W, _ = F.fit_homography(F.match(s8, t8, kind, ratio), wh(s8), "magsac")
     if W is None:
         return None
@@ -59,8 +64,9 @@ def _fit(prepared: PreparedPair, kind: str, ratio: float, max_side: int, max_enl
 
 
 def feature_start(prepared: PreparedPair) -> np.ndarray | None:
-    """SIFT + RANSAC (:func:`ihn_cli.refine.feature_init`), whether or not it is confident."""
-    return feature_init(prepared.src_img, prepared.tgt_img).tgt_H_src
+    """SIFT + RANSAC (:func:`ihn_cli.refine.feature_init`, on the pair's gray copies), whether or
+    not it is confident."""
+    return feature_init(*prepared.gray(None)).tgt_H_src
 
 
 def dense_feature_start(src_img, tgt_img, max_side: int = 1024, prepared: PreparedPair | None = None
