@@ -235,3 +235,22 @@ def test_ecc_ignores_what_the_mov_mask_marks_as_moving():
     # An all-zero mask says nothing: the same as no mask.
     none = rf.refine_ecc(src, tgt, start, src_mask=np.zeros((H_, W_), np.float32))
     np.testing.assert_allclose(none.tgt_H_src, plain.tgt_H_src)
+
+
+def test_the_guard_measures_the_overlap_not_corners_far_outside_the_target():
+    # The source sees three times as much as the target (a scene shrunk 3x); the target is the
+    # scene's middle at full size: the source's corners land far outside the target.
+    scene = texture(360, 480, seed=5)
+    tgt = np.ascontiguousarray(scene[120:240, 160:320])
+    src = cv2.resize(scene, (160, 120), interpolation=cv2.INTER_AREA)
+    truth = np.array([[3.0, 0, 1 - 160.0], [0, 3.0, 1 - 120.0], [0, 0, 1]])
+    c, s = np.cos(0.01), np.sin(0.01)
+    about_centre = np.array([[c, -s, 79.5 - c * 79.5 + s * 59.5], [s, c, 59.5 - s * 79.5 - c * 59.5], [0, 0, 1]])
+    start = truth @ about_centre
+    assert geo.corner_shift(start, truth, (160, 120)) > 2.5  # the old guard's measure: "diverged"
+    assert geo.overlap_shift(start, truth, (160, 120), (160, 120)) < 1.5
+    res = rf.refine_ecc(src, tgt, start, max_shift_px=2.0)
+    assert res.refined and res.status == "ok", res.detail
+    assert res.detail.endswith(f"the overlap moved up to {res.shift_px:.2f} px")
+    grid = np.stack(np.meshgrid(np.linspace(55, 105, 6), np.linspace(42, 78, 6)), -1).reshape(-1, 2)
+    assert np.abs(geo.project(res.tgt_H_src, grid) - geo.project(truth, grid)).max() < 0.3
