@@ -66,7 +66,7 @@ def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
     from ihn_cli.engine import OnnxEngine
     from ihn_cli.export import read_metadata
     from ihn_cli.torch_engine import TorchEngine
-    from ihn_cli.weights import load_weights
+    from ihn_cli.weights import load_weights, tensors_sha256
 
     # The largest graph kind (two scales, band volume, mask), one iteration to keep the export short.
     torch.manual_seed(0)
@@ -82,15 +82,17 @@ def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
     assert meta["ihn_name"] == "tiny-mov-2s" and meta["ihn_iters"] == 1 and meta["ihn_scales"] == 2
     model, info = load_weights(weights)
     assert meta["ihn_config"] == info["config"]
-    # The graph carries the weights: the torch engine's model from it is the weights file's, exactly.
+    # The graph carries the weights, stored as float16: the torch engine's model from it is the
+    # weights file's, each tensor exactly or rounded to float16 (the large ones).
     from_graph, graph_info = load_weights(out, expected_sha256=rec["sha256"])
     a, b = model.state_dict(), from_graph.state_dict()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert rec["ihn_tensors_sha256"] == info["tensors_sha256"] == graph_info["tensors_sha256"]
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k].half().float() if a[k].numel() >= 64 else a[k], b[k]) for k in a)
+    assert rec["ihn_tensors_sha256"] == graph_info["tensors_sha256"] == tensors_sha256(b) != info["tensors_sha256"]
     assert "ihn_state" not in rec  # the long list stays in the file
 
     onnx_engine = OnnxEngine(out, expected_sha256=rec["sha256"])
-    torch_engine = TorchEngine(model, info["config"], device="cpu", precision="fp32")
+    torch_engine = TorchEngine(from_graph, info["config"], device="cpu", precision="fp32")
     rng = np.random.default_rng(0)
     for batch in (1, 5):  # dynamic batch, and more than one chunk
         src = rng.random((batch, 3, 64, 64), dtype=np.float32)
@@ -100,6 +102,38 @@ def test_ihn_export_writes_a_graph_that_gives_the_torch_answers(tmp_path):
         np.testing.assert_allclose(H_onnx, H_torch, atol=1e-4, rtol=1e-4)
         assert mask_onnx.shape == mask_torch.shape == (batch, 32, 32)
         np.testing.assert_allclose(mask_onnx, mask_torch, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_the_graph_with_float16_weights_runs_as_the_float32_graph_at_half_the_size(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    pytest.importorskip("onnxscript")
+    import onnxruntime as ort
+
+    from ihn_cli.export import export_onnx
+    from ihn_cli.graphweights import store_float16
+
+    model = _moving("ihn-1s")
+    fp32 = tmp_path / "fp32.onnx"
+    export_onnx(model, tiny_config("ihn-1s"), fp32, name="tiny-1s", iters=2, float16_weights=False)
+    proto = onnx.load(str(fp32))
+    store_float16(proto, model.state_dict())  # what export_onnx ends with by default
+    half = tmp_path / "half.onnx"
+    half.write_bytes(proto.SerializeToString())
+    assert half.stat().st_size < 0.6 * fp32.stat().st_size
+    rng = np.random.default_rng(0)
+    src = rng.random((4, 3, 64, 64), dtype=np.float32)
+    feeds = {"src": src, "tgt": np.roll(src, 3, axis=3)}
+    H32, H16 = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+                for p in (fp32, half))
+    corners = np.array([[0, 0, 1], [63, 0, 1], [63, 63, 1], [0, 63, 1]], np.float64)
+
+    def moved(H):
+        p = np.einsum("kj,bij->bki", corners, H.astype(np.float64))
+        return p[..., :2] / p[..., 2:] - corners[:, :2]
+
+    assert np.abs(moved(H32)).mean() > 0.2  # the network moved the corners
+    assert 0 < np.abs(moved(H16) - moved(H32)).max() < 0.01  # px: rounded weights, float32 arithmetic
 
 
 def test_ihn_export_usage_errors(tmp_path):

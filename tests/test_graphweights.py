@@ -1,5 +1,6 @@
 """A graph that carries its weights: the torch engine builds the model from the graph's initializers,
-exactly (the tensors, their checksum, the answers), and refuses a graph that cannot give them."""
+exactly (the tensors, their checksum, the answers), and refuses a graph that cannot give them. Weights
+stored as float16 read back as the model's weights rounded to float16, and run as the float32 graph."""
 
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ from ihn_cli.model import build_model
 onnx = pytest.importorskip("onnx")
 from onnx import helper, numpy_helper  # noqa: E402
 
-from ihn_cli.graphweights import STATE_KEY, TENSORS_KEY, embed_state, read_graph_state, strip_debug  # noqa: E402
+from ihn_cli.graphweights import (STATE_KEY, TENSORS_KEY, embed_state, load_float32, read_graph_state,  # noqa: E402
+                                  store_float16, strip_debug)
 
 
 def _model(seed=0):
@@ -147,3 +149,78 @@ def test_the_torch_engine_runs_a_graph_file(tmp_path):
     path = _write(proto, tmp_path / "m.onnx")
     opened = open_engine("torch", path=path, device="cpu")
     assert opened.engine.name == "torch" and opened.info["sha256"] == W.sha256_file(path)
+
+
+def _read_by(proto, op="Add"):
+    """``proto`` with every initializer read by an ``op`` node (the stand-in graph computes nothing)."""
+    for i, t in enumerate(list(proto.graph.initializer)):
+        proto.graph.node.append(helper.make_node(op, [t.name, t.name], [f"r{i}"]))
+    return proto
+
+
+def _rounded(state, big):
+    """The state dict as a float16-stored graph gives it: the tensors of ``big`` keys rounded to float16."""
+    return {k: v.half().float() if k in big else v for k, v in state.items()}
+
+
+def test_weights_stored_as_float16_read_back_rounded_and_checked(tmp_path):
+    model = _model()
+    state = model.state_dict()
+    proto = _read_by(_graph(model))
+    embed_state(proto, state)
+    big = {k for k, v in state.items() if v.numel() >= 64}
+    assert big and big != set(state)  # some stay float32: too small to be worth it
+    fp32_bytes = len(proto.SerializeToString())
+    meta = store_float16(proto, state)
+    assert len(proto.SerializeToString()) < 0.6 * fp32_bytes
+    assert meta[TENSORS_KEY] == W.tensors_sha256(_rounded(state, big))
+    casts = [n for n in proto.graph.node if n.op_type == "Cast"]
+    assert len(casts) == len(big) and proto.graph.node[: len(casts)] == casts  # before every reader
+    path = _write(proto, tmp_path / "m.onnx")
+    loaded, info = W.load_weights(path, expected_sha256=W.sha256_file(path))
+    assert info["tensors_sha256"] == meta[TENSORS_KEY]
+    a, b = _rounded(state, big), loaded.state_dict()
+    assert all(b[k].dtype == torch.float32 and torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(state[k], b[k]) for k in big)  # rounded, not the float32 values
+    before = proto.SerializeToString()
+    store_float16(proto, _rounded(state, big))  # a graph stored so is left as it is
+    assert proto.SerializeToString() == before
+
+    t = next(t for t in proto.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16)
+    a16 = numpy_helper.to_array(t).copy()
+    a16.reshape(-1)[0] += np.float16(0.01)
+    t.CopyFrom(numpy_helper.from_array(a16, t.name))
+    with pytest.raises(WeightsError, match="its tensors do not match their recorded checksum"):
+        W.load_weights(_write(proto, tmp_path / "changed.onnx"))
+
+
+def test_float16_storage_keeps_float32_what_it_would_clip_or_what_is_not_data():
+    model = _model()
+    state = model.state_dict()
+    with torch.no_grad():
+        state["encoder.stem.0.weight"][0, 0, 0, 0] = 7e4  # beyond float16's 65504
+    proto = _graph(model)
+    for i, t in enumerate(list(proto.graph.initializer)):  # one weight read by an op other than compute
+        op = "Expand" if t.name == "model.encoder.unit1.1.conv1.weight" else "Add"
+        proto.graph.node.append(helper.make_node(op, [t.name, t.name], [f"r{i}"]))
+    embed_state(proto, state)
+    store_float16(proto, state)
+    kinds = {t.name: t.data_type for t in proto.graph.initializer}
+    assert kinds["model.encoder.stem.0.weight"] == kinds["model.encoder.unit1.1.conv1.weight"] == onnx.TensorProto.FLOAT
+    assert kinds["model.encoder.unit1.1.conv2.weight.float16"] == onnx.TensorProto.FLOAT16
+    back = read_graph_state(proto.SerializeToString(), "m.onnx")[1]
+    assert back["encoder.stem.0.weight"][0] == 7e4
+
+
+def test_load_float32_gives_plain_float32_initializers_of_the_stored_values():
+    model = _model()
+    state = model.state_dict()
+    proto = _read_by(_graph(model))
+    embed_state(proto, state)
+    store_float16(proto, state)
+    stored = read_graph_state(proto.SerializeToString(), "m.onnx")[1]
+    assert load_float32(proto) and not load_float32(proto)
+    assert all(t.data_type == onnx.TensorProto.FLOAT for t in proto.graph.initializer)
+    assert not [n for n in proto.graph.node if n.op_type == "Cast"]
+    back = read_graph_state(proto.SerializeToString(), "m.onnx")[1]
+    assert all(torch.equal(stored[k], back[k]) for k in stored)

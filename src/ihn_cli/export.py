@@ -9,7 +9,9 @@ The file's metadata (``metadata_props``) says what it is: ``ihn_format`` (``ihn-
 ``ihn_name``, ``ihn_config`` (JSON), ``ihn_iters``, ``ihn_scales``, ``ihn_source_sha256`` (of
 the weights file it was exported from), ``ihn_version`` (ihn-cli's), and the model's weights:
 ``ihn_state`` and ``ihn_tensors_sha256`` (:mod:`ihn_cli.graphweights`: the torch engine can load
-the model from the graph). :func:`read_metadata` reads them back without onnx or torch.
+the model from the graph). The weights are stored as float16 and computed in float32
+(:func:`ihn_cli.graphweights.store_float16`: half the file, the same arithmetic).
+:func:`read_metadata` reads the metadata back without onnx or torch.
 
 Needs torch and the ``export`` extra (onnx, onnxscript); the file is written atomically.
 """
@@ -46,7 +48,7 @@ def _graph_module(model, iters: int):
 
 
 def export_onnx(model, config: dict, path, *, name: str, iters: int | None = None,
-                source_sha256: str | None = None) -> dict:
+                source_sha256: str | None = None, float16_weights: bool = True) -> dict:
     """Write ``model`` as one ONNX graph to ``path``; returns the metadata written (a dict of str;
     but ``ihn_state``, the long list of where each tensor stands).
 
@@ -56,6 +58,8 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
         name: the model's name, kept in the metadata.
         iters: iterations per scale (default: the config's).
         source_sha256: sha256 of the weights file the model was loaded from (None: not from a file).
+        float16_weights: store the weights as float16 (:func:`~ihn_cli.graphweights.store_float16`);
+            False keeps them float32 (what int8 quantization starts from).
     Raises:
         ModelError: onnx or onnxscript is missing (the ``export`` extra), or the export failed.
         OutputError: ``path`` cannot be written.
@@ -70,7 +74,7 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
     import torch
 
     from .atomic import atomic_write
-    from .graphweights import TENSORS_KEY, embed_state, set_metadata, strip_debug
+    from .graphweights import TENSORS_KEY, embed_state, set_metadata, store_float16, strip_debug
 
     iters = int(iters if iters is not None else config.get("iters", 6))
     S = int(config.get("image_size", 128))
@@ -100,7 +104,10 @@ def export_onnx(model, config: dict, path, *, name: str, iters: int | None = Non
     }
     set_metadata(proto, meta)
     proto.producer_name, proto.producer_version = "ihn-cli", __version__
-    meta[TENSORS_KEY] = embed_state(proto, cpu.state_dict())[TENSORS_KEY]
+    state = cpu.state_dict()
+    meta[TENSORS_KEY] = embed_state(proto, state)[TENSORS_KEY]
+    if float16_weights:
+        meta[TENSORS_KEY] = store_float16(proto, state)[TENSORS_KEY]
     data = proto.SerializeToString()  # one self-contained file (the weights are a few MB)
     with atomic_write(path, "wb") as f:
         f.write(data)

@@ -15,6 +15,8 @@ The recipe (:data:`RECIPE`), onnxruntime's static quantization:
   by measurement the most sensitive layer (quantized, it alone moved the answers several times
   more than all the others together) and a small share of the time.
 
+An fp32 graph whose weights are stored as float16 (:func:`ihn_cli.graphweights.store_float16`)
+is quantized from those weights as float32 initializers (:func:`~ihn_cli.graphweights.load_float32`).
 The written graph keeps the fp32 graph's ``ihn_*`` metadata and adds ``ihn_precision`` (``int8``),
 ``ihn_int8_recipe`` (JSON) and ``ihn_fp32_sha256`` (of the graph it was made from); the onnx
 engine reports its precision from ``ihn_precision``.
@@ -130,7 +132,7 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
         raise ModelError(f"quantizing a graph needs {e.name}", hint="pip install 'ihn-cli[export]'") from None
     from .atomic import atomic_write
     from .export import checked_metadata
-    from .graphweights import STATE_KEY, TENSORS_KEY, set_metadata, strip_debug
+    from .graphweights import STATE_KEY, TENSORS_KEY, load_float32, set_metadata, strip_debug
     from .weights import sha256_file
 
     recipe = dict(RECIPE, pairs=int(RECIPE["pairs"] if pairs is None else pairs),
@@ -152,7 +154,11 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
             return next(self.feeds, None)
 
     with tempfile.TemporaryDirectory(prefix="ihn-int8-") as tmp, _quiet_onnxruntime():
-        calibrator = create_calibrator(Path(fp32_path), recipe["ops"], augmented_model_path=os.path.join(tmp, "a.onnx"),
+        source = fp32_path
+        if load_float32(fp32):  # onnxruntime quantizes weights held as float32 initializers
+            source = os.path.join(tmp, "fp32.onnx")
+            onnx.save(fp32, source)
+        calibrator = create_calibrator(Path(source), recipe["ops"], augmented_model_path=os.path.join(tmp, "a.onnx"),
                                        calibrate_method=CalibrationMethod.Percentile,
                                        extra_options={"percentile": recipe["percentile"], "num_bins": 2048})
         for start in range(0, recipe["pairs"], _CHUNK):
@@ -163,7 +169,7 @@ def quantize_graph(fp32_path, out_path, calibration_folder, *, pairs: int | None
         save_tensors_data(calibrator.compute_data(), ranges)
         del calibrator
         q_path = os.path.join(tmp, "q.onnx")
-        quantize_static(str(fp32_path), q_path, None, quant_format=QuantFormat.QDQ, op_types_to_quantize=recipe["ops"],
+        quantize_static(str(source), q_path, None, quant_format=QuantFormat.QDQ, op_types_to_quantize=recipe["ops"],
                         per_channel=True, reduce_range=True, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, nodes_to_exclude=image_convs(fp32),
                         calibrate_method=CalibrationMethod.Percentile, calibration_cache_path=ranges)

@@ -29,7 +29,8 @@ def export(model_name, model, weights, output, iters, precision, calibration, ca
     4-point DLT. Inputs src and tgt, (B, 3, 128, 128) float32 RGB in [0, 1] with any batch
     size B; output H (B, 3, 3), tgt_H_src in the 128 x 128 frame, and for -mov models mask
     (B, 1, h, w). Opset 18. The file's metadata records the config, the iterations, the sha256 of
-    the weights it came from and ihn-cli's version; stdout gets them as one JSON object.
+    the weights it came from and ihn-cli's version; stdout gets them as one JSON object. The weights
+    are stored as float16 and computed in float32 (half the file, the same arithmetic).
     Needs the train extra (pip install 'ihn-cli[train]'); takes a minute or more.
     With --precision int8 the graph's convolutions are then quantized to int8 (docs/int8.md):
     faster on CPUs with AVX2, VNNI or AMX; a few minutes more for the calibration.
@@ -74,7 +75,7 @@ def export(model_name, model, weights, output, iters, precision, calibration, ca
 
         with tempfile.TemporaryDirectory(prefix="ihn-export-") as tmp:
             fp32 = f"{tmp}/fp32.onnx"
-            export_onnx(net, info["config"], fp32, **kw)
+            export_onnx(net, info["config"], fp32, float16_weights=False, **kw)  # quantized from float32
             meta = quantize_graph(fp32, output, calibration, pairs=calibration_pairs)
     else:
         meta = export_onnx(net, info["config"], output, **kw)
