@@ -252,7 +252,7 @@ def test_resume_with_another_freeze_set_is_refused(folder, tmp_path):
 
 
 def test_init_weights_from_a_graph_that_carries_them(folder, tmp_path):
-    # The shipped models are graphs: --init-weights takes one, every tensor exactly.
+    # The shipped models are graphs: --init-weights takes one, every tensor exactly as stored.
     pytest.importorskip("onnx")
     from test_graphweights import _graph
 
@@ -268,3 +268,14 @@ def test_init_weights_from_a_graph_that_carries_them(folder, tmp_path):
     t = Trainer(_cfg(folder, tmp_path / "b", init=str(tmp_path / "m.onnx")))
     a, b = source.state_dict(), t.model.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # Stored as float16 (as ihn export writes them): the weights rounded so, as float32.
+    from test_graphweights import _read_by
+
+    from ihn_cli.graphweights import store_float16
+
+    store_float16(_read_by(proto), a)
+    (tmp_path / "h.onnx").write_bytes(proto.SerializeToString())
+    b = Trainer(_cfg(folder, tmp_path / "c", init=str(tmp_path / "h.onnx"))).model.state_dict()
+    rounded = {k: v.half().float() if v.numel() >= 64 else v for k, v in a.items()}
+    assert all(b[k].dtype == torch.float32 and torch.equal(rounded[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], b[k]) for k in a)
