@@ -76,27 +76,40 @@ def _candidate(name, agreement, refined, H=None):
     return Candidate(name, r, agreement)
 
 
-def test_an_unrefined_start_wins_only_clearly_above_the_trusted_candidate():
-    from ihn_cli.fullres.restart import UNREFINED_MARGIN, choose
+def test_an_unrefined_start_wins_only_clearly_above_the_trusted_candidate_or_far_from_the_given_one():
+    from ihn_cli.fullres.restart import NEAR_MODEL_PX, UNREFINED_MARGIN, choose
 
-    m = UNREFINED_MARGIN
+    m, wh = UNREFINED_MARGIN, (256, 192)
     assert 0 < m < 0.2
-    # None refined: the given start is trusted; another start must beat it by the margin.
+    pick = lambda cands: choose(cands, wh, wh)  # noqa: E731
+    near_px = NEAR_MODEL_PX * 256 / 128
+    shifted = lambda px: np.array([[1.0, 0, px], [0, 1, 0], [0, 0, 1]])  # noqa: E731
+    # None refined: the given start is trusted; a start near it must beat it by the margin ...
     given = _candidate("given", 0.30, False)
-    assert choose([given, _candidate("features", 0.30 + 0.99 * m, False)])[0] is given
-    best, why = choose([given, _candidate("features", 0.30 + 1.01 * m, False), _candidate("dense", 0.31, False)])
+    near = _candidate("features", 0.30 + 0.99 * m, False, shifted(0.9 * near_px))
+    assert pick([given, near])[0] is given
+    best, why = pick([given, _candidate("features", 0.30 + 1.01 * m, False), _candidate("dense", 0.31, False)])
     assert best.name == "features" and why.startswith("unrefined") and why.endswith("above the given start")
+    # ... one far from it is another answer: the higher agreement wins.
+    far = _candidate("dense", 0.31, False, shifted(1.1 * near_px))
+    best, why = pick([given, far])
+    assert best is far
+    assert why == f"unrefined, 0.0100 above the given start and {1.1 * near_px:.0f} px from it; none refined"
+    assert pick([given, _candidate("dense", 0.29, False, shifted(1.1 * near_px))])[0] is given
+    assert pick([given, near, far])[0] is given  # the best is near the given start and not clearly above it
     # Some refined: the best refined one is trusted, and it takes an unrefined start (the given
-    # one included) clearly above it to beat it.
+    # one included) clearly above it to beat it, near or far.
     refined = [_candidate("given-wide", 0.60, True), _candidate("features", 0.70, True)]
-    assert choose([given] + refined + [_candidate("dense", 0.70 + 0.99 * m, False)])[0] is refined[1]
-    best, why = choose([given] + refined + [_candidate("dense", 0.70 + 1.01 * m, False)])
+    far_other = _candidate("dense", 0.70 + 0.99 * m, False, shifted(10 * near_px))
+    assert pick([given] + refined + [far_other])[0] is refined[1]
+    best, why = pick([given] + refined + [_candidate("dense", 0.70 + 1.01 * m, False)])
     assert best.name == "dense" and why.endswith("above the best refined candidate, features")
-    assert choose([_candidate("given", 0.80, False)] + refined)[0].name == "given"
+    assert pick([_candidate("given", 0.80, False)] + refined)[0].name == "given"
     # Ties go to the earlier candidate; a given start that is no homography loses to any other.
     tie = [given, _candidate("a", 0.5, True), _candidate("b", 0.5, True)]
-    assert choose(tie)[0].name == "a"
-    best, why = choose([_candidate("given", -np.inf, False), _candidate("features", -0.2, False)])
+    assert pick(tie)[0].name == "a"
+    assert pick([given, _candidate("a", 0.30, False, shifted(10 * near_px))])[0] is given
+    best, why = pick([_candidate("given", -np.inf, False), _candidate("features", -0.2, False)])
     assert best.name == "features" and "not a proper homography" in why
 
 
@@ -126,8 +139,17 @@ def test_the_best_candidate_wins_when_the_refinement_of_every_start_is_refused(m
     assert res.detail.startswith(f"from the {res.start} start (agreement") and "unrefined" in res.detail
     assert "above the given start" in res.detail
     assert geo.corner_error(res.tgt_H_src, H_TRUE, H, W) < 1.0  # SIFT's answer, not the far start
-    # With the feature starts no better than the given one, the given start stands.
+    # With the feature starts near the given one and not clearly better, the given start stands;
+    # so it does where they are far from it and agree less.
     near = moved(H_TRUE, 0.3, W, H)
+    res = refine_or_restart(src, tgt, near)
+    assert not res.refined and res.start == "given" and "from the other starts too" in res.detail
+    np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(near))
+    from ihn_cli.fullres import restart
+
+    monkeypatch.setattr(restart.S, "feature_start", lambda prep: moved(H_TRUE, 20.0, W, H, seed=3))
+    monkeypatch.setattr(restart.S, "dense_feature_start", lambda *a, **k: moved(H_TRUE, 30.0, W, H, seed=4))
+    monkeypatch.setattr(restart.S, "affine_feature_start", lambda prep: moved(H_TRUE, 25.0, W, H, seed=5))
     res = refine_or_restart(src, tgt, near)
     assert not res.refined and res.start == "given" and "from the other starts too" in res.detail
     np.testing.assert_array_equal(res.tgt_H_src, geo.normalize(near))

@@ -41,7 +41,7 @@ from .. import geometry as geo
 from ..photometric import highpass, ncc
 from ..prepared import PreparedPair
 from . import starts as S
-from .coarse_to_fine import MAX_SIDE, FullresResult, refine_fullres, two_way_agreement_of
+from .coarse_to_fine import MAX_SHIFT_MODEL_PX, MAX_SIDE, FullresResult, refine_fullres, two_way_agreement_of
 from .placement import placement_starts
 from .starts import dense_feature_start
 
@@ -53,6 +53,7 @@ __all__ = [
     "ECC_NCC_TOLERANCE",
     "FINE_SIGMA_PX",
     "GUESS_TIERS",
+    "NEAR_MODEL_PX",
     "RETRY_MAX_SHIFT_MODEL_PX",
     "RETRY_START_ERROR_MODEL_PX",
     "STARTS",
@@ -102,12 +103,18 @@ ECC_FINE_TOLERANCE = 1e-3
 ECC_AGREEMENT_TOLERANCE = 0.02
 #: The fine agreement's high-pass: the image minus its Gaussian blur of this sigma, px.
 FINE_SIGMA_PX = 1.0
-#: A start the refinement did not keep wins only when its agreement (a mean NCC) is at least this
-#: much above the best trusted candidate's: the best refined one, or the given start when none was
-#: refined. An unrefined start is not trustworthy by itself: between estimates that are all about
-#: right the agreement differs by a few hundredths where the image has few textured cells (a
-#: 128 x 128 pair), and a start far off agrees by tenths less than one near the answer.
+#: A start the refinement did not keep wins over the trusted candidate (the best refined one; the
+#: given start where none was refined) only when its agreement (a mean NCC) is at least this much
+#: above it: between estimates that are all about right the agreement differs by a few hundredths
+#: where the image has few textured cells (a 128 x 128 pair), while a start far off agrees by
+#: tenths less than one near the answer. Where none was refined, that applies only to a start
+#: near the given one (:data:`NEAR_MODEL_PX`): one far from it is another answer, not the same
+#: one measured again, and the higher agreement tells the two apart.
 UNREFINED_MARGIN = 0.1
+#: How near (:func:`ihn_cli.geometry.overlap_shift`) a start is to the given one for the margin to
+#: apply where none was refined, px of the 128 frame: the refinement's own divergence limit, how
+#: far it may move an answer.
+NEAR_MODEL_PX = MAX_SHIFT_MODEL_PX
 
 
 @dataclass
@@ -132,22 +139,29 @@ def from_given(start: str | None) -> bool:
     return start is None or start.split("+")[0] in ("given", "given-wide")
 
 
-def choose(candidates: list[Candidate]) -> tuple[Candidate, str]:
-    """The answer among ``candidates`` (the first is the given start's) and why: the *trusted* one,
-    the refined candidate with the highest agreement, or the given start when none was refined;
-    instead, the unrefined candidate with the highest agreement where that is at least
-    :data:`UNREFINED_MARGIN` above the trusted one's. Ties go to the earlier candidate."""
+def choose(candidates: list[Candidate], src_wh, tgt_wh) -> tuple[Candidate, str]:
+    """The answer among ``candidates`` (the first is the given start's; images of ``src_wh``,
+    ``tgt_wh``) and why: the *trusted* one, the refined candidate with the highest agreement, or
+    the given start when none was refined; instead, the unrefined candidate with the highest
+    agreement where that is at least :data:`UNREFINED_MARGIN` above the trusted one's or, none
+    refined, above it and far from it (:data:`NEAR_MODEL_PX`). Ties go to the earlier candidate."""
     refined = [c for c in candidates if c.result.refined]
     trusted = max(refined or candidates[:1], key=lambda c: c.agreement)  # max: the first of equals
     others = [c for c in candidates if not c.result.refined and c is not trusted]
     best_other = max(others, key=lambda c: c.agreement, default=None)
-    if best_other is None or best_other.agreement < trusted.agreement + UNREFINED_MARGIN:
-        return trusted, ("the best refined candidate" if trusted.result.refined
-                         else "no other candidate clearly better")
+    if best_other is None or not best_other.agreement > trusted.agreement:
+        return trusted, "the best refined candidate" if refined else "no other candidate agrees better"
     if not np.isfinite(trusted.agreement):
         return best_other, "unrefined; the given start is not a proper homography"
-    than = f"the best refined candidate, {trusted.name}" if trusted.result.refined else "the given start"
-    return best_other, f"unrefined, {best_other.agreement - trusted.agreement:.4f} above {than}"
+    gain = best_other.agreement - trusted.agreement
+    if gain >= UNREFINED_MARGIN:
+        than = f"the best refined candidate, {trusted.name}" if refined else "the given start"
+        return best_other, f"unrefined, {gain:.4f} above {than}"
+    near_px = NEAR_MODEL_PX * max(tgt_wh) / 128.0
+    apart = geo.overlap_shift(trusted.result.tgt_H_src, best_other.result.tgt_H_src, src_wh, tgt_wh)
+    if refined or apart <= near_px:
+        return trusted, "the best refined candidate" if refined else "no other candidate clearly better"
+    return best_other, f"unrefined, {gain:.4f} above the given start and {apart:.0f} px from it; none refined"
 
 
 def _tier_starts(tier: str, prep: PreparedPair, tgt_H_src, network, score) -> list[tuple[str, np.ndarray | None]]:
@@ -253,7 +267,7 @@ def refine_or_restart(src_img, tgt_img, tgt_H_src, *, network=None, ecc=None, pr
                 candidates.append(Candidate(name, r, score(r.tgt_H_src)))
         if any(sure(c.result) for c in candidates):
             break
-    best, why = choose(candidates)
+    best, why = choose(candidates, src_wh, tgt_wh)
     then = ""
     if ecc is not None and max(src_wh + tgt_wh) <= ECC_MAX_SIDE and np.isfinite(best.agreement):
         best, then = _then_ecc(best, ecc, prep, score)
