@@ -12,6 +12,7 @@ from ihn_cli import geometry as geo
 from ihn_cli.evaluate import fullres_protocol as fp
 from ihn_cli.fullres import cells as fc
 from ihn_cli.fullres import coarse_to_fine, matching, polishing
+from ihn_cli.fullres.matching import AMBIGUOUS_NCC, AMBIGUOUS_PX
 
 from test_refine import moved, pair_with, texture
 
@@ -271,7 +272,7 @@ def test_cell_crops_and_grids_are_the_cells_pixels():
     np.testing.assert_array_equal(grid[1, 2, 5], [34 + 5, 24 + 2])  # (x, y) of row 2, column 5 of cell 1
 
 
-def _match_patches_one_by_one(templates, tgt, cells, radius):
+def _match_patches_one_by_one(templates, tgt, cells, radius, unique=False):
     """match_patches written cell by cell, as the definition to check the vectorised one against."""
     n = 2 * radius + 1
     out = []
@@ -284,6 +285,10 @@ def _match_patches_one_by_one(templates, tgt, cells, radius):
         _, peak, _, (px, py) = cv2.minMaxLoc(r)
         if not peak >= fr.MIN_PATCH_NCC or px in (0, n - 1) or py in (0, n - 1):
             continue
+        others = [r[y, x] for y in range(n) for x in range(n) if max(abs(x - px), abs(y - py)) >= AMBIGUOUS_PX
+                  and r[y, x] >= r[max(0, y - 1) : y + 2, max(0, x - 1) : x + 2].max()]
+        if unique and others and max(others) >= peak - AMBIGUOUS_NCC:
+            continue  # another local maximum nearly as high
 
         def vertex(a, b, c):
             den = a - 2 * b + c
@@ -309,5 +314,28 @@ def test_match_patches_equals_its_cell_by_cell_definition():
     centres, shifts, weights = fr.match_patches(templates, t, cells, 4)
     np.testing.assert_array_equal(np.c_[centres, shifts, weights], _match_patches_one_by_one(templates, t, cells, 4))
     assert 0 < len(centres) < len(cells) - 1
+    centres, shifts, weights = fr.match_patches(templates, t, cells, 8, unique=True)
+    np.testing.assert_array_equal(np.c_[centres, shifts, weights],
+                                  _match_patches_one_by_one(templates, t, cells, 8, unique=True))
     empty = fr.match_patches(templates[:0], t, cells[:0], 4)
     assert [a.shape for a in empty] == [(0, 2), (0, 2), (0,)]
+
+
+def test_a_cell_of_a_repetitive_pattern_is_dropped():
+    # Stripes of a 6 px period: a +-8 px window holds three equally good places for the cell.
+    rng = np.random.default_rng(0)
+    xs = np.arange(96, dtype=np.float32)
+    stripes = np.tile(0.5 + 0.4 * np.sin(2 * np.pi * xs / 6.0), (96, 1)) + 0.01 * rng.standard_normal((96, 96))
+    noise = cv2.GaussianBlur(rng.random((96, 96), dtype=np.float32), (0, 0), 1.5)
+    for img, kept in ((stripes.astype(np.float32), 0), (noise, 1)):
+        cells = np.array([[40, 40]])
+        template = img[41:57, 41:57][None].copy()  # the cell's content 1 px off
+        centres, shifts, _ = fr.match_patches(template, img, cells, 8, unique=True)
+        assert len(centres) == kept
+        if kept:
+            np.testing.assert_allclose(shifts[0], [1.0, 1.0], atol=0.1)
+        assert len(fr.match_patches(template, img, cells, 8)[0]) == 1  # without the test: kept
+    r = np.full((9, 9), 0.1, np.float32)
+    r[4, 4], r[4, 8], r[4, 6] = 0.9, 0.89, 0.895  # (8, 4): 4 px away; (6, 4): a shoulder 2 px away
+    r[4, 7] = 0.5
+    assert matching.second_peak(r, 4, 4) == pytest.approx(0.89)

@@ -143,14 +143,16 @@ class _Run:
     why: str = ""
 
 
-def _run(lv: _Level, H, radius: int, src_wh, tgt_wh, max_patches: int) -> _Run:
+def _run(lv: _Level, H, radius: int, src_wh, tgt_wh, max_patches: int, unique: bool = False) -> _Run:
     """One run at one level: the cells of the source warped by ``H`` matched in the target within
-    ``radius`` px, one robust fit, composed onto ``H`` (:func:`ihn_cli.fullres.fit.fit`)."""
+    ``radius`` px (only cells with a unique peak where ``unique``), one robust fit, composed onto
+    ``H`` (:func:`ihn_cli.fullres.fit.fit`)."""
     s, t = lv.src, lv.tgt
     Hl = geo.resize_H(H, src_wh, wh(s), tgt_wh, wh(t))
     src_H_tgt = geo.invert(Hl)
     cells = choose_cells(lv.texture, lv.cell, radius, wh(t), wh(s), src_H_tgt, max_patches)
-    centres, shifts, weights = matching.match_patches(sample(s, src_H_tgt, cells, lv.cell), t, cells, radius)
+    centres, shifts, weights = matching.match_patches(sample(s, src_H_tgt, cells, lv.cell), t, cells, radius,
+                                                      unique=unique)
     stats = {"patches": len(centres), "inliers": 0, "inlier_fraction": 0.0, "residual_px": None}
     D, inl = fit(centres, shifts, weights, FIT_THRESHOLD_PX)
     n_in = 0 if D is None else int(inl.sum())
@@ -245,6 +247,7 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
                  what="full-resolution refinement", result_type=FullresResult)
     H0, src_wh, tgt_wh, src_g, tgt_g = run0.H0, run0.src_wh, run0.tgt_wh, run0.src_g, run0.tgt_g
     start_error_px = START_ERROR_MODEL_PX if start_error_px is None else float(start_error_px)
+    wide_search = start_error_px > START_ERROR_MODEL_PX
 
     def done(H, refined, status, detail, stats=None, **kw):
         return run0.done(H, refined, status, detail, **(stats or {}), **kw)
@@ -267,7 +270,10 @@ def refine_fullres(src_img, tgt_img, tgt_H_src, *, max_side: int = MAX_SIDE, pat
         repeat = k >= len(plan)
         if repeat and step <= converged_px:
             break
-        run = _run(level(f), H, radius, src_wh, tgt_wh, max_patches)
+        # A search wider than the first refinement's starts from a doubtful estimate: its first run
+        # counts only cells with a unique peak, so that a repetitive pattern cannot make a wrong
+        # period look sure.
+        run = _run(level(f), H, radius, src_wh, tgt_wh, max_patches, unique=k == 0 and wide_search)
         if run.H is None:
             if repeat:
                 break
