@@ -363,18 +363,12 @@ def corner_shift(H_a, H_b, src_wh) -> float:
 
 
 def overlap_shift(H_a, H_b, src_wh, tgt_wh, n: int = 16) -> float:
-    """As :func:`corner_shift`, over the points of an ``n x n`` grid of the source that ``H_a``
-    sends inside the target (``tgt_wh = (w, h)``): how far the part both images show moves. With a
-    strong tilt or zoom the corners land far outside the target and their distance measures
-    extrapolation. The four corners where fewer than four grid points land inside."""
-    w, h = int(src_wh[0]), int(src_wh[1])
-    g = np.stack(np.meshgrid(np.linspace(0, w - 1, n), np.linspace(0, h - 1, n)), -1).reshape(-1, 2)
-    ph = np.c_[g, np.ones(len(g))] @ np.asarray(H_a, np.float64).T
-    with np.errstate(all="ignore"):
-        a = ph[:, :2] / ph[:, 2:3]
-    tw, th = tgt_wh
-    inside = (ph[:, 2] > 0) & np.all(np.isfinite(a), 1) & (a[:, 0] >= -0.5) & (a[:, 0] <= tw - 0.5) \
-        & (a[:, 1] >= -0.5) & (a[:, 1] <= th - 0.5)
+    """As :func:`corner_shift`, over the ``n x n`` grid points of the source that ``H_a`` sends into
+    the target (``tgt_wh``; the corners where fewer than four): how far the part both images show
+    moves. With a strong tilt or zoom the corners land far outside the target (extrapolation)."""
+    g = np.stack(np.meshgrid(np.linspace(0, src_wh[0] - 1, n), np.linspace(0, src_wh[1] - 1, n)), -1).reshape(-1, 2)
+    a = project(np.asarray(H_a, np.float64), g)
+    inside = np.all((a >= -0.5) & (a <= np.asarray(tgt_wh) - 0.5), axis=1)
     if inside.sum() < 4:
         return corner_shift(H_a, H_b, src_wh)
     return float(np.max(np.linalg.norm(a[inside] - project(H_b, g[inside]), axis=1)))
