@@ -3,7 +3,7 @@
 A cell's template (the source seen at a target cell through the current estimate) is compared
 with the target within ``+-radius`` px (``cv2.matchTemplate``, ``TM_CCOEFF_NORMED``: insensitive
 to gain and offset, hence to lighting and, locally, to gamma); the peak, refined to subpixel by a
-parabola through its neighbours, is the cell's residual shift. A peak that is weak, on the
+parabola through its neighbours, is the cell's residual shift. A peak that is weak or on the
 window's edge drops the cell; so does, in the wide searches from a doubtful start, one that is
 not unique (another local maximum nearly as high: a repetitive pattern, where the window holds
 more than one period and the estimate could lock onto the wrong one).
